@@ -1,0 +1,310 @@
+"""Experiment configuration: a tree of frozen dataclasses (STYLE "Config").
+
+The defaults are the paper's KITTI setting (DESIGN §2–3). YAML files hold only differences from
+them; ``--set a.b=c`` overrides one value on top. An unknown key or a value of the wrong type is a
+:class:`ConfigError` naming the dotted path. Only ``models/factory.py`` and the training code turn
+these records into constructor arguments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A configuration file or override is invalid; the message names the key or file."""
+
+
+@dataclass(frozen=True)
+class SyntheticDataConfig:
+    """Procedural sequences of ``depthformer.data.synthetic`` (the embedded default dataset)."""
+
+    train_seeds: tuple[int, ...] = (0, 1, 2, 3)
+    val_seeds: tuple[int, ...] = (1000,)
+    frames_per_sequence: int = 24
+    num_boxes: int = 6
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Datasets and augmentation (DESIGN §3)."""
+
+    dataset: Literal["kitti", "ddad", "folder", "synthetic"] = "kitti"
+    root: str = ""
+    split: str = "eigen_zhou"
+    height: int = 192
+    width: int = 640
+    context_offsets: tuple[int, ...] = (-1, 1)
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+    hue: float = 0.05
+    flip_probability: float = 0.5
+    intrinsics: Literal["calibration", "kitti_average"] = "calibration"
+    image_ext: str = ".jpg"
+    num_workers: int = 4
+    skip_bad_samples: bool = False
+    synthetic: SyntheticDataConfig = field(default_factory=SyntheticDataConfig)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of DESIGN §2."""
+
+    matching_channels: int = 128
+    attention_heads: int = 8
+    attention_layers: int = 6
+    self_attention: Literal["candidates", "target", "none"] = "candidates"
+    attention_backend: str | None = None
+    num_bins: int = 128
+    min_depth: float = 0.1
+    max_depth: float = 100.0
+    bin_spacing: Literal["sid", "linear", "inverse"] = "sid"
+    adaptive_bins: bool = False
+    adaptive_bins_momentum: float = 0.99
+    high_response_radius: int = 1
+    confidence_threshold: float = 0.1
+    context_blocks: int = 8
+    context_channels: int = 16
+    num_scales: int = 4
+    resnet_layers: int = 18
+    pose_rotation: Literal["euler", "axis_angle"] = "euler"
+    pretrained: str | None = None
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights of the training objective (DESIGN §3)."""
+
+    ssim_alpha: float = 0.85
+    smoothness: float = 1e-4
+    high_response: float = 0.5
+    context: float = 0.5
+    teacher: float = 1.0
+    automask: bool = True
+    teacher_ratio: float = 2.0
+    use_teacher_mask: bool = True
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation schedule and run bookkeeping (DESIGN §3)."""
+
+    batch_size: int = 1
+    learning_rate: float = 2e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    lr_step_epochs: int = 20
+    lr_gamma: float = 0.5
+    epochs: int = 50
+    max_steps: int | None = None
+    freeze_last_epochs: int = 5
+    matching_augmentation: float = 0.0
+    precision: Literal["fp32", "bf16"] = "fp32"
+    grad_clip: float | None = None
+    seed: int = 0
+    deterministic: bool = False
+    checkpoint_every: int = 1000
+    log_every: int = 50
+    val_every: int | None = None
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation protocol (DESIGN §4)."""
+
+    min_depth: float = 1e-3
+    max_depth: float = 80.0
+    garg_crop: bool = True
+    median_scaling: bool = True
+    post_process: bool = False
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole experiment."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+# --------------------------------------------------------------------------- type checking
+
+
+def _convert(value: Any, tp: Any, path: str) -> Any:
+    """Check ``value`` against the annotation ``tp``; return it converted (lists → tuples)."""
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        options = typing.get_args(tp)
+        if value is None and type(None) in options:
+            return None
+        errors = []
+        for option in options:
+            if option is type(None):
+                continue
+            try:
+                return _convert(value, option, path)
+            except ConfigError as err:
+                errors.append(str(err))
+        raise ConfigError(errors[0] if len(errors) == 1 else f"{path}: {value!r} matches none of {tp}")
+    if origin is Literal:
+        choices = typing.get_args(tp)
+        if value not in choices:
+            raise ConfigError(f"{path}: expected one of {list(choices)}, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{path}: expected a list, got {value!r}")
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], f"{path}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ConfigError(f"{path}: expected {len(args)} values, got {len(value)}")
+        return tuple(_convert(v, a, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: expected a mapping, got {value!r}")
+        return _build(tp, value, path)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{path}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{path}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{path}: unsupported annotation {tp}")  # pragma: no cover - a coding error
+
+
+def _build(cls: type, values: dict[str, Any], path: str = "", base: Any = None) -> Any:
+    """Instantiate dataclass ``cls`` from ``values`` on top of ``base`` (or the defaults)."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key in values:
+        if key not in names:
+            dotted = f"{path}.{key}" if path else key
+            raise ConfigError(f"{dotted}: unknown key (known: {', '.join(sorted(names))})")
+    base = base if base is not None else cls()
+    kwargs = {}
+    for name in names:
+        dotted = f"{path}.{name}" if path else name
+        if name not in values:
+            continue
+        value = values[name]
+        current = getattr(base, name)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            kwargs[name] = _build(type(current), value, dotted, current)
+        else:
+            kwargs[name] = _convert(value, hints[name], dotted)
+    return dataclasses.replace(base, **kwargs)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def _parse_override(item: str) -> dict[str, Any]:
+    """``"a.b=c"`` → ``{"a": {"b": yaml(c)}}``."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. model.num_bins=64")
+    key, raw = item.split("=", 1)
+    parts = key.strip().split(".")
+    if not all(parts):
+        raise ConfigError(f"--set {item!r}: malformed key {key!r}")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as err:
+        raise ConfigError(f"--set {item!r}: cannot parse value: {err}") from None
+    nested: dict[str, Any] = {parts[-1]: value}
+    for part in reversed(parts[:-1]):
+        nested = {part: nested}
+    return nested
+
+
+def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    out = dict(a)
+    for key, value in b.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def read_yaml(path: str | Path) -> dict[str, Any]:
+    """Read a YAML config file into a mapping; errors name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        values = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: invalid YAML: {err}") from None
+    if not isinstance(values, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return values
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Defaults, then the YAML file's differences, then ``--set`` overrides.
+
+    Args:
+        path: a YAML file of differences from the defaults, or None.
+        overrides: ``"a.b=c"`` strings; values are parsed as YAML (``true``, ``64``, ``[1, 2]``).
+
+    Raises:
+        ConfigError: unknown key, wrong type or unreadable file, naming the path/key.
+    """
+    values: dict[str, Any] = {}
+    if path is not None:
+        values = read_yaml(path)
+        try:
+            _build(Config, values)
+        except ConfigError as err:
+            raise ConfigError(f"{path}: {err}") from None
+    for item in overrides:
+        values = _merge(values, _parse_override(item))
+    return _build(Config, values)
+
+
+def config_from_dict(values: dict[str, Any]) -> Config:
+    """Rebuild a config from :func:`config_to_dict` output (e.g. from a checkpoint)."""
+    return _build(Config, values)
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """Plain nested dict (tuples as lists) for YAML/JSON."""
+
+    def plain(value: Any) -> Any:
+        if dataclasses.is_dataclass(value):
+            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, tuple):
+            return [plain(v) for v in value]
+        return value
+
+    return plain(config)
+
+
+def dump_config(config: Config, path: str | Path) -> None:
+    """Write the resolved config as YAML."""
+    Path(path).write_text(yaml.safe_dump(config_to_dict(config), sort_keys=False))

@@ -1,0 +1,113 @@
+"""Backprojection, rigid transformation and projection of pixels (DESIGN §1).
+
+Target pixel ``p = (u, v)`` at z-depth ``d``: ``X = d · K⁻¹ [u, v, 1]ᵀ``; in the context frame
+``X' = R X + t``; ``x' = K X'``, ``(u', v') = x'[:2] / x'[2]``. A projection whose depth
+``x'[2] ≤ MIN_PROJECTED_DEPTH`` is invalid (behind or at the camera).
+"""
+
+from __future__ import annotations
+
+import torch
+
+MIN_PROJECTED_DEPTH = 1e-3
+
+
+def pixel_grid(
+    height: int, width: int, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None
+) -> torch.Tensor:
+    """Homogeneous integer pixel centres.
+
+    Returns:
+        (3, H, W) with rows ``u`` (column index), ``v`` (row index) and ones.
+    """
+    v, u = torch.meshgrid(
+        torch.arange(height, dtype=dtype, device=device),
+        torch.arange(width, dtype=dtype, device=device),
+        indexing="ij",
+    )
+    return torch.stack([u, v, torch.ones_like(u)], dim=0)
+
+
+def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Lift every pixel of a depth map to a 3-D point.
+
+    Args:
+        depth: (B, 1, H, W) z-depth in metres.
+        K: (B, 3, 3) intrinsics in pixels at H×W.
+
+    Returns:
+        (B, 3, H, W) points in the camera frame, metres.
+    """
+    if depth.dim() != 4 or depth.shape[1] != 1:
+        raise ValueError(f"depth: expected shape (B, 1, H, W), got {tuple(depth.shape)}")
+    B, _, H, W = depth.shape
+    rays = torch.linalg.inv(K) @ pixel_grid(H, W, depth.dtype, depth.device).reshape(1, 3, H * W)
+    return (rays * depth.reshape(B, 1, H * W)).reshape(B, 3, H, W)
+
+
+def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Apply rigid transforms to point sets.
+
+    Args:
+        T: (B, 4, 4) transforms (e.g. ``T_ctx_tgt``: target frame → context frame).
+        points: (B, 3, *S) points in the source frame, any trailing spatial shape ``S``.
+
+    Returns:
+        (B, 3, *S) points in the destination frame.
+    """
+    B = points.shape[0]
+    flat = points.reshape(B, 3, -1)
+    out = T[:, :3, :3] @ flat + T[:, :3, 3:]
+    return out.reshape(points.shape)
+
+
+def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project camera-frame points to pixels.
+
+    Args:
+        points: (B, 3, *S) points in metres in the camera frame of ``K``.
+        K: (B, 3, 3) intrinsics in pixels.
+
+    Returns:
+        uv: (B, 2, *S) continuous pixel coordinates; finite even for invalid points, whose
+            depth is clamped to ``MIN_PROJECTED_DEPTH`` before the division.
+        z: (B, 1, *S) projected depth in metres; ``z > MIN_PROJECTED_DEPTH`` marks validity.
+    """
+    B = points.shape[0]
+    flat = K @ points.reshape(B, 3, -1)  # (B, 3, N)
+    z = flat[:, 2:3]
+    uv = flat[:, :2] / z.clamp(min=MIN_PROJECTED_DEPTH)
+    spatial = points.shape[2:]
+    return uv.reshape(B, 2, *spatial), z.reshape(B, 1, *spatial)
+
+
+def in_view_mask(uv: torch.Tensor, z: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Validity of projections: ``0 ≤ u ≤ W − 1``, ``0 ≤ v ≤ H − 1`` and ``z > MIN_PROJECTED_DEPTH``.
+
+    Args:
+        uv: (B, 2, *S) pixel coordinates.
+        z: (B, 1, *S) projected depths.
+        height, width: size of the image sampled.
+
+    Returns:
+        (B, 1, *S) bool mask.
+    """
+    u, v = uv[:, 0:1], uv[:, 1:2]
+    return (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1) & (z > MIN_PROJECTED_DEPTH)
+
+
+def pixel_to_grid(uv: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Normalised sampling coordinates for ``grid_sample(..., align_corners=False)``.
+
+    Pixel centre ``u`` maps to ``(2u + 1) / W − 1``, so ``u = 0`` is the centre of the first
+    column and ``u = −0.5`` the image edge (``−1``).
+
+    Args:
+        uv: (B, 2, *S) pixel coordinates.
+
+    Returns:
+        (B, *S, 2) grid in ``[-1, 1]`` for in-image points, last axis ``(x, y)``.
+    """
+    x = (2.0 * uv[:, 0] + 1.0) / width - 1.0
+    y = (2.0 * uv[:, 1] + 1.0) / height - 1.0
+    return torch.stack([x, y], dim=-1)

@@ -1,0 +1,70 @@
+"""Build script: pure Python everywhere, plus the optional CUDA extension ``depthformer._C``.
+
+The extension is built from ``csrc/`` only where a CUDA build of torch and ``nvcc`` exist, or when
+``DEPTHFORMER_BUILD_CUDA=1`` forces it (``=0`` forbids it). ``kernels/`` is installed as
+``depthformer.kernels``, never as a top-level ``kernels`` package.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+from setuptools import find_packages, setup
+
+ROOT = Path(__file__).resolve().parent
+
+
+def _cuda_sources() -> list[str]:
+    return sorted(str(p.relative_to(ROOT)) for p in (ROOT / "csrc").rglob("*") if p.suffix in (".cu", ".cpp"))
+
+
+def _want_cuda() -> bool:
+    flag = os.environ.get("DEPTHFORMER_BUILD_CUDA", "").strip()
+    if flag == "0":
+        return False
+    sources = _cuda_sources()
+    try:
+        import torch
+    except ImportError:
+        if flag == "1":
+            raise SystemExit("DEPTHFORMER_BUILD_CUDA=1 but torch is not importable in the build environment")
+        return False
+    have_cuda = torch.version.cuda is not None and shutil.which("nvcc") is not None
+    if flag == "1":
+        if not (have_cuda and sources):
+            raise SystemExit(
+                f"DEPTHFORMER_BUILD_CUDA=1 but cannot build: torch CUDA={torch.version.cuda}, "
+                f"nvcc={shutil.which('nvcc')}, csrc sources={len(sources)}"
+            )
+        return True
+    return have_cuda and bool(sources)
+
+
+def _extensions() -> tuple[list, dict]:
+    if not _want_cuda():
+        return [], {}
+    from torch.utils.cpp_extension import BuildExtension, CUDAExtension
+
+    ext = CUDAExtension(
+        name="depthformer._C",
+        sources=_cuda_sources(),
+        extra_compile_args={"cxx": ["-O3"], "nvcc": ["-O3", "--use_fast_math", "-lineinfo"]},
+    )
+    return [ext], {"build_ext": BuildExtension}
+
+
+packages = find_packages(include=["depthformer", "depthformer.*"])
+package_dir = {"depthformer.kernels": "kernels"}
+if (ROOT / "kernels" / "__init__.py").exists():
+    packages.append("depthformer.kernels")
+
+ext_modules, cmdclass = _extensions()
+setup(
+    packages=packages,
+    package_dir=package_dir,
+    package_data={"depthformer.data": ["splits/*.txt", "splits/*/*.txt"]},
+    ext_modules=ext_modules,
+    cmdclass=cmdclass,
+)
