@@ -56,7 +56,8 @@ def _extensions() -> tuple[list, dict]:
 
 
 packages = find_packages(include=["depthformer", "depthformer.*"])
-package_dir = {"depthformer.kernels": "kernels"}
+package_dir = {"depthformer.kernels": "kernels", "depthformer.configs": "configs"}
+packages.append("depthformer.configs")
 if (ROOT / "kernels" / "__init__.py").exists():
     packages.append("depthformer.kernels")
 
@@ -64,7 +65,7 @@ ext_modules, cmdclass = _extensions()
 setup(
     packages=packages,
     package_dir=package_dir,
-    package_data={"depthformer.data": ["splits/*.txt", "splits/*/*.txt"]},
+    package_data={"depthformer.data": ["splits/*.txt", "splits/*/*.txt"], "depthformer.configs": ["*.yaml"]},
     ext_modules=ext_modules,
     cmdclass=cmdclass,
 )

@@ -17,8 +17,10 @@ from typing import Any, Literal
 
 import yaml
 
+from depthformer.errors import InputError
 
-class ConfigError(ValueError):
+
+class ConfigError(InputError):
     """A configuration file or override is invalid; the message names the key or file."""
 
 

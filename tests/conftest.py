@@ -16,6 +16,10 @@ import torch
 if not torch.cuda.is_available():
     os.environ.setdefault("TRITON_INTERPRET", "1")
 
+# The tests run many tiny ops, where a second intra-op thread costs more in synchronisation
+# than it gains (a float64 gradcheck ran 40x slower with 2 threads on the 2-core CI machine).
+torch.set_num_threads(1)
+
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 

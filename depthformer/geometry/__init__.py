@@ -12,6 +12,7 @@ from depthformer.geometry.bins import depth_bins
 from depthformer.geometry.camera import flip_intrinsics, resize_intrinsics, scale_intrinsics
 from depthformer.geometry.projection import (
     MIN_PROJECTED_DEPTH,
+    VALIDITY_TOLERANCE_PX,
     backproject,
     in_view_mask,
     pixel_grid,
@@ -31,6 +32,7 @@ from depthformer.geometry.warp import inverse_warp
 
 __all__ = [
     "MIN_PROJECTED_DEPTH",
+    "VALIDITY_TOLERANCE_PX",
     "axis_angle_to_matrix",
     "backproject",
     "depth_bins",

@@ -10,6 +10,10 @@ from __future__ import annotations
 import torch
 
 MIN_PROJECTED_DEPTH = 1e-3
+# Validity bounds are widened by this many pixels: a pixel that maps onto itself under the identity
+# pose must stay valid, yet ``K⁻¹`` and back round the border column to e.g. ``u' = W − 1 + 2e-5``.
+# A sample that far out still takes > 99.9 % of its bilinear weight from inside the image.
+VALIDITY_TOLERANCE_PX = 1e-3
 
 
 def pixel_grid(
@@ -84,6 +88,9 @@ def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.
 def in_view_mask(uv: torch.Tensor, z: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Validity of projections: ``0 ≤ u ≤ W − 1``, ``0 ≤ v ≤ H − 1`` and ``z > MIN_PROJECTED_DEPTH``.
 
+    The image bounds are widened by ``VALIDITY_TOLERANCE_PX`` to absorb rounding (DESIGN §1 states
+    them exactly; every backend uses the same tolerance).
+
     Args:
         uv: (B, 2, *S) pixel coordinates.
         z: (B, 1, *S) projected depths.
@@ -93,7 +100,10 @@ def in_view_mask(uv: torch.Tensor, z: torch.Tensor, height: int, width: int) -> 
         (B, 1, *S) bool mask.
     """
     u, v = uv[:, 0:1], uv[:, 1:2]
-    return (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1) & (z > MIN_PROJECTED_DEPTH)
+    tol = VALIDITY_TOLERANCE_PX
+    inside_u = (u >= -tol) & (u <= width - 1 + tol)
+    inside_v = (v >= -tol) & (v <= height - 1 + tol)
+    return inside_u & inside_v & (z > MIN_PROJECTED_DEPTH)
 
 
 def pixel_to_grid(uv: torch.Tensor, height: int, width: int) -> torch.Tensor:

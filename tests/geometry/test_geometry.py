@@ -164,8 +164,10 @@ def test_identity_pose_reproduces_target():
     T = torch.eye(4, dtype=torch.float64).expand(2, 4, 4)
     warped, valid = inverse_warp(image, depth, K, T)
     torch.testing.assert_close(warped, image)
-    # Border pixels sit exactly on the validity limit (u' = W - 1), where rounding decides.
-    assert valid[..., 1:-1, 1:-1].all()
+    # Border pixels sit exactly on the validity limit; the tolerance keeps them valid.
+    assert valid.all()
+    valid32 = inverse_warp(image.float(), depth.float(), K.float(), T.float())[1]
+    assert valid32.all()
 
 
 def test_sideways_baseline_gives_disparity():
@@ -192,6 +194,10 @@ def test_points_behind_camera_are_invalid():
     uv, z = project(points, K)
     valid = in_view_mask(uv, z, 16, 32)
     assert valid[0, 0].tolist() == [False, False, True]
+    # Just outside the tolerance band is invalid; just inside is valid.
+    edge = torch.tensor([[[31.0011, 31.0009, -0.0011, 5.0], [3.0, 3.0, 3.0, 15.0009]]], dtype=torch.float64)
+    z1 = torch.ones(1, 1, 4, dtype=torch.float64)
+    assert in_view_mask(edge, z1, 16, 32)[0, 0].tolist() == [False, True, False, True]
     assert torch.isfinite(uv).all()
 
 

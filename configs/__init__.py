@@ -1,0 +1,1 @@
+"""Experiment configurations shipped with the package (YAML differences from the defaults)."""

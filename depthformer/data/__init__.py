@@ -1,0 +1,1 @@
+"""Datasets: KITTI raw, DDAD, folders of frames or videos, synthetic scenes."""

@@ -1,0 +1,314 @@
+"""The DepthFormer training objective (DESIGN §3, paper §3.4 eq. 8, ManyDepth teacher–student).
+
+``L = λ_H L_H + λ_C L_C + Σ_{i=1..4} 2^{−i} L_{M_i} + L_teacher``, each ``L_x = L_p + λ_s L_s``
+for the depth ``x``:
+
+* ``L_H``: the high-response depth ``D̂_H`` (h×w), its photometric term also masked where the
+  cost-volume confidence ``c_p < λ_min``;
+* ``L_C``: the context-adjusted depth ``D̂_C`` (h×w);
+* ``L_{M_i}``: the multi-frame decoder's scales. We read ``i = 1`` as the **finest** (full
+  resolution, weight 1/2) and ``i = 4`` as ``1/8`` resolution (weight 1/16): the paper gives no
+  order, and weighting the evaluated full-resolution output highest is the natural reading;
+* ``L_teacher = Σ_i 2^{−i} (L_p + λ_s L_s)`` over the single-frame teacher's scales (same order);
+  it uses the same predicted poses and is never teacher-masked.
+
+Every depth is bilinearly upsampled to the image size for the photometric term; smoothness is
+taken at the depth's own resolution. All photometric terms use the per-pixel minimum over the
+contexts, auto-masking and out-of-view masking (:mod:`depthformer.losses.photometric`).
+
+Teacher–student (ManyDepth): at pixels where matching is unreliable
+(:func:`~depthformer.losses.teacher.unreliable_matching_mask`) the multi-frame network's decoded
+depths drop the photometric term and get ``|D − T.detach()|`` instead. As in ManyDepth, this L1
+term is added **once per decoded scale, with that scale's weight**, and each scale is pulled
+towards the teacher depth of its own resolution, both upsampled to H×W. ``D̂_H`` and ``D̂_C``
+are not teacher-masked (our reading of DESIGN §3's "multi-frame outputs"): they are the
+matcher's own supervision, and masking them where ``D̂_H`` disagrees with the teacher would
+remove the matcher's training signal exactly where it is still wrong; an L1 term in metres on
+them would also dwarf the photometric terms (``D̂_H`` spans 0.1–100 m). Unlike ManyDepth, which drops auto-masking for its multi-frame network, we
+keep auto-masking on every output (DESIGN §3 lists it as standard practice for ``L_p``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from depthformer.data.batch import FrameBatch
+from depthformer.losses.photometric import identity_reprojection_error, reprojection_losses, upsample_depth
+from depthformer.losses.smoothness import edge_aware_smoothness
+from depthformer.losses.teacher import l1_to_teacher, unreliable_matching_mask
+from depthformer.models.outputs import DepthFormerOutput
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights and switches of the objective; defaults are the paper's KITTI setting.
+
+    Attributes:
+        ssim_alpha: ``α`` of the photometric error.
+        smoothness: ``λ_s``.
+        high_response: ``λ_H``.
+        context: ``λ_C``.
+        teacher: weight of ``L_teacher`` (1 in the paper).
+        automask: Monodepth2 auto-masking.
+        teacher_ratio: disagreement factor between ``D̂_H`` and the teacher above which matching
+            is unreliable.
+        confidence_threshold: ``λ_min``; ``D̂_H``'s photometric term ignores pixels below it.
+        use_teacher_mask: apply the ``teacher_ratio`` test (ManyDepth's motion masking). When
+            False, only pixels without candidates and matching-augmented samples fall back to
+            the teacher.
+    """
+
+    ssim_alpha: float = 0.85
+    smoothness: float = 1e-4
+    high_response: float = 0.5
+    context: float = 0.5
+    teacher: float = 1.0
+    automask: bool = True
+    teacher_ratio: float = 2.0
+    confidence_threshold: float = 0.1
+    use_teacher_mask: bool = True
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.ssim_alpha <= 1.0:
+            raise ValueError(f"ssim_alpha: expected a value in [0, 1], got {self.ssim_alpha}")
+        if self.teacher_ratio <= 1.0:
+            raise ValueError(f"teacher_ratio: expected a factor > 1, got {self.teacher_ratio}")
+
+
+@dataclass
+class LossTerms:
+    """Every term of the objective as a scalar tensor (for backward and logging).
+
+    ``total = high_response_weight·high_response + context_weight·context
+    + Σ_i 2^{−i} multi_scale[i] + teacher_weight·teacher + consistency`` with the weights of
+    :class:`LossWeights`.
+
+    Attributes:
+        total: the loss to minimise.
+        high_response: ``L_H = L_p + λ_s L_s`` of ``D̂_H`` (unweighted, without its L1 term).
+        context: ``L_C`` of ``D̂_C`` (unweighted, without its L1 term).
+        multi_scale: ``L_{M_i}`` per decoded scale, finest first (unweighted, without L1 terms).
+        teacher: ``L_teacher = Σ_i 2^{−i} (L_p + λ_s L_s)`` over the teacher's scales.
+        consistency: the L1-to-teacher terms of all multi-frame outputs, already weighted
+            (``λ_H``, ``λ_C``, ``2^{−i}``), added to ``total`` as is.
+        smoothness: the weighted contribution of all ``λ_s L_s`` terms to ``total`` (contained in
+            the terms above; logged, not added again).
+        automasked_fraction: fraction of pixels auto-masked for the finest multi-frame depth.
+        unreliable_fraction: fraction of pixels where matching is unreliable.
+        confident_fraction: fraction of h×w pixels with confidence ≥ ``λ_min``.
+    """
+
+    total: torch.Tensor
+    high_response: torch.Tensor
+    context: torch.Tensor
+    multi_scale: list[torch.Tensor]
+    teacher: torch.Tensor
+    consistency: torch.Tensor
+    smoothness: torch.Tensor
+    automasked_fraction: torch.Tensor
+    unreliable_fraction: torch.Tensor
+    confident_fraction: torch.Tensor
+
+    def as_floats(self) -> dict[str, float]:
+        """Every term as a Python float, keyed ``"total"``, ``"multi_scale/0"`` (finest), …"""
+        values = {
+            "total": self.total,
+            "high_response": self.high_response,
+            "context": self.context,
+            "teacher": self.teacher,
+            "consistency": self.consistency,
+            "smoothness": self.smoothness,
+            "automasked_fraction": self.automasked_fraction,
+            "unreliable_fraction": self.unreliable_fraction,
+            "confident_fraction": self.confident_fraction,
+        }
+        values.update({f"multi_scale/{i}": term for i, term in enumerate(self.multi_scale)})
+        return {name: float(value.detach()) for name, value in values.items()}
+
+
+def scale_weights(num_scales: int) -> list[float]:
+    """``[2^{−1}, …, 2^{−S}]``: the weights of the decoded scales, finest first."""
+    return [2.0 ** -(i + 1) for i in range(num_scales)]
+
+
+@dataclass
+class _Views:
+    """The images, cameras and poses every depth is warped with (full resolution H×W)."""
+
+    target_photo: torch.Tensor  # (B, 3, H, W)
+    contexts_photo: torch.Tensor  # (B, N, 3, H, W)
+    K: torch.Tensor  # (B, 3, 3)
+    T_ctx_tgt: torch.Tensor  # (B, N, 4, 4)
+    identity_error: torch.Tensor | None  # (B, N, H, W), or None without auto-masking
+
+
+@dataclass
+class _DepthTerm:
+    photometric: torch.Tensor
+    smoothness: torch.Tensor
+    consistency: torch.Tensor
+    automasked_fraction: torch.Tensor
+
+    def value(self, smoothness_weight: float) -> torch.Tensor:
+        """``L_p + λ_s L_s`` (the L1-to-teacher term is accounted separately)."""
+        return self.photometric + smoothness_weight * self.smoothness
+
+
+def _depth_term(
+    depth: torch.Tensor,
+    views: _Views,
+    weights: LossWeights,
+    photo_mask: torch.Tensor | None = None,
+    teacher_depth: torch.Tensor | None = None,
+    teacher_mask: torch.Tensor | None = None,
+) -> _DepthTerm:
+    """Photometric, smoothness and (optional) L1-to-teacher terms of one depth map.
+
+    Args:
+        depth: (B, 1, h, w) z-depth in metres, target view.
+        views: images, intrinsics and poses at H×W.
+        weights: loss weights.
+        photo_mask: (B, 1, H, W) bool, extra restriction of the photometric term.
+        teacher_depth: (B, 1, H, W) detached teacher depth for the L1 term, or None.
+        teacher_mask: (B, 1, H, W) bool, pixels that get the L1 term.
+    """
+    result = reprojection_losses(
+        views.target_photo, views.contexts_photo, depth, views.K, views.T_ctx_tgt,
+        automask=weights.automask, alpha=weights.ssim_alpha, identity_error=views.identity_error,
+    )
+    photometric = result.masked_mean(photo_mask)
+    smoothness = edge_aware_smoothness(depth, views.target_photo)
+    if teacher_depth is None or teacher_mask is None:
+        consistency = torch.zeros((), dtype=depth.dtype, device=depth.device)
+    else:
+        consistency = l1_to_teacher(depth, teacher_depth, teacher_mask)
+    return _DepthTerm(photometric, smoothness, consistency, result.automasked.float().mean())
+
+
+def _teacher_for(
+    depth: torch.Tensor, teacher_depths: list[torch.Tensor], size: tuple[int, int]
+) -> torch.Tensor:
+    """The detached teacher depth of ``depth``'s resolution (finest if none matches), at ``size``."""
+    matches = [t for t in teacher_depths if t.shape[-2:] == depth.shape[-2:]]
+    teacher = matches[0] if matches else teacher_depths[0]
+    return upsample_depth(teacher.detach(), size)
+
+
+def _check_output(output: DepthFormerOutput, batch: FrameBatch) -> None:
+    if len(output.depths) != len(output.teacher_depths):
+        raise ValueError(
+            f"output: {len(output.depths)} multi-frame scales but {len(output.teacher_depths)} teacher scales"
+        )
+    N = batch.contexts_photo.shape[1]
+    if output.T_ctx_tgt.shape != (batch.batch_size, N, 4, 4):
+        raise ValueError(
+            f"output.T_ctx_tgt: expected shape ({batch.batch_size}, {N}, 4, 4) for contexts "
+            f"{batch.context_offsets}, got {tuple(output.T_ctx_tgt.shape)}"
+        )
+
+
+def _matching_masks(
+    output: DepthFormerOutput, batch: FrameBatch, weights: LossWeights, size: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(unreliable (B,1,H,W), confident (B,1,H,W), confident at h×w (B,1,h,w)), all bool."""
+    matching_valid = output.cost_volume.valid.any(dim=1, keepdim=True)  # (B, 1, h, w)
+    ratio = weights.teacher_ratio if weights.use_teacher_mask else math.inf
+    unreliable = unreliable_matching_mask(
+        output.high_response_depth, upsample_depth(output.teacher_depths[0], size).detach(),
+        matching_valid, batch.matching_augmented, ratio,
+    )
+    confident_low = output.confidence.detach() >= weights.confidence_threshold
+    confident = F.interpolate(confident_low.float(), size=size, mode="nearest") > 0.5
+    return unreliable, confident, confident_low
+
+
+def compute_objective(
+    output: DepthFormerOutput,
+    batch: FrameBatch,
+    weights: LossWeights = LossWeights(),
+    generator: torch.Generator | None = None,
+) -> LossTerms:
+    """The full training loss of one batch.
+
+    Args:
+        output: the network outputs (depths in metres, ``T_ctx_tgt`` (B, N, 4, 4) per context).
+        batch: the batch; the loss uses ``target_photo`` (B, 3, H, W), ``contexts_photo``
+            (B, N, 3, H, W), ``K`` (B, 3, 3) at H×W and ``matching_augmented`` (B,).
+        weights: loss weights and switches.
+        generator: random generator of the auto-masking tie-break noise (torch's default if None).
+
+    Returns:
+        :class:`LossTerms`.
+    """
+    _check_output(output, batch)
+    size = tuple(batch.target_photo.shape[-2:])
+    identity = None
+    if weights.automask:
+        identity = identity_reprojection_error(
+            batch.target_photo, batch.contexts_photo, weights.ssim_alpha, generator=generator
+        )
+    views = _Views(batch.target_photo, batch.contexts_photo, batch.K, output.T_ctx_tgt, identity)
+    unreliable, confident, confident_low = _matching_masks(output, batch, weights, size)
+    reliable = ~unreliable
+
+    def student(depth: torch.Tensor) -> _DepthTerm:
+        teacher = _teacher_for(depth, output.teacher_depths, size)
+        return _depth_term(depth, views, weights, reliable, teacher, unreliable)
+
+    # D̂_H and D̂_C are the matcher's own outputs: they learn from the photometric loss wherever
+    # matching is confident (D̂_H) or everywhere (D̂_C). Teacher-masking them would starve the
+    # matcher, since at initialisation D̂_H disagrees with the teacher nearly everywhere.
+    high = _depth_term(output.high_response_depth, views, weights, confident)
+    ctx = _depth_term(output.context_depth, views, weights)
+    multi = [student(depth) for depth in output.depths]
+    teach = [_depth_term(depth, views, weights) for depth in output.teacher_depths]
+    return _combine(high, ctx, multi, teach, weights, unreliable.float().mean(), confident_low.float().mean())
+
+
+def _combine(
+    high: _DepthTerm,
+    ctx: _DepthTerm,
+    multi: list[_DepthTerm],
+    teach: list[_DepthTerm],
+    weights: LossWeights,
+    unreliable_fraction: torch.Tensor,
+    confident_fraction: torch.Tensor,
+) -> LossTerms:
+    """Weighted sum ``λ_H L_H + λ_C L_C + Σ 2^{−i} L_{M_i} + L_teacher`` (+ the L1 terms)."""
+    lam_s = weights.smoothness
+    w_scale = scale_weights(len(multi))
+    teacher = sum(w * t.value(lam_s) for w, t in zip(w_scale, teach))
+    consistency = (
+        weights.high_response * high.consistency
+        + weights.context * ctx.consistency
+        + sum(w * m.consistency for w, m in zip(w_scale, multi))
+    )
+    total = (
+        weights.high_response * high.value(lam_s)
+        + weights.context * ctx.value(lam_s)
+        + sum(w * m.value(lam_s) for w, m in zip(w_scale, multi))
+        + weights.teacher * teacher
+        + consistency
+    )
+    smoothness = lam_s * (
+        weights.high_response * high.smoothness
+        + weights.context * ctx.smoothness
+        + sum(w * m.smoothness for w, m in zip(w_scale, multi))
+        + weights.teacher * sum(w * t.smoothness for w, t in zip(w_scale, teach))
+    )
+    return LossTerms(
+        total=total,
+        high_response=high.value(lam_s),
+        context=ctx.value(lam_s),
+        multi_scale=[m.value(lam_s) for m in multi],
+        teacher=teacher,
+        consistency=consistency,
+        smoothness=smoothness,
+        automasked_fraction=multi[0].automasked_fraction,
+        unreliable_fraction=unreliable_fraction,
+        confident_fraction=confident_fraction,
+    )

@@ -1,0 +1,1 @@
+"""Networks of DESIGN §2."""

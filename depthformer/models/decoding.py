@@ -1,0 +1,157 @@
+"""Depth from the cost volume: high-response depth and context adjustment (paper §3.3.1–3.3.2).
+
+* :func:`high_response_depth` (DESIGN §2.3): ``h* = argmax_i A[i]``, a window of ``2s + 1``
+  bins around it clipped to the bin range, ``D̂_H = Σ_window d_i A_i / Σ_window A_i``, and the
+  confidence ``c = max_i A[i]``.
+* :func:`mask_low_confidence`: zeroes the cost-volume column of pixels with ``c < λ_min``.
+* :class:`ContextAdjustment` (DESIGN §2.4): a small residual CNN that refines the normalised
+  ``D̂_H`` with the target image, giving ``D̂_C``.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def _check_volume(attention: torch.Tensor) -> None:
+    if attention.dim() != 4:
+        raise ValueError(f"attention: expected shape (B, D, h, w), got {tuple(attention.shape)}")
+
+
+def high_response_depth(
+    attention: torch.Tensor, depth_bins: torch.Tensor, radius: int = 1
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """High-response depth ``D̂_H`` and confidence of a cost volume (paper §3.3.1).
+
+    The window ``[h* − s, h* + s]`` is clipped (shrunk, not shifted) at the ends of the bin
+    range. A column whose window holds no attention at all (e.g. a pixel without any valid
+    candidate, ``A = 0``) gets uniform window weights: its depth is the mean of the bins
+    ``0 … s`` (``argmax`` of a zero column is bin 0) and its confidence 0, so it is finite and
+    positive and falls below any confidence threshold. Gradients flow through the window
+    weights and the maximum; ``argmax`` itself is piecewise constant.
+
+    Args:
+        attention: (B, D, h, w) non-negative cost volume (head-averaged attention).
+        depth_bins: (B, D) or (D,) bin depths in metres.
+        radius: s ≥ 0, half-width of the window in bins.
+
+    Returns:
+        depth: (B, 1, h, w) ``D̂_H`` in metres, target camera.
+        confidence: (B, 1, h, w) ``max_i A[i]``.
+    """
+    _check_volume(attention)
+    B, D, h, w = attention.shape
+    if depth_bins.dim() == 1:
+        depth_bins = depth_bins.expand(B, -1)
+    if tuple(depth_bins.shape) != (B, D):
+        raise ValueError(f"depth_bins: expected shape (B={B}, D={D}) or (D,), got {tuple(depth_bins.shape)}")
+    if radius < 0:
+        raise ValueError(f"radius: expected >= 0, got {radius}")
+    confidence, peak = attention.max(dim=1, keepdim=True)  # (B, 1, h, w) each
+    offsets = torch.arange(-radius, radius + 1, device=attention.device).view(1, -1, 1, 1)
+    window = peak + offsets  # (B, 2s+1, h, w) bin indices
+    inside = (window >= 0) & (window <= D - 1)
+    window = window.clamp(0, D - 1)
+    weights = attention.gather(1, window) * inside  # (B, 2s+1, h, w)
+    bins = depth_bins[:, :, None, None].expand(B, D, h, w).gather(1, window)  # (B, 2s+1, h, w)
+    total = weights.sum(dim=1, keepdim=True)  # (B, 1, h, w)
+    empty = total <= 0
+    uniform = inside / inside.sum(dim=1, keepdim=True)
+    weights = torch.where(empty, uniform.to(weights.dtype), weights / torch.where(empty, 1.0, total))
+    depth = (weights * bins).sum(dim=1, keepdim=True)  # (B, 1, h, w)
+    return depth, confidence
+
+
+def mask_low_confidence(
+    attention: torch.Tensor, confidence: torch.Tensor, threshold: float = 0.1
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Zero the cost-volume column of unconfident pixels (paper §3.3.1, ``λ_min``).
+
+    Args:
+        attention: (B, D, h, w) cost volume.
+        confidence: (B, 1, h, w) ``max_i A[i]``.
+        threshold: λ_min; pixels with ``confidence < threshold`` are masked.
+
+    Returns:
+        masked_attention: (B, D, h, w), zero at masked pixels.
+        mask: (B, 1, h, w) bool, True where the pixel is kept (``confidence ≥ threshold``).
+    """
+    _check_volume(attention)
+    B, _, h, w = attention.shape
+    if tuple(confidence.shape) != (B, 1, h, w):
+        raise ValueError(f"confidence: expected shape (B={B}, 1, h={h}, w={w}), got {tuple(confidence.shape)}")
+    mask = confidence >= threshold
+    return attention * mask, mask
+
+
+class _ConditionedResidualBlock(nn.Module):
+    """Residual block fed the normalised depth: ``x ← ReLU(x + GN(conv(ReLU(GN(conv([x, z]))))))``."""
+
+    def __init__(self, channels: int, expansion: int, groups: int) -> None:
+        super().__init__()
+        hidden = channels * expansion
+        self.conv1 = nn.Conv2d(channels + 1, hidden, 3, padding=1)
+        self.norm1 = nn.GroupNorm(groups, hidden)
+        self.conv2 = nn.Conv2d(hidden, channels, 3, padding=1)
+        self.norm2 = nn.GroupNorm(groups, channels)
+
+    def forward(self, x: torch.Tensor, depth_norm: torch.Tensor) -> torch.Tensor:
+        y = F.relu(self.norm1(self.conv1(torch.cat([x, depth_norm], dim=1))))  # (B, C·e, h, w)
+        return F.relu(x + self.norm2(self.conv2(y)))
+
+
+class ContextAdjustment(nn.Module):
+    """Context adjustment ``D̂_H → D̂_C`` (paper §3.3.2, supplementary; DESIGN §2.4).
+
+    The per-image normalised depth ``z = (D̂_H − mean) / std`` and the target image resized to
+    h×w (4 channels) → 3×3 conv + GroupNorm + ReLU to ``channels`` → ``num_blocks`` residual
+    blocks, each fed ``z`` concatenated to its input, expansion ×3 inside → 3×3 conv to 1
+    channel ``r`` → ``D̂_C = (z + r) · std + mean``, clamped to ``≥ min_depth``.
+
+    Args:
+        num_blocks: residual blocks (8).
+        channels: feature channels (16).
+        expansion: channel expansion inside a block (3).
+        groups: GroupNorm groups, dividing ``channels`` (batch-size independent normalisation).
+        min_depth: floor of the output in metres, a safety clamp that keeps depth positive.
+    """
+
+    def __init__(
+        self, num_blocks: int = 8, channels: int = 16, expansion: int = 3, groups: int = 4, min_depth: float = 1e-3
+    ) -> None:
+        super().__init__()
+        if channels % groups != 0:
+            raise ValueError(f"groups: expected a divisor of channels={channels}, got {groups}")
+        if min_depth <= 0:
+            raise ValueError(f"min_depth: expected > 0, got {min_depth}")
+        self.min_depth = min_depth
+        self.stem = nn.Sequential(nn.Conv2d(4, channels, 3, padding=1), nn.GroupNorm(groups, channels), nn.ReLU())
+        self.blocks = nn.ModuleList(_ConditionedResidualBlock(channels, expansion, groups) for _ in range(num_blocks))
+        self.head = nn.Conv2d(channels, 1, 3, padding=1)
+
+    def forward(self, depth_hr: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+        """Refine the high-response depth.
+
+        Args:
+            depth_hr: (B, 1, h, w) ``D̂_H`` in metres, target camera.
+            image: (B, 3, H, W) target image (values in [0, 1]), any size; resized to h×w.
+
+        Returns:
+            (B, 1, h, w) ``D̂_C`` in metres, ``≥ min_depth``.
+        """
+        if depth_hr.dim() != 4 or depth_hr.shape[1] != 1:
+            raise ValueError(f"depth_hr: expected shape (B, 1, h, w), got {tuple(depth_hr.shape)}")
+        B, _, h, w = depth_hr.shape
+        if image.dim() != 4 or image.shape[:2] != (B, 3):
+            raise ValueError(f"image: expected shape (B={B}, 3, H, W), got {tuple(image.shape)}")
+        mean = depth_hr.mean(dim=(1, 2, 3), keepdim=True)  # (B, 1, 1, 1), per image
+        std = (depth_hr.var(dim=(1, 2, 3), unbiased=False, keepdim=True) + 1e-6).sqrt()
+        depth_norm = (depth_hr - mean) / std
+        small = F.interpolate(image, size=(h, w), mode="bilinear", align_corners=False, antialias=True)
+        x = self.stem(torch.cat([depth_norm, small.to(depth_hr.dtype)], dim=1))  # (B, channels, h, w)
+        for block in self.blocks:
+            x = block(x, depth_norm)
+        refined = depth_norm + self.head(x)
+        return (refined * std + mean).clamp(min=self.min_depth)

@@ -1,0 +1,193 @@
+"""DepthFormer assembled: matching, epipolar transformer, decoding, depth, teacher and pose (DESIGN §2).
+
+Read top to bottom, one forward pass is:
+
+1. poses ``T_ctx_tgt`` for every context frame from the pose network (§2.7);
+2. matching features of the target and of the matching context ``t−1`` (§2.1), at H/4×W/4;
+3. the epipolar transformer's cross-attention cost volume over the depth bins, with the
+   detached predicted pose (§2.2);
+4. high-response depth ``D̂_H`` and confidence; unconfident columns zeroed (§2.3);
+5. context adjustment ``D̂_H → D̂_C`` (§2.4);
+6. the multi-frame depth network fed the masked cost volume (§2.5), and the single-frame
+   teacher (§2.6);
+7. optionally, the no-grad SAD and SSIM arg-min depths of the same features (Table 2).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from depthformer.data.batch import FrameBatch
+from depthformer.geometry import depth_bins, invert_se3, pose_vector_to_matrix, scale_intrinsics
+from depthformer.models.attention import EpipolarTransformer
+from depthformer.models.decoding import ContextAdjustment, high_response_depth, mask_low_confidence
+from depthformer.models.depth_net import DepthNet
+from depthformer.models.matching import MatchingFeatureNet
+from depthformer.models.outputs import DepthFormerOutput
+from depthformer.models.plane_sweep import sad_argmin_depth, ssim_argmin_depth
+from depthformer.models.pose_net import PoseNet
+from depthformer.ops import EpipolarSource
+
+
+class DepthFormer(nn.Module):
+    """The whole model; ``model(batch) -> DepthFormerOutput``.
+
+    Args:
+        matching: feature network shared by target and context.
+        transformer: epipolar cross-attention stack.
+        context_adjustment: ``D̂_H → D̂_C`` refinement.
+        depth_net: multi-frame depth network (``num_bins`` = D).
+        teacher: single-frame depth network (``num_bins`` = 0).
+        pose_net: pose network.
+        num_bins, min_depth, max_depth, bin_spacing: the depth candidates (DESIGN §1).
+        high_response_radius: window half-width ``s`` of ``D̂_H``.
+        confidence_threshold: ``λ_min``.
+        pose_rotation: ``"euler"`` or ``"axis_angle"``, how the pose vector is read.
+        matching_offset: the context frame used for the cost volume (``-1``).
+        adaptive_bins: track the teacher's depth range with an EMA (ManyDepth), else fixed.
+        adaptive_momentum: EMA momentum of the adaptive range.
+    """
+
+    def __init__(
+        self,
+        matching: MatchingFeatureNet,
+        transformer: EpipolarTransformer,
+        context_adjustment: ContextAdjustment,
+        depth_net: DepthNet,
+        teacher: DepthNet,
+        pose_net: PoseNet,
+        num_bins: int = 128,
+        min_depth: float = 0.1,
+        max_depth: float = 100.0,
+        bin_spacing: str = "sid",
+        high_response_radius: int = 1,
+        confidence_threshold: float = 0.1,
+        pose_rotation: str = "euler",
+        matching_offset: int = -1,
+        adaptive_bins: bool = False,
+        adaptive_momentum: float = 0.99,
+    ) -> None:
+        super().__init__()
+        if depth_net.num_bins != num_bins or teacher.num_bins != 0:
+            raise ValueError(f"depth_net must take {num_bins} bins and the teacher none")
+        self.matching, self.transformer = matching, transformer
+        self.context_adjustment, self.depth_net, self.teacher, self.pose_net = (
+            context_adjustment, depth_net, teacher, pose_net
+        )
+        self.num_bins, self.bin_spacing = num_bins, bin_spacing
+        self.high_response_radius, self.confidence_threshold = high_response_radius, confidence_threshold
+        self.pose_rotation, self.matching_offset = pose_rotation, matching_offset
+        self.adaptive_bins, self.adaptive_momentum = adaptive_bins, adaptive_momentum
+        # The bin range lives in buffers so an adaptive range is saved with the weights.
+        self.register_buffer("bin_range", torch.tensor([min_depth, max_depth], dtype=torch.float32))
+
+    # ------------------------------------------------------------------ pieces
+
+    def predict_poses(self, target: torch.Tensor, contexts: torch.Tensor, offsets: tuple[int, ...]) -> torch.Tensor:
+        """Target → context transforms from the pose network (DESIGN §2.7).
+
+        A previous frame (offset < 0) is fed as ``(I_ctx, I_tgt)`` and the result inverted, a
+        later one as ``(I_tgt, I_ctx)`` (ManyDepth), so the network always sees time forwards.
+
+        Args:
+            target: (B, 3, H, W) network input of frame t.
+            contexts: (B, N, 3, H, W) context frames, ordered as ``offsets``.
+
+        Returns:
+            (B, N, 4, 4) ``T_ctx_tgt``.
+        """
+        poses = []
+        for n, offset in enumerate(offsets):
+            if offset < 0:
+                T = invert_se3(pose_vector_to_matrix(self.pose_net(contexts[:, n], target), self.pose_rotation))
+            else:
+                T = pose_vector_to_matrix(self.pose_net(target, contexts[:, n]), self.pose_rotation)
+            poses.append(T)
+        return torch.stack(poses, dim=1)
+
+    def depth_bins(self, batch_size: int) -> torch.Tensor:
+        """(B, D) depth candidates in metres from the current range."""
+        lo, hi = self.bin_range.unbind()
+        bins = depth_bins(self.num_bins, float(lo), float(hi), self.bin_spacing, device=self.bin_range.device)
+        return bins.expand(batch_size, -1)
+
+    @torch.no_grad()
+    def update_bin_range(self, teacher_depth: torch.Tensor) -> None:
+        """EMA of the teacher's depth range (ManyDepth's adaptive bins); no-op when off."""
+        if not self.adaptive_bins:
+            return
+        m = self.adaptive_momentum
+        observed = torch.stack([teacher_depth.min(), teacher_depth.max()]).float()
+        self.bin_range.mul_(m).add_((1 - m) * observed)
+
+    # ------------------------------------------------------------------ forward
+
+    def forward(
+        self, batch: FrameBatch, backend: str | None = None, compute_baselines: bool = False
+    ) -> DepthFormerOutput:
+        """Every output of DESIGN §2 for a batch.
+
+        Args:
+            batch: target (B, 3, H, W), contexts (B, N, 3, H, W) including ``matching_offset``,
+                K (B, 3, 3) at H×W; H and W multiples of 32. Samples flagged
+                ``matching_augmented`` match the target against itself with the identity pose.
+            backend: epipolar attention backend (None: the transformer's default).
+            compute_baselines: also compute the SAD and SSIM arg-min depths (no gradient).
+        """
+        target, B = batch.target, batch.batch_size
+        H, W = target.shape[-2:]
+        T_ctx_tgt = self.predict_poses(target, batch.contexts, batch.context_offsets)  # (B, N, 4, 4)
+
+        m = batch.context_index(self.matching_offset)
+        augmented = batch.matching_augmented.to(target.device)
+        ctx_image = torch.where(augmented[:, None, None, None], target, batch.contexts[:, m])
+        features = self.matching(torch.cat([target, ctx_image]))  # (2B, C, h, w)
+        f_tgt, f_ctx = features[:B], features[B:]
+        h, w = f_tgt.shape[-2:]
+        eye = torch.eye(4, dtype=T_ctx_tgt.dtype, device=target.device).expand(B, 4, 4)
+        T_match = torch.where(augmented[:, None, None], eye, T_ctx_tgt[:, m].detach())
+        bins = self.depth_bins(B)
+        source = EpipolarSource(
+            context=f_ctx, K=scale_intrinsics(batch.K, w / W, h / H), T_ctx_tgt=T_match, depth_bins=bins
+        )
+        cost = self.transformer(f_tgt, source, backend=backend)
+
+        depth_hr, confidence = high_response_depth(cost.attention, bins, self.high_response_radius)
+        masked_volume, _ = mask_low_confidence(cost.attention, confidence, self.confidence_threshold)
+        depth_ctx = self.context_adjustment(depth_hr, target)
+        depths = self.depth_net(target, masked_volume)
+        teacher_depths = self.teacher(target)
+        if self.training:
+            self.update_bin_range(teacher_depths[0])
+
+        sad = ssim = None
+        if compute_baselines:
+            with torch.no_grad():
+                sad = sad_argmin_depth(f_tgt.detach(), _detached(source))
+                ssim = ssim_argmin_depth(f_tgt.detach(), _detached(source))
+        return DepthFormerOutput(
+            depths=depths,
+            teacher_depths=teacher_depths,
+            high_response_depth=depth_hr,
+            context_depth=depth_ctx,
+            confidence=confidence,
+            cost_volume=cost,
+            depth_bins=bins,
+            T_ctx_tgt=T_ctx_tgt,
+            matching_offset=self.matching_offset,
+            sad_depth=sad,
+            ssim_depth=ssim,
+        )
+
+    def set_frozen(self, pose: bool, teacher: bool) -> None:
+        """Freeze (or unfreeze) the pose network and the teacher (DESIGN §3: last 5 epochs)."""
+        for module, frozen in ((self.pose_net, pose), (self.teacher, teacher)):
+            for p in module.parameters():
+                p.requires_grad_(not frozen)
+
+
+def _detached(source: EpipolarSource) -> EpipolarSource:
+    return EpipolarSource(
+        context=source.context.detach(), K=source.K, T_ctx_tgt=source.T_ctx_tgt, depth_bins=source.depth_bins
+    )

@@ -1,0 +1,217 @@
+"""Backend registry for the epipolar cross-attention op (DESIGN §5, STYLE "Kernels").
+
+Every backend computes the same function as the PyTorch reference
+(:func:`depthformer.ops.epipolar_attention.epipolar_cross_attention_reference`). A backend is a
+``check`` that lists the reasons it cannot run given inputs (empty list: it can) and a ``load``
+that returns its implementation, imported lazily so a missing toolchain costs nothing until the
+backend is asked for.
+
+Resolution order (STYLE "Kernels"): the explicit ``backend=`` argument, then the model
+config's value (the caller passes it in as the same argument; ``None`` means unset), then the
+environment variable ``DEPTHFORMER_BACKEND``, then ``"auto"``: the first of ``cuda``,
+``triton``, ``torch`` whose check passes. A named backend that cannot run raises
+:class:`BackendUnavailableError` with its reasons; there is no silent fallback.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Union
+
+import torch
+
+if TYPE_CHECKING:
+    from depthformer.ops.epipolar_attention import AttentionParams, CandidateVolume, EpipolarSource
+
+    Source = Union[EpipolarSource, CandidateVolume]
+    Implementation = Callable[
+        [torch.Tensor, Source, AttentionParams], tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+    ]
+    Check = Callable[[torch.Tensor, Source, AttentionParams], list[str]]
+
+logger = logging.getLogger(__name__)
+
+ENV_VAR = "DEPTHFORMER_BACKEND"
+AUTO = "auto"
+AUTO_ORDER = ("cuda", "triton", "torch")  # fastest first
+
+# Remove the matching line from the check once the kernel lands and ``load`` returns it.
+NOT_IMPLEMENTED = {
+    "triton": "not implemented yet (issue: fused Triton kernels)",
+    "cuda": "not implemented yet (issue: fused CUDA kernels in csrc/)",
+}
+
+
+class BackendUnavailableError(RuntimeError):
+    """A named backend cannot run the given inputs.
+
+    Attributes:
+        backend: the backend that was asked for (``"auto"`` when none could run).
+        reasons: why it refused, one human-readable line each.
+    """
+
+    def __init__(self, backend: str, reasons: list[str]) -> None:
+        self.backend = backend
+        self.reasons = list(reasons)
+        lines = "\n".join(f"  - {reason}" for reason in self.reasons)
+        super().__init__(f"backend {backend!r} cannot run these inputs:\n{lines}")
+
+
+@dataclass(frozen=True)
+class Backend:
+    """One registered backend.
+
+    Attributes:
+        name: ``"torch"``, ``"triton"`` or ``"cuda"``.
+        check: ``check(t, source, params) -> list[str]`` reasons it cannot run these inputs.
+        load: returns ``impl(t, source, params) -> (t_out, attn, logits)`` with the shapes of
+            the reference; only called after ``check`` returned no reasons.
+    """
+
+    name: str
+    check: Check
+    load: Callable[[], Implementation]
+
+
+_REGISTRY: dict[str, Backend] = {}
+
+
+def register_backend(name: str, check: Check, load: Callable[[], Implementation]) -> None:
+    """Add or replace a backend (later kernels call this, or edit the entries below)."""
+    _REGISTRY[name] = Backend(name=name, check=check, load=load)
+
+
+def backend_names() -> tuple[str, ...]:
+    """Names accepted by ``backend=``: ``"auto"`` and every registered backend."""
+    return (AUTO, *_REGISTRY)
+
+
+def resolve_backend_name(backend: str | None) -> str:
+    """The backend name after the argument → environment → ``"auto"`` resolution.
+
+    Args:
+        backend: explicit argument or config value; ``None`` means unset.
+
+    Returns:
+        A name from :func:`backend_names`.
+
+    Raises:
+        ValueError: the name (from the argument or from ``DEPTHFORMER_BACKEND``) is unknown.
+    """
+    origin = "backend"
+    if backend is None:
+        env = os.environ.get(ENV_VAR, "").strip().lower()
+        backend, origin = (env, f"environment variable {ENV_VAR}") if env else (AUTO, "default")
+    if backend not in backend_names():
+        raise ValueError(f"{origin}: unknown backend {backend!r}; known backends: {', '.join(backend_names())}")
+    return backend
+
+
+def select_backend(
+    t: torch.Tensor, source: Source, params: AttentionParams, backend: str | None = None
+) -> Backend:
+    """The backend that runs these inputs.
+
+    Args:
+        t: (B, P, C) target tokens; source, params: as for the op.
+        backend: name, or ``None`` to resolve through ``DEPTHFORMER_BACKEND`` then ``"auto"``.
+
+    Raises:
+        ValueError: unknown backend name.
+        BackendUnavailableError: the named backend (or, for ``"auto"``, every backend) refuses.
+    """
+    name = resolve_backend_name(backend)
+    if name != AUTO:
+        reasons = _REGISTRY[name].check(t, source, params)
+        if reasons:
+            raise BackendUnavailableError(name, reasons)
+        return _REGISTRY[name]
+    refusals: list[str] = []
+    for candidate in AUTO_ORDER:
+        reasons = _REGISTRY[candidate].check(t, source, params)
+        if not reasons:
+            logger.debug("auto backend: %s (refused: %s)", candidate, refusals)
+            return _REGISTRY[candidate]
+        refusals.extend(f"{candidate}: {reason}" for reason in reasons)
+    raise BackendUnavailableError(AUTO, refusals)
+
+
+def describe_backends(device: torch.device | str | None = None) -> dict[str, list[str]]:
+    """Availability of every backend for a generic float32 input, for ``depthformer info``.
+
+    Args:
+        device: where the probe input lives; default CUDA if available, else CPU.
+
+    Returns:
+        backend name → reasons it cannot run (empty list: available).
+    """
+    from depthformer.ops.epipolar_attention import AttentionParams, EpipolarSource
+
+    if device is None:
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    B, C, h, w, D, heads = 1, 16, 2, 2, 4, 2
+    kw = {"dtype": torch.float32, "device": device}
+    ones, eye = torch.ones(C, **kw), torch.eye(C, **kw)
+    params = AttentionParams(ones, ones, ones, ones, eye, eye, eye, eye, ones, ones, ones, ones, heads=heads)
+    source = EpipolarSource(
+        context=torch.zeros(B, C, h, w, **kw),
+        K=torch.eye(3, **kw).expand(B, 3, 3),
+        T_ctx_tgt=torch.eye(4, **kw).expand(B, 4, 4),
+        depth_bins=torch.linspace(1.0, 2.0, D, **kw).expand(B, D),
+    )
+    t = torch.zeros(B, h * w, C, **kw)
+    return {name: entry.check(t, source, params) for name, entry in _REGISTRY.items()}
+
+
+# --- the backends -----------------------------------------------------------------------------
+
+
+def _torch_check(t: torch.Tensor, source: Source, params: AttentionParams) -> list[str]:
+    return []  # the reference runs on any device and floating dtype
+
+
+def _torch_load() -> Implementation:
+    from depthformer.ops.epipolar_attention import epipolar_cross_attention_reference
+
+    return epipolar_cross_attention_reference
+
+
+def _triton_check(t: torch.Tensor, source: Source, params: AttentionParams) -> list[str]:
+    reasons = []
+    if importlib.util.find_spec("triton") is None:
+        reasons.append("the triton package is not installed")
+    if t.device.type != "cuda" and os.environ.get("TRITON_INTERPRET") != "1":
+        reasons.append(f"inputs are on {t.device}; Triton needs a CUDA device (or TRITON_INTERPRET=1)")
+    reasons.append(NOT_IMPLEMENTED["triton"])
+    return reasons
+
+
+def _cuda_check(t: torch.Tensor, source: Source, params: AttentionParams) -> list[str]:
+    reasons = []
+    if not torch.cuda.is_available():
+        reasons.append("no CUDA device (torch.cuda.is_available() is False)")
+    if t.device.type != "cuda":
+        reasons.append(f"inputs are on {t.device}, not on a CUDA device")
+    from depthformer.ops._extension import extension_status  # cached after the first call
+
+    status = extension_status()
+    if status.module is None:
+        reasons.append(f"CUDA extension {status.state}: {status.detail}")
+    reasons.append(NOT_IMPLEMENTED["cuda"])
+    return reasons
+
+
+def _not_loadable(name: str) -> Callable[[], Implementation]:
+    def load() -> Implementation:
+        raise BackendUnavailableError(name, [NOT_IMPLEMENTED[name]])
+
+    return load
+
+
+register_backend("torch", _torch_check, _torch_load)
+register_backend("triton", _triton_check, _not_loadable("triton"))
+register_backend("cuda", _cuda_check, _not_loadable("cuda"))

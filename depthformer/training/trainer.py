@@ -1,0 +1,243 @@
+"""Self-supervised training loop (DESIGN §3): Adam, StepLR, checkpoints, resume, interruption.
+
+Reproducibility: the sample order of epoch ``e`` comes from a generator seeded with
+``(seed, e)``, augmentation draws from ``(seed, e, index)`` and every step re-seeds torch's RNG
+with ``seed + step`` (auto-masking noise, matching augmentation), so ``--resume`` continues the
+same sequence of batches, schedule and random draws as an uninterrupted run.
+Ctrl-C or SIGTERM finishes the current step, writes a checkpoint, and exits.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import signal
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
+
+from depthformer.config import Config, dump_config
+from depthformer.data.batch import FrameBatch, collate_frames
+from depthformer.data.factory import build_dataset
+from depthformer.errors import InputError
+from depthformer.losses.objective import LossWeights, compute_objective
+from depthformer.models.depthformer import DepthFormer
+from depthformer.models.factory import build_model
+from depthformer.training.checkpoint import Checkpoint, git_commit, load_checkpoint, save_checkpoint
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """Where a run ended: its last step, checkpoint and whether it was interrupted."""
+
+    step: int
+    checkpoint: Path
+    interrupted: bool
+    last_losses: dict[str, float]
+
+
+def loss_weights(cfg: Config) -> LossWeights:
+    """The objective's weights from the loss and model config."""
+    c = cfg.loss
+    return LossWeights(
+        ssim_alpha=c.ssim_alpha, smoothness=c.smoothness, high_response=c.high_response, context=c.context,
+        teacher=c.teacher, automask=c.automask, teacher_ratio=c.teacher_ratio,
+        confidence_threshold=cfg.model.confidence_threshold, use_teacher_mask=c.use_teacher_mask,
+    )
+
+
+def resolve_device(device: str | None) -> torch.device:
+    """``None`` → cuda if available else cpu; a CUDA device without a GPU is an input error."""
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise InputError(f"--device {device}: no CUDA GPU is available")
+    return dev
+
+
+class _StopFlag:
+    """Turns SIGINT/SIGTERM into a flag checked between steps; restores handlers on exit."""
+
+    def __init__(self) -> None:
+        self.stop = False
+        self._previous: dict[int, object] = {}
+
+    def __enter__(self) -> _StopFlag:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._previous[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread: leave signals alone
+                pass
+        return self
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self.stop:  # a second signal: give up at once
+            raise KeyboardInterrupt
+        logger.warning("signal %d: finishing this step, writing a checkpoint, then stopping", signum)
+        self.stop = True
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+class Trainer:
+    """Owns the model, optimiser, schedule and data of one run.
+
+    Args:
+        cfg: the resolved config (saved with every checkpoint).
+        run_dir: folder for ``config.yaml``, ``metrics.jsonl`` and ``checkpoints/``.
+        device: torch device.
+        dataset: training dataset (default: built from ``cfg.data``).
+    """
+
+    def __init__(self, cfg: Config, run_dir: str | Path, device: torch.device, dataset: Dataset | None = None) -> None:
+        self.cfg, self.device = cfg, device
+        self.run_dir = Path(run_dir)
+        torch.manual_seed(cfg.train.seed)
+        if cfg.train.deterministic:
+            torch.use_deterministic_algorithms(True, warn_only=True)
+        self.dataset = dataset if dataset is not None else build_dataset(cfg.data, "train", cfg.train.seed)
+        if len(self.dataset) < cfg.train.batch_size:
+            raise InputError(f"dataset has {len(self.dataset)} samples, fewer than train.batch_size={cfg.train.batch_size}")
+        self.model: DepthFormer = build_model(cfg.model).to(device)
+        t = cfg.train
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=t.learning_rate, betas=t.betas)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=t.lr_step_epochs, gamma=t.lr_gamma)
+        self.weights = loss_weights(cfg)
+        self.steps_per_epoch = len(self.dataset) // t.batch_size
+        total = t.epochs * self.steps_per_epoch
+        self.total_steps = min(total, t.max_steps) if t.max_steps is not None else total
+        self.step, self.epoch, self.epoch_batch = 0, 0, 0
+
+    # ------------------------------------------------------------------ state
+
+    def checkpoint_path(self, name: str = "last") -> Path:
+        return self.run_dir / "checkpoints" / f"{name}.pt"
+
+    def save(self, name: str = "last") -> Path:
+        ckpt = Checkpoint(
+            model=self.model.state_dict(), config=self.cfg, step=self.step, epoch=self.epoch,
+            epoch_batch=self.epoch_batch, optimizer=self.optimizer.state_dict(),
+            scheduler=self.scheduler.state_dict(), commit=git_commit(),
+        )
+        path = save_checkpoint(self.checkpoint_path(name), ckpt)
+        logger.info("checkpoint: %s (step %d)", path, self.step)
+        return path
+
+    def resume(self, path: str | Path) -> None:
+        ckpt = load_checkpoint(path, map_location=self.device)
+        if ckpt.config.model != self.cfg.model:
+            raise InputError(f"{path}: checkpoint was trained with a different model config")
+        self.model.load_state_dict(ckpt.model)
+        if ckpt.optimizer is not None:
+            self.optimizer.load_state_dict(ckpt.optimizer)
+        if ckpt.scheduler is not None:
+            self.scheduler.load_state_dict(ckpt.scheduler)
+        self.step, self.epoch, self.epoch_batch = ckpt.step, ckpt.epoch, ckpt.epoch_batch
+        logger.info("resumed from %s at step %d (epoch %d, batch %d)", path, self.step, self.epoch, self.epoch_batch)
+
+    # ------------------------------------------------------------------ loop
+
+    def _loader(self, epoch: int) -> DataLoader:
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
+        generator = torch.Generator().manual_seed(self.cfg.train.seed * 1_000_003 + epoch)
+        sampler = torch.utils.data.RandomSampler(self.dataset, generator=generator)
+        return DataLoader(
+            self.dataset, batch_size=self.cfg.train.batch_size, sampler=sampler, drop_last=True,
+            collate_fn=collate_frames, num_workers=self.cfg.data.num_workers,
+            pin_memory=self.device.type == "cuda", persistent_workers=False,
+        )
+
+    def _train_step(self, batch: FrameBatch) -> dict[str, float]:
+        t = self.cfg.train
+        torch.manual_seed(t.seed + self.step)
+        if t.matching_augmentation > 0:
+            flags = torch.rand(batch.batch_size) < t.matching_augmentation
+            batch = replace(batch, matching_augmented=flags)
+        batch = batch.to(self.device, non_blocking=True)
+        autocast = (
+            torch.autocast(self.device.type, dtype=torch.bfloat16) if t.precision == "bf16" else nullcontext()
+        )
+        with autocast:
+            output = self.model(batch)
+            terms = compute_objective(output, batch, self.weights)
+        self.optimizer.zero_grad(set_to_none=True)
+        terms.total.backward()
+        if t.grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
+        self.optimizer.step()
+        logs = terms.as_floats()
+        if not math.isfinite(logs["total"]):
+            raise FloatingPointError(f"non-finite loss at step {self.step}: {logs}")
+        return logs
+
+    def _apply_freeze(self) -> None:
+        frozen = self.epoch >= self.cfg.train.epochs - self.cfg.train.freeze_last_epochs
+        self.model.set_frozen(pose=frozen, teacher=frozen)
+
+    def run(self) -> TrainResult:
+        """Train until ``total_steps`` or a stop signal; always ends with a checkpoint."""
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        dump_config(self.cfg, self.run_dir / "config.yaml")
+        metrics_file = (self.run_dir / "metrics.jsonl").open("a")
+        self.model.train()
+        logs: dict[str, float] = {}
+        bar = tqdm(total=self.total_steps, initial=self.step, desc="train", dynamic_ncols=True)
+        start, start_step = time.perf_counter(), self.step
+        with _StopFlag() as flag:
+            while self.step < self.total_steps and not flag.stop:
+                self._apply_freeze()
+                for i, batch in enumerate(self._loader(self.epoch)):
+                    if i < self.epoch_batch:  # resumed mid-epoch: skip what was already seen
+                        continue
+                    logs = self._train_step(batch)
+                    self.step += 1
+                    self.epoch_batch = i + 1
+                    self._log(logs, metrics_file, bar, start, start_step)
+                    if self.step % self.cfg.train.checkpoint_every == 0:
+                        self.save()
+                    if self.step >= self.total_steps or flag.stop:
+                        break
+                if self.epoch_batch >= self.steps_per_epoch:
+                    self.epoch, self.epoch_batch = self.epoch + 1, 0
+                    self.scheduler.step()
+        bar.close()
+        metrics_file.close()
+        path = self.save()
+        return TrainResult(self.step, path, flag.stop, logs)
+
+    def _log(self, logs: dict[str, float], file, bar: tqdm, start: float, start_step: int) -> None:
+        rate = (self.step - start_step) * self.cfg.train.batch_size / max(time.perf_counter() - start, 1e-9)
+        peak = torch.cuda.max_memory_allocated(self.device) / 2**30 if self.device.type == "cuda" else 0.0
+        bar.update(1)
+        bar.set_postfix(loss=f"{logs['total']:.4f}", img_s=f"{rate:.1f}", **({"mem_GiB": f"{peak:.2f}"} if peak else {}))
+        if self.step % self.cfg.train.log_every == 0 or self.step == self.total_steps:
+            record = {"step": self.step, "epoch": self.epoch, "lr": self.optimizer.param_groups[0]["lr"],
+                      "samples_per_s": rate, "peak_mem_gib": peak, **logs}
+            file.write(json.dumps(record) + "\n")
+            file.flush()
+
+
+def train(
+    cfg: Config, run_dir: str | Path, device: str | None = None, resume: str | Path | None = None,
+    dataset: Dataset | None = None,
+) -> TrainResult:
+    """Train DepthFormer; ``resume="last"`` continues from the run dir's latest checkpoint."""
+    trainer = Trainer(cfg, run_dir, resolve_device(device), dataset)
+    if resume is not None:
+        trainer.resume(trainer.checkpoint_path() if str(resume) == "last" else resume)
+    result = trainer.run()
+    logger.info("training %s at step %d; checkpoint %s",
+                "interrupted" if result.interrupted else "finished", result.step, result.checkpoint)
+    return result

@@ -1,0 +1,175 @@
+"""Tests of the full training objective (DESIGN §3) on a fabricated network output."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+
+from depthformer.data.batch import FrameBatch
+from depthformer.data.synthetic import SyntheticSceneSpec, generate_sequence
+from depthformer.losses.objective import LossTerms, LossWeights, compute_objective, scale_weights
+from depthformer.losses.photometric import identity_reprojection_error, reprojection_losses
+from depthformer.losses.smoothness import edge_aware_smoothness
+from depthformer.models.outputs import CostVolumeOutput, DepthFormerOutput
+
+B, H, W, D = 2, 64, 192, 8
+h, w = H // 4, W // 4
+
+
+@pytest.fixture(scope="module")
+def batch() -> FrameBatch:
+    """Targets 2 and 3 of a synthetic drive with contexts t−1, t+1 and their exact poses."""
+    seq = generate_sequence(1, SyntheticSceneSpec(height=H, width=W, num_frames=5, static_frames=0))
+    images = torch.from_numpy(seq.images).permute(0, 3, 1, 2).float() / 255.0
+    targets = (2, 3)
+    return FrameBatch(
+        target=images[list(targets)],
+        contexts=torch.stack([images[[t - 1, t + 1]] for t in targets]),
+        target_photo=images[list(targets)],
+        contexts_photo=torch.stack([images[[t - 1, t + 1]] for t in targets]),
+        K=torch.from_numpy(seq.K).float().expand(B, 3, 3).contiguous(),
+        context_offsets=(-1, 1),
+        matching_augmented=torch.zeros(B, dtype=torch.bool),
+        T_ctx_tgt_gt=torch.stack(
+            [torch.stack([torch.from_numpy(seq.T_ctx_tgt(t + o, t)).float() for o in (-1, 1)])
+             for t in targets]
+        ),
+    )
+
+
+def _leaf_depth(g: torch.Generator, size: tuple[int, int]) -> torch.Tensor:
+    return (4.0 + 8.0 * torch.rand(B, 1, *size, generator=g)).requires_grad_()
+
+
+def _output(batch: FrameBatch, seed: int = 0) -> DepthFormerOutput:
+    """Random depths (leaves with requires_grad) and noisy ground-truth poses."""
+    g = torch.Generator().manual_seed(seed)
+    sizes = [(H >> s, W >> s) for s in range(4)]
+    teacher = [_leaf_depth(g, size) for size in sizes]
+    # D̂_H agrees with the teacher (within ×2) on the left half and disagrees on the right.
+    high = teacher[2].detach() * (0.8 + 0.4 * torch.rand(B, 1, h, w, generator=g))
+    high[..., w // 2:] *= 3.0
+    valid = torch.rand(B, D, h, w, generator=g) > 0.2
+    valid[:, :, :2] = False  # top rows: no valid candidate
+    poses = batch.T_ctx_tgt_gt.clone()
+    poses[..., :3, 3] += 0.02 * torch.randn(B, 2, 3, generator=g)
+    return DepthFormerOutput(
+        depths=[_leaf_depth(g, size) for size in sizes],
+        teacher_depths=teacher,
+        high_response_depth=high.requires_grad_(),
+        context_depth=_leaf_depth(g, (h, w)),
+        confidence=torch.rand(B, 1, h, w, generator=g),
+        cost_volume=CostVolumeOutput(
+            attention=torch.rand(B, D, h, w, generator=g),
+            logits=torch.randn(B, D, h, w, generator=g),
+            valid=valid,
+            tokens=torch.randn(B, 16, h, w, generator=g),
+        ),
+        depth_bins=torch.linspace(1.0, 50.0, D).expand(B, D),
+        T_ctx_tgt=poses.requires_grad_(),
+    )
+
+
+def _all_terms(terms: LossTerms) -> list[torch.Tensor]:
+    return [terms.total, terms.high_response, terms.context, *terms.multi_scale, terms.teacher,
+            terms.consistency, terms.smoothness]
+
+
+def test_terms_are_finite_and_total_is_the_weighted_sum(batch: FrameBatch) -> None:
+    weights = LossWeights()
+    terms = compute_objective(_output(batch), batch, weights)
+    assert all(t.dim() == 0 and torch.isfinite(t) for t in _all_terms(terms))
+    assert len(terms.multi_scale) == 4
+    assert terms.consistency > 0  # the right half and the top rows are unreliable
+    assert 0.3 < terms.unreliable_fraction < 0.9
+    expected = (
+        0.5 * terms.high_response
+        + 0.5 * terms.context
+        + sum(2.0 ** -(i + 1) * term for i, term in enumerate(terms.multi_scale))
+        + 1.0 * terms.teacher
+        + terms.consistency
+    )
+    assert torch.allclose(terms.total, expected)
+    assert scale_weights(4) == [0.5, 0.25, 0.125, 0.0625]
+
+
+def test_teacher_term_recomputed_from_the_parts(batch: FrameBatch) -> None:
+    output = _output(batch)
+    terms = compute_objective(output, batch, LossWeights(), generator=torch.Generator().manual_seed(5))
+    identity = identity_reprojection_error(
+        batch.target_photo, batch.contexts_photo, generator=torch.Generator().manual_seed(5)
+    )
+    expected = 0.0
+    for i, depth in enumerate(output.teacher_depths):
+        result = reprojection_losses(
+            batch.target_photo, batch.contexts_photo, depth, batch.K, output.T_ctx_tgt,
+            identity_error=identity,
+        )
+        expected = expected + 2.0 ** -(i + 1) * (
+            result.masked_mean() + 1e-4 * edge_aware_smoothness(depth, batch.target_photo)
+        )
+    assert torch.allclose(terms.teacher, expected)
+
+
+def test_gradients_reach_every_depth_and_the_poses(batch: FrameBatch) -> None:
+    output = _output(batch)
+    compute_objective(output, batch).total.backward()
+    tensors = {
+        **{f"depths[{i}]": d for i, d in enumerate(output.depths)},
+        **{f"teacher_depths[{i}]": d for i, d in enumerate(output.teacher_depths)},
+        "high_response_depth": output.high_response_depth,
+        "context_depth": output.context_depth,
+        "T_ctx_tgt": output.T_ctx_tgt,
+    }
+    for name, tensor in tensors.items():
+        assert tensor.grad is not None, name
+        assert torch.isfinite(tensor.grad).all() and tensor.grad.abs().sum() > 0, name
+    assert output.T_ctx_tgt.grad[:, 1].abs().sum() > 0  # every context's pose
+
+
+def test_matching_augmented_samples_train_only_towards_the_teacher(batch: FrameBatch) -> None:
+    augmented = replace(batch, matching_augmented=torch.ones(B, dtype=torch.bool))
+    output = _output(batch)
+    terms = compute_objective(output, augmented)
+    assert terms.unreliable_fraction == 1
+    for depth, term in zip(output.depths, terms.multi_scale):
+        # no photometric term left: only the smoothness part
+        assert torch.allclose(term, 1e-4 * edge_aware_smoothness(depth, batch.target_photo))
+    assert terms.consistency > 0
+    # the teacher itself is still trained photometrically
+    assert terms.teacher > 1e-2
+
+
+def test_low_confidence_removes_the_high_response_photometric_term(batch: FrameBatch) -> None:
+    output = replace(_output(batch), confidence=torch.zeros(B, 1, h, w))
+    terms = compute_objective(output, batch)
+    smooth = 1e-4 * edge_aware_smoothness(output.high_response_depth, batch.target_photo)
+    assert terms.confident_fraction == 0
+    assert torch.allclose(terms.high_response, smooth)
+    assert terms.context > 10 * smooth  # D̂_C is not confidence-masked
+
+
+def test_switches_change_the_masks(batch: FrameBatch) -> None:
+    output = _output(batch)
+    default = compute_objective(output, batch)
+    no_ratio = compute_objective(output, batch, LossWeights(use_teacher_mask=False))
+    assert no_ratio.unreliable_fraction < default.unreliable_fraction  # only the top rows remain
+    assert math.isclose(no_ratio.unreliable_fraction.item(), 2 / h, rel_tol=1e-6)
+    no_automask = compute_objective(output, batch, LossWeights(automask=False))
+    assert no_automask.automasked_fraction == 0 and default.automasked_fraction > 0
+
+
+def test_as_floats_and_shape_errors(batch: FrameBatch) -> None:
+    output = _output(batch)
+    logged = compute_objective(output, batch).as_floats()
+    expected_keys = {"total", "teacher", "consistency", "multi_scale/0", "multi_scale/3",
+                     "unreliable_fraction"}
+    assert expected_keys <= set(logged)
+    assert all(isinstance(v, float) and math.isfinite(v) for v in logged.values())
+    with pytest.raises(ValueError, match="T_ctx_tgt"):
+        compute_objective(replace(output, T_ctx_tgt=output.T_ctx_tgt[:, :1]), batch)
+    with pytest.raises(ValueError, match="ssim_alpha"):
+        LossWeights(ssim_alpha=1.5)

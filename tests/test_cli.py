@@ -1,0 +1,52 @@
+"""The command line: info runs, bad input gives one line naming the file/key and exit code 2."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from depthformer.cli import EXIT_INPUT_ERROR, EXIT_NOT_IMPLEMENTED, main
+
+
+def test_info_lists_versions_and_backends(capsys):
+    assert main(["info"]) == 0
+    out = capsys.readouterr().out
+    for needle in ("torch", "triton", "extension", "torch   available", "DEPTHFORMER_"):
+        assert needle in out
+
+
+def test_missing_config_file(capsys, tmp_path):
+    assert main(["train", "--config", str(tmp_path / "nope.yaml")]) == EXIT_INPUT_ERROR
+    err = capsys.readouterr().err
+    assert "nope.yaml" in err and "not found" in err and "Traceback" not in err
+
+
+def test_bad_override_names_the_key(capsys):
+    assert main(["train", "--set", "model.num_bins=lots"]) == EXIT_INPUT_ERROR
+    assert "model.num_bins: expected an integer" in capsys.readouterr().err
+
+
+def test_unimplemented_subcommand_says_so(capsys):
+    assert main(["export-gt", "--data", "x", "--out", "y"]) == EXIT_NOT_IMPLEMENTED
+    assert "not implemented yet" in capsys.readouterr().err
+
+
+def test_python_dash_m_entry_point():
+    proc = subprocess.run([sys.executable, "-m", "depthformer", "--help"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0
+    for command in ("train", "evaluate", "predict", "export-gt", "benchmark", "demo", "info"):
+        assert command in proc.stdout
+
+
+@pytest.mark.slow
+def test_demo_runs_end_to_end(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path), "--steps", "2", "--set", "data.synthetic.train_seeds=[0]",
+                 "--set", "data.synthetic.frames_per_sequence=6", "--set", "data.synthetic.val_seeds=[7]",
+                 "--set", "data.synthetic.frames_per_sequence=6"]) == 0
+    out = capsys.readouterr().out
+    for name in ("decoded_s0", "high_response", "context", "sad_argmin", "ssim_argmin", "teacher", "abs_rel"):
+        assert name in out
+    assert (tmp_path / "metrics.json").is_file()
+    assert len(list((tmp_path / "depth").glob("depth_*.png"))) == 4

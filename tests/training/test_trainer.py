@@ -1,0 +1,102 @@
+"""Trainer: a few CPU steps on synthetic scenes, checkpoints, bit-for-bit resume, interruption."""
+
+from __future__ import annotations
+
+import os
+import signal
+from pathlib import Path
+
+import pytest
+import torch
+
+from depthformer.config import load_config
+from depthformer.errors import InputError
+from depthformer.training.checkpoint import load_checkpoint
+from depthformer.training.trainer import train
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+
+# 1 sequence of 6 frames → 4 samples → 2 steps per epoch at batch 2: 4 steps cross an epoch.
+SMALL = [
+    "data.synthetic.train_seeds=[0]",
+    "data.synthetic.frames_per_sequence=6",
+    "data.synthetic.num_boxes=2",
+    "train.checkpoint_every=2",
+    "train.log_every=1",
+    "train.lr_step_epochs=1",
+    "train.matching_augmentation=0.5",
+]
+
+
+def small_config(steps: int, *extra: str):
+    return load_config(CONFIGS / "tiny.yaml", [*SMALL, f"train.max_steps={steps}", *extra])
+
+
+@pytest.fixture(scope="module")
+def straight_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("straight")
+    result = train(small_config(4), run_dir, device="cpu")
+    return run_dir, result
+
+
+def test_training_writes_checkpoint_metrics_and_config(straight_run):
+    run_dir, result = straight_run
+    assert result.step == 4 and not result.interrupted
+    ckpt = load_checkpoint(result.checkpoint)
+    assert ckpt.step == 4 and ckpt.epoch == 2 and ckpt.epoch_batch == 0
+    assert ckpt.config.train.max_steps == 4
+    # StepLR halves the rate every epoch here: two epochs done.
+    assert ckpt.scheduler["last_epoch"] == 2
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 4 and '"total"' in lines[0]
+    assert (run_dir / "config.yaml").is_file()
+    assert all(torch.isfinite(v).all() for v in ckpt.model.values() if v.is_floating_point())
+
+
+def test_resume_is_bit_for_bit(straight_run, tmp_path):
+    _, straight = straight_run
+    first = train(small_config(1), tmp_path, device="cpu")  # stops mid-epoch
+    assert first.step == 1
+    resumed = train(small_config(4), tmp_path, device="cpu", resume="last")
+    assert resumed.step == 4
+    a = load_checkpoint(straight.checkpoint).model
+    b = load_checkpoint(resumed.checkpoint).model
+    mismatched = [k for k in a if not torch.equal(a[k], b[k])]
+    assert not mismatched, f"resumed weights differ from the straight run: {mismatched[:5]}"
+
+
+def test_sigterm_writes_a_checkpoint(tmp_path):
+    from depthformer.data.factory import build_dataset
+
+    cfg = small_config(4)
+    dataset = build_dataset(cfg.data, "train")
+    calls = {"n": 0}
+
+    class Interrupting(torch.utils.data.Dataset):
+        def __len__(self):
+            return len(dataset)
+
+        def __getitem__(self, i):
+            calls["n"] += 1
+            if calls["n"] == 3:  # during the second batch
+                os.kill(os.getpid(), signal.SIGTERM)
+            return dataset[i]
+
+    result = train(cfg, tmp_path, device="cpu", dataset=Interrupting())
+    assert result.interrupted and result.step == 2
+    assert load_checkpoint(tmp_path / "checkpoints" / "last.pt").step == 2
+
+
+def test_resume_rejects_another_model(straight_run, tmp_path):
+    _, straight = straight_run
+    with pytest.raises(InputError, match="different model config"):
+        train(small_config(5, "model.num_bins=8"), tmp_path, device="cpu", resume=straight.checkpoint)
+
+
+def test_bad_checkpoint_file(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="bad.pt"):
+        load_checkpoint(bad)
+    with pytest.raises(InputError, match="not found"):
+        load_checkpoint(tmp_path / "missing.pt")
