@@ -60,3 +60,9 @@ class DepthFormerOutput:
     matching_offset: int = -1
     sad_depth: torch.Tensor | None = None
     ssim_depth: torch.Tensor | None = None
+
+
+# Pytree nodes, so that tools which walk a module's outputs (DistributedDataParallel's gradient
+# synchronisation, torch.compile, torch.export) find the tensors inside these records.
+for _cls in (CostVolumeOutput, DepthFormerOutput):
+    torch.export.register_dataclass(_cls, serialized_type_name=f"depthformer.{_cls.__name__}")

@@ -19,7 +19,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
-from torch.utils.data import DataLoader, Dataset
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from tqdm import tqdm
 
 from depthformer.config import Config, dump_config
@@ -30,6 +32,7 @@ from depthformer.losses.objective import LossWeights, compute_objective
 from depthformer.models.depthformer import DepthFormer
 from depthformer.models.factory import build_model
 from depthformer.training.checkpoint import Checkpoint, git_commit, load_checkpoint, save_checkpoint
+from depthformer.training.distributed import DistInfo, barrier, init_distributed, shutdown
 
 logger = logging.getLogger(__name__)
 
@@ -91,30 +94,46 @@ class _StopFlag:
 
 
 class Trainer:
-    """Owns the model, optimiser, schedule and data of one run.
+    """Owns the model, optimiser, schedule and data of one run (one process of a DDP job).
 
     Args:
         cfg: the resolved config (saved with every checkpoint).
         run_dir: folder for ``config.yaml``, ``metrics.jsonl`` and ``checkpoints/``.
-        device: torch device.
+        device: torch device (under torchrun with CUDA, replaced by this rank's GPU).
         dataset: training dataset (default: built from ``cfg.data``).
     """
 
     def __init__(self, cfg: Config, run_dir: str | Path, device: torch.device, dataset: Dataset | None = None) -> None:
+        self.dist: DistInfo = init_distributed(device.type)
+        if self.dist.enabled and device.type == "cuda":
+            device = torch.device("cuda", self.dist.local_rank)
         self.cfg, self.device = cfg, device
         self.run_dir = Path(run_dir)
         torch.manual_seed(cfg.train.seed)
         if cfg.train.deterministic:
             torch.use_deterministic_algorithms(True, warn_only=True)
         self.dataset = dataset if dataset is not None else build_dataset(cfg.data, "train", cfg.train.seed)
-        if len(self.dataset) < cfg.train.batch_size:
-            raise InputError(f"dataset has {len(self.dataset)} samples, fewer than train.batch_size={cfg.train.batch_size}")
-        self.model: DepthFormer = build_model(cfg.model).to(device)
         t = cfg.train
+        # Every rank draws the same permutation per epoch and takes its shard (world size 1: all).
+        self.sampler = DistributedSampler(
+            self.dataset, num_replicas=self.dist.world_size, rank=self.dist.rank, shuffle=True, seed=t.seed, drop_last=True
+        )
+        self.steps_per_epoch = len(self.sampler) // t.batch_size
+        if self.steps_per_epoch == 0:
+            raise InputError(
+                f"dataset has {len(self.dataset)} samples: fewer than train.batch_size={t.batch_size} per process "
+                f"(x {self.dist.world_size} processes)"
+            )
+        self.model: DepthFormer = build_model(cfg.model).to(device)
+        self.net: torch.nn.Module = self.model
+        if self.dist.enabled:
+            ids = [device.index] if device.type == "cuda" else None
+            # The last cross layer's value/output projections never reach the loss (only its
+            # attention does), so DDP must look for parameters without gradients.
+            self.net = DistributedDataParallel(self.model, device_ids=ids, find_unused_parameters=True)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=t.learning_rate, betas=t.betas)
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=t.lr_step_epochs, gamma=t.lr_gamma)
         self.weights = loss_weights(cfg)
-        self.steps_per_epoch = len(self.dataset) // t.batch_size
         total = t.epochs * self.steps_per_epoch
         self.total_steps = min(total, t.max_steps) if t.max_steps is not None else total
         self.step, self.epoch, self.epoch_batch = 0, 0, 0
@@ -125,13 +144,19 @@ class Trainer:
         return self.run_dir / "checkpoints" / f"{name}.pt"
 
     def save(self, name: str = "last") -> Path:
+        """Rank 0 writes the checkpoint; the other ranks wait for it."""
+        path = self.checkpoint_path(name)
+        if not self.dist.is_main:
+            barrier(self.dist)
+            return path
         ckpt = Checkpoint(
             model=self.model.state_dict(), config=self.cfg, step=self.step, epoch=self.epoch,
             epoch_batch=self.epoch_batch, optimizer=self.optimizer.state_dict(),
             scheduler=self.scheduler.state_dict(), commit=git_commit(),
         )
-        path = save_checkpoint(self.checkpoint_path(name), ckpt)
+        save_checkpoint(path, ckpt)
         logger.info("checkpoint: %s (step %d)", path, self.step)
+        barrier(self.dist)
         return path
 
     def resume(self, path: str | Path) -> None:
@@ -151,10 +176,9 @@ class Trainer:
     def _loader(self, epoch: int) -> DataLoader:
         if hasattr(self.dataset, "set_epoch"):
             self.dataset.set_epoch(epoch)
-        generator = torch.Generator().manual_seed(self.cfg.train.seed * 1_000_003 + epoch)
-        sampler = torch.utils.data.RandomSampler(self.dataset, generator=generator)
+        self.sampler.set_epoch(epoch)
         return DataLoader(
-            self.dataset, batch_size=self.cfg.train.batch_size, sampler=sampler, drop_last=True,
+            self.dataset, batch_size=self.cfg.train.batch_size, sampler=self.sampler, drop_last=True,
             collate_fn=collate_frames, num_workers=self.cfg.data.num_workers,
             pin_memory=self.device.type == "cuda", persistent_workers=False,
         )
@@ -170,10 +194,15 @@ class Trainer:
             torch.autocast(self.device.type, dtype=torch.bfloat16) if t.precision == "bf16" else nullcontext()
         )
         with autocast:
-            output = self.model(batch)
+            output = self.net(batch)
             terms = compute_objective(output, batch, self.weights)
         self.optimizer.zero_grad(set_to_none=True)
         terms.total.backward()
+        if self._frozen():
+            # Freezing drops the gradients (Adam skips parameters without one) rather than
+            # toggling requires_grad, which DistributedDataParallel does not allow mid-run.
+            for p in [*self.model.pose_net.parameters(), *self.model.teacher.parameters()]:
+                p.grad = None
         if t.grad_clip is not None:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
         self.optimizer.step()
@@ -182,22 +211,32 @@ class Trainer:
             raise FloatingPointError(f"non-finite loss at step {self.step}: {logs}")
         return logs
 
-    def _apply_freeze(self) -> None:
-        frozen = self.epoch >= self.cfg.train.epochs - self.cfg.train.freeze_last_epochs
-        self.model.set_frozen(pose=frozen, teacher=frozen)
+    def _frozen(self) -> bool:
+        """Pose network and teacher are frozen for the last ``freeze_last_epochs`` epochs."""
+        return self.epoch >= self.cfg.train.epochs - self.cfg.train.freeze_last_epochs
+
+    def _any_rank_stopping(self, stop: bool) -> bool:
+        """A stop signal seen by one rank stops all of them after the same step."""
+        if not self.dist.enabled:
+            return stop
+        flag = torch.tensor([float(stop)], device=self.device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item())
 
     def run(self) -> TrainResult:
         """Train until ``total_steps`` or a stop signal; always ends with a checkpoint."""
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        dump_config(self.cfg, self.run_dir / "config.yaml")
-        metrics_file = (self.run_dir / "metrics.jsonl").open("a")
-        self.model.train()
+        main = self.dist.is_main
+        if main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            dump_config(self.cfg, self.run_dir / "config.yaml")
+        metrics_file = (self.run_dir / "metrics.jsonl").open("a") if main else None
+        self.net.train()
         logs: dict[str, float] = {}
-        bar = tqdm(total=self.total_steps, initial=self.step, desc="train", dynamic_ncols=True)
+        bar = tqdm(total=self.total_steps, initial=self.step, desc="train", dynamic_ncols=True, disable=not main)
         start, start_step = time.perf_counter(), self.step
+        stopped = False
         with _StopFlag() as flag:
-            while self.step < self.total_steps and not flag.stop:
-                self._apply_freeze()
+            while self.step < self.total_steps and not stopped:
                 for i, batch in enumerate(self._loader(self.epoch)):
                     if i < self.epoch_batch:  # resumed mid-epoch: skip what was already seen
                         continue
@@ -207,24 +246,30 @@ class Trainer:
                     self._log(logs, metrics_file, bar, start, start_step)
                     if self.step % self.cfg.train.checkpoint_every == 0:
                         self.save()
-                    if self.step >= self.total_steps or flag.stop:
+                    stopped = self._any_rank_stopping(flag.stop)
+                    if self.step >= self.total_steps or stopped or self.epoch_batch >= self.steps_per_epoch:
                         break
                 if self.epoch_batch >= self.steps_per_epoch:
                     self.epoch, self.epoch_batch = self.epoch + 1, 0
                     self.scheduler.step()
         bar.close()
-        metrics_file.close()
+        if metrics_file is not None:
+            metrics_file.close()
         path = self.save()
-        return TrainResult(self.step, path, flag.stop, logs)
+        return TrainResult(self.step, path, stopped, logs)
 
     def _log(self, logs: dict[str, float], file, bar: tqdm, start: float, start_step: int) -> None:
-        rate = (self.step - start_step) * self.cfg.train.batch_size / max(time.perf_counter() - start, 1e-9)
+        """Progress bar and ``metrics.jsonl`` (rank 0; losses are rank 0's own batch)."""
+        if file is None:
+            return
+        images = (self.step - start_step) * self.cfg.train.batch_size * self.dist.world_size
+        rate = images / max(time.perf_counter() - start, 1e-9)
         peak = torch.cuda.max_memory_allocated(self.device) / 2**30 if self.device.type == "cuda" else 0.0
         bar.update(1)
         bar.set_postfix(loss=f"{logs['total']:.4f}", img_s=f"{rate:.1f}", **({"mem_GiB": f"{peak:.2f}"} if peak else {}))
         if self.step % self.cfg.train.log_every == 0 or self.step == self.total_steps:
             record = {"step": self.step, "epoch": self.epoch, "lr": self.optimizer.param_groups[0]["lr"],
-                      "samples_per_s": rate, "peak_mem_gib": peak, **logs}
+                      "samples_per_s": rate, "peak_mem_gib": peak, "world_size": self.dist.world_size, **logs}
             file.write(json.dumps(record) + "\n")
             file.flush()
 
@@ -235,9 +280,12 @@ def train(
 ) -> TrainResult:
     """Train DepthFormer; ``resume="last"`` continues from the run dir's latest checkpoint."""
     trainer = Trainer(cfg, run_dir, resolve_device(device), dataset)
-    if resume is not None:
-        trainer.resume(trainer.checkpoint_path() if str(resume) == "last" else resume)
-    result = trainer.run()
+    try:
+        if resume is not None:
+            trainer.resume(trainer.checkpoint_path() if str(resume) == "last" else resume)
+        result = trainer.run()
+    finally:
+        shutdown(trainer.dist)
     logger.info("training %s at step %d; checkpoint %s",
                 "interrupted" if result.interrupted else "finished", result.step, result.checkpoint)
     return result
