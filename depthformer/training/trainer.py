@@ -9,7 +9,6 @@ Ctrl-C or SIGTERM finishes the current step, writes a checkpoint, and exits.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import signal
@@ -33,6 +32,7 @@ from depthformer.models.depthformer import DepthFormer
 from depthformer.models.factory import build_model
 from depthformer.training.checkpoint import Checkpoint, git_commit, load_checkpoint, save_checkpoint
 from depthformer.training.distributed import DistInfo, barrier, init_distributed, shutdown
+from depthformer.training.logging import RunLogger
 
 logger = logging.getLogger(__name__)
 
@@ -134,6 +134,7 @@ class Trainer:
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=t.learning_rate, betas=t.betas)
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=t.lr_step_epochs, gamma=t.lr_gamma)
         self.weights = loss_weights(cfg)
+        self._val_loader: DataLoader | None = None
         total = t.epochs * self.steps_per_epoch
         self.total_steps = min(total, t.max_steps) if t.max_steps is not None else total
         self.step, self.epoch, self.epoch_batch = 0, 0, 0
@@ -229,7 +230,7 @@ class Trainer:
         if main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             dump_config(self.cfg, self.run_dir / "config.yaml")
-        metrics_file = (self.run_dir / "metrics.jsonl").open("a") if main else None
+        run_log = RunLogger(self.run_dir) if main else None
         self.net.train()
         logs: dict[str, float] = {}
         bar = tqdm(total=self.total_steps, initial=self.step, desc="train", dynamic_ncols=True, disable=not main)
@@ -243,9 +244,11 @@ class Trainer:
                     logs = self._train_step(batch)
                     self.step += 1
                     self.epoch_batch = i + 1
-                    self._log(logs, metrics_file, bar, start, start_step)
+                    self._log(logs, run_log, bar, start, start_step)
                     if self.step % self.cfg.train.checkpoint_every == 0:
                         self.save()
+                    if self.cfg.train.val_every and self.step % self.cfg.train.val_every == 0:
+                        self.validate(run_log)
                     stopped = self._any_rank_stopping(flag.stop)
                     if self.step >= self.total_steps or stopped or self.epoch_batch >= self.steps_per_epoch:
                         break
@@ -253,14 +256,14 @@ class Trainer:
                     self.epoch, self.epoch_batch = self.epoch + 1, 0
                     self.scheduler.step()
         bar.close()
-        if metrics_file is not None:
-            metrics_file.close()
+        if run_log is not None:
+            run_log.close()
         path = self.save()
         return TrainResult(self.step, path, stopped, logs)
 
-    def _log(self, logs: dict[str, float], file, bar: tqdm, start: float, start_step: int) -> None:
+    def _log(self, logs: dict[str, float], run_log: RunLogger | None, bar: tqdm, start: float, start_step: int) -> None:
         """Progress bar and ``metrics.jsonl`` (rank 0; losses are rank 0's own batch)."""
-        if file is None:
+        if run_log is None:
             return
         images = (self.step - start_step) * self.cfg.train.batch_size * self.dist.world_size
         rate = images / max(time.perf_counter() - start, 1e-9)
@@ -268,10 +271,27 @@ class Trainer:
         bar.update(1)
         bar.set_postfix(loss=f"{logs['total']:.4f}", img_s=f"{rate:.1f}", **({"mem_GiB": f"{peak:.2f}"} if peak else {}))
         if self.step % self.cfg.train.log_every == 0 or self.step == self.total_steps:
-            record = {"step": self.step, "epoch": self.epoch, "lr": self.optimizer.param_groups[0]["lr"],
+            record = {"epoch": self.epoch, "lr": self.optimizer.param_groups[0]["lr"],
                       "samples_per_s": rate, "peak_mem_gib": peak, "world_size": self.dist.world_size, **logs}
-            file.write(json.dumps(record) + "\n")
-            file.flush()
+            run_log.write(self.step, record)
+
+    def validate(self, run_log: RunLogger | None) -> dict[str, float]:
+        """Evaluate every output on the validation split (rank 0; needs ground-truth depth)."""
+        if run_log is None:
+            barrier(self.dist)
+            return {}
+        from depthformer.evaluation.evaluate import evaluate_model
+
+        if self._val_loader is None:
+            val_set = build_dataset(self.cfg.data, "val", self.cfg.train.seed)
+            self._val_loader = DataLoader(val_set, batch_size=self.cfg.train.batch_size, collate_fn=collate_frames)
+        result = evaluate_model(self.model, self._val_loader, self.cfg.eval, self.device)
+        self.net.train()
+        record = {f"{name}/{k}": v for name, m in result.metrics.items() for k, v in m.as_dict().items()}
+        run_log.write(self.step, record, prefix="val")
+        logger.info("validation at step %d: decoded abs_rel %.4f", self.step, result.metrics["decoded_s0"].abs_rel)
+        barrier(self.dist)
+        return record
 
 
 def train(

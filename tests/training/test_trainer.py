@@ -100,3 +100,15 @@ def test_bad_checkpoint_file(tmp_path):
         load_checkpoint(bad)
     with pytest.raises(InputError, match="not found"):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_periodic_validation_is_logged(tmp_path):
+    import json
+
+    cfg = small_config(2, "train.val_every=2", "data.synthetic.val_seeds=[7]")
+    train(cfg, tmp_path, device="cpu")
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    val = [r for r in records if r["kind"] == "val"]
+    assert len(val) == 1 and val[0]["step"] == 2
+    for name in ("decoded_s0", "high_response", "context", "sad_argmin", "ssim_argmin", "teacher"):
+        assert 0 < val[0][f"{name}/abs_rel"] < 10
