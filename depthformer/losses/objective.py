@@ -214,16 +214,21 @@ def _check_output(output: DepthFormerOutput, batch: FrameBatch) -> None:
 def _matching_masks(
     output: DepthFormerOutput, batch: FrameBatch, weights: LossWeights, size: tuple[int, int]
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(unreliable (B,1,H,W), confident (B,1,H,W), confident at h×w (B,1,h,w)), all bool."""
+    """Masks, all bool: unreliable (B,1,H,W) for the teacher–student term; matchable (B,1,H,W):
+    pixels whose matching means something (a valid candidate, not a matching-augmented
+    sample); confident (B,1,H,W) and its h×w original (B,1,h,w)."""
     matching_valid = output.cost_volume.valid.any(dim=1, keepdim=True)  # (B, 1, h, w)
     ratio = weights.teacher_ratio if weights.use_teacher_mask else math.inf
     unreliable = unreliable_matching_mask(
         output.high_response_depth, upsample_depth(output.teacher_depths[0], size).detach(),
         matching_valid, batch.matching_augmented, ratio,
     )
+    augmented = batch.matching_augmented.to(matching_valid.device)[:, None, None, None]
+    matchable_low = matching_valid & ~augmented
+    matchable = F.interpolate(matchable_low.float(), size=size, mode="nearest") > 0.5
     confident_low = output.confidence.detach() >= weights.confidence_threshold
     confident = F.interpolate(confident_low.float(), size=size, mode="nearest") > 0.5
-    return unreliable, confident, confident_low
+    return unreliable, matchable, confident & matchable, confident_low
 
 
 def compute_objective(
@@ -252,7 +257,7 @@ def compute_objective(
             batch.target_photo, batch.contexts_photo, weights.ssim_alpha, generator=generator
         )
     views = _Views(batch.target_photo, batch.contexts_photo, batch.K, output.T_ctx_tgt, identity)
-    unreliable, confident, confident_low = _matching_masks(output, batch, weights, size)
+    unreliable, matchable, confident, confident_low = _matching_masks(output, batch, weights, size)
     reliable = ~unreliable
 
     def student(depth: torch.Tensor) -> _DepthTerm:
@@ -260,10 +265,11 @@ def compute_objective(
         return _depth_term(depth, views, weights, reliable, teacher, unreliable)
 
     # D̂_H and D̂_C are the matcher's own outputs: they learn from the photometric loss wherever
-    # matching is confident (D̂_H) or everywhere (D̂_C). Teacher-masking them would starve the
+    # matching is confident (D̂_H) or possible at all (D̂_C: a valid candidate, and not a
+    # matching-augmented sample, whose cost volume is meaningless by construction). Teacher-masking them would starve the
     # matcher, since at initialisation D̂_H disagrees with the teacher nearly everywhere.
     high = _depth_term(output.high_response_depth, views, weights, confident)
-    ctx = _depth_term(output.context_depth, views, weights)
+    ctx = _depth_term(output.context_depth, views, weights, matchable)
     multi = [student(depth) for depth in output.depths]
     teach = [_depth_term(depth, views, weights) for depth in output.teacher_depths]
     return _combine(high, ctx, multi, teach, weights, unreliable.float().mean(), confident_low.float().mean())

@@ -68,7 +68,7 @@ def build_model(cfg: ModelConfig, pretrained: str | Path | None = None) -> Depth
 
 
 def count_parameters(model: DepthFormer) -> dict[str, int]:
-    """Trainable parameter count of each network."""
+    """Parameter count of each network and the total (frozen parameters included, buffers not)."""
     parts = {
         "matching": model.matching,
         "transformer": model.transformer,
