@@ -180,12 +180,6 @@ class DepthFormer(nn.Module):
             ssim_depth=ssim,
         )
 
-    def set_frozen(self, pose: bool, teacher: bool) -> None:
-        """Freeze (or unfreeze) the pose network and the teacher (DESIGN §3: last 5 epochs)."""
-        for module, frozen in ((self.pose_net, pose), (self.teacher, teacher)):
-            for p in module.parameters():
-                p.requires_grad_(not frozen)
-
 
 def _detached(source: EpipolarSource) -> EpipolarSource:
     return EpipolarSource(
