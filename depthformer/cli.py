@@ -45,12 +45,59 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _overrides(args: argparse.Namespace) -> list[str]:
+    """``--set`` items, plus ``data.skip_bad_samples=true`` for ``--skip-bad-samples``."""
+    return [*args.overrides, *(["data.skip_bad_samples=true"] if getattr(args, "skip_bad_samples", False) else [])]
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from depthformer.config import load_config
     from depthformer.training.trainer import train
 
-    cfg = load_config(args.config, args.overrides)
+    cfg = load_config(args.config, _overrides(args))
     train(cfg, run_dir=args.run_dir or "runs/train", device=args.device, resume=args.resume)
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from depthformer.evaluation.evaluate import run_evaluation
+
+    result, report = run_evaluation(
+        args.checkpoint, args.split, data_root=args.data, out=args.out, gt_path=args.gt,
+        split_file=args.split_file, post_process=args.post_process, device=args.device, batch_size=args.batch_size,
+        config_path=args.config, overrides=_overrides(args), backend=args.backend,
+    )
+    p = report["protocol"]
+    print(f"DepthFormer evaluation: {report['checkpoint']} (step {report['step']}) on {result.num_images} "
+          f"{args.split} images at {report['input_size'][1]}x{report['input_size'][0]}; cap {p['max_depth']:g} m, "
+          f"Garg crop {'on' if p['garg_crop'] else 'off'}, median scaling {'on' if p['median_scaling'] else 'off'}, "
+          f"flip post-processing {'on' if p['post_process'] else 'off'}\n")
+    print(result.table())
+    if args.out:
+        print(f"\nmetrics: {args.out}")
+    return 0
+
+
+def _cmd_predict(args: argparse.Namespace) -> int:
+    from depthformer.evaluation.predict import PredictOptions, run_prediction
+
+    options = PredictOptions(ply=args.ply, accumulate=args.accumulate, batch_size=args.batch_size,
+                             ply_stride=args.ply_stride, max_depth=args.max_depth)
+    summary = run_prediction(args.checkpoint, args.input, args.intrinsics, args.out, options, device=args.device,
+                             config_path=args.config, overrides=args.overrides)
+    print(summary.describe())
+    return 0
+
+
+def _cmd_export_gt(args: argparse.Namespace) -> int:
+    from depthformer.evaluation.export_gt import export_ground_truth, save_ground_truth
+
+    gt = export_ground_truth(args.data, args.split, args.split_file)
+    path = save_ground_truth(gt, args.out)
+    sizes = sorted({f"{d.shape[1]}x{d.shape[0]}" for d in gt.depths})
+    valid = sum(int((d > 0).sum()) for d in gt.depths) / max(len(gt), 1)
+    print(f"wrote {len(gt)} {gt.source} ground-truth maps of the {gt.split} split ({', '.join(sizes)}; "
+          f"{valid:.0f} valid pixels per map on average) to {path}")
     return 0
 
 
@@ -62,6 +109,47 @@ def _not_implemented(name: str, issue: str) -> Callable[[argparse.Namespace], in
     return run
 
 
+def _add_evaluation_commands(sub: argparse._SubParsersAction, skip_help: str) -> None:
+    """The ``evaluate``, ``predict`` and ``export-gt`` subcommands (DESIGN §4, issue 5)."""
+    p = sub.add_parser("evaluate", help="evaluate every output of a checkpoint (KITTI/DDAD protocol)")
+    _add_common(p)
+    p.add_argument("--checkpoint", required=True, metavar="CKPT")
+    p.add_argument("--data", metavar="ROOT", help="dataset root (not needed for --split synthetic)")
+    p.add_argument("--split", required=True, choices=("eigen", "eigen_benchmark", "ddad", "folder", "synthetic"))
+    p.add_argument("--gt", metavar="NPZ", help="ground truth from export-gt (required for eigen; "
+                   "eigen_benchmark reads the annotated PNGs without it)")
+    p.add_argument("--split-file", metavar="FILE", help="KITTI: a list of 'folder frame side' lines instead of the split's")
+    p.add_argument("--post-process", action="store_true", help="flip post-processing of every output")
+    p.add_argument("--out", default="metrics.json", metavar="JSON", help="metrics file (default: metrics.json)")
+    p.add_argument("--batch-size", type=int, default=None, help="default: the training batch size")
+    p.add_argument("--backend", default=None, help="epipolar attention backend (torch, triton, cuda, auto)")
+    p.add_argument("--skip-bad-samples", action="store_true", help=skip_help)
+    p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("predict", help="predict depth for a folder of frames or a video")
+    _add_common(p)
+    p.add_argument("--checkpoint", required=True, metavar="CKPT")
+    p.add_argument("--input", required=True, metavar="FRAMES_DIR|VIDEO")
+    p.add_argument("--intrinsics", required=True, metavar="FILE|fx,fy,cx,cy",
+                   help="camera intrinsics in pixels of the input frames")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--ply", action="store_true", help="also write a coloured point cloud per frame")
+    p.add_argument("--accumulate", action="store_true",
+                   help="one point cloud of the whole sequence, chained with the predicted poses")
+    p.add_argument("--ply-stride", type=int, default=1, help="keep every N-th pixel in the point clouds")
+    p.add_argument("--max-depth", type=float, default=None, help="drop points at or beyond this depth (m)")
+    p.add_argument("--batch-size", type=int, default=4, help="frames per forward pass (default: 4)")
+    p.set_defaults(func=_cmd_predict)
+
+    p = sub.add_parser("export-gt", help="export KITTI ground-truth depth (Velodyne / annotated) to .npz")
+    p.add_argument("--data", required=True, metavar="KITTI_ROOT")
+    p.add_argument("--split", default="eigen", choices=("eigen", "eigen_benchmark"),
+                   help="eigen: project raw Velodyne scans; eigen_benchmark: annotated maps")
+    p.add_argument("--split-file", metavar="FILE", help="a list of 'folder frame side' lines instead of the split's")
+    p.add_argument("--out", required=True, metavar="NPZ")
+    p.set_defaults(func=_cmd_export_gt)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="depthformer",
@@ -70,28 +158,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
+    skip_help = "skip samples whose files fail to load (sets data.skip_bad_samples=true)"
     p = sub.add_parser("train", help="train depth and ego-motion from videos (photometric loss)")
     _add_common(p)
     p.add_argument("--resume", metavar="CKPT", help="continue from a checkpoint ('last' = the run dir's latest)")
+    p.add_argument("--skip-bad-samples", action="store_true", help=skip_help)
     p.set_defaults(func=_cmd_train)
 
-    p = sub.add_parser("evaluate", help="evaluate every output of a checkpoint (KITTI/DDAD protocol)")
-    _add_common(p)
-    p.add_argument("--checkpoint", required=True)
-    p.set_defaults(func=_not_implemented("evaluate", "evaluation issue"))
-
-    p = sub.add_parser("predict", help="predict depth for a folder of frames or a video")
-    _add_common(p)
-    p.add_argument("--checkpoint", required=True)
-    p.add_argument("--input", required=True)
-    p.add_argument("--out", required=True)
-    p.set_defaults(func=_not_implemented("predict", "evaluation issue"))
-
-    p = sub.add_parser("export-gt", help="export KITTI ground-truth depth (Velodyne / annotated) to .npz")
-    p.add_argument("--data", required=True)
-    p.add_argument("--split", default="eigen")
-    p.add_argument("--out", required=True)
-    p.set_defaults(func=_not_implemented("export-gt", "evaluation issue"))
+    _add_evaluation_commands(sub, skip_help)
 
     p = sub.add_parser("benchmark", help="microbenchmarks and end-to-end runs")
     p.add_argument("name", nargs="?", default="attention")

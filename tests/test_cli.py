@@ -29,7 +29,7 @@ def test_bad_override_names_the_key(capsys):
 
 
 def test_unimplemented_subcommand_says_so(capsys):
-    assert main(["export-gt", "--data", "x", "--out", "y"]) == EXIT_NOT_IMPLEMENTED
+    assert main(["benchmark"]) == EXIT_NOT_IMPLEMENTED
     assert "not implemented yet" in capsys.readouterr().err
 
 

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from depthformer.viz.files import atomic_path
 
 
 def colorize_depth(depth: np.ndarray, max_percentile: float = 95.0) -> np.ndarray:
@@ -32,12 +33,10 @@ def colorize_depth(depth: np.ndarray, max_percentile: float = 95.0) -> np.ndarra
 def write_png(path: str | Path, rgb: np.ndarray) -> Path:
     """Write an RGB (or single-channel) uint8/uint16 image via a temporary name, then rename."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     image = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR) if rgb.ndim == 3 else rgb
     ok, data = cv2.imencode(".png", image)
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data.tobytes())
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data.tobytes())
     return path

@@ -1,0 +1,109 @@
+"""Trained models for inference: a checkpoint's model rebuilt from its own config (issue 5).
+
+Shared by ``depthformer evaluate`` and ``depthformer predict``. The model is built from the
+config saved in the checkpoint (STYLE "Config": the resolved config travels with every
+checkpoint), optionally with differences on top (a YAML file, ``--set KEY=VALUE``), and its
+weights must fit exactly: a checkpoint of another config or version is an
+:class:`~depthformer.errors.InputError` naming the file, never a silently partial load.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+
+from depthformer.config import Config, ConfigError, config_from_dict, config_to_dict, read_yaml
+from depthformer.errors import InputError
+from depthformer.models.depthformer import DepthFormer
+from depthformer.models.factory import build_model
+from depthformer.training.checkpoint import load_checkpoint
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """A model rebuilt from a checkpoint, in eval mode on its device, with its resolved config."""
+
+    model: DepthFormer
+    config: Config
+    checkpoint: Path
+    step: int
+
+
+def apply_overrides(cfg: Config, config_path: str | Path | None = None, overrides: Sequence[str] = ()) -> Config:
+    """``cfg`` with a YAML file's differences, then ``--set KEY=VALUE`` items, on top.
+
+    Raises:
+        ConfigError: unreadable file, malformed item, unknown key or wrong type (named).
+    """
+    values = config_to_dict(cfg)
+
+    def merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+        out = dict(base)
+        for key, value in extra.items():
+            out[key] = merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+        return out
+
+    if config_path is not None:
+        values = merge(values, read_yaml(config_path))
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        parts = key.strip().split(".")
+        if not sep or not all(parts):
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. eval.max_depth=50")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else ""
+        except yaml.YAMLError as err:
+            raise ConfigError(f"--set {item!r}: cannot parse value: {err}") from None
+        nested: dict[str, Any] = {parts[-1]: value}
+        for part in reversed(parts[:-1]):
+            nested = {part: nested}
+        values = merge(values, nested)
+    return config_from_dict(values)
+
+
+def load_model(
+    path: str | Path, device: torch.device, config_path: str | Path | None = None, overrides: Sequence[str] = ()
+) -> LoadedModel:
+    """Rebuild the model of a checkpoint and load its weights.
+
+    Raises:
+        InputError: missing or unreadable file, a checkpoint of another format version, a
+            config this version cannot read, or weights that do not fit the model of the
+            config (e.g. another config's checkpoint, or ``--set model.*``) — naming the file.
+    """
+    path = Path(path)
+    try:
+        ckpt = load_checkpoint(path, map_location="cpu")
+    except ConfigError as err:
+        raise InputError(f"{path}: its config is not one this version of depthformer reads ({err})") from None
+    except KeyError as err:
+        raise InputError(f"{path}: not a DepthFormer checkpoint (no {err} entry)") from None
+    cfg = apply_overrides(ckpt.config, config_path, overrides)
+    model = build_model(replace(cfg.model, pretrained=None))
+    result = model.load_state_dict(ckpt.model, strict=False) if _shapes_fit(model, ckpt.model) else None
+    if result is None or result.missing_keys or result.unexpected_keys:
+        expected = model.state_dict()
+        missing = sorted(set(expected) - set(ckpt.model))
+        unexpected = sorted(set(ckpt.model) - set(expected))
+        wrong = sorted(k for k in set(expected) & set(ckpt.model) if expected[k].shape != ckpt.model[k].shape)
+        raise InputError(
+            f"{path}: weights do not fit the model of its config (another config or version?): "
+            f"{len(missing)} missing, {len(unexpected)} unexpected, {len(wrong)} of another shape "
+            f"(e.g. {(missing + unexpected + wrong)[:3]})"
+        )
+    model.to(device).eval()
+    logger.info("loaded %s (step %d, commit %s)", path, ckpt.step, ckpt.commit[:12])
+    return LoadedModel(model, cfg, path, ckpt.step)
+
+
+def _shapes_fit(model: torch.nn.Module, state: dict[str, torch.Tensor]) -> bool:
+    expected = model.state_dict()
+    return all(expected[k].shape == v.shape for k, v in state.items() if k in expected)
