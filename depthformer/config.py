@@ -267,26 +267,35 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
     return values
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
-    """Defaults, then the YAML file's differences, then ``--set`` overrides.
+def apply_overrides(
+    cfg: Config, path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()
+) -> Config:
+    """``cfg`` with a YAML file's differences, then ``--set`` overrides, on top.
 
     Args:
-        path: a YAML file of differences from the defaults, or None.
+        cfg: the base config (the defaults, or e.g. a checkpoint's resolved config).
+        path: a YAML file of differences, or None.
         overrides: ``"a.b=c"`` strings; values are parsed as YAML (``true``, ``64``, ``[1, 2]``).
 
     Raises:
         ConfigError: unknown key, wrong type or unreadable file, naming the path/key.
     """
-    values: dict[str, Any] = {}
+    values = config_to_dict(cfg)
     if path is not None:
-        values = read_yaml(path)
+        file_values = read_yaml(path)
         try:
-            _build(Config, values)
+            _build(Config, file_values)
         except ConfigError as err:
             raise ConfigError(f"{path}: {err}") from None
+        values = _merge(values, file_values)
     for item in overrides:
         values = _merge(values, _parse_override(item))
     return _build(Config, values)
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Defaults, then the YAML file's differences, then ``--set`` overrides (see :func:`apply_overrides`)."""
+    return apply_overrides(Config(), path, overrides)
 
 
 def config_from_dict(values: dict[str, Any]) -> Config:

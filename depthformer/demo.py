@@ -17,10 +17,11 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from depthformer.config import Config, EvalConfig, load_config
+from depthformer.config import Config, load_config
 from depthformer.data.batch import collate_frames
 from depthformer.data.factory import build_dataset
 from depthformer.evaluation.evaluate import EvaluationResult, evaluate_model, output_depths
+from depthformer.evaluation.protocol import eval_preset
 from depthformer.models.depthformer import DepthFormer
 from depthformer.training.checkpoint import git_commit
 from depthformer.training.trainer import resolve_device, train
@@ -28,8 +29,6 @@ from depthformer.viz.colormap import colorize_depth, write_png
 
 logger = logging.getLogger(__name__)
 
-# Synthetic scenes have no Garg crop; the backdrop (~200 m) is beyond the cap and excluded.
-SYNTHETIC_EVAL = EvalConfig(min_depth=1e-3, max_depth=80.0, garg_crop=False, median_scaling=True)
 PANEL_OUTPUTS = ("decoded_s0", "high_response", "teacher")
 
 
@@ -87,7 +86,8 @@ def run_demo(
     model.load_state_dict(model_state)
     test_set = build_dataset(cfg.data, "val")
     loader = DataLoader(test_set, batch_size=cfg.train.batch_size, collate_fn=collate_frames)
-    evaluation = evaluate_model(model, loader, SYNTHETIC_EVAL, dev)
+    # Synthetic scenes: no Garg crop; the backdrop (~200 m) lies beyond the 80 m cap.
+    evaluation = evaluate_model(model, loader, eval_preset("synthetic"), dev)
     images = write_depth_images(model, loader, out / "depth", dev)
     t_total = time.perf_counter() - t0
 

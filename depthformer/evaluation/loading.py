@@ -13,12 +13,10 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
 
 import torch
-import yaml
 
-from depthformer.config import Config, ConfigError, config_from_dict, config_to_dict, read_yaml
+from depthformer.config import Config, ConfigError, apply_overrides
 from depthformer.errors import InputError
 from depthformer.models.depthformer import DepthFormer
 from depthformer.models.factory import build_model
@@ -35,38 +33,6 @@ class LoadedModel:
     config: Config
     checkpoint: Path
     step: int
-
-
-def apply_overrides(cfg: Config, config_path: str | Path | None = None, overrides: Sequence[str] = ()) -> Config:
-    """``cfg`` with a YAML file's differences, then ``--set KEY=VALUE`` items, on top.
-
-    Raises:
-        ConfigError: unreadable file, malformed item, unknown key or wrong type (named).
-    """
-    values = config_to_dict(cfg)
-
-    def merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
-        out = dict(base)
-        for key, value in extra.items():
-            out[key] = merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
-        return out
-
-    if config_path is not None:
-        values = merge(values, read_yaml(config_path))
-    for item in overrides:
-        key, sep, raw = item.partition("=")
-        parts = key.strip().split(".")
-        if not sep or not all(parts):
-            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. eval.max_depth=50")
-        try:
-            value = yaml.safe_load(raw) if raw.strip() else ""
-        except yaml.YAMLError as err:
-            raise ConfigError(f"--set {item!r}: cannot parse value: {err}") from None
-        nested: dict[str, Any] = {parts[-1]: value}
-        for part in reversed(parts[:-1]):
-            nested = {part: nested}
-        values = merge(values, nested)
-    return config_from_dict(values)
 
 
 def load_model(

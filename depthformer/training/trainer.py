@@ -281,11 +281,14 @@ class Trainer:
             barrier(self.dist)
             return {}
         from depthformer.evaluation.evaluate import evaluate_model
+        from depthformer.evaluation.protocol import eval_preset
 
+        # cfg.eval holds the KITTI protocol; other datasets validate with their own preset.
+        protocol = self.cfg.eval if self.cfg.data.dataset == "kitti" else eval_preset(self.cfg.data.dataset)
         if self._val_loader is None:
             val_set = build_dataset(self.cfg.data, "val", self.cfg.train.seed)
             self._val_loader = DataLoader(val_set, batch_size=self.cfg.train.batch_size, collate_fn=collate_frames)
-        result = evaluate_model(self.model, self._val_loader, self.cfg.eval, self.device)
+        result = evaluate_model(self.model, self._val_loader, protocol, self.device)
         self.net.train()
         record = {f"{name}/{k}": v for name, m in result.metrics.items() for k, v in m.as_dict().items()}
         run_log.write(self.step, record, prefix="val")
