@@ -15,6 +15,7 @@ environment variable ``DEPTHFORMER_BACKEND``, then ``"auto"``: the first of ``cu
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import logging
 import os
@@ -41,7 +42,6 @@ AUTO_ORDER = ("cuda", "triton", "torch")  # fastest first
 
 # Remove the matching line from the check once the kernel lands and ``load`` returns it.
 NOT_IMPLEMENTED = {
-    "triton": "not implemented yet (issue: fused Triton kernels)",
     "cuda": "not implemented yet (issue: fused CUDA kernels in csrc/)",
 }
 
@@ -70,19 +70,25 @@ class Backend:
         check: ``check(t, source, params) -> list[str]`` reasons it cannot run these inputs.
         load: returns ``impl(t, source, params) -> (t_out, attn, logits)`` with the shapes of
             the reference; only called after ``check`` returned no reasons.
+        auto_check: the check ``"auto"`` uses instead of ``check`` (``None``: the same), for
+            backends that can run an input but should not be picked as the fastest (the Triton
+            CPU interpreter).
     """
 
     name: str
     check: Check
     load: Callable[[], Implementation]
+    auto_check: Check | None = None
 
 
 _REGISTRY: dict[str, Backend] = {}
 
 
-def register_backend(name: str, check: Check, load: Callable[[], Implementation]) -> None:
+def register_backend(
+    name: str, check: Check, load: Callable[[], Implementation], auto_check: Check | None = None
+) -> None:
     """Add or replace a backend (later kernels call this, or edit the entries below)."""
-    _REGISTRY[name] = Backend(name=name, check=check, load=load)
+    _REGISTRY[name] = Backend(name=name, check=check, load=load, auto_check=auto_check)
 
 
 def backend_names() -> tuple[str, ...]:
@@ -132,7 +138,8 @@ def select_backend(
         return _REGISTRY[name]
     refusals: list[str] = []
     for candidate in AUTO_ORDER:
-        reasons = _REGISTRY[candidate].check(t, source, params)
+        entry = _REGISTRY[candidate]
+        reasons = (entry.auto_check or entry.check)(t, source, params)
         if not reasons:
             logger.debug("auto backend: %s (refused: %s)", candidate, refusals)
             return _REGISTRY[candidate]
@@ -180,14 +187,76 @@ def _torch_load() -> Implementation:
     return epipolar_cross_attention_reference
 
 
-def _triton_check(t: torch.Tensor, source: Source, params: AttentionParams) -> list[str]:
-    reasons = []
+TRITON_DTYPES = (torch.float32, torch.bfloat16)
+TRITON_MAX_CHANNELS = 512  # mirrors depthformer.kernels.launch.MAX_CHANNELS (register tiles)
+TRITON_MAX_BINS = 512  # mirrors depthformer.kernels.launch.MAX_BINS
+
+
+@functools.lru_cache(maxsize=1)
+def triton_import_problem() -> str | None:
+    """Why Triton cannot be used at all (``None``: importable and recent enough)."""
     if importlib.util.find_spec("triton") is None:
-        reasons.append("the triton package is not installed")
-    if t.device.type != "cuda" and os.environ.get("TRITON_INTERPRET") != "1":
+        return "the triton package is not installed"
+    try:
+        import triton
+    except Exception as error:  # noqa: BLE001 -- any import failure is a refusal reason, verbatim
+        return f"triton is not importable: {type(error).__name__}: {error}"
+    major = int(str(triton.__version__).split(".")[0])
+    if major < 3:
+        return f"triton {triton.__version__} is too old (need >= 3.0)"
+    return None
+
+
+def triton_interpreted() -> bool:
+    """Whether Triton kernels run on the CPU interpreter (``TRITON_INTERPRET=1``)."""
+    return os.environ.get("TRITON_INTERPRET") == "1"
+
+
+def _triton_check(t: torch.Tensor, source: Source, params: AttentionParams) -> list[str]:
+    from depthformer.ops.epipolar_attention import EpipolarSource
+
+    reasons = []
+    problem = triton_import_problem()
+    if problem is not None:
+        reasons.append(problem)
+    if t.device.type != "cuda" and not triton_interpreted():
         reasons.append(f"inputs are on {t.device}; Triton needs a CUDA device (or TRITON_INTERPRET=1)")
-    reasons.append(NOT_IMPLEMENTED["triton"])
+    if isinstance(source, EpipolarSource):
+        features, D = source.context, source.depth_bins.shape[1]
+    else:
+        features, D = source.x, source.x.shape[2]
+    if t.dtype not in TRITON_DTYPES:
+        reasons.append(f"t has dtype {t.dtype}; the triton backend supports float32 and bfloat16")
+    if features.dtype != t.dtype:
+        reasons.append(f"candidate features have dtype {features.dtype} but t has {t.dtype}; they must match")
+    mismatched = sorted(
+        name
+        for name, value in vars(params).items()
+        if isinstance(value, torch.Tensor) and value.dtype != t.dtype
+    )
+    if mismatched:
+        reasons.append(f"AttentionParams {', '.join(mismatched)} not in t's dtype {t.dtype}")
+    C = t.shape[-1]
+    if params.heads < 1 or C % params.heads != 0:
+        reasons.append(f"heads={params.heads} does not divide C={C}")
+    if C > TRITON_MAX_CHANNELS:
+        reasons.append(f"C={C} > {TRITON_MAX_CHANNELS} channels (register tiles of the kernel)")
+    if D > TRITON_MAX_BINS:
+        reasons.append(f"D={D} > {TRITON_MAX_BINS} depth bins (per-head logits held in registers)")
     return reasons
+
+
+def _triton_auto_check(t: torch.Tensor, source: Source, params: AttentionParams) -> list[str]:
+    reasons = _triton_check(t, source, params)
+    if t.device.type != "cuda":  # the interpreter is correct but far slower than the reference
+        reasons.append("auto does not pick the CPU interpreter (name backend='triton' to use it)")
+    return reasons
+
+
+def _triton_load() -> Implementation:
+    from depthformer.ops.triton_backend import epipolar_cross_attention_triton
+
+    return epipolar_cross_attention_triton
 
 
 def _cuda_check(t: torch.Tensor, source: Source, params: AttentionParams) -> list[str]:
@@ -213,5 +282,5 @@ def _not_loadable(name: str) -> Callable[[], Implementation]:
 
 
 register_backend("torch", _torch_check, _torch_load)
-register_backend("triton", _triton_check, _not_loadable("triton"))
+register_backend("triton", _triton_check, _triton_load, auto_check=_triton_auto_check)
 register_backend("cuda", _cuda_check, _not_loadable("cuda"))

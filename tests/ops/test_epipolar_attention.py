@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import os
 
 import pytest
 import torch
@@ -12,13 +14,13 @@ from depthformer.ops import (
     BackendUnavailableError,
     CandidateVolume,
     EpipolarSource,
+    _dispatch,
     describe_backends,
     epipolar_coordinates,
     epipolar_cross_attention,
     epipolar_cross_attention_reference,
     epipolar_sample,
 )
-from depthformer.ops import _dispatch
 
 TOL = {
     "geometry": {"atol": 1e-9, "rtol": 0.0},  # float64 projection round trips
@@ -298,7 +300,10 @@ def test_unavailable_backend_raises_with_reasons(volume_case, name):
     with pytest.raises(BackendUnavailableError) as info:
         epipolar_cross_attention(t, volume, params, backend=name)
     assert info.value.backend == name
-    assert any("not implemented yet" in r for r in info.value.reasons)
+    if name == "triton":
+        assert any("float32 and bfloat16" in r for r in info.value.reasons)
+    else:
+        assert any("not implemented yet" in r for r in info.value.reasons)
     if name == "cuda" and not torch.cuda.is_available():
         assert any("no CUDA device" in r for r in info.value.reasons)
     assert all(r in str(info.value) for r in info.value.reasons)
@@ -324,4 +329,7 @@ def test_auto_picks_torch_on_cpu(volume_case, monkeypatch):
     assert _dispatch.select_backend(t, volume, params, "auto").name == "torch"
     table = describe_backends("cpu")
     assert set(table) == {"torch", "triton", "cuda"}
-    assert table["torch"] == [] and table["triton"] and table["cuda"]
+    assert table["torch"] == [] and table["cuda"]
+    # With the interpreter on (tests/conftest.py), Triton can run CPU inputs when asked by name.
+    interpreted = os.environ.get("TRITON_INTERPRET") == "1" and importlib.util.find_spec("triton") is not None
+    assert (table["triton"] == []) == interpreted

@@ -1,0 +1,355 @@
+"""The ``"triton"`` backend of the epipolar cross-attention layer (DESIGN §5, paper §3.2).
+
+Same function as :func:`~depthformer.ops.epipolar_attention.epipolar_cross_attention_reference`,
+split into dense parts in PyTorch (differentiated by autograd) and a fused attention core in
+Triton (:mod:`depthformer.kernels`), registered as ``torch.library`` custom ops with fake
+kernels and ``register_autograd``:
+
+* ``depthformer::epipolar_source_attention_fwd`` / ``_bwd``: candidates sampled on the fly from
+  an :class:`~depthformer.ops.epipolar_attention.EpipolarSource`;
+* ``depthformer::candidate_volume_attention_fwd`` / ``_bwd``: a given
+  :class:`~depthformer.ops.epipolar_attention.CandidateVolume`.
+
+Folding (LayerNorm ``LN_x(X) = γ ⊙ x̂ + β`` is affine in ``x̂``): with ``W̃_k = W_k diag(γ) / √C_h``
+and ``b̃_k = (W_k β + b_k) / √C_h``, the logit ``q_h·k_{h,i} / √C_h = q̃_h·x̂_i + c_h`` where
+``q̃_h = W̃_k,hᵀ q_h`` and ``c_h = q_h·b̃_k,h``; and because the weights of a pixel with a valid
+candidate sum to one, ``Σ_i α_{h,i} v_{h,i} = W_v,h diag(γ) s_h + (W_v β + b_v)_h`` with
+``s_h = Σ_i α_{h,i} x̂_i``. The custom ops take ``q`` and ``W̃_k`` (not ``q̃``), so only the
+(B, P, C) ``q`` is kept for backward and the (B, P, H, C) ``q̃`` is rebuilt there; the kernels
+keep per-pixel state ``O(H·C + H·D)`` and never hold the ``P·D·C`` candidate volume.
+
+Why ``register_autograd`` and not an ``autograd.Function``: the forward and backward are each
+one opaque op with a fake kernel, so ``torch.compile`` / AOT tracing and ``opcheck`` see them;
+everything differentiable around them is ordinary PyTorch.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from depthformer import kernels
+from depthformer.geometry.projection import MIN_PROJECTED_DEPTH, VALIDITY_TOLERANCE_PX
+from depthformer.ops.epipolar_attention import AttentionParams, CandidateVolume, EpipolarSource
+
+Tensor = torch.Tensor
+_PARAM_NAMES = (
+    "ln_t_weight", "ln_t_bias", "ln_x_weight", "ln_x_bias",
+    "w_q", "w_k", "w_v", "w_o", "b_q", "b_k", "b_v", "b_o",
+)  # fmt: skip
+
+
+def _effective_query(q: Tensor, w_key: Tensor, heads: int) -> Tensor:
+    """``q̃_h = W̃_k,hᵀ q_h``: (B, P, C) q, (C, C) W̃_k → (B, P, H, C) fp32 contiguous."""
+    B, P, C = q.shape
+    Ch = C // heads
+    q_heads = q.float().reshape(B, P, heads, Ch)  # (B, P, C) → (B, P, H, C_h)
+    return torch.einsum("bphk,hkc->bphc", q_heads, w_key.float().reshape(heads, Ch, C)).contiguous()
+
+
+def _query_grads(q: Tensor, w_key: Tensor, dqt: Tensor, heads: int) -> tuple[Tensor, Tensor]:
+    """Adjoint of :func:`_effective_query`: (B, P, H, C) dq̃ → dq (B, P, C), dW̃_k (C, C)."""
+    B, P, C = q.shape
+    Ch = C // heads
+    q_heads = q.float().reshape(B, P, heads, Ch)
+    w_heads = w_key.float().reshape(heads, Ch, C)
+    dq = torch.einsum("bphc,hkc->bphk", dqt, w_heads).reshape(B, P, C)  # (B, P, H, C_h) → (B, P, C)
+    dw = torch.einsum("bphk,bphc->hkc", q_heads, dqt).reshape(C, C)  # (H, C_h, C) → (C, C)
+    return dq.to(q.dtype), dw.to(w_key.dtype)
+
+
+def _geometry(K: Tensor, T_ctx_tgt: Tensor) -> Tensor:
+    """(B, 30) fp32 rows ``K⁻¹ | T[:3, :4] | K``, inverted like the reference (fp32)."""
+    B = K.shape[0]
+    K32 = K.detach().to(torch.float32)
+    K_inv = torch.linalg.inv(K32)
+    T34 = T_ctx_tgt.detach().to(torch.float32)[:, :3, :4]
+    return torch.cat([K_inv.reshape(B, 9), T34.reshape(B, 12), K32.reshape(B, 9)], dim=1).contiguous()
+
+
+def _source_operands(
+    context: Tensor, K: Tensor, T_ctx_tgt: Tensor, depth_bins: Tensor
+) -> kernels.SourceOperands:
+    return kernels.SourceOperands(
+        context=context.detach().permute(0, 2, 3, 1).contiguous(),  # (B, C, h, w) → (B, h, w, C)
+        geometry=_geometry(K, T_ctx_tgt),
+        depth_bins=depth_bins.detach().to(torch.float32).contiguous(),
+        min_depth=MIN_PROJECTED_DEPTH,
+        tolerance_px=VALIDITY_TOLERANCE_PX,
+    )
+
+
+def _volume_operands(x: Tensor, valid: Tensor) -> kernels.VolumeOperands:
+    return kernels.VolumeOperands(x=x.detach(), valid=valid.detach().view(torch.uint8))
+
+
+def _attention_fwd(ops, q: Tensor, w_key: Tensor, c: Tensor, heads: int, eps: float):
+    qt = _effective_query(q, w_key, heads)
+    return kernels.attention_forward(ops, qt, c.detach().float().contiguous(), eps, q.dtype)
+
+
+def _attention_bwd(ops, q, w_key, c, s, lse, ds, dattn, dlogits, heads, eps, need_dx):
+    qt = _effective_query(q, w_key, heads)
+    dx, dqt, dc = kernels.attention_backward(
+        ops, qt, c.detach().float().contiguous(), s, lse, ds, dattn, dlogits, eps, need_dx
+    )
+    dq, dw = _query_grads(q, w_key, dqt, heads)
+    return dx, dq, dw, dc.to(c.dtype)
+
+
+def _fake_outputs(q: Tensor, storage: torch.dtype, B: int, P: int, D: int, C: int, heads: int):
+    return (
+        q.new_empty(B, P, heads, C, dtype=storage),
+        q.new_empty(B, P, D),
+        q.new_empty(B, P, D),
+        q.new_empty(B, P, heads, dtype=torch.float32),
+    )
+
+
+# --- EpipolarSource ---------------------------------------------------------------------------
+
+
+def _source_fwd(
+    context: Tensor, K: Tensor, T_ctx_tgt: Tensor, depth_bins: Tensor,
+    q: Tensor, w_key: Tensor, c: Tensor, heads: int, eps: float,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
+    """Fused attention core over candidates sampled from the context map.
+
+    Args:
+        context: (B, C, h, w) context features (fp32 or bf16); K: (B, 3, 3) at h×w;
+        T_ctx_tgt: (B, 4, 4) target → context; depth_bins: (B, D) metres.
+        q: (B, P, C) queries ``W_q LN_t(t) + b_q``; w_key: (C, C) ``W_k diag(γ) / √C_h``;
+        c: (B, P, H) logit offsets ``q_h·b̃_k,h``; heads: H; eps: LayerNorm epsilon of LN_x.
+
+    Returns:
+        s: (B, P, H, C) ``Σ_i α_{h,i} x̂_i`` (context dtype); attn: (B, P, D) head-mean ``α``;
+        logits: (B, P, D) head-summed logits; lse: (B, P, H) fp32, ``+inf`` at pixels
+        without a valid candidate.
+    """
+    return _attention_fwd(_source_operands(context, K, T_ctx_tgt, depth_bins), q, w_key, c, heads, eps)
+
+
+source_attention_fwd = torch.library.custom_op(
+    "depthformer::epipolar_source_attention_fwd", _source_fwd, mutates_args=()
+)
+
+
+@source_attention_fwd.register_fake
+def _(context, K, T_ctx_tgt, depth_bins, q, w_key, c, heads, eps):
+    B, C, h, w = context.shape
+    return _fake_outputs(q, context.dtype, B, h * w, depth_bins.shape[1], C, heads)
+
+
+def _source_bwd(
+    context: Tensor, K: Tensor, T_ctx_tgt: Tensor, depth_bins: Tensor,
+    q: Tensor, w_key: Tensor, c: Tensor, s: Tensor, lse: Tensor,
+    ds: Tensor, dattn: Tensor | None, dlogits: Tensor | None,
+    heads: int, eps: float, need_dcontext: bool,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
+    """Backward of :func:`source_attention_fwd`.
+
+    Returns:
+        dcontext: (B, C, h, w) (zeros without ``need_dcontext``); dq: (B, P, C);
+        dw_key: (C, C); dc: (B, P, H).
+    """
+    ops = _source_operands(context, K, T_ctx_tgt, depth_bins)
+    dx, dq, dw, dc = _attention_bwd(ops, q, w_key, c, s, lse, ds, dattn, dlogits, heads, eps, need_dcontext)
+    if dx is None:
+        dcontext = torch.zeros_like(context, memory_format=torch.contiguous_format)
+    else:
+        dcontext = dx.permute(0, 3, 1, 2).to(context.dtype).contiguous()  # (B, h, w, C) → (B, C, h, w)
+    return dcontext, dq, dw, dc
+
+
+source_attention_bwd = torch.library.custom_op(
+    "depthformer::epipolar_source_attention_bwd", _source_bwd, mutates_args=()
+)
+
+
+@source_attention_bwd.register_fake
+def _(context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse, ds, dattn, dlogits, heads, eps, need_dcontext):
+    return (
+        torch.empty_like(context, memory_format=torch.contiguous_format),
+        torch.empty_like(q, memory_format=torch.contiguous_format),
+        torch.empty_like(w_key, memory_format=torch.contiguous_format),
+        torch.empty_like(c, memory_format=torch.contiguous_format),
+    )
+
+
+def _setup_source(ctx, inputs, output) -> None:
+    context, K, T_ctx_tgt, depth_bins, q, w_key, c, heads, eps = inputs
+    s, _, _, lse = output
+    ctx.save_for_backward(context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse)
+    ctx.heads, ctx.eps = heads, eps
+    ctx.mark_non_differentiable(lse)
+    ctx.set_materialize_grads(False)  # unused attn/logits (5 of 6 layers) skip a sweep over D
+
+
+def _backward_source(ctx, ds, dattn, dlogits, _dlse):
+    context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse = ctx.saved_tensors
+    need = ctx.needs_input_grad
+    ds = torch.zeros_like(s) if ds is None else ds
+    dcontext, dq, dw, dc = source_attention_bwd(
+        context,
+        K,
+        T_ctx_tgt,
+        depth_bins,
+        q,
+        w_key,
+        c,
+        s,
+        lse,
+        ds,
+        dattn,
+        dlogits,
+        ctx.heads,
+        ctx.eps,
+        need[0],
+    )
+    return (dcontext if need[0] else None), None, None, None, dq, dw, dc, None, None
+
+
+source_attention_fwd.register_autograd(_backward_source, setup_context=_setup_source)
+
+
+# --- CandidateVolume --------------------------------------------------------------------------
+
+
+def _volume_fwd(
+    x: Tensor, valid: Tensor, q: Tensor, w_key: Tensor, c: Tensor, heads: int, eps: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Fused LayerNorm + attention core over a given volume (no K/V/LN copies of it).
+
+    Args:
+        x: (B, P, D, C) candidates (fp32 or bf16, any strides); valid: (B, P, D) bool;
+        q, w_key, c, heads, eps: as for :func:`source_attention_fwd`.
+
+    Returns:
+        s, attn, logits, lse: as for :func:`source_attention_fwd`.
+    """
+    return _attention_fwd(_volume_operands(x, valid), q, w_key, c, heads, eps)
+
+
+volume_attention_fwd = torch.library.custom_op(
+    "depthformer::candidate_volume_attention_fwd", _volume_fwd, mutates_args=()
+)
+
+
+@volume_attention_fwd.register_fake
+def _(x, valid, q, w_key, c, heads, eps):
+    B, P, D, C = x.shape
+    return _fake_outputs(q, x.dtype, B, P, D, C, heads)
+
+
+def _volume_bwd(
+    x: Tensor, valid: Tensor, q: Tensor, w_key: Tensor, c: Tensor, s: Tensor, lse: Tensor,
+    ds: Tensor, dattn: Tensor | None, dlogits: Tensor | None,
+    heads: int, eps: float, need_dx: bool,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
+    """Backward of :func:`volume_attention_fwd`: dx (B, P, D, C), dq, dw_key, dc."""
+    ops = _volume_operands(x, valid)
+    dx, dq, dw, dc = _attention_bwd(ops, q, w_key, c, s, lse, ds, dattn, dlogits, heads, eps, need_dx)
+    if dx is None:
+        dx = torch.zeros_like(x, memory_format=torch.contiguous_format)
+    return dx, dq, dw, dc
+
+
+volume_attention_bwd = torch.library.custom_op(
+    "depthformer::candidate_volume_attention_bwd", _volume_bwd, mutates_args=()
+)
+
+
+@volume_attention_bwd.register_fake
+def _(x, valid, q, w_key, c, s, lse, ds, dattn, dlogits, heads, eps, need_dx):
+    return (
+        torch.empty_like(x, memory_format=torch.contiguous_format),
+        torch.empty_like(q, memory_format=torch.contiguous_format),
+        torch.empty_like(w_key, memory_format=torch.contiguous_format),
+        torch.empty_like(c, memory_format=torch.contiguous_format),
+    )
+
+
+def _setup_volume(ctx, inputs, output) -> None:
+    x, valid, q, w_key, c, heads, eps = inputs
+    s, _, _, lse = output
+    ctx.save_for_backward(x, valid, q, w_key, c, s, lse)
+    ctx.heads, ctx.eps = heads, eps
+    ctx.mark_non_differentiable(lse)
+    ctx.set_materialize_grads(False)
+
+
+def _backward_volume(ctx, ds, dattn, dlogits, _dlse):
+    x, valid, q, w_key, c, s, lse = ctx.saved_tensors
+    need = ctx.needs_input_grad
+    ds = torch.zeros_like(s) if ds is None else ds
+    dx, dq, dw, dc = volume_attention_bwd(
+        x, valid, q, w_key, c, s, lse, ds, dattn, dlogits, ctx.heads, ctx.eps, need[0]
+    )
+    return (dx if need[0] else None), None, dq, dw, dc, None, None
+
+
+volume_attention_fwd.register_autograd(_backward_volume, setup_context=_setup_volume)
+
+
+# The Python bodies of the ops, by op name: tests run them inside a dispatch mode to see every
+# tensor the ops allocate (the dispatcher hides an op's internals from such a mode).
+IMPLEMENTATIONS = {
+    "depthformer::epipolar_source_attention_fwd": _source_fwd,
+    "depthformer::epipolar_source_attention_bwd": _source_bwd,
+    "depthformer::candidate_volume_attention_fwd": _volume_fwd,
+    "depthformer::candidate_volume_attention_bwd": _volume_bwd,
+}
+
+
+# --- the layer --------------------------------------------------------------------------------
+
+
+def epipolar_cross_attention_triton(
+    t: Tensor, source: EpipolarSource | CandidateVolume, params: AttentionParams
+) -> tuple[Tensor, Tensor, Tensor]:
+    """One epipolar cross-attention layer on the fused kernels (same contract as the reference).
+
+    Args:
+        t: (B, P, C) target tokens, P = h·w row-major; fp32 or bf16, like the source and params
+            (bf16: bf16 storage of inputs, outputs and the kernels' ``s``; fp32 statistics,
+            softmax, accumulation and dense projections).
+        source: :class:`EpipolarSource` or :class:`CandidateVolume`.
+        params: the layer's tensors.
+
+    Returns:
+        t_out: (B, P, C); attn: (B, P, D) head-mean of ``α``; logits: (B, P, D) head-summed
+        logits, 0 at invalid candidates. See
+        :func:`~depthformer.ops.epipolar_attention.epipolar_cross_attention_reference`.
+    """
+    B, P, C = t.shape
+    H = params.heads
+    Ch = C // H
+    scale = 1.0 / math.sqrt(Ch)
+    # The dense parts run in fp32 whatever the storage dtype (they are O(P·C) and cheap); only
+    # the kernels' per-pixel (B, P, H, C) output s stays in the storage dtype.
+    f32 = {name: getattr(params, name).float() for name in _PARAM_NAMES}
+    t32 = t.float()
+    t_norm = F.layer_norm(t32, (C,), f32["ln_t_weight"], f32["ln_t_bias"], params.eps)
+    q = F.linear(t_norm, f32["w_q"], f32["b_q"])  # (B, P, C)
+    gamma, beta = f32["ln_x_weight"], f32["ln_x_bias"]
+    w_key = f32["w_k"] * (gamma[None, :] * scale)  # (C, C) = W_k diag(γ) / √C_h
+    b_key = (f32["w_k"] @ beta + f32["b_k"]) * scale  # (C,)
+    c = (q.reshape(B, P, H, Ch) * b_key.reshape(H, Ch)).sum(-1)  # (B, P, H)
+    if isinstance(source, EpipolarSource):
+        s, attn, logits, lse = source_attention_fwd(
+            source.context, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, params.eps
+        )
+    else:
+        s, attn, logits, lse = volume_attention_fwd(source.x, source.valid, q, w_key, c, H, params.eps)
+    w_val = (f32["w_v"] * gamma[None, :]).reshape(H, Ch, C).to(s.dtype)  # W_v diag(γ), rows by head
+    b_val = f32["w_v"] @ beta + f32["b_v"]  # (C,)
+    # In s's dtype, so autograd keeps s itself (saved by the op anyway), not an fp32 copy.
+    mixed = (
+        torch.einsum("bphc,hkc->bphk", s, w_val).reshape(B, P, C).float() + b_val
+    )  # (B, P, H, C_h) → (B, P, C)
+    update = F.linear(mixed, f32["w_o"], f32["b_o"])
+    any_valid = torch.isfinite(lse[..., :1])  # (B, P, 1): +inf marks a pixel without valid candidates
+    t_out = torch.where(any_valid, t32 + update, t32).to(t.dtype)
+    return t_out, attn.to(t.dtype), logits.to(t.dtype)

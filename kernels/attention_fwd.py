@@ -1,0 +1,129 @@
+"""Forward kernel of the fused epipolar cross-attention layer (paper §3.2, DESIGN §5).
+
+Reference: :func:`depthformer.ops.epipolar_attention.epipolar_cross_attention_reference`; this
+kernel computes its attention core, the host (:mod:`depthformer.ops.triton_backend`) the dense
+projections around it.
+"""
+
+from __future__ import annotations
+
+import triton
+import triton.language as tl
+from depthformer.kernels.candidates import layer_norm_rows, load_candidates
+
+
+@triton.jit
+def epipolar_attention_fwd_kernel(
+    ctx_ptr, geo_ptr, bins_ptr,  # EpipolarSource: (B, h, w, C), (B, 30), (B, D)
+    x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,  # CandidateVolume
+    qt_ptr, c_ptr,  # (B, P, H, C) fp32 effective queries, (B, P, H) fp32 logit offsets
+    s_ptr, attn_ptr, logits_ptr, lse_ptr,  # outputs
+    P, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
+    SOURCE: tl.constexpr, HEADS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr,
+    BLOCK_H: tl.constexpr, NUM_DBLK: tl.constexpr,
+):  # fmt: skip
+    """Attention of one target pixel over its D candidates, online softmax per head.
+
+    Maths (per pixel; ``h`` head, ``i`` candidate, ``m_i`` validity): the host folds the key
+    projection and the LayerNorm gain into ``q̃_h = γ ⊙ W_k,hᵀ q_h / √C_h`` and the key bias
+    into ``c_h = q_h·(W_k,h β + b_k,h) / √C_h``, so the logit is
+    ``ℓ_{h,i} = q̃_h·x̂_i + c_h`` with ``x̂_i = (X_i − μ_i) / σ_i`` — exactly
+    ``q_h·k_{h,i} / √C_h`` of the reference. Softmax over valid ``i`` per head, then
+
+    * ``s_h = Σ_i α_{h,i} x̂_i``  (B, P, H, C), storage dtype; the host applies
+      ``W_v diag(γ)``, the value bias and ``W_o`` (valid because ``Σ_i α_{h,i} = 1``);
+    * ``attn_i = (1/H) Σ_h α_{h,i}`` and ``logits_i = m_i Σ_h ℓ_{h,i}``  (B, P, D);
+    * ``lse_h = log Σ_i m_i exp ℓ_{h,i}`` (B, P, H) fp32, ``+inf`` when no candidate is valid
+      (then ``α = 0``, ``s = 0``); the backward kernel recomputes ``α`` from it.
+
+    Memory layout: ``q̃``, ``s`` contiguous (B, P, H, C); ``attn``, ``logits`` (B, P, D);
+    candidates from the channels-last context (``SOURCE``) or a strided (B, P, D, C) volume.
+
+    Programs: one per (sample, pixel), ``grid = (B·P,)``. A program walks its D bins in tiles
+    of ``BLOCK_D``: gather (or read) the tile ``X`` (BLOCK_D, C) once, LayerNorm statistics
+    in fp32, then per head ``ℓ_h = x̂ q̃_h`` (row reductions) and ``s_h += Σ_i w_{h,i} x̂_i``
+    (column reductions) with flash-style rescaling of ``s`` and of the per-head sums. Products
+    are fp32 FMAs, not ``tl.dot``: with N = H ≤ 16 a dot would replicate its K = C operand in
+    every thread's registers. The per-head logits of all bins stay in registers
+    (NUM_DBLK, BLOCK_D, BLOCK_H) so ``attn`` is written after the last tile without a second
+    gather. Per-pixel state: ``O(H·C + H·D)``.
+    """
+    pid = tl.program_id(0)
+    b = pid // P
+    p = pid % P
+    row = pid.to(tl.int64)
+    c_offs = tl.arange(0, BLOCK_C)
+    c_mask = c_offs < C
+    h_offs = tl.arange(0, BLOCK_H)
+    h_mask = h_offs < HEADS
+    c_h = tl.load(c_ptr + row * HEADS + h_offs, mask=h_mask, other=0.0)
+
+    m_run = tl.full([BLOCK_H], float("-inf"), tl.float32)
+    l_run = tl.zeros([BLOCK_H], tl.float32)
+    acc = tl.zeros([BLOCK_H, BLOCK_C], tl.float32)
+    ell_all = tl.full([NUM_DBLK, BLOCK_D, BLOCK_H], float("-inf"), tl.float32)
+    blk = tl.arange(0, NUM_DBLK)
+    for k in range(tl.cdiv(D, BLOCK_D)):
+        d_offs = k * BLOCK_D + tl.arange(0, BLOCK_D)
+        x, valid, _, _ = load_candidates(
+            ctx_ptr,
+            geo_ptr,
+            bins_ptr,
+            x_ptr,
+            valid_ptr,
+            sx_b,
+            sx_p,
+            sx_d,
+            sx_c,
+            sv_b,
+            sv_p,
+            sv_d,
+            b,
+            p,
+            d_offs,
+            D,
+            c_offs,
+            c_mask,
+            C,
+            H_img,
+            W_img,
+            min_depth,
+            lo,
+            u_hi,
+            v_hi,
+            SOURCE,
+        )
+        x_hat, _ = layer_norm_rows(x, c_mask, C, eps)
+        ell = tl.zeros([BLOCK_D, BLOCK_H], tl.float32)
+        for h in tl.static_range(HEADS):
+            qt_h = tl.load(qt_ptr + (row * HEADS + h) * C + c_offs, mask=c_mask, other=0.0)  # (BLOCK_C,), L1
+            ell = tl.where(h_offs[None, :] == h, tl.sum(x_hat * qt_h[None, :], axis=1)[:, None], ell)
+        keep = valid[:, None] & h_mask[None, :]
+        ell = tl.where(keep, ell + c_h[None, :], float("-inf"))  # (BLOCK_D, BLOCK_H)
+        logit_sum = tl.sum(tl.where(keep, ell, 0.0), axis=1)
+        tl.store(logits_ptr + row * D + d_offs, logit_sum.to(logits_ptr.dtype.element_ty), mask=d_offs < D)
+
+        m_new = tl.maximum(m_run, tl.max(ell, axis=0))
+        m_safe = tl.where(m_new == float("-inf"), 0.0, m_new)  # all-invalid so far: avoid inf − inf
+        weights = tl.exp(ell - m_safe[None, :])  # exactly 0 at invalid candidates
+        rescale = tl.exp(m_run - m_safe)
+        l_run = l_run * rescale + tl.sum(weights, axis=0)
+        acc = acc * rescale[:, None]
+        for h in tl.static_range(HEADS):
+            w_h = tl.sum(tl.where(h_offs[None, :] == h, weights, 0.0), axis=1)  # (BLOCK_D,)
+            acc = tl.where(h_offs[:, None] == h, acc + tl.sum(w_h[:, None] * x_hat, axis=0)[None, :], acc)
+        m_run = m_new
+        ell_all = tl.where((blk == k)[:, None, None], ell[None, :, :], ell_all)
+
+    has_valid = l_run > 0.0
+    lse = tl.where(has_valid, m_run + tl.log(tl.where(has_valid, l_run, 1.0)), float("inf"))
+    inv_l = tl.where(has_valid, 1.0 / tl.where(has_valid, l_run, 1.0), 0.0)
+    s = acc * inv_l[:, None]
+    s_offs = (row * HEADS + h_offs[:, None]) * C + c_offs[None, :]
+    tl.store(s_ptr + s_offs, s.to(s_ptr.dtype.element_ty), mask=h_mask[:, None] & c_mask[None, :])
+    tl.store(lse_ptr + row * HEADS + h_offs, lse, mask=h_mask)
+
+    alpha_all = tl.exp(ell_all - lse[None, None, :])  # (NUM_DBLK, BLOCK_D, BLOCK_H)
+    attn = tl.sum(alpha_all, axis=2) * (1.0 / HEADS)  # (NUM_DBLK, BLOCK_D)
+    d_all = blk[:, None] * BLOCK_D + tl.arange(0, BLOCK_D)[None, :]
+    tl.store(attn_ptr + row * D + d_all, attn.to(attn_ptr.dtype.element_ty), mask=d_all < D)

@@ -1,0 +1,214 @@
+"""Host launchers of the fused epipolar attention kernels (DESIGN §5).
+
+These allocate the outputs, pick the tile sizes and launch
+:func:`~depthformer.kernels.attention_fwd.epipolar_attention_fwd_kernel` and
+:func:`~depthformer.kernels.attention_bwd.epipolar_attention_bwd_kernel`. They take already
+prepared operands (channels-last context, fp32 geometry rows, effective queries); the
+``torch.library`` ops of :mod:`depthformer.ops.triton_backend` prepare those and differentiate
+the dense parts. Nothing here allocates a tensor with ``P·D·C`` elements, except the gradient
+of a given ``CandidateVolume`` (the size of that input).
+
+Shapes: ``B`` samples, ``P = h·w`` target pixels, ``D`` bins, ``C`` channels, ``H`` heads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import triton
+from depthformer.kernels.attention_bwd import epipolar_attention_bwd_kernel
+from depthformer.kernels.attention_fwd import epipolar_attention_fwd_kernel
+
+MAX_CHANNELS = 512  # register tiles (BLOCK_D, C) and (H, C) per program
+MAX_BINS = 512  # the forward kernel keeps the per-head logits of all bins in registers
+
+
+@dataclass(frozen=True)
+class LaunchConfig:
+    """Tile sizes of one launch.
+
+    Attributes:
+        block_d: bins per tile (power of two).
+        block_c: channels, padded to a power of two ≥ 16.
+        block_h: heads, padded to a power of two.
+        num_dblk: number of bin tiles, padded to a power of two.
+        num_warps: warps per program.
+        num_stages: software-pipelining depth of the bin loop (1: none; more stages buffer
+            the gathers in shared memory and cost occupancy).
+    """
+
+    block_d: int
+    block_c: int
+    block_h: int
+    num_dblk: int
+    num_warps: int
+    num_stages: int
+
+
+# Benchmarks may set entries to sweep launch configurations; empty by default. Keys:
+# "block_d_fwd", "block_d_bwd", "num_warps_fwd", "num_warps_bwd", "num_stages".
+OVERRIDES: dict[str, int] = {}
+
+
+def launch_config(kernel: str, D: int, C: int, H: int) -> LaunchConfig:
+    """Tile sizes of ``kernel`` (``"fwd"`` or ``"bwd"``) for D bins, C channels, H heads.
+
+    Defaults from ptxas on sm_90 (Triton 3.9) at C = 128, H = 8: the forward with 16-bin tiles
+    and 8 warps takes 186 registers, no spills; the backward keeps more per-tile state (the
+    tile, its gradient, ``dq̃``) and needs 8-bin tiles to stay at 255 registers without
+    spilling. Pipelining (``num_stages > 1``) buffers the four gathers in shared memory
+    (~90–160 KB), so it is off.
+    """
+    block_c = max(16, triton.next_power_of_2(C))
+    block_h = max(2, triton.next_power_of_2(H))
+    budget = 2048 if kernel == "fwd" else 1024  # tile elements (BLOCK_D × BLOCK_C)
+    block_d = OVERRIDES.get(f"block_d_{kernel}") or min(max(budget // block_c, 2), 64)
+    block_d = max(2, min(block_d, triton.next_power_of_2(D)))
+    num_dblk = triton.next_power_of_2(triton.cdiv(D, block_d))
+    num_warps = OVERRIDES.get(f"num_warps_{kernel}") or (8 if block_c >= 128 else 4)
+    num_stages = OVERRIDES.get("num_stages") or 1
+    return LaunchConfig(block_d, block_c, block_h, num_dblk, num_warps, num_stages)
+
+
+def _bounds(ops: Operands, h: int, w: int) -> tuple[float, float, float, float]:
+    """``min_depth, lo, u_hi, v_hi`` as the reference's ``in_view_mask`` compares them."""
+    if not isinstance(ops, SourceOperands):
+        return 0.0, 0.0, 0.0, 0.0
+    tol = ops.tolerance_px
+    return ops.min_depth, -tol, w - 1 + tol, h - 1 + tol
+
+
+@dataclass(frozen=True)
+class SourceOperands:
+    """Candidates sampled on the fly.
+
+    Attributes:
+        context: (B, h, w, C) channels-last contiguous context map, fp32 or bf16.
+        geometry: (B, 30) fp32 rows ``K⁻¹ | T_ctx_tgt[:3, :4] | K`` (row-major each).
+        depth_bins: (B, D) fp32 contiguous z-depths in metres, target camera.
+        min_depth: projected depths ``≤ min_depth`` (metres) are invalid.
+        tolerance_px: the image bounds are widened by this many pixels.
+    """
+
+    context: torch.Tensor
+    geometry: torch.Tensor
+    depth_bins: torch.Tensor
+    min_depth: float
+    tolerance_px: float
+
+
+@dataclass(frozen=True)
+class VolumeOperands:
+    """A given candidate volume (any strides).
+
+    Attributes:
+        x: (B, P, D, C) candidates, fp32 or bf16.
+        valid: (B, P, D) uint8 validity (a ``bool`` tensor viewed as ``uint8``).
+    """
+
+    x: torch.Tensor
+    valid: torch.Tensor
+
+
+Operands = SourceOperands | VolumeOperands
+
+
+def _candidate_args(ops: Operands, dummy: torch.Tensor) -> tuple[list, dict]:
+    """Kernel arguments for both candidate modes (the unused mode gets dummies)."""
+    if isinstance(ops, SourceOperands):
+        B, h, w, C = ops.context.shape
+        D = ops.depth_bins.shape[1]
+        args = [ops.context, ops.geometry, ops.depth_bins, dummy, dummy, 0, 0, 0, 0, 0, 0, 0]
+        return args, {"B": B, "P": h * w, "D": D, "C": C, "h": h, "w": w, "source": True}
+    B, P, D, C = ops.x.shape
+    args = [dummy, dummy, dummy, ops.x, ops.valid, *ops.x.stride(), *ops.valid.stride()]
+    return args, {"B": B, "P": P, "D": D, "C": C, "h": 1, "w": 1, "source": False}
+
+
+def attention_forward(
+    ops: Operands, qt: torch.Tensor, c: torch.Tensor, eps: float, out_dtype: torch.dtype
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Run the forward kernel.
+
+    Args:
+        ops: candidate operands (source or volume).
+        qt: (B, P, H, C) fp32 contiguous effective queries ``q̃``.
+        c: (B, P, H) fp32 contiguous logit offsets.
+        eps: LayerNorm epsilon of the candidates.
+        out_dtype: dtype of ``attn`` and ``logits``.
+
+    Returns:
+        s: (B, P, H, C) storage dtype, ``Σ_i α_{h,i} x̂_i``; attn, logits: (B, P, D) out_dtype;
+        lse: (B, P, H) fp32 per-head log-sum-exp (``+inf`` without valid candidates).
+    """
+    args, dims = _candidate_args(ops, qt)
+    B, P, D, C = dims["B"], dims["P"], dims["D"], dims["C"]
+    H = qt.shape[2]
+    storage = ops.context.dtype if isinstance(ops, SourceOperands) else ops.x.dtype
+    cfg = launch_config("fwd", D, C, H)
+    s = torch.empty(B, P, H, C, dtype=storage, device=qt.device)
+    attn = torch.empty(B, P, D, dtype=out_dtype, device=qt.device)
+    logits = torch.empty(B, P, D, dtype=out_dtype, device=qt.device)
+    lse = torch.empty(B, P, H, dtype=torch.float32, device=qt.device)
+    if B * P == 0:
+        return s, attn, logits, lse
+    epipolar_attention_fwd_kernel[(B * P,)](
+        *args, qt, c, s, attn, logits, lse,
+        P, D, C, dims["h"], dims["w"], *_bounds(ops, dims["h"], dims["w"]), eps,
+        SOURCE=dims["source"], HEADS=H, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
+        NUM_DBLK=cfg.num_dblk, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+    )  # fmt: skip
+    return s, attn, logits, lse
+
+
+def attention_backward(
+    ops: Operands,
+    qt: torch.Tensor,
+    c: torch.Tensor,
+    s: torch.Tensor,
+    lse: torch.Tensor,
+    ds: torch.Tensor,
+    dattn: torch.Tensor | None,
+    dlogits: torch.Tensor | None,
+    eps: float,
+    need_dx: bool,
+) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor]:
+    """Run the backward kernel (recomputes candidates and ``α``; see its docstring).
+
+    Args:
+        ops, qt, c, eps: as for :func:`attention_forward`.
+        s, lse: (B, P, H, C), (B, P, H) outputs of the forward.
+        ds: (B, P, H, C) gradient of ``s``; dattn, dlogits: (B, P, D) gradients or ``None``.
+        need_dx: compute the candidates' gradient.
+
+    Returns:
+        dx: ``None`` without ``need_dx``; else (B, h, w, C) fp32 channels-last gradient of the
+            context map (source) or (B, P, D, C) gradient of the volume in its dtype;
+        dqt: (B, P, H, C) fp32; dc: (B, P, H) fp32.
+    """
+    args, dims = _candidate_args(ops, qt)
+    B, P, D, C = dims["B"], dims["P"], dims["D"], dims["C"]
+    H = qt.shape[2]
+    storage = ops.context.dtype if isinstance(ops, SourceOperands) else ops.x.dtype
+    cfg = launch_config("bwd", D, C, H)
+    device = qt.device
+    dctx = dx = None
+    if need_dx and dims["source"]:
+        dctx = torch.zeros(B, dims["h"], dims["w"], C, dtype=torch.float32, device=device)
+    elif need_dx:
+        dx = torch.empty(B, P, D, C, dtype=storage, device=device)
+    dqt = torch.empty(B, P, H, C, dtype=torch.float32, device=device)
+    dc = torch.empty(B, P, H, dtype=torch.float32, device=device)
+    if B * P == 0:
+        return (dctx if dims["source"] else dx), dqt.zero_(), dc.zero_()
+    epipolar_attention_bwd_kernel[(B * P,)](
+        *args, qt, c, s, lse, ds.contiguous(),
+        qt if dattn is None else dattn.contiguous(), qt if dlogits is None else dlogits.contiguous(),
+        qt if dctx is None else dctx, qt if dx is None else dx, dqt, dc,
+        P, D, C, dims["h"], dims["w"], *_bounds(ops, dims["h"], dims["w"]), eps,
+        SOURCE=dims["source"], HEADS=H, HAS_DATTN=dattn is not None, HAS_DLOGITS=dlogits is not None,
+        NEED_DX=need_dx, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
+        num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+    )  # fmt: skip
+    return (dctx if dims["source"] else dx), dqt, dc

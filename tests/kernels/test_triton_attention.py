@@ -1,0 +1,499 @@
+"""The Triton backend of the epipolar cross-attention against the reference (DESIGN §5).
+
+Runs on the CPU interpreter (``TRITON_INTERPRET=1``, set by ``tests/conftest.py``) at tiny odd
+shapes, and at the full default shape on a GPU when there is one. The interpreter costs tens
+of milliseconds per program (one program per target pixel), so the CPU shapes stay tiny.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import fields, replace
+
+import pytest
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_flatten
+
+from depthformer.ops import (
+    AttentionParams,
+    BackendUnavailableError,
+    CandidateVolume,
+    EpipolarSource,
+    _dispatch,
+    epipolar_coordinates,
+    epipolar_cross_attention,
+    epipolar_sample,
+)
+
+triton = pytest.importorskip("triton")
+launch = pytest.importorskip("depthformer.kernels.launch")
+
+# Relative error = max |got − want| / max |want| over the tensor (elementwise relative error is
+# meaningless near zero).
+TOL = {
+    "fp32": 1e-4,  # fp32 kernels vs the fp32 reference, outputs and every gradient
+    "bf16": 5e-3,  # bf16 storage vs the fp32 reference on the same bf16-rounded inputs: outputs, dt, dx
+    # Parameter gradients sum bf16-rounded cotangents over all pixels (the gradient reaching a
+    # bf16 output is itself bf16): 1e-2.
+    "bf16_param": 1e-2,
+    "bf16_cpu": 2e-2,  # the tiny CPU case (C=16, 15 pixels): checks the bf16 plumbing, all tensors
+    "fd": 2e-2,  # central finite difference in fp32 vs the analytic directional derivative
+}
+F32 = torch.float32
+CUDA = torch.cuda.is_available()
+DEVICE = "cuda" if CUDA else "cpu"
+PARAM_NAMES = [f.name for f in fields(AttentionParams) if f.name not in ("heads", "eps")]
+
+
+def rel_err(got: torch.Tensor, want: torch.Tensor) -> float:
+    scale = want.detach().double().abs().max().clamp_min(1e-30)
+    return float((got.detach().double() - want.detach().double()).abs().max() / scale)
+
+
+def random_params(C: int, heads: int, g: torch.Generator, dtype=F32, device=DEVICE) -> AttentionParams:
+    def r(*shape: int, scale: float = 1.0, shift: float = 0.0) -> torch.Tensor:
+        return (torch.randn(*shape, generator=g) * scale + shift).to(device=device, dtype=dtype)
+
+    return AttentionParams(
+        r(C, scale=0.2, shift=1.0), r(C, scale=0.2), r(C, scale=0.2, shift=1.0), r(C, scale=0.2),
+        r(C, C, scale=2 * C**-0.5), r(C, C, scale=2 * C**-0.5), r(C, C, scale=C**-0.5), r(C, C, scale=C**-0.5),
+        r(C, scale=0.2), r(C, scale=0.2), r(C, scale=0.2), r(C, scale=0.2),
+        heads=heads,
+    )  # fmt: skip
+
+
+def make_source(B: int, C: int, h: int, w: int, D: int, g: torch.Generator, all_invalid: int | None = None):
+    """Context features and a different pose per sample.
+
+    Sample 0 moves sideways and forward with a small rotation (near bins leave the image); sample
+    1 has the context camera 2 m ahead (bins nearer than that are behind it); sample
+    ``all_invalid`` is turned by 180° (every candidate behind the camera).
+    """
+    context = torch.randn(B, C, h, w, generator=g)
+    K = torch.tensor([[0.8 * w, 0.0, (w - 1) / 2], [0.0, 0.8 * w, (h - 1) / 2], [0.0, 0.0, 1.0]])
+    T = torch.eye(4).repeat(B, 1, 1)
+    c, s = math.cos(0.05), math.sin(0.05)
+    for b in range(B):
+        if b % 2 == 0:
+            T[b, :3, :3] = torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+            T[b, :3, 3] = torch.tensor([-0.6 - 0.2 * b, 0.1, 0.3])
+        else:
+            T[b, :3, 3] = torch.tensor([0.2, -0.1, -2.0])
+    if all_invalid is not None:
+        T[all_invalid, :3, :3] = torch.diag(torch.tensor([-1.0, 1.0, -1.0]))
+    bins = torch.exp(torch.linspace(math.log(0.5), math.log(20.0), D)).expand(B, D)
+    to = {"device": DEVICE}
+    return EpipolarSource(context.to(**to), K.expand(B, 3, 3).to(**to), T.to(**to), bins.to(**to))
+
+
+def projected_depth(source: EpipolarSource) -> torch.Tensor:
+    """(B, P, D) depth of each candidate in the context camera, ``(R d K⁻¹[u, v, 1] + t)_z``."""
+    _, _, h, w = source.context.shape
+    v, u = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    pix = torch.stack([u.flatten(), v.flatten(), torch.ones(h * w, dtype=torch.long)]).float().to(DEVICE)
+    rays = torch.linalg.inv(source.K) @ pix  # (B, 3, P)
+    points = rays[:, :, :, None] * source.depth_bins[:, None, None, :]  # (B, 3, P, D)
+    R, t = source.T_ctx_tgt[:, :3, :3], source.T_ctx_tgt[:, :3, 3]
+    return torch.einsum("bk,bkpd->bpd", R[:, 2], points) + t[:, 2, None, None]
+
+
+def leaves(t: torch.Tensor, features: torch.Tensor, params: AttentionParams, dtype=F32):
+    """Fresh leaf copies (gradients) of the token, the candidate features and every parameter."""
+    t_leaf = t.detach().to(dtype).requires_grad_()
+    f_leaf = features.detach().to(dtype).requires_grad_()
+    p_leaf = replace(
+        params, **{n: getattr(params, n).detach().to(dtype).requires_grad_() for n in PARAM_NAMES}
+    )
+    return t_leaf, f_leaf, p_leaf
+
+
+def run_layer(backend, t, source, params, weights, dtype=F32, noncontiguous=False):
+    """Outputs and gradients of ``Σ weights·(t_out, attn, logits)`` w.r.t. t, features, params."""
+    features = source.context if isinstance(source, EpipolarSource) else source.x
+    t_leaf, f_leaf, p_leaf = leaves(t, features, params, dtype)
+    t_in, f_in = t_leaf, f_leaf
+    if noncontiguous:  # same values, other strides
+        t_in = t_leaf.transpose(1, 2).contiguous().transpose(1, 2)
+        f_in = f_leaf.contiguous(memory_format=torch.channels_last) if f_leaf.dim() == 4 else f_leaf
+        if isinstance(source, CandidateVolume):
+            f_in = f_leaf.transpose(1, 2).contiguous().transpose(1, 2)  # (B, D, P, C) storage
+        assert not t_in.is_contiguous() and not f_in.is_contiguous()
+    if isinstance(source, EpipolarSource):
+        src = EpipolarSource(f_in, source.K, source.T_ctx_tgt, source.depth_bins)
+    else:
+        src = CandidateVolume(f_in, source.valid)
+    outs = epipolar_cross_attention(t_in, src, p_leaf, backend=backend, return_logits=True)
+    loss = sum((o.float() * wt).sum() for o, wt in zip(outs, weights))
+    loss.backward()
+    grads = {"t": t_leaf.grad, "features": f_leaf.grad}
+    grads.update({n: getattr(p_leaf, n).grad for n in PARAM_NAMES})
+    return outs, grads
+
+
+def upstream(B: int, P: int, C: int, D: int, g: torch.Generator):
+    return [torch.randn(*s, generator=g).to(DEVICE) for s in ((B, P, C), (B, P, D), (B, P, D))]
+
+
+def assert_matches(got, want, tol: float, what: str = "", param_tol: float | None = None) -> None:
+    (go, gg), (wo, wg) = got, want
+    errors = {name: rel_err(a, b) for name, a, b in zip(("t_out", "attn", "logits"), go, wo)}
+    errors.update({f"d{name}": rel_err(gg[name], wg[name]) for name in wg})
+    limits = {k: (param_tol if param_tol is not None and k[1:] in PARAM_NAMES else tol) for k in errors}
+    bad = {k: (v, limits[k]) for k, v in errors.items() if not v <= limits[k]}
+    assert not bad, f"{what}: relative errors (error, limit) above the limits: {bad}"
+
+
+# --- EpipolarSource: forward and backward ---------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "C,heads,h,w,tiles",
+    [
+        (16, 2, 5, 9, None),  # the brief's shape, one bin tile
+        (24, 3, 3, 5, (2, 4)),  # C and H padded in the kernel; 4 / 2 bin tiles (online softmax)
+        (16, 4, 3, 5, (4, 2)),
+    ],
+)
+def test_source_matches_reference(C, heads, h, w, tiles, monkeypatch):
+    if tiles is not None:  # force several bin tiles per pixel in the forward and backward kernels
+        monkeypatch.setitem(launch.OVERRIDES, "block_d_fwd", tiles[0])
+        monkeypatch.setitem(launch.OVERRIDES, "block_d_bwd", tiles[1])
+    g = torch.Generator().manual_seed(heads)
+    B, D = 2, 7
+    source = make_source(B, C, h, w, D, g)
+    _, valid = epipolar_coordinates(source)
+    assert 0.2 < float(valid.float().mean()) < 0.9  # a real mix of valid and invalid candidates
+    behind = projected_depth(source) <= 1e-3
+    assert bool(behind.any())  # behind the context camera (sample 1, near bins)
+    assert bool((~behind & ~valid).any())  # in front of it but out of view
+    t = torch.randn(B, h * w, C, generator=g).to(DEVICE)
+    params = random_params(C, heads, g)
+    weights = upstream(B, h * w, C, D, g)
+    got = run_layer("triton", t, source, params, weights, noncontiguous=True)
+    want = run_layer("torch", t, source, params, weights)
+    assert_matches(got, want, TOL["fp32"], "EpipolarSource fp32")
+
+
+def test_all_invalid_sample_keeps_tokens():
+    g = torch.Generator().manual_seed(3)
+    B, C, H, D, h, w = 2, 16, 2, 5, 3, 4
+    source = make_source(B, C, h, w, D, g, all_invalid=1)
+    assert not bool(epipolar_coordinates(source)[1][1].any())
+    t = torch.randn(B, h * w, C, generator=g).to(DEVICE)
+    params = random_params(C, H, g)
+    weights = upstream(B, h * w, C, D, g)
+    got = run_layer("triton", t, source, params, weights)
+    want = run_layer("torch", t, source, params, weights)
+    assert_matches(got, want, TOL["fp32"], "all-invalid sample")
+    (t_out, attn, logits), grads = got
+    assert torch.equal(t_out[1], t[1])  # exactly, not approximately
+    assert bool((attn[1] == 0).all()) and bool((logits[1] == 0).all())
+    assert bool((grads["features"][1] == 0).all())
+    some = epipolar_coordinates(source)[1].any(-1)  # (B, P)
+    assert bool(some[0].any())
+    torch.testing.assert_close(attn.sum(-1)[some], torch.ones_like(attn.sum(-1)[some]), atol=1e-5, rtol=0)
+
+
+def test_source_directional_finite_difference():
+    """The kernels' gradient against the op itself (no reference autograd involved)."""
+    g = torch.Generator().manual_seed(4)
+    B, C, H, D, h, w = 1, 16, 2, 6, 3, 4
+    source = make_source(B, C, h, w, D, g)
+    t = torch.randn(B, h * w, C, generator=g).to(DEVICE)
+    params = random_params(C, H, g)
+    weights = upstream(B, h * w, C, D, g)
+    context = source.context.detach().clone().requires_grad_()
+    t_leaf = t.clone().requires_grad_()
+    w_k = params.w_k.detach().clone().requires_grad_()
+    dirs = [torch.randn(x.shape, generator=g).to(DEVICE) for x in (t, context, w_k)]
+
+    def f(t_, context_, w_k_):
+        src = EpipolarSource(context_, source.K, source.T_ctx_tgt, source.depth_bins)
+        outs = epipolar_cross_attention(
+            t_, src, replace(params, w_k=w_k_), backend="triton", return_logits=True
+        )
+        return sum((o.double() * wt.double()).sum() for o, wt in zip(outs, weights))
+
+    f(t_leaf, context, w_k).backward()
+    analytic = sum(float((x.grad.double() * v.double()).sum()) for x, v in zip((t_leaf, context, w_k), dirs))
+    eps = 1e-2
+    with torch.no_grad():
+        plus = f(*(x + eps * v for x, v in zip((t, source.context, params.w_k), dirs)))
+        minus = f(*(x - eps * v for x, v in zip((t, source.context, params.w_k), dirs)))
+    numeric = float(plus - minus) / (2 * eps)
+    assert abs(numeric - analytic) <= TOL["fd"] * abs(analytic), (numeric, analytic)
+
+
+def test_source_bfloat16():
+    g = torch.Generator().manual_seed(5)
+    B, C, H, D, h, w = 2, 16, 2, 7, 3, 5
+    source = make_source(B, C, h, w, D, g)
+    t = torch.randn(B, h * w, C, generator=g).to(DEVICE)
+    params = random_params(C, H, g)
+    weights = upstream(B, h * w, C, D, g)
+    bf = torch.bfloat16
+    # The reference runs in fp32 on the bf16-rounded inputs: the error left is the backend's own.
+    rounded = EpipolarSource(source.context.to(bf).float(), source.K, source.T_ctx_tgt, source.depth_bins)
+    params_bf = replace(params, **{n: getattr(params, n).to(bf) for n in PARAM_NAMES})
+    params_rounded = replace(params, **{n: getattr(params_bf, n).float() for n in PARAM_NAMES})
+    bf_source = EpipolarSource(source.context.to(bf), source.K, source.T_ctx_tgt, source.depth_bins)
+    got = run_layer("triton", t.to(bf), bf_source, params_bf, weights, dtype=bf)
+    want = run_layer("torch", t.to(bf).float(), rounded, params_rounded, weights)
+    assert got[0][1].dtype == bf and got[1]["features"].dtype == bf
+    if CUDA:
+        assert_matches(got, want, TOL["bf16"], "EpipolarSource bf16", param_tol=TOL["bf16_param"])
+    else:
+        assert_matches(got, want, TOL["bf16_cpu"], "EpipolarSource bf16 (CPU interpreter)")
+
+
+# --- CandidateVolume ------------------------------------------------------------------------
+
+
+def test_volume_matches_reference(monkeypatch):
+    monkeypatch.setitem(launch.OVERRIDES, "block_d_fwd", 2)
+    monkeypatch.setitem(launch.OVERRIDES, "block_d_bwd", 4)
+    g = torch.Generator().manual_seed(6)
+    B, P, D, C, H = 2, 10, 7, 16, 2
+    x = torch.randn(B, P, D, C, generator=g).to(DEVICE)
+    valid = (torch.rand(B, P, D, generator=g) > 0.4).to(DEVICE)
+    valid[0, 3] = False  # a pixel without any valid candidate
+    valid[1, 0] = True
+    volume = CandidateVolume(x, valid)
+    t = torch.randn(B, P, C, generator=g).to(DEVICE)
+    params = random_params(C, H, g)
+    weights = upstream(B, P, C, D, g)
+    got = run_layer("triton", t, volume, params, weights, noncontiguous=True)
+    want = run_layer("torch", t, volume, params, weights)
+    assert_matches(got, want, TOL["fp32"], "CandidateVolume fp32")
+    assert torch.equal(got[0][0][0, 3], t[0, 3])
+    assert bool((got[1]["features"][~valid] == 0).all())
+
+
+def test_source_and_volume_paths_agree():
+    g = torch.Generator().manual_seed(7)
+    B, C, H, D, h, w = 1, 16, 2, 5, 3, 4
+    source = make_source(B, C, h, w, D, g)
+    t = torch.randn(B, h * w, C, generator=g).to(DEVICE)
+    params = random_params(C, H, g)
+    a = epipolar_cross_attention(t, source, params, backend="triton", return_logits=True)
+    b = epipolar_cross_attention(
+        t, CandidateVolume(*epipolar_sample(source)), params, backend="triton", return_logits=True
+    )
+    for x, y in zip(a, b):
+        assert rel_err(x, y) <= TOL["fp32"]
+
+
+# --- the memory claim -----------------------------------------------------------------------
+
+
+class AllocationRecorder(TorchDispatchMode):
+    """Records every tensor an op allocates (an output not aliasing an input), in elements.
+
+    A dispatch mode sees a custom op as one call; for the ``depthformer`` ops it runs their
+    Python body (``triton_backend.IMPLEMENTATIONS``) under the mode instead, so the tensors they
+    allocate internally are recorded as well. Sizes are of the whole storage, in elements of
+    the output's dtype.
+    """
+
+    def __init__(self, implementations: dict) -> None:
+        super().__init__()
+        self.implementations = implementations
+        self.records: list[tuple[str, int]] = []
+        self.ops_seen: set[str] = set()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        name = func._schema.name
+        self.ops_seen.add(name)
+        if name in self.implementations:
+            with self:
+                out = self.implementations[name](*args, **kwargs)
+        else:
+            out = func(*args, **kwargs)
+        inputs = tree_flatten((args, kwargs))[0]
+        seen = {x.untyped_storage().data_ptr() for x in inputs if isinstance(x, torch.Tensor)}
+        for value in tree_flatten(out)[0]:
+            if isinstance(value, torch.Tensor) and value.untyped_storage().data_ptr() not in seen:
+                self.records.append((name, value.untyped_storage().nbytes() // value.element_size()))
+        return out
+
+
+@pytest.mark.parametrize("backend", ["torch", "triton"])
+def test_no_candidate_volume_is_allocated(backend):
+    """Forward and backward of the EpipolarSource path allocate nothing with B·P·D·C elements.
+
+    The reference run is the positive control: the same recorder sees its (B, P, D, C) tensors.
+    """
+    from depthformer.ops.triton_backend import IMPLEMENTATIONS
+
+    g = torch.Generator().manual_seed(8)
+    B, C, H, D, h, w = 1, 16, 2, 9, 3, 4  # D > H, so P·D·C exceeds the legitimate P·H·C tensors
+    source = make_source(B, C, h, w, D, g)
+    t = torch.randn(B, h * w, C, generator=g).to(DEVICE)
+    params = random_params(C, H, g)
+    weights = upstream(B, h * w, C, D, g)
+    recorder = AllocationRecorder(IMPLEMENTATIONS)
+    with recorder:
+        run_layer(backend, t, source, params, weights)
+    volume = B * h * w * D * C
+    largest = max(recorder.records, key=lambda r: r[1])
+    if backend == "torch":
+        assert largest[1] >= volume
+        return
+    assert {
+        "depthformer::epipolar_source_attention_fwd",
+        "depthformer::epipolar_source_attention_bwd",
+    } <= set(recorder.ops_seen)
+    assert any(name == "aten::empty" for name, _ in recorder.records)  # internals seen
+    assert largest[1] < volume, f"{largest[0]} allocated {largest[1]} >= B·P·D·C = {volume} elements"
+    assert largest[1] <= B * h * w * H * C  # the largest tensors are per-head (B, P, H, C)
+
+
+# --- registration and dispatch --------------------------------------------------------------
+
+
+def test_opcheck():
+    from depthformer.ops import triton_backend as tb
+
+    g = torch.Generator().manual_seed(9)
+    B, C, H, D, h, w = 1, 16, 2, 3, 2, 3
+    source = make_source(B, C, h, w, D, g)
+    P = h * w
+    q = torch.randn(B, P, C, generator=g).to(DEVICE).requires_grad_()
+    w_key = (torch.randn(C, C, generator=g) * 0.3).to(DEVICE).requires_grad_()
+    c = torch.randn(B, P, H, generator=g).to(DEVICE).requires_grad_()
+    context = source.context.clone().requires_grad_()
+    args = (context, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, 1e-5)
+    torch.library.opcheck(tb.source_attention_fwd, args)
+    x, valid = epipolar_sample(source)
+    torch.library.opcheck(tb.volume_attention_fwd, (x.detach().requires_grad_(), valid, q, w_key, c, H, 1e-5))
+    s, attn, _, lse = tb.source_attention_fwd(*args)
+    ds = torch.randn(s.shape, generator=g).to(DEVICE)
+    bwd_args = (*[a.detach() if isinstance(a, torch.Tensor) else a for a in args[:7]], s.detach(), lse, ds)
+    torch.library.opcheck(tb.source_attention_bwd, (*bwd_args, attn.detach(), None, H, 1e-5, True))
+
+
+def test_dispatcher_picks_triton_and_names_its_implementation(monkeypatch):
+    from depthformer.ops.triton_backend import epipolar_cross_attention_triton
+
+    monkeypatch.setenv("TRITON_INTERPRET", "1")
+    g = torch.Generator().manual_seed(10)
+    source = make_source(1, 16, 2, 3, 3, g)
+    t = torch.randn(1, 6, 16, generator=g).to(DEVICE)
+    params = random_params(16, 2, g)
+    chosen = _dispatch.select_backend(t, source, params, "triton")
+    assert chosen.name == "triton" and chosen.load() is epipolar_cross_attention_triton
+    monkeypatch.setenv(_dispatch.ENV_VAR, "triton")
+    assert _dispatch.select_backend(t, source, params).name == "triton"
+    if not CUDA:  # auto never picks the interpreter
+        assert _dispatch.select_backend(t, source, params, "auto").name == "torch"
+
+
+def test_triton_refuses_with_reasons(monkeypatch):
+    g = torch.Generator().manual_seed(11)
+    source = make_source(1, 16, 2, 3, 3, g)
+    t = torch.randn(1, 6, 16, generator=g).to(DEVICE)
+    params = random_params(16, 2, g)
+
+    def reasons(t_, source_, params_) -> list[str]:
+        with pytest.raises(BackendUnavailableError) as info:
+            epipolar_cross_attention(t_, source_, params_, backend="triton")
+        assert info.value.backend == "triton"
+        return info.value.reasons
+
+    f64 = replace(params, **{n: getattr(params, n).double() for n in PARAM_NAMES})
+    double_source = EpipolarSource(source.context.double(), source.K, source.T_ctx_tgt, source.depth_bins)
+    assert any("float32 and bfloat16" in r for r in reasons(t.double(), double_source, f64))
+    assert any("candidate features have dtype" in r for r in reasons(t, double_source, params))
+    assert any(
+        "AttentionParams" in r and "w_q" in r
+        for r in reasons(t, source, replace(params, w_q=params.w_q.double()))
+    )
+    if not CUDA:
+        monkeypatch.delenv("TRITON_INTERPRET")
+        assert any("CUDA device" in r for r in reasons(t, source, params))
+    monkeypatch.setattr(_dispatch, "triton_import_problem", lambda: "the triton package is not installed")
+    assert "the triton package is not installed" in reasons(t, source, params)
+    with pytest.raises(BackendUnavailableError, match="not installed"):
+        epipolar_cross_attention(t, source, params, backend="triton")
+
+
+def test_import_problem_names_a_missing_package(monkeypatch):
+    import importlib.util
+
+    _dispatch.triton_import_problem.cache_clear()
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a, **k: None)
+    try:
+        assert _dispatch.triton_import_problem() == "the triton package is not installed"
+    finally:
+        monkeypatch.undo()
+        _dispatch.triton_import_problem.cache_clear()
+    assert _dispatch.triton_import_problem() is None
+
+
+# --- the model end to end -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", ["target", "none", "candidates"])
+def test_transformer_end_to_end(mode):
+    from depthformer.models.attention import EpipolarTransformer
+
+    g = torch.Generator().manual_seed(12)
+    B, C, H, D, h, w = 2, 16, 2, 5, 3, 4
+    source = make_source(B, C, h, w, D, g)
+    target = torch.randn(B, C, h, w, generator=g).to(DEVICE)
+    torch.manual_seed(0)
+    model = EpipolarTransformer(C, H, layers=2, self_attention=mode, candidate_heads=2, chunk_size=5).to(
+        DEVICE
+    )
+
+    def run(backend):
+        model.zero_grad()
+        context = source.context.clone().requires_grad_()
+        src = EpipolarSource(context, source.K, source.T_ctx_tgt, source.depth_bins)
+        out = model(target, src, backend=backend)
+        (out.attention * out.attention.detach().roll(1, 1)).sum().add(out.tokens.square().mean()).backward()
+        grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+        return out, context.grad, grads
+
+    got, want = run("triton"), run("torch")
+    for name in ("attention", "logits", "tokens"):
+        assert rel_err(getattr(got[0], name), getattr(want[0], name)) <= TOL["fp32"], name
+    assert torch.equal(got[0].valid, want[0].valid)
+    assert rel_err(got[1], want[1]) <= TOL["fp32"]
+    assert got[2].keys() == want[2].keys()
+    # Some gradients vanish in exact arithmetic (k.bias only shifts each head's logits); they are
+    # compared on the scale of the largest gradient instead of their own.
+    floor = 1e-2 * max(float(grad.abs().max()) for grad in want[2].values())
+    for name, grad in want[2].items():
+        scale = max(float(grad.abs().max()), floor)
+        assert float((got[2][name] - grad).abs().max()) <= TOL["fp32"] * scale, name
+
+
+# --- GPU: the full default shape ------------------------------------------------------------
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA GPU")
+@pytest.mark.parametrize("dtype", ["fp32", "bf16"])
+def test_full_default_shape_on_gpu(dtype):
+    g = torch.Generator().manual_seed(13)
+    B, C, H, D, h, w = 1, 128, 8, 128, 48, 160
+    source = make_source(B, C, h, w, D, g)
+    t = torch.randn(B, h * w, C, generator=g).to(DEVICE)
+    params = random_params(C, H, g)
+    weights = upstream(B, h * w, C, D, g)
+    if dtype == "fp32":
+        got = run_layer("triton", t, source, params, weights, noncontiguous=True)
+        want = run_layer("torch", t, source, params, weights)
+        assert_matches(got, want, TOL["fp32"], "default shape fp32")
+        return
+    bf = torch.bfloat16
+    rounded = EpipolarSource(source.context.to(bf).float(), source.K, source.T_ctx_tgt, source.depth_bins)
+    params_bf = replace(params, **{n: getattr(params, n).to(bf) for n in PARAM_NAMES})
+    params_rounded = replace(params, **{n: getattr(params_bf, n).float() for n in PARAM_NAMES})
+    bf_source = EpipolarSource(source.context.to(bf), source.K, source.T_ctx_tgt, source.depth_bins)
+    got = run_layer("triton", t.to(bf), bf_source, params_bf, weights, dtype=bf)
+    want = run_layer("torch", t.to(bf).float(), rounded, params_rounded, weights)
+    assert_matches(got, want, TOL["bf16"], "default shape bf16", param_tol=TOL["bf16_param"])
