@@ -20,12 +20,17 @@ if not torch.cuda.is_available():
 # than it gains (a float64 gradcheck ran 40x slower with 2 threads on the 2-core CI machine).
 torch.set_num_threads(1)
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+# The shared data folder sits beside the checkout (../shared/data); DEPTHFORMER_SHARED_DATA
+# points elsewhere, e.g. for a clone in another directory.
+_CANDIDATES = [
+    Path(p) for p in (os.environ.get("DEPTHFORMER_SHARED_DATA"),) if p
+] + [Path(__file__).resolve().parents[1].parent / "shared" / "data", Path("/work/shared/data")]
+SHARED_DATA = next((p for p in _CANDIDATES if p.is_dir()), _CANDIDATES[0])
 
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """The project's shared data folder (real KITTI frames, a DDAD scene, split lists)."""
     if not SHARED_DATA.is_dir():
-        pytest.skip(f"shared data folder not found at {SHARED_DATA}")
+        pytest.skip(f"shared data folder not found (looked in {', '.join(map(str, _CANDIDATES))})")
     return SHARED_DATA
