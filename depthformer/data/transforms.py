@@ -10,12 +10,13 @@ image, the intrinsics (``cx → W − 1 − cx``), the ground-truth depth and th
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import TypeVar
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from depthformer.data.batch import FrameSample
+from depthformer.data.batch import FrameBatch, FrameSample
 from depthformer.geometry import flip_intrinsics, resize_intrinsics
 
 _GRAY = torch.tensor([0.299, 0.587, 0.114])
@@ -79,22 +80,27 @@ def color_jitter(images: torch.Tensor, rng: np.random.Generator, aug: Augmentati
 
 _MIRROR = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64))
 
+Frames = TypeVar("Frames", FrameSample, FrameBatch)
 
-def flip_sample(sample: FrameSample) -> FrameSample:
-    """Mirror a sample horizontally (images, intrinsics, ground-truth depth and poses)."""
-    W = sample.target.shape[-1]
-    T_gt = sample.T_ctx_tgt_gt
+
+def flip_frames(frames: Frames) -> Frames:
+    """Mirror a sample or a batch horizontally: images, intrinsics, ground-truth depth and poses.
+
+    ``cx → W − 1 − cx``; ground-truth poses are conjugated by the mirror, ``T → M T M``.
+    """
+    W = frames.target.shape[-1]
+    T_gt = frames.T_ctx_tgt_gt
     if T_gt is not None:
         M = _MIRROR.to(T_gt)
         T_gt = M @ T_gt @ M
     return replace(
-        sample,
-        target=sample.target.flip(-1),
-        contexts=sample.contexts.flip(-1),
-        target_photo=sample.target_photo.flip(-1),
-        contexts_photo=sample.contexts_photo.flip(-1),
-        K=flip_intrinsics(sample.K, W),
-        depth_gt=None if sample.depth_gt is None else sample.depth_gt.flip(-1),
+        frames,
+        target=frames.target.flip(-1),
+        contexts=frames.contexts.flip(-1),
+        target_photo=frames.target_photo.flip(-1),
+        contexts_photo=frames.contexts_photo.flip(-1),
+        K=flip_intrinsics(frames.K, W),
+        depth_gt=None if frames.depth_gt is None else frames.depth_gt.flip(-1),
         T_ctx_tgt_gt=T_gt,
     )
 
@@ -102,7 +108,7 @@ def flip_sample(sample: FrameSample) -> FrameSample:
 def augment_sample(sample: FrameSample, rng: np.random.Generator, aug: Augmentation) -> FrameSample:
     """Random flip, then colour jitter of the network inputs only."""
     if rng.uniform() < aug.flip_probability:
-        sample = flip_sample(sample)
+        sample = flip_frames(sample)
     frames = torch.cat([sample.target[None], sample.contexts])  # (1 + N, 3, H, W)
     jittered = color_jitter(frames, rng, aug)
     return replace(sample, target=jittered[0], contexts=jittered[1:])

@@ -26,11 +26,12 @@ from depthformer.config import Config, EvalConfig, config_to_dict, read_yaml
 from depthformer.data.batch import FrameBatch, FrameSample, collate_frames
 from depthformer.data.factory import build_dataset, build_eval_dataset
 from depthformer.data.kitti import read_split, split_path
+from depthformer.data.transforms import flip_frames
 from depthformer.errors import InputError
 from depthformer.evaluation.export_gt import load_ground_truth
 from depthformer.evaluation.loading import load_model
 from depthformer.evaluation.metrics import METRIC_NAMES, DepthMetrics, evaluate_image
-from depthformer.evaluation.protocol import eval_preset, flip_batch, post_process_depths
+from depthformer.evaluation.protocol import eval_preset, post_process_depths
 from depthformer.models.depthformer import DepthFormer
 from depthformer.models.outputs import DepthFormerOutput
 from depthformer.training.checkpoint import git_commit
@@ -111,7 +112,7 @@ def predict_all_outputs(
     """
     depths = output_depths(model(batch, backend=backend, compute_baselines=True))
     if post_process:
-        flipped = output_depths(model(flip_batch(batch), backend=backend, compute_baselines=True))
+        flipped = output_depths(model(flip_frames(batch), backend=backend, compute_baselines=True))
         depths = post_process_depths(depths, flipped)
     return depths
 

@@ -35,9 +35,7 @@ from dataclasses import replace
 import torch
 
 from depthformer.config import EvalConfig
-from depthformer.data.batch import FrameBatch
 from depthformer.errors import InputError
-from depthformer.geometry import flip_intrinsics
 
 EVAL_PRESETS: dict[str, EvalConfig] = {
     "eigen": EvalConfig(min_depth=1e-3, max_depth=80.0, garg_crop=True, median_scaling=True),
@@ -57,29 +55,6 @@ def eval_preset(split: str, post_process: bool = False) -> EvalConfig:
     if split not in EVAL_PRESETS:
         raise InputError(f"--split: expected one of {sorted(EVAL_PRESETS)}, got {split!r}")
     return replace(EVAL_PRESETS[split], post_process=post_process)
-
-
-def flip_batch(batch: FrameBatch) -> FrameBatch:
-    """The horizontally mirrored batch: every image flipped, ``cx → W − 1 − cx``.
-
-    Ground-truth depth and poses are mirrored too (``T → M T M`` with ``M = diag(−1, 1, 1, 1)``)
-    so the flipped batch is self-consistent; evaluation compares against the original.
-    """
-    W = batch.target.shape[-1]
-    T_gt = batch.T_ctx_tgt_gt
-    if T_gt is not None:
-        M = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=T_gt.dtype, device=T_gt.device))
-        T_gt = M @ T_gt @ M
-    return replace(
-        batch,
-        target=batch.target.flip(-1),
-        contexts=batch.contexts.flip(-1),
-        target_photo=batch.target_photo.flip(-1),
-        contexts_photo=batch.contexts_photo.flip(-1),
-        K=flip_intrinsics(batch.K, W),
-        depth_gt=None if batch.depth_gt is None else batch.depth_gt.flip(-1),
-        T_ctx_tgt_gt=T_gt,
-    )
 
 
 def edge_masks(width: int, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:

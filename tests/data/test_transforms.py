@@ -10,7 +10,7 @@ import torch
 
 from depthformer.data.batch import FrameSample
 from depthformer.data.synthetic import SyntheticSceneSpec, generate_sequence
-from depthformer.data.transforms import Augmentation, augment_sample, color_jitter, flip_sample, resize_frames
+from depthformer.data.transforms import Augmentation, augment_sample, color_jitter, flip_frames, resize_frames
 from depthformer.geometry import inverse_warp
 from depthformer.losses.photometric import photometric_error
 
@@ -53,8 +53,8 @@ def _assert_samples_equal(a: FrameSample, b: FrameSample) -> None:
 
 def test_flip_twice_is_identity(pair_sample):
     sample, _ = pair_sample
-    _assert_samples_equal(flip_sample(flip_sample(sample)), sample)
-    flipped = flip_sample(sample)
+    _assert_samples_equal(flip_frames(flip_frames(sample)), sample)
+    flipped = flip_frames(sample)
     assert not torch.equal(flipped.target, sample.target)
     assert flipped.K[0, 2] == pytest.approx(sample.target.shape[-1] - 1 - sample.K[0, 2].item())
 
@@ -62,7 +62,7 @@ def test_flip_twice_is_identity(pair_sample):
 def test_flip_keeps_geometry_consistent(pair_sample):
     sample, static = pair_sample
     error, valid = _warp_error(sample)
-    flipped_error, flipped_valid = _warp_error(flip_sample(sample))
+    flipped_error, flipped_valid = _warp_error(flip_frames(sample))
     mask = valid & static
     assert mask.float().mean() > 0.5
     assert (
@@ -72,7 +72,7 @@ def test_flip_keeps_geometry_consistent(pair_sample):
     torch.testing.assert_close(flipped_error, error.flip(-1), atol=1e-4, rtol=0)
     assert torch.equal(flipped_valid, valid.flip(-1))
     # control: mirrored images with the un-mirrored pose and K do not fit
-    images_only = replace(flip_sample(sample), K=sample.K, T_ctx_tgt_gt=sample.T_ctx_tgt_gt)
+    images_only = replace(flip_frames(sample), K=sample.K, T_ctx_tgt_gt=sample.T_ctx_tgt_gt)
     wrong_error, _ = _warp_error(images_only)
     assert wrong_error[mask.flip(-1)].mean() > 1.5 * error[mask].mean()
 

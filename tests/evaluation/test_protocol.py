@@ -7,9 +7,10 @@ import torch
 
 from depthformer.config import EvalConfig
 from depthformer.data.batch import FrameBatch
+from depthformer.data.transforms import flip_frames
 from depthformer.errors import InputError
 from depthformer.evaluation.evaluate import predict_all_outputs
-from depthformer.evaluation.protocol import EVAL_PRESETS, blend_flipped, edge_masks, eval_preset, flip_batch
+from depthformer.evaluation.protocol import EVAL_PRESETS, blend_flipped, edge_masks, eval_preset
 from depthformer.models.outputs import DepthFormerOutput
 
 
@@ -56,7 +57,7 @@ def _batch(W: int = 41, cx: float = 12.0) -> FrameBatch:
 
 def test_flip_batch_mirrors_images_and_intrinsics():
     batch = _batch()
-    flipped = flip_batch(batch)
+    flipped = flip_frames(batch)
     assert torch.equal(flipped.target, batch.target.flip(-1))
     assert torch.equal(flipped.contexts, batch.contexts.flip(-1))
     assert float(flipped.K[0, 0, 2]) == 40.0 - 12.0
