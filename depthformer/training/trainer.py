@@ -67,6 +67,17 @@ def resolve_device(device: str | None) -> torch.device:
     return dev
 
 
+def ignore_stop_signals(worker_id: int = 0) -> None:
+    """DataLoader worker init: leave SIGINT/SIGTERM to the main process.
+
+    Ctrl-C, ``timeout`` and ``kill -- -PGID`` signal the whole process group; a worker killed by
+    it would make the main process raise mid-step instead of checkpointing. Workers still exit
+    when the loader shuts them down or their parent dies.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 class _StopFlag:
     """Turns SIGINT/SIGTERM into a flag checked between steps; restores handlers on exit."""
 
@@ -180,7 +191,7 @@ class Trainer:
         self.sampler.set_epoch(epoch)
         return DataLoader(
             self.dataset, batch_size=self.cfg.train.batch_size, sampler=self.sampler, drop_last=True,
-            collate_fn=collate_frames, num_workers=self.cfg.data.num_workers,
+            collate_fn=collate_frames, num_workers=self.cfg.data.num_workers, worker_init_fn=ignore_stop_signals,
             pin_memory=self.device.type == "cuda", persistent_workers=False,
         )
 

@@ -112,3 +112,31 @@ def test_periodic_validation_is_logged(tmp_path):
     assert len(val) == 1 and val[0]["step"] == 2
     for name in ("decoded_s0", "high_response", "context", "sad_argmin", "ssim_argmin", "teacher"):
         assert 0 < val[0][f"{name}/abs_rel"] < 10
+
+
+def test_group_sigterm_with_loader_workers_still_checkpoints(tmp_path):
+    """Ctrl-C / ``timeout`` signal the whole process group: the worker must survive it and the
+    main process must stop after its step and write the checkpoint."""
+    from depthformer.data.factory import build_dataset
+
+    cfg = small_config(4, "data.num_workers=1")
+    dataset = build_dataset(cfg.data, "train")
+    main_pid = os.getpid()
+
+    class GroupSignal(torch.utils.data.Dataset):
+        def __init__(self):
+            self.calls = 0
+
+        def __len__(self):
+            return len(dataset)
+
+        def __getitem__(self, i):
+            self.calls += 1  # counted in the worker process
+            if self.calls == 3 and os.getpid() != main_pid:
+                os.kill(os.getpid(), signal.SIGTERM)  # the worker's share of a group signal
+                os.kill(main_pid, signal.SIGTERM)
+            return dataset[i]
+
+    result = train(cfg, tmp_path, device="cpu", dataset=GroupSignal())
+    assert result.interrupted and 1 <= result.step < 4
+    assert load_checkpoint(tmp_path / "checkpoints" / "last.pt").step == result.step
