@@ -105,10 +105,15 @@ class _ConditionedResidualBlock(nn.Module):
 class ContextAdjustment(nn.Module):
     """Context adjustment ``D̂_H → D̂_C`` (paper §3.3.2, supplementary; DESIGN §2.4).
 
-    The per-image normalised depth ``z = (D̂_H − mean) / std`` and the target image resized to
-    h×w (4 channels) → 3×3 conv + GroupNorm + ReLU to ``channels`` → ``num_blocks`` residual
-    blocks, each fed ``z`` concatenated to its input, expansion ×3 inside → 3×3 conv to 1
-    channel ``r`` → ``D̂_C = (z + r) · std + mean``, clamped to ``≥ min_depth``.
+    The per-image normalised log depth ``z = (ln D̂_H − mean) / std`` and the target image
+    resized to h×w (4 channels) → 3×3 conv + GroupNorm + ReLU to ``channels`` →
+    ``num_blocks`` residual blocks, each fed ``z`` concatenated to its input, expansion ×3
+    inside → 3×3 conv to 1 channel ``r`` → ``D̂_C = exp((z + r) · std + mean)``.
+
+    Deviation from DESIGN §2.4, which normalises the depth itself: with depth in metres the
+    heavy-tailed ``D̂_H`` (0.1–100 m) gives ``std`` of tens of metres, most refined pixels go
+    negative and sit on the positivity clamp without gradient. In log depth the output is
+    positive by construction and the residual is a relative correction.
 
     Args:
         num_blocks: residual blocks (8).
@@ -146,12 +151,16 @@ class ContextAdjustment(nn.Module):
         B, _, h, w = depth_hr.shape
         if image.dim() != 4 or image.shape[:2] != (B, 3):
             raise ValueError(f"image: expected shape (B={B}, 3, H, W), got {tuple(image.shape)}")
-        mean = depth_hr.mean(dim=(1, 2, 3), keepdim=True)  # (B, 1, 1, 1), per image
-        std = (depth_hr.var(dim=(1, 2, 3), unbiased=False, keepdim=True) + 1e-6).sqrt()
-        depth_norm = (depth_hr - mean) / std
+        # Normalised in log depth: D̂_H spans 0.1–100 m with a heavy tail, so a residual in
+        # metres scaled by its std (~25 m) pushed most pixels below zero, onto the clamp, where
+        # no gradient could bring them back (81 % of pixels after 2000 tiny-config steps).
+        log_depth = depth_hr.clamp(min=self.min_depth).log()
+        mean = log_depth.mean(dim=(1, 2, 3), keepdim=True)  # (B, 1, 1, 1), per image
+        std = (log_depth.var(dim=(1, 2, 3), unbiased=False, keepdim=True) + 1e-6).sqrt()
+        depth_norm = (log_depth - mean) / std
         small = F.interpolate(image, size=(h, w), mode="bilinear", align_corners=False, antialias=True)
         x = self.stem(torch.cat([depth_norm, small.to(depth_hr.dtype)], dim=1))  # (B, channels, h, w)
         for block in self.blocks:
             x = block(x, depth_norm)
         refined = depth_norm + self.head(x)
-        return (refined * std + mean).clamp(min=self.min_depth)
+        return (refined * std + mean).exp().clamp(min=self.min_depth)

@@ -108,3 +108,34 @@ def test_context_adjustment_default_architecture():
     assert module.head.out_channels == 1
     with pytest.raises(ValueError, match="image"):
         module(torch.rand(1, 1, 4, 4), torch.rand(1, 1, 8, 8))
+
+
+def test_context_adjustment_keeps_heavy_tailed_depth_positive_and_invertible():
+    """With a zero residual D̂_C equals D̂_H, also for a 0.1–100 m spread (no pixel on the floor)."""
+    from depthformer.models.decoding import ContextAdjustment
+
+    torch.manual_seed(0)
+    module = ContextAdjustment(num_blocks=2)
+    torch.nn.init.zeros_(module.head.weight)
+    torch.nn.init.zeros_(module.head.bias)
+    depth = torch.full((2, 1, 6, 8), 0.4)
+    depth[:, :, :2] = 80.0  # a few far pixels, as D̂_H has early in training
+    out = module(depth, torch.rand(2, 3, 24, 32))
+    torch.testing.assert_close(out, depth, rtol=1e-4, atol=1e-5)
+    assert (out > 0.1).all()
+
+
+def test_context_adjustment_residual_is_relative():
+    """A uniform residual scales every depth by the same factor instead of pushing near pixels
+    through zero onto the clamp (what a residual in metres did)."""
+    from depthformer.models.decoding import ContextAdjustment
+
+    module = ContextAdjustment(num_blocks=2)
+    torch.nn.init.zeros_(module.head.weight)
+    torch.nn.init.constant_(module.head.bias, -1.0)
+    depth = torch.full((1, 1, 6, 8), 0.4)
+    depth[:, :, :2] = 80.0
+    out = module(depth, torch.rand(1, 3, 24, 32))
+    ratio = out / depth
+    assert (out > 1e-2).all()
+    torch.testing.assert_close(ratio, ratio.flatten()[0].expand_as(ratio), rtol=1e-4, atol=0.0)
