@@ -41,7 +41,7 @@ from depthformer.data._frames import FileFrameDataset, load_frames, log_skipped
 from depthformer.data.batch import FrameSample
 from depthformer.data.transforms import Augmentation
 from depthformer.errors import InputError
-from depthformer.geometry import resize_intrinsics
+from depthformer.geometry import nearest_depth_map, resize_intrinsics
 
 logger = logging.getLogger(__name__)
 
@@ -108,16 +108,7 @@ def lidar_depth_map(
     uvw = xyz @ np.asarray(K, dtype=np.float64).T
     u = np.rint(uvw[:, 0] / uvw[:, 2])
     v = np.rint(uvw[:, 1] / uvw[:, 2])
-    inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
-    flat = v[inside].astype(np.int64) * W + u[inside].astype(np.int64)
-    z = xyz[inside, 2]
-    order = np.lexsort((z, flat))  # by pixel, then nearest first
-    flat, z = flat[order], z[order]
-    first = np.ones(len(flat), dtype=bool)
-    first[1:] = flat[1:] != flat[:-1]
-    depth = np.zeros(H * W, dtype=np.float32)
-    depth[flat[first]] = z[first]
-    return depth.reshape(H, W)
+    return nearest_depth_map(u, v, xyz[:, 2], H, W)
 
 
 def _read_json(path: Path) -> dict[str, Any]:

@@ -42,6 +42,7 @@ from tqdm import tqdm
 
 from depthformer.data.kitti import KittiSampleInfo, read_calibration, read_depth_png, read_split, split_path
 from depthformer.errors import InputError
+from depthformer.geometry import nearest_depth_map
 from depthformer.viz.files import atomic_path
 
 logger = logging.getLogger(__name__)
@@ -150,17 +151,7 @@ def project_velodyne(points: np.ndarray, projection: VelodyneProjection) -> np.n
     image, z = image[front], z[front]
     u = np.round(image[:, 0] / z) - 1  # 1-based calibration → 0-based array (see module docstring)
     v = np.round(image[:, 1] / z) - 1
-    H, W = projection.height, projection.width
-    inside = (u >= 0) & (v >= 0) & (u < W) & (v < H)
-    pixel = v[inside].astype(np.int64) * W + u[inside].astype(np.int64)
-    z = z[inside]
-    order = np.lexsort((z, pixel))  # by pixel, then nearest first
-    pixel, z = pixel[order], z[order]
-    first = np.ones(len(pixel), dtype=bool)
-    first[1:] = pixel[1:] != pixel[:-1]
-    depth = np.zeros(H * W, dtype=np.float32)
-    depth[pixel[first]] = z[first]
-    return depth.reshape(H, W)
+    return nearest_depth_map(u, v, z, projection.height, projection.width)
 
 
 def split_lines(split: str, lines_path: str | Path | None = None) -> list[KittiSampleInfo]:

@@ -7,6 +7,7 @@ Target pixel ``p = (u, v)`` at z-depth ``d``: ``X = d · K⁻¹ [u, v, 1]ᵀ``; 
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 MIN_PROJECTED_DEPTH = 1e-3
@@ -121,3 +122,29 @@ def pixel_to_grid(uv: torch.Tensor, height: int, width: int) -> torch.Tensor:
     x = (2.0 * uv[:, 0] + 1.0) / width - 1.0
     y = (2.0 * uv[:, 1] + 1.0) / height - 1.0
     return torch.stack([x, y], dim=-1)
+
+
+def nearest_depth_map(u: np.ndarray, v: np.ndarray, z: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Rasterise projected points into a sparse depth map, keeping the nearest point per pixel.
+
+    Used for LiDAR / Velodyne ground truth. The caller chooses the rounding of ``u, v``.
+
+    Args:
+        u, v: (N,) integer-valued pixel coordinates (float or int arrays); points outside
+            ``[0, W) × [0, H)`` are dropped.
+        z: (N,) depths in metres.
+        height, width: size of the map.
+
+    Returns:
+        (H, W) float32 depth in metres, 0 where no point lands.
+    """
+    inside = (u >= 0) & (v >= 0) & (u <= width - 1) & (v <= height - 1)
+    pixel = v[inside].astype(np.int64) * width + u[inside].astype(np.int64)
+    z = z[inside]
+    order = np.lexsort((z, pixel))  # by pixel, then nearest first
+    pixel, z = pixel[order], z[order]
+    first = np.ones(len(pixel), dtype=bool)
+    first[1:] = pixel[1:] != pixel[:-1]
+    depth = np.zeros(height * width, dtype=np.float32)
+    depth[pixel[first]] = z[first]
+    return depth.reshape(height, width)

@@ -239,3 +239,15 @@ def test_depth_bins_batched_and_errors():
         depth_bins(8, 10.0, 1.0)
     with pytest.raises(ValueError, match="spacing"):
         depth_bins(8, 0.1, 1.0, "log")
+
+
+def test_nearest_depth_map_keeps_the_closest_point():
+    from depthformer.geometry import nearest_depth_map
+
+    u = np.array([1.0, 1.0, 3.0, -1.0, 4.0])
+    v = np.array([0.0, 0.0, 2.0, 0.0, 0.0])
+    z = np.array([9.0, 4.0, 7.0, 1.0, 2.0])  # two points on (0, 1); two outside a 3x4 map
+    depth = nearest_depth_map(u, v, z, 3, 4)
+    expected = np.zeros((3, 4), dtype=np.float32)
+    expected[0, 1], expected[2, 3] = 4.0, 7.0
+    np.testing.assert_array_equal(depth, expected)
