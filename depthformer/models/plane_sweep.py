@@ -118,3 +118,22 @@ def ssim_argmin_depth(target_features: torch.Tensor, source: EpipolarSource) -> 
     target = target_features.detach()
     stats = _local_stats(target)
     return _sweep(target, source, lambda plane: -_ssim(target, stats, plane))
+
+
+@torch.no_grad()
+def ssim_volume(target_features: torch.Tensor, source: EpipolarSource) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-bin SSIM of the target features with each warped plane (for plots of the matching
+    distribution, paper Fig. 3); the arg-max over valid bins is :func:`ssim_argmin_depth`.
+
+    Returns:
+        ssim: (B, D, h, w) in [−1, 1], averaged over channels; valid: (B, D, h, w) bool.
+    """
+    _check(target_features, source)
+    target = target_features.detach()
+    stats = _local_stats(target)
+    scores, valids = [], []
+    for index in range(source.num_bins):  # one plane at a time: memory O(B·C·h·w)
+        plane, valid = _plane(source, index)
+        scores.append(_ssim(target, stats, plane))
+        valids.append(valid)
+    return torch.stack(scores, dim=1), torch.stack(valids, dim=1)

@@ -24,16 +24,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from depthformer.data.batch import FrameBatch
 from depthformer.geometry import scale_intrinsics
 from depthformer.models.depthformer import DepthFormer
 from depthformer.models.outputs import DepthFormerOutput
-from depthformer.ops import EpipolarSource, epipolar_sample
+from depthformer.models.plane_sweep import ssim_volume
+from depthformer.ops import EpipolarSource
 from depthformer.viz.colormap import write_png
 
-SSIM_C1, SSIM_C2 = 0.01**2, 0.03**2  # the plane-sweep baseline's constants
 _ATTENTION_BGR, _SSIM_BGR, _GT_BGR = (0, 120, 255), (200, 90, 20), (40, 160, 40)
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
@@ -57,39 +56,6 @@ class MatchingCurves:
     attention: np.ndarray
     ssim: np.ndarray
     gt_depth: np.ndarray
-
-
-def _local_mean(x: torch.Tensor) -> torch.Tensor:
-    return F.avg_pool2d(F.pad(x, (1, 1, 1, 1), mode="reflect"), 3, stride=1)
-
-
-@torch.no_grad()
-def ssim_volume(target_features: torch.Tensor, source: EpipolarSource) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-bin SSIM between target features and context features warped at each depth.
-
-    Args:
-        target_features: (B, C, h, w) matching features of the target (h, w ≥ 2).
-        source: context features (B, C, h, w), K at h×w, T_ctx_tgt, depth_bins (B, D).
-
-    Returns:
-        ssim: (B, D, h, w) in [−1, 1], averaged over channels; valid: (B, D, h, w) bool.
-    """
-    B, C, h, w = target_features.shape
-    t = target_features.float()
-    mu_t = _local_mean(t)
-    var_t = _local_mean(t * t) - mu_t**2
-    scores, valids = [], []
-    for i in range(source.depth_bins.shape[1]):  # one plane at a time: memory O(B·C·h·w)
-        single = EpipolarSource(source.context, source.K, source.T_ctx_tgt, source.depth_bins[:, i : i + 1])
-        x, valid = epipolar_sample(single)  # (B, P, 1, C), (B, P, 1)
-        plane = x[:, :, 0].transpose(1, 2).reshape(B, C, h, w).float()  # (B, P, C) → (B, C, h, w)
-        mu_p = _local_mean(plane)
-        var_p = _local_mean(plane * plane) - mu_p**2
-        cov = _local_mean(t * plane) - mu_t * mu_p
-        ssim = ((2 * mu_t * mu_p + SSIM_C1) * (2 * cov + SSIM_C2)) / ((mu_t**2 + mu_p**2 + SSIM_C1) * (var_t + var_p + SSIM_C2))
-        scores.append(ssim.mean(dim=1))
-        valids.append(valid.reshape(B, h, w))
-    return torch.stack(scores, dim=1), torch.stack(valids, dim=1)
 
 
 def _normalise(similarity: np.ndarray, valid: np.ndarray) -> np.ndarray:
