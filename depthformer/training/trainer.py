@@ -185,12 +185,15 @@ class Trainer:
 
     # ------------------------------------------------------------------ loop
 
-    def _loader(self, epoch: int) -> DataLoader:
+    def _loader(self, epoch: int, skip_batches: int = 0) -> DataLoader:
+        """This rank's batches of ``epoch``, starting after ``skip_batches`` (a resumed epoch):
+        skipped samples are never loaded."""
         if hasattr(self.dataset, "set_epoch"):
             self.dataset.set_epoch(epoch)
         self.sampler.set_epoch(epoch)
+        indices = list(self.sampler)[skip_batches * self.cfg.train.batch_size :]
         return DataLoader(
-            self.dataset, batch_size=self.cfg.train.batch_size, sampler=self.sampler, drop_last=True,
+            self.dataset, batch_size=self.cfg.train.batch_size, sampler=indices, drop_last=True,
             collate_fn=collate_frames, num_workers=self.cfg.data.num_workers, worker_init_fn=ignore_stop_signals,
             pin_memory=self.device.type == "cuda", persistent_workers=False,
         )
@@ -249,9 +252,7 @@ class Trainer:
         stopped = False
         with _StopFlag() as flag:
             while self.step < self.total_steps and not stopped:
-                for i, batch in enumerate(self._loader(self.epoch)):
-                    if i < self.epoch_batch:  # resumed mid-epoch: skip what was already seen
-                        continue
+                for i, batch in enumerate(self._loader(self.epoch, self.epoch_batch), start=self.epoch_batch):
                     logs = self._train_step(batch)
                     self.step += 1
                     self.epoch_batch = i + 1
