@@ -81,6 +81,9 @@ class DepthFormer(nn.Module):
         self.adaptive_bins, self.adaptive_momentum = adaptive_bins, adaptive_momentum
         # The bin range lives in buffers so an adaptive range is saved with the weights.
         self.register_buffer("bin_range", torch.tensor([min_depth, max_depth], dtype=torch.float32))
+        # The bins themselves are cached (recomputed only when an adaptive range moves), so the
+        # forward pass never reads the range back to the host.
+        self.register_buffer("bins", depth_bins(num_bins, min_depth, max_depth, bin_spacing))
 
     # ------------------------------------------------------------------ pieces
 
@@ -108,9 +111,7 @@ class DepthFormer(nn.Module):
 
     def depth_bins(self, batch_size: int) -> torch.Tensor:
         """(B, D) depth candidates in metres from the current range."""
-        lo, hi = self.bin_range.unbind()
-        bins = depth_bins(self.num_bins, float(lo), float(hi), self.bin_spacing, device=self.bin_range.device)
-        return bins.expand(batch_size, -1)
+        return self.bins.expand(batch_size, -1).clone()  # a copy: the buffer may move later
 
     @torch.no_grad()
     def update_bin_range(self, teacher_depth: torch.Tensor) -> None:
@@ -120,6 +121,9 @@ class DepthFormer(nn.Module):
         m = self.adaptive_momentum
         observed = torch.stack([teacher_depth.min(), teacher_depth.max()]).float()
         self.bin_range.mul_(m).add_((1 - m) * observed)
+        lo, hi = self.bin_range.tolist()
+        # In place, so DistributedDataParallel's buffer broadcast keeps seeing the same tensor.
+        self.bins.copy_(depth_bins(self.num_bins, lo, hi, self.bin_spacing, device=self.bins.device))
 
     # ------------------------------------------------------------------ forward
 
