@@ -23,6 +23,7 @@ def epipolar_attention_bwd_kernel(
     P, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, HAS_DATTN: tl.constexpr, HAS_DLOGITS: tl.constexpr,
     NEED_DX: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_H: tl.constexpr,
+    PRECISION: tl.constexpr,
 ):  # fmt: skip
     """Gradients of one target pixel's attention: ``dq̃``, ``dc`` and the candidates' ``dX``.
 
@@ -35,16 +36,17 @@ def epipolar_attention_bwd_kernel(
     * ``dq̃_h = Σ_i dℓ_{h,i} x̂_i``, ``dc_h = Σ_i dℓ_{h,i}``;
     * ``dx̂_i = Σ_h α_{h,i} ds_h + Σ_h dℓ_{h,i} q̃_h``; LayerNorm backward analytically,
       ``dX_i = (dx̂_i − mean(dx̂_i) − x̂_i mean(dx̂_i ⊙ x̂_i)) / σ_i``;
-    * ``dX_i`` goes to the four bilinear taps of the fp32 channels-last buffer with
+    * ``dX_i`` goes to the four bilinear taps of the fp32 channels-last buffer with relaxed
       ``tl.atomic_add`` (``SOURCE``), or is stored into ``dx`` (B, P, D, C) (volume).
 
-    Programs: one per (sample, pixel), ``grid = (B·P,)``. With ``HAS_DATTN`` a first sweep over
-    the D bins recomputes the gather and ``α`` to finish ``δ``; the second sweep recomputes
-    them again and produces every gradient, head by head (fp32 FMAs and reductions; the
-    per-head rows of ``q̃``, ``ds``, ``s`` are re-read from L1 rather than held in registers),
-    so nothing of size ``D·C`` per pixel is stored. Invalid candidates contribute nothing and
-    get ``dX = 0``; no gradient reaches the geometry. Per-pixel state: ``dq̃`` (H, C), a tile
-    ``X`` (BLOCK_D, C) and its ``dX``, a few (H,) vectors.
+    Programs: one per (sample, pixel), ``grid = (B·P,)``. The pixel's ``q̃``, ``ds`` (H, C)
+    are loaded once; with ``HAS_DATTN`` a first sweep over the D bins recomputes the gather and
+    ``α`` to finish ``δ``; the second sweep recomputes them again and produces every gradient.
+    Per tile the products are five ``tl.dot`` (``PRECISION`` as in the forward): ``ℓ = x̂ q̃ᵀ``,
+    ``ds·x̂ = x̂ dsᵀ``, ``dq̃ += dℓᵀ x̂``, ``dx̂ = α ds + dℓ q̃`` (heads padded to
+    ``BLOCK_H ≥ 16`` with zero rows). Nothing of size ``D·C`` per pixel is stored. Invalid
+    candidates contribute nothing and get ``dX = 0``; no gradient reaches the geometry.
+    Per-pixel state: ``q̃``, ``ds``, ``dq̃`` (H, C), a tile ``X`` (BLOCK_D, C) and its ``dX``.
     """
     pid = tl.program_id(0)
     b = pid // P
@@ -54,101 +56,58 @@ def epipolar_attention_bwd_kernel(
     c_mask = c_offs < C
     h_offs = tl.arange(0, BLOCK_H)
     h_mask = h_offs < HEADS
+    hc_offs = (row * HEADS + h_offs[:, None]) * C + c_offs[None, :]
+    hc_mask = h_mask[:, None] & c_mask[None, :]
+    q_h = tl.load(qt_ptr + hc_offs, mask=hc_mask, other=0.0)  # (BLOCK_H, BLOCK_C) fp32
+    q_t = tl.trans(q_h)  # (BLOCK_C, BLOCK_H)
+    ds_h = tl.load(ds_ptr + hc_offs, mask=hc_mask, other=0.0).to(tl.float32)
+    ds_t = tl.trans(ds_h)
+    s_h = tl.load(s_ptr + hc_offs, mask=hc_mask, other=0.0).to(tl.float32)
+    c_h = tl.load(c_ptr + row * HEADS + h_offs, mask=h_mask, other=0.0)
+    lse = tl.load(lse_ptr + row * HEADS + h_offs, mask=h_mask, other=float("inf"))
+    delta = tl.sum(ds_h * s_h, axis=1)  # (BLOCK_H,) ds_h·s_h
 
-    attn_part = tl.zeros([BLOCK_H], tl.float32)  # Σ_j α_{h,j} dattn_j
     if HAS_DATTN:
+        attn_part = tl.zeros([BLOCK_H], tl.float32)  # Σ_j α_{h,j} dattn_j
         for k in range(tl.cdiv(D, BLOCK_D)):
             d_offs = k * BLOCK_D + tl.arange(0, BLOCK_D)
-            x, valid, u_ctx, v_ctx = load_candidates(
-                ctx_ptr,
-                geo_ptr,
-                bins_ptr,
-                x_ptr,
-                valid_ptr,
-                sx_b,
-                sx_p,
-                sx_d,
-                sx_c,
-                sv_b,
-                sv_p,
-                sv_d,
-                b,
-                p,
-                d_offs,
-                D,
-                c_offs,
-                c_mask,
-                C,
-                H_img,
-                W_img,
-                min_depth,
-                lo,
-                u_hi,
-                v_hi,
-                SOURCE,
-            )
+            x, valid, _, _ = load_candidates(
+                ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
+                b, p, d_offs, D, c_offs, c_mask, C, H_img, W_img, min_depth, lo, u_hi, v_hi, SOURCE,
+            )  # fmt: skip
             x_hat, _ = layer_norm_rows(x, c_mask, C, eps)
+            ell = tl.dot(x_hat, q_t, input_precision=PRECISION) + c_h[None, :]
+            alpha = tl.where(valid[:, None] & h_mask[None, :], tl.exp(ell - lse[None, :]), 0.0)
             g_attn = tl.load(dattn_ptr + row * D + d_offs, mask=d_offs < D, other=0.0).to(tl.float32)
-            for h in tl.static_range(HEADS):
-                qt_h = tl.load(qt_ptr + (row * HEADS + h) * C + c_offs, mask=c_mask, other=0.0)
-                ell_h = tl.sum(x_hat * qt_h[None, :], axis=1) + tl.load(c_ptr + row * HEADS + h)
-                alpha_h = tl.where(valid, tl.exp(ell_h - tl.load(lse_ptr + row * HEADS + h)), 0.0)
-                attn_part = tl.where(h_offs == h, attn_part + tl.sum(alpha_h * g_attn), attn_part)
+            attn_part += tl.sum(alpha * g_attn[:, None], axis=0)
+        delta += attn_part * (1.0 / HEADS)
 
     dqt = tl.zeros([BLOCK_H, BLOCK_C], tl.float32)
     dc = tl.zeros([BLOCK_H], tl.float32)
     for k in range(tl.cdiv(D, BLOCK_D)):
         d_offs = k * BLOCK_D + tl.arange(0, BLOCK_D)
         x, valid, u_ctx, v_ctx = load_candidates(
-            ctx_ptr,
-            geo_ptr,
-            bins_ptr,
-            x_ptr,
-            valid_ptr,
-            sx_b,
-            sx_p,
-            sx_d,
-            sx_c,
-            sv_b,
-            sv_p,
-            sv_d,
-            b,
-            p,
-            d_offs,
-            D,
-            c_offs,
-            c_mask,
-            C,
-            H_img,
-            W_img,
-            min_depth,
-            lo,
-            u_hi,
-            v_hi,
-            SOURCE,
-        )
+            ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
+            b, p, d_offs, D, c_offs, c_mask, C, H_img, W_img, min_depth, lo, u_hi, v_hi, SOURCE,
+        )  # fmt: skip
         x_hat, rstd = layer_norm_rows(x, c_mask, C, eps)
-        g_attn = tl.zeros([BLOCK_D], tl.float32)
+        keep = valid[:, None] & h_mask[None, :]
+        ell = tl.dot(x_hat, q_t, input_precision=PRECISION) + c_h[None, :]  # (BLOCK_D, BLOCK_H)
+        alpha = tl.where(keep, tl.exp(ell - lse[None, :]), 0.0)
+        d_alpha = tl.dot(x_hat, ds_t, input_precision=PRECISION)  # (BLOCK_D, BLOCK_H)
         if HAS_DATTN:
             g_attn = tl.load(dattn_ptr + row * D + d_offs, mask=d_offs < D, other=0.0).to(tl.float32)
-        g_logit = tl.zeros([BLOCK_D], tl.float32)
+            d_alpha += g_attn[:, None] * (1.0 / HEADS)
+        d_ell = alpha * (d_alpha - delta[None, :])
         if HAS_DLOGITS:
             g_logit = tl.load(dlogits_ptr + row * D + d_offs, mask=valid, other=0.0).to(tl.float32)
-        d_xhat = tl.zeros([BLOCK_D, BLOCK_C], tl.float32)
-        for h in tl.static_range(HEADS):
-            hc = (row * HEADS + h) * C + c_offs
-            qt_h = tl.load(qt_ptr + hc, mask=c_mask, other=0.0)  # (BLOCK_C,)
-            ds_h = tl.load(ds_ptr + hc, mask=c_mask, other=0.0).to(tl.float32)
-            s_h = tl.load(s_ptr + hc, mask=c_mask, other=0.0).to(tl.float32)
-            delta_h = tl.sum(ds_h * s_h) + tl.sum(tl.where(h_offs == h, attn_part, 0.0)) * (1.0 / HEADS)
-            ell_h = tl.sum(x_hat * qt_h[None, :], axis=1) + tl.load(c_ptr + row * HEADS + h)  # (BLOCK_D,)
-            alpha_h = tl.where(valid, tl.exp(ell_h - tl.load(lse_ptr + row * HEADS + h)), 0.0)
-            d_alpha_h = tl.sum(x_hat * ds_h[None, :], axis=1) + g_attn * (1.0 / HEADS)
-            d_ell_h = alpha_h * (d_alpha_h - delta_h) + g_logit
-            dc = tl.where(h_offs == h, dc + tl.sum(d_ell_h), dc)
-            dqt = tl.where(h_offs[:, None] == h, dqt + tl.sum(d_ell_h[:, None] * x_hat, axis=0)[None, :], dqt)
-            d_xhat += alpha_h[:, None] * ds_h[None, :] + d_ell_h[:, None] * qt_h[None, :]
+            d_ell += g_logit[:, None]
+        d_ell = tl.where(keep, d_ell, 0.0)
+        dc += tl.sum(d_ell, axis=0)
+        dqt += tl.dot(tl.trans(d_ell), x_hat, input_precision=PRECISION)
         if NEED_DX:
+            d_xhat = tl.dot(alpha, ds_h, input_precision=PRECISION)
+            d_xhat = tl.dot(d_ell, q_h, d_xhat, input_precision=PRECISION)  # (BLOCK_D, BLOCK_C)
             mean_g = tl.sum(d_xhat, axis=1) / C
             mean_gx = tl.sum(d_xhat * x_hat, axis=1) / C
             dx = rstd[:, None] * (d_xhat - mean_g[:, None] - x_hat * mean_gx[:, None])
@@ -159,6 +118,5 @@ def epipolar_attention_bwd_kernel(
                 dx_offs = (row * D + d_offs[:, None].to(tl.int64)) * C + c_offs[None, :]
                 dx_mask = (d_offs < D)[:, None] & c_mask[None, :]
                 tl.store(dx_ptr + dx_offs, dx.to(dx_ptr.dtype.element_ty), mask=dx_mask)
-    hc_offs = (row * HEADS + h_offs[:, None]) * C + c_offs[None, :]
-    tl.store(dqt_ptr + hc_offs, dqt, mask=h_mask[:, None] & c_mask[None, :])
+    tl.store(dqt_ptr + hc_offs, dqt, mask=hc_mask)
     tl.store(dc_ptr + row * HEADS + h_offs, dc, mask=h_mask)

@@ -20,7 +20,7 @@ def epipolar_attention_fwd_kernel(
     s_ptr, attn_ptr, logits_ptr, lse_ptr,  # outputs
     P, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr,
-    BLOCK_H: tl.constexpr, NUM_DBLK: tl.constexpr,
+    BLOCK_H: tl.constexpr, NUM_DBLK: tl.constexpr, PRECISION: tl.constexpr,
 ):  # fmt: skip
     """Attention of one target pixel over its D candidates, online softmax per head.
 
@@ -39,14 +39,15 @@ def epipolar_attention_fwd_kernel(
     Memory layout: ``q̃``, ``s`` contiguous (B, P, H, C); ``attn``, ``logits`` (B, P, D);
     candidates from the channels-last context (``SOURCE``) or a strided (B, P, D, C) volume.
 
-    Programs: one per (sample, pixel), ``grid = (B·P,)``. A program walks its D bins in tiles
-    of ``BLOCK_D``: gather (or read) the tile ``X`` (BLOCK_D, C) once, LayerNorm statistics
-    in fp32, then per head ``ℓ_h = x̂ q̃_h`` (row reductions) and ``s_h += Σ_i w_{h,i} x̂_i``
-    (column reductions) with flash-style rescaling of ``s`` and of the per-head sums. Products
-    are fp32 FMAs, not ``tl.dot``: with N = H ≤ 16 a dot would replicate its K = C operand in
-    every thread's registers. The per-head logits of all bins stay in registers
-    (NUM_DBLK, BLOCK_D, BLOCK_H) so ``attn`` is written after the last tile without a second
-    gather. Per-pixel state: ``O(H·C + H·D)``.
+    Programs: one per (sample, pixel), ``grid = (B·P,)``. A program loads its ``q̃`` once as a
+    (C, H) matrix and walks its D bins in tiles of ``BLOCK_D``: gather (or read) the tile
+    ``X`` (BLOCK_D, C), LayerNorm statistics in fp32, the logits of every head as one matrix
+    product ``ℓ = x̂ q̃ᵀ`` (BLOCK_D, H), and ``s += αᵀ x̂`` (H, C) with flash-style rescaling.
+    Both products are ``tl.dot`` with ``PRECISION`` (``"ieee"``: exact fp32 FMAs; ``"tf32"``:
+    tensor cores, used with bf16 storage); heads are padded to ``BLOCK_H ≥ 16`` (zero rows of
+    ``q̃``). The per-head logits of all bins stay in registers (NUM_DBLK, BLOCK_D, BLOCK_H) so
+    ``attn`` is written after the last tile without a second gather. Per-pixel state:
+    ``O(H·C + H·D)``.
     """
     pid = tl.program_id(0)
     b = pid // P
@@ -57,6 +58,8 @@ def epipolar_attention_fwd_kernel(
     h_offs = tl.arange(0, BLOCK_H)
     h_mask = h_offs < HEADS
     c_h = tl.load(c_ptr + row * HEADS + h_offs, mask=h_mask, other=0.0)
+    qt_offs = (row * HEADS + h_offs[None, :]) * C + c_offs[:, None]
+    q_t = tl.load(qt_ptr + qt_offs, mask=c_mask[:, None] & h_mask[None, :], other=0.0)  # (BLOCK_C, BLOCK_H)
 
     m_run = tl.full([BLOCK_H], float("-inf"), tl.float32)
     l_run = tl.zeros([BLOCK_H], tl.float32)
@@ -66,40 +69,13 @@ def epipolar_attention_fwd_kernel(
     for k in range(tl.cdiv(D, BLOCK_D)):
         d_offs = k * BLOCK_D + tl.arange(0, BLOCK_D)
         x, valid, _, _ = load_candidates(
-            ctx_ptr,
-            geo_ptr,
-            bins_ptr,
-            x_ptr,
-            valid_ptr,
-            sx_b,
-            sx_p,
-            sx_d,
-            sx_c,
-            sv_b,
-            sv_p,
-            sv_d,
-            b,
-            p,
-            d_offs,
-            D,
-            c_offs,
-            c_mask,
-            C,
-            H_img,
-            W_img,
-            min_depth,
-            lo,
-            u_hi,
-            v_hi,
-            SOURCE,
-        )
+            ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
+            b, p, d_offs, D, c_offs, c_mask, C, H_img, W_img, min_depth, lo, u_hi, v_hi, SOURCE,
+        )  # fmt: skip
         x_hat, _ = layer_norm_rows(x, c_mask, C, eps)
-        ell = tl.zeros([BLOCK_D, BLOCK_H], tl.float32)
-        for h in tl.static_range(HEADS):
-            qt_h = tl.load(qt_ptr + (row * HEADS + h) * C + c_offs, mask=c_mask, other=0.0)  # (BLOCK_C,), L1
-            ell = tl.where(h_offs[None, :] == h, tl.sum(x_hat * qt_h[None, :], axis=1)[:, None], ell)
         keep = valid[:, None] & h_mask[None, :]
-        ell = tl.where(keep, ell + c_h[None, :], float("-inf"))  # (BLOCK_D, BLOCK_H)
+        ell = tl.dot(x_hat, q_t, input_precision=PRECISION) + c_h[None, :]  # (BLOCK_D, BLOCK_H)
+        ell = tl.where(keep, ell, float("-inf"))
         logit_sum = tl.sum(tl.where(keep, ell, 0.0), axis=1)
         tl.store(logits_ptr + row * D + d_offs, logit_sum.to(logits_ptr.dtype.element_ty), mask=d_offs < D)
 
@@ -108,10 +84,7 @@ def epipolar_attention_fwd_kernel(
         weights = tl.exp(ell - m_safe[None, :])  # exactly 0 at invalid candidates
         rescale = tl.exp(m_run - m_safe)
         l_run = l_run * rescale + tl.sum(weights, axis=0)
-        acc = acc * rescale[:, None]
-        for h in tl.static_range(HEADS):
-            w_h = tl.sum(tl.where(h_offs[None, :] == h, weights, 0.0), axis=1)  # (BLOCK_D,)
-            acc = tl.where(h_offs[:, None] == h, acc + tl.sum(w_h[:, None] * x_hat, axis=0)[None, :], acc)
+        acc = acc * rescale[:, None] + tl.dot(tl.trans(weights), x_hat, input_precision=PRECISION)
         m_run = m_new
         ell_all = tl.where((blk == k)[:, None, None], ell[None, :, :], ell_all)
 
@@ -123,7 +96,7 @@ def epipolar_attention_fwd_kernel(
     tl.store(s_ptr + s_offs, s.to(s_ptr.dtype.element_ty), mask=h_mask[:, None] & c_mask[None, :])
     tl.store(lse_ptr + row * HEADS + h_offs, lse, mask=h_mask)
 
-    alpha_all = tl.exp(ell_all - lse[None, None, :])  # (NUM_DBLK, BLOCK_D, BLOCK_H)
+    alpha_all = tl.exp(ell_all - lse[None, None, :])  # (NUM_DBLK, BLOCK_D, BLOCK_H); 0 where invalid
     attn = tl.sum(alpha_all, axis=2) * (1.0 / HEADS)  # (NUM_DBLK, BLOCK_D)
     d_all = blk[:, None] * BLOCK_D + tl.arange(0, BLOCK_D)[None, :]
     tl.store(attn_ptr + row * D + d_all, attn.to(attn_ptr.dtype.element_ty), mask=d_all < D)

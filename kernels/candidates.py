@@ -119,6 +119,9 @@ def gather_bilinear(ctx_ptr, b, u_ctx, v_ctx, valid, c_offs, c_mask, C, H_img, W
 def scatter_bilinear(dctx_ptr, b, u_ctx, v_ctx, valid, grad, c_offs, c_mask, C, H_img, W_img):
     """Adjoint of :func:`gather_bilinear`: ``dctx[tap] += weight · grad`` with fp32 atomics.
 
+    The atomics are ``relaxed``: nothing reads the buffer before the kernel ends, so no
+    ordering is needed (the default ``acq_rel`` would fence every one of them).
+
     Args:
         dctx_ptr: (B, h, w, C) contiguous fp32 accumulation buffer.
         grad: (BLOCK_D, BLOCK_C) fp32 gradient of the samples (0 at invalid rows).
@@ -143,10 +146,10 @@ def scatter_bilinear(dctx_ptr, b, u_ctx, v_ctx, valid, grad, c_offs, c_mask, C, 
     row00 = (y0 * W_img + x0).to(tl.int64)[:, None] * C
     row10 = row00 + W_img * C
     cm = c_mask[None, :]
-    tl.atomic_add(base + row00, (wy0 * wx0)[:, None] * grad, mask=(in_y0 & in_x0)[:, None] & cm)
-    tl.atomic_add(base + row00 + C, (wy0 * wx1)[:, None] * grad, mask=(in_y0 & in_x1)[:, None] & cm)
-    tl.atomic_add(base + row10, (wy1 * wx0)[:, None] * grad, mask=(in_y1 & in_x0)[:, None] & cm)
-    tl.atomic_add(base + row10 + C, (wy1 * wx1)[:, None] * grad, mask=(in_y1 & in_x1)[:, None] & cm)
+    tl.atomic_add(base + row00, (wy0 * wx0)[:, None] * grad, mask=(in_y0 & in_x0)[:, None] & cm, sem="relaxed")
+    tl.atomic_add(base + row00 + C, (wy0 * wx1)[:, None] * grad, mask=(in_y0 & in_x1)[:, None] & cm, sem="relaxed")
+    tl.atomic_add(base + row10, (wy1 * wx0)[:, None] * grad, mask=(in_y1 & in_x0)[:, None] & cm, sem="relaxed")
+    tl.atomic_add(base + row10 + C, (wy1 * wx1)[:, None] * grad, mask=(in_y1 & in_x1)[:, None] & cm, sem="relaxed")
 
 
 @triton.jit

@@ -22,6 +22,7 @@ from depthformer.kernels.attention_fwd import epipolar_attention_fwd_kernel
 
 MAX_CHANNELS = 512  # register tiles (BLOCK_D, C) and (H, C) per program
 MAX_BINS = 512  # the forward kernel keeps the per-head logits of all bins in registers
+MIN_DOT = 16  # tl.dot needs every dimension ≥ 16
 
 
 @dataclass(frozen=True)
@@ -29,13 +30,16 @@ class LaunchConfig:
     """Tile sizes of one launch.
 
     Attributes:
-        block_d: bins per tile (power of two).
+        block_d: bins per tile (power of two ≥ 16).
         block_c: channels, padded to a power of two ≥ 16.
-        block_h: heads, padded to a power of two.
+        block_h: heads, padded to a power of two ≥ 16 (the N or K side of the products).
         num_dblk: number of bin tiles, padded to a power of two.
         num_warps: warps per program.
         num_stages: software-pipelining depth of the bin loop (1: none; more stages buffer
             the gathers in shared memory and cost occupancy).
+        precision: ``tl.dot`` input precision: ``"ieee"`` (fp32 FMAs, bit-faithful fp32) for
+            fp32 storage, ``"tf32"`` (tensor cores, ~1e-3 relative per product, below bf16's
+            own rounding) for bf16 storage.
     """
 
     block_d: int
@@ -44,31 +48,32 @@ class LaunchConfig:
     num_dblk: int
     num_warps: int
     num_stages: int
+    precision: str
 
 
 # Benchmarks may set entries to sweep launch configurations; empty by default. Keys:
-# "block_d_fwd", "block_d_bwd", "num_warps_fwd", "num_warps_bwd", "num_stages".
-OVERRIDES: dict[str, int] = {}
+# "block_d_fwd", "block_d_bwd", "num_warps_fwd", "num_warps_bwd", "num_stages", and
+# "precision" (a string, overriding the storage-dtype choice).
+OVERRIDES: dict[str, int | str] = {}
 
 
-def launch_config(kernel: str, D: int, C: int, H: int) -> LaunchConfig:
+def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = torch.float32) -> LaunchConfig:
     """Tile sizes of ``kernel`` (``"fwd"`` or ``"bwd"``) for D bins, C channels, H heads.
 
-    Defaults from ptxas on sm_90 (Triton 3.9) at C = 128, H = 8: the forward with 16-bin tiles
-    and 8 warps takes 186 registers, no spills; the backward keeps more per-tile state (the
-    tile, its gradient, ``dq̃``) and needs 8-bin tiles to stay at 255 registers without
-    spilling. Pipelining (``num_stages > 1``) buffers the four gathers in shared memory
-    (~90–160 KB), so it is off.
+    Defaults (C = 128, H = 8): 32-bin tiles and 8 warps for both kernels; the tile (32, 128)
+    fp32 is 16 registers per thread, ``q̃``, ``ds``, ``dq̃`` (16, 128) 8 each. Pipelining
+    (``num_stages > 1``) buffers the four gathers in shared memory, so it is off.
     """
-    block_c = max(16, triton.next_power_of_2(C))
-    block_h = max(2, triton.next_power_of_2(H))
-    budget = 2048 if kernel == "fwd" else 1024  # tile elements (BLOCK_D × BLOCK_C)
-    block_d = OVERRIDES.get(f"block_d_{kernel}") or min(max(budget // block_c, 2), 64)
-    block_d = max(2, min(block_d, triton.next_power_of_2(D)))
+    block_c = max(MIN_DOT, triton.next_power_of_2(C))
+    block_h = max(MIN_DOT, triton.next_power_of_2(H))
+    budget = 4096  # tile elements (BLOCK_D × BLOCK_C)
+    block_d = int(OVERRIDES.get(f"block_d_{kernel}") or min(max(budget // block_c, MIN_DOT), 64))
+    block_d = max(MIN_DOT, min(block_d, triton.next_power_of_2(D)))
     num_dblk = triton.next_power_of_2(triton.cdiv(D, block_d))
-    num_warps = OVERRIDES.get(f"num_warps_{kernel}") or (8 if block_c >= 128 else 4)
-    num_stages = OVERRIDES.get("num_stages") or 1
-    return LaunchConfig(block_d, block_c, block_h, num_dblk, num_warps, num_stages)
+    num_warps = int(OVERRIDES.get(f"num_warps_{kernel}") or (8 if block_c >= 128 else 4))
+    num_stages = int(OVERRIDES.get("num_stages") or 1)
+    precision = str(OVERRIDES.get("precision") or ("ieee" if storage == torch.float32 else "tf32"))
+    return LaunchConfig(block_d, block_c, block_h, num_dblk, num_warps, num_stages, precision)
 
 
 def _bounds(ops: Operands, h: int, w: int) -> tuple[float, float, float, float]:
@@ -146,7 +151,7 @@ def attention_forward(
     B, P, D, C = dims["B"], dims["P"], dims["D"], dims["C"]
     H = qt.shape[2]
     storage = ops.context.dtype if isinstance(ops, SourceOperands) else ops.x.dtype
-    cfg = launch_config("fwd", D, C, H)
+    cfg = launch_config("fwd", D, C, H, storage)
     s = torch.empty(B, P, H, C, dtype=storage, device=qt.device)
     attn = torch.empty(B, P, D, dtype=out_dtype, device=qt.device)
     logits = torch.empty(B, P, D, dtype=out_dtype, device=qt.device)
@@ -157,7 +162,7 @@ def attention_forward(
         *args, qt, c, s, attn, logits, lse,
         P, D, C, dims["h"], dims["w"], *_bounds(ops, dims["h"], dims["w"]), eps,
         SOURCE=dims["source"], HEADS=H, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
-        NUM_DBLK=cfg.num_dblk, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+        NUM_DBLK=cfg.num_dblk, PRECISION=cfg.precision, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
     )  # fmt: skip
     return s, attn, logits, lse
 
@@ -191,7 +196,7 @@ def attention_backward(
     B, P, D, C = dims["B"], dims["P"], dims["D"], dims["C"]
     H = qt.shape[2]
     storage = ops.context.dtype if isinstance(ops, SourceOperands) else ops.x.dtype
-    cfg = launch_config("bwd", D, C, H)
+    cfg = launch_config("bwd", D, C, H, storage)
     device = qt.device
     dctx = dx = None
     if need_dx and dims["source"]:
@@ -209,6 +214,6 @@ def attention_backward(
         P, D, C, dims["h"], dims["w"], *_bounds(ops, dims["h"], dims["w"]), eps,
         SOURCE=dims["source"], HEADS=H, HAS_DATTN=dattn is not None, HAS_DLOGITS=dlogits is not None,
         NEED_DX=need_dx, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
-        num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+        PRECISION=cfg.precision, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
     )  # fmt: skip
     return (dctx if dims["source"] else dx), dqt, dc

@@ -148,19 +148,19 @@ def assert_matches(got, want, tol: float, what: str = "", param_tol: float | Non
 
 
 @pytest.mark.parametrize(
-    "C,heads,h,w,tiles",
+    "C,heads,h,w,D,tiles",
     [
-        (16, 2, 5, 9, None),  # the brief's shape, one bin tile
-        (24, 3, 3, 5, (2, 4)),  # C and H padded in the kernel; 4 / 2 bin tiles (online softmax)
-        (16, 4, 3, 5, (4, 2)),
+        (16, 2, 5, 9, 7, None),  # the brief's shape, one bin tile
+        (24, 3, 3, 5, 37, (16, 32)),  # C and H padded in the kernel; 3 / 2 bin tiles (online softmax)
+        (16, 4, 3, 5, 40, (32, 16)),
     ],
 )
-def test_source_matches_reference(C, heads, h, w, tiles, monkeypatch):
+def test_source_matches_reference(C, heads, h, w, D, tiles, monkeypatch):
     if tiles is not None:  # force several bin tiles per pixel in the forward and backward kernels
         monkeypatch.setitem(launch.OVERRIDES, "block_d_fwd", tiles[0])
         monkeypatch.setitem(launch.OVERRIDES, "block_d_bwd", tiles[1])
     g = torch.Generator().manual_seed(heads)
-    B, D = 2, 7
+    B = 2
     source = make_source(B, C, h, w, D, g)
     _, valid = epipolar_coordinates(source)
     assert 0.2 < float(valid.float().mean()) < 0.9  # a real mix of valid and invalid candidates
@@ -251,10 +251,10 @@ def test_source_bfloat16():
 
 
 def test_volume_matches_reference(monkeypatch):
-    monkeypatch.setitem(launch.OVERRIDES, "block_d_fwd", 2)
-    monkeypatch.setitem(launch.OVERRIDES, "block_d_bwd", 4)
+    monkeypatch.setitem(launch.OVERRIDES, "block_d_fwd", 16)  # 3 and 2 bin tiles
+    monkeypatch.setitem(launch.OVERRIDES, "block_d_bwd", 32)
     g = torch.Generator().manual_seed(6)
-    B, P, D, C, H = 2, 10, 7, 16, 2
+    B, P, D, C, H = 2, 10, 37, 16, 2
     x = torch.randn(B, P, D, C, generator=g).to(DEVICE)
     valid = (torch.rand(B, P, D, generator=g) > 0.4).to(DEVICE)
     valid[0, 3] = False  # a pixel without any valid candidate
