@@ -10,7 +10,12 @@ from __future__ import annotations
 
 import triton
 import triton.language as tl
-from depthformer.kernels.candidates import layer_norm_rows, load_candidates, scatter_bilinear
+from depthformer.kernels.candidates import (
+    layer_norm_rows,
+    load_candidates,
+    scatter_bilinear,
+    scatter_bilinear_merged,
+)
 
 
 @triton.jit
@@ -23,7 +28,7 @@ def epipolar_attention_bwd_kernel(
     P, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, HAS_DATTN: tl.constexpr, HAS_DLOGITS: tl.constexpr,
     NEED_DX: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_H: tl.constexpr,
-    PRECISION: tl.constexpr,
+    PRECISION: tl.constexpr, MERGE_TAPS: tl.constexpr,
 ):  # fmt: skip
     """Gradients of one target pixel's attention: ``dq̃``, ``dc`` and the candidates' ``dX``.
 
@@ -37,7 +42,9 @@ def epipolar_attention_bwd_kernel(
     * ``dx̂_i = Σ_h α_{h,i} ds_h + Σ_h dℓ_{h,i} q̃_h``; LayerNorm backward analytically,
       ``dX_i = (dx̂_i − mean(dx̂_i) − x̂_i mean(dx̂_i ⊙ x̂_i)) / σ_i``;
     * ``dX_i`` goes to the four bilinear taps of the fp32 channels-last buffer with relaxed
-      ``tl.atomic_add`` (``SOURCE``), or is stored into ``dx`` (B, P, D, C) (volume).
+      ``tl.atomic_add`` (``SOURCE``; with ``MERGE_TAPS`` consecutive bins on one bilinear
+      corner are summed in registers first and issue one set of atomics), or is stored into
+      ``dx`` (B, P, D, C) (volume).
 
     Programs: one per (sample, pixel), ``grid = (B·P,)``. The pixel's ``q̃``, ``ds`` (H, C)
     are loaded once; with ``HAS_DATTN`` a first sweep over the D bins recomputes the gather and
@@ -112,7 +119,12 @@ def epipolar_attention_bwd_kernel(
             mean_gx = tl.sum(d_xhat * x_hat, axis=1) / C
             dx = rstd[:, None] * (d_xhat - mean_g[:, None] - x_hat * mean_gx[:, None])
             dx = tl.where(valid[:, None] & c_mask[None, :], dx, 0.0)
-            if SOURCE:
+            if SOURCE and MERGE_TAPS:
+                scatter_bilinear_merged(
+                    dctx_ptr, geo_ptr, bins_ptr, b, p, d_offs, D, u_ctx, v_ctx, valid, dx, c_offs, c_mask, C,
+                    H_img, W_img, min_depth, lo, u_hi, v_hi,
+                )  # fmt: skip
+            elif SOURCE:
                 scatter_bilinear(dctx_ptr, b, u_ctx, v_ctx, valid, dx, c_offs, c_mask, C, H_img, W_img)
             else:
                 dx_offs = (row * D + d_offs[:, None].to(tl.int64)) * C + c_offs[None, :]

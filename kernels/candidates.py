@@ -35,7 +35,7 @@ def project_bins(geo_ptr, bins_ptr, b, p, d_offs, D, W_img, min_depth, lo, u_hi,
     Args (device values):
         geo_ptr: (B, 30) fp32 geometry rows; bins_ptr: (B, D) fp32 depth bins in metres.
         b, p: sample and row-major pixel index (``u = p % w``, ``v = p // w``).
-        d_offs: (BLOCK_D,) bin indices; entries ``≥ D`` come back invalid.
+        d_offs: (BLOCK_D,) bin indices; entries outside ``[0, D)`` come back invalid.
         min_depth, lo, u_hi, v_hi: fp32 scalars ``1e-3``, ``−tol``, ``w − 1 + tol``, ``h − 1 + tol``.
 
     Returns:
@@ -47,7 +47,7 @@ def project_bins(geo_ptr, bins_ptr, b, p, d_offs, D, W_img, min_depth, lo, u_hi,
     ray_x = tl.load(g + 0) * u + tl.load(g + 1) * v + tl.load(g + 2)
     ray_y = tl.load(g + 3) * u + tl.load(g + 4) * v + tl.load(g + 5)
     ray_z = tl.load(g + 6) * u + tl.load(g + 7) * v + tl.load(g + 8)
-    d_mask = d_offs < D
+    d_mask = (d_offs >= 0) & (d_offs < D)
     depth = tl.load(bins_ptr + b * D + d_offs, mask=d_mask, other=1.0)
     px = ray_x * depth
     py = ray_y * depth
@@ -146,10 +146,18 @@ def scatter_bilinear(dctx_ptr, b, u_ctx, v_ctx, valid, grad, c_offs, c_mask, C, 
     row00 = (y0 * W_img + x0).to(tl.int64)[:, None] * C
     row10 = row00 + W_img * C
     cm = c_mask[None, :]
-    tl.atomic_add(base + row00, (wy0 * wx0)[:, None] * grad, mask=(in_y0 & in_x0)[:, None] & cm, sem="relaxed")
-    tl.atomic_add(base + row00 + C, (wy0 * wx1)[:, None] * grad, mask=(in_y0 & in_x1)[:, None] & cm, sem="relaxed")
-    tl.atomic_add(base + row10, (wy1 * wx0)[:, None] * grad, mask=(in_y1 & in_x0)[:, None] & cm, sem="relaxed")
-    tl.atomic_add(base + row10 + C, (wy1 * wx1)[:, None] * grad, mask=(in_y1 & in_x1)[:, None] & cm, sem="relaxed")
+    tl.atomic_add(
+        base + row00, (wy0 * wx0)[:, None] * grad, mask=(in_y0 & in_x0)[:, None] & cm, sem="relaxed"
+    )
+    tl.atomic_add(
+        base + row00 + C, (wy0 * wx1)[:, None] * grad, mask=(in_y0 & in_x1)[:, None] & cm, sem="relaxed"
+    )
+    tl.atomic_add(
+        base + row10, (wy1 * wx0)[:, None] * grad, mask=(in_y1 & in_x0)[:, None] & cm, sem="relaxed"
+    )
+    tl.atomic_add(
+        base + row10 + C, (wy1 * wx1)[:, None] * grad, mask=(in_y1 & in_x1)[:, None] & cm, sem="relaxed"
+    )
 
 
 @triton.jit
@@ -211,3 +219,82 @@ def load_candidates(
         u_ctx = tl.zeros([d_offs.shape[0]], tl.float32)
         v_ctx = u_ctx
     return x, valid, u_ctx, v_ctx
+
+
+@triton.jit
+def _segmented_add(f1, a1, b1, c1, d1, f2, a2, b2, c2, d2):
+    """Combine of a segmented inclusive sum: a set flag ``f2`` starts a new segment at the right."""
+    return (
+        f1 | f2,
+        tl.where(f2, a2, a1 + a2),
+        tl.where(f2, b2, b1 + b2),
+        tl.where(f2, c2, c1 + c2),
+        tl.where(f2, d2, d1 + d2),
+    )
+
+
+@triton.jit
+def scatter_bilinear_merged(
+    dctx_ptr, geo_ptr, bins_ptr, b, p, d_offs, D, u_ctx, v_ctx, valid, grad, c_offs, c_mask, C, H_img, W_img,
+    min_depth, lo, u_hi, v_hi,
+):  # fmt: skip
+    """:func:`scatter_bilinear` with the atomics of consecutive bins on one corner merged.
+
+    Consecutive bins of a pixel walk along its epipolar line, and far bins (SID spacing) often
+    share the bilinear corner ``(x0, y0)``: their four tap contributions go to the same four
+    addresses. A segmented inclusive sum over the tile's rows (a segment = a run of valid rows
+    with one corner) adds them in registers; only the last row of a run issues the atomics.
+    The corners of the neighbouring bins ``d ± 1`` are recomputed by :func:`project_bins`
+    (cheap next to the gathers), so runs are found without moving data between rows; a row
+    whose corner equals its neighbour's but is invalid, or sits at a tile edge, starts or ends
+    a run by itself. Summation order differs from :func:`scatter_bilinear` (fp32 rounding only).
+
+    Args:
+        as :func:`scatter_bilinear`, plus the projection arguments of :func:`project_bins`
+        for the tile's bins ``d_offs`` of pixel ``p``.
+    """
+    BLOCK_D: tl.constexpr = d_offs.shape[0]
+    u_prev, v_prev, valid_prev = project_bins(
+        geo_ptr, bins_ptr, b, p, d_offs - 1, D, W_img, min_depth, lo, u_hi, v_hi
+    )
+    u_next, v_next, valid_next = project_bins(
+        geo_ptr, bins_ptr, b, p, d_offs + 1, D, W_img, min_depth, lo, u_hi, v_hi
+    )
+    corner = tl.floor(tl.where(valid, v_ctx, 0.0)) * W_img + tl.floor(tl.where(valid, u_ctx, 0.0))
+    prev = tl.floor(tl.where(valid_prev, v_prev, 0.0)) * W_img + tl.floor(tl.where(valid_prev, u_prev, 0.0))
+    nxt = tl.floor(tl.where(valid_next, v_next, 0.0)) * W_img + tl.floor(tl.where(valid_next, u_next, 0.0))
+    row = tl.arange(0, BLOCK_D)
+    start = ~(valid & valid_prev & (corner == prev)) | (row == 0)
+    end = ~(valid & valid_next & (corner == nxt)) | (row == BLOCK_D - 1)
+
+    u_ctx = tl.where(valid, u_ctx, 0.0)
+    v_ctx = tl.where(valid, v_ctx, 0.0)
+    x0f = tl.floor(u_ctx)
+    y0f = tl.floor(v_ctx)
+    wx0 = (x0f + 1.0) - u_ctx
+    wx1 = u_ctx - x0f
+    wy0 = (y0f + 1.0) - v_ctx
+    wy1 = v_ctx - y0f
+    flags = tl.broadcast_to(start[:, None], grad.shape)
+    _, g00, g01, g10, g11 = tl.associative_scan(
+        (flags, (wy0 * wx0)[:, None] * grad, (wy0 * wx1)[:, None] * grad, (wy1 * wx0)[:, None] * grad,
+         (wy1 * wx1)[:, None] * grad),
+        0, _segmented_add,
+    )  # fmt: skip
+    x0 = x0f.to(tl.int32)
+    y0 = y0f.to(tl.int32)
+    x1 = x0 + 1
+    y1 = y0 + 1
+    last = valid & end
+    in_x0 = (x0 >= 0) & (x0 < W_img)
+    in_x1 = (x1 >= 0) & (x1 < W_img)
+    in_y0 = last & (y0 >= 0) & (y0 < H_img)
+    in_y1 = last & (y1 >= 0) & (y1 < H_img)
+    base = dctx_ptr + b.to(tl.int64) * H_img * W_img * C + c_offs[None, :]
+    row00 = (y0 * W_img + x0).to(tl.int64)[:, None] * C
+    row10 = row00 + W_img * C
+    cm = c_mask[None, :]
+    tl.atomic_add(base + row00, g00, mask=(in_y0 & in_x0)[:, None] & cm, sem="relaxed")
+    tl.atomic_add(base + row00 + C, g01, mask=(in_y0 & in_x1)[:, None] & cm, sem="relaxed")
+    tl.atomic_add(base + row10, g10, mask=(in_y1 & in_x0)[:, None] & cm, sem="relaxed")
+    tl.atomic_add(base + row10 + C, g11, mask=(in_y1 & in_x1)[:, None] & cm, sem="relaxed")

@@ -23,6 +23,7 @@ from depthformer.kernels.attention_fwd import epipolar_attention_fwd_kernel
 MAX_CHANNELS = 512  # register tiles (BLOCK_D, C) and (H, C) per program
 MAX_BINS = 512  # the forward kernel keeps the per-head logits of all bins in registers
 MIN_DOT = 16  # tl.dot needs every dimension ≥ 16
+MERGE_TAPS_DEFAULT = False
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,9 @@ class LaunchConfig:
         precision: ``tl.dot`` input precision: ``"ieee"`` (fp32 FMAs, bit-faithful fp32) for
             fp32 storage, ``"tf32"`` (tensor cores, ~1e-3 relative per product, below bf16's
             own rounding) for bf16 storage.
+        merge_taps: backward only: sum the context-gradient contributions of consecutive bins
+            that share a bilinear corner before the atomics (fewer atomics, a segmented scan
+            per tile).
     """
 
     block_d: int
@@ -49,11 +53,12 @@ class LaunchConfig:
     num_warps: int
     num_stages: int
     precision: str
+    merge_taps: bool
 
 
 # Benchmarks may set entries to sweep launch configurations; empty by default. Keys:
 # "block_d_fwd", "block_d_bwd", "num_warps_fwd", "num_warps_bwd", "num_stages", and
-# "precision" (a string, overriding the storage-dtype choice).
+# "precision" (a string, overriding the storage-dtype choice), "merge_taps" (0 or 1).
 OVERRIDES: dict[str, int | str] = {}
 
 
@@ -73,7 +78,8 @@ def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = to
     num_warps = int(OVERRIDES.get(f"num_warps_{kernel}") or (8 if block_c >= 128 else 4))
     num_stages = int(OVERRIDES.get("num_stages") or 1)
     precision = str(OVERRIDES.get("precision") or ("ieee" if storage == torch.float32 else "tf32"))
-    return LaunchConfig(block_d, block_c, block_h, num_dblk, num_warps, num_stages, precision)
+    merge_taps = bool(OVERRIDES.get("merge_taps", MERGE_TAPS_DEFAULT))
+    return LaunchConfig(block_d, block_c, block_h, num_dblk, num_warps, num_stages, precision, merge_taps)
 
 
 def _bounds(ops: Operands, h: int, w: int) -> tuple[float, float, float, float]:
@@ -214,6 +220,6 @@ def attention_backward(
         P, D, C, dims["h"], dims["w"], *_bounds(ops, dims["h"], dims["w"]), eps,
         SOURCE=dims["source"], HEADS=H, HAS_DATTN=dattn is not None, HAS_DLOGITS=dlogits is not None,
         NEED_DX=need_dx, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
-        PRECISION=cfg.precision, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+        PRECISION=cfg.precision, MERGE_TAPS=cfg.merge_taps, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
     )  # fmt: skip
     return (dctx if dims["source"] else dx), dqt, dc

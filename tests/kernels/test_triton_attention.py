@@ -175,6 +175,25 @@ def test_source_matches_reference(C, heads, h, w, D, tiles, monkeypatch):
     assert_matches(got, want, TOL["fp32"], "EpipolarSource fp32")
 
 
+def test_merged_scatter_matches_reference(monkeypatch):
+    """The backward with the atomics of consecutive same-corner bins merged (``merge_taps``)."""
+    monkeypatch.setitem(launch.OVERRIDES, "merge_taps", 1)
+    monkeypatch.setitem(launch.OVERRIDES, "block_d_bwd", 16)  # runs that cross a tile edge
+    g = torch.Generator().manual_seed(11)
+    B, C, heads, D, h, w = 2, 16, 2, 37, 4, 6
+    source = make_source(B, C, h, w, D, g)
+    uv, valid = epipolar_coordinates(source)  # (B, P, D, 2), (B, P, D)
+    corner = torch.floor(uv[..., 1]) * w + torch.floor(uv[..., 0])
+    repeats = valid[..., 1:] & valid[..., :-1] & (corner[..., 1:] == corner[..., :-1])
+    assert int(repeats.sum()) > 50  # many consecutive bins share a corner: the merge is exercised
+    t = torch.randn(B, h * w, C, generator=g).to(DEVICE)
+    params = random_params(C, heads, g)
+    weights = upstream(B, h * w, C, D, g)
+    got = run_layer("triton", t, source, params, weights)
+    want = run_layer("torch", t, source, params, weights)
+    assert_matches(got, want, TOL["fp32"], "merged scatter fp32")
+
+
 def test_all_invalid_sample_keeps_tokens():
     g = torch.Generator().manual_seed(3)
     B, C, H, D, h, w = 2, 16, 2, 5, 3, 4
