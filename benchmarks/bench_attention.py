@@ -1,32 +1,46 @@
 """The fused Triton attention against the reference (issue 6, "Speed and memory").
 
-Measures, in one process on one card:
+Measures, in one process on one card (fp32 with TF32 off):
 
 * **headline**: the 6-layer ``EpipolarTransformer(self_attention="target")`` at 640×192 (matching
   grid 48×160, P = 7680), D = 128, C = 128, 8 heads, batch 1: ``forward`` (autograd on),
   ``forward_backward`` (a fixed random cotangent of the cost volume, gradients to both feature
   maps and every parameter) and ``inference`` (no grad), for the reference (``backend="torch"``,
-  fp32, TF32 off; bf16 too) and the fused path (``backend="triton"``, fp32 and bf16); the
-  speed-ups and memory ratios against the fp32 reference;
-* **scaling** of ``forward_backward`` (and the fused bf16 ``forward``) with P (640×192 … 1280×384),
-  D (16 … 256) and the batch (1, 2, 4);
+  fp32; bf16 too) and the fused path (``backend="triton"``, fp32 and bf16); the speed-ups and
+  memory ratios against the fp32 reference;
+* **profile**: one fused ``forward_backward`` of the headline stack under ``torch.profiler``:
+  device time per custom op (per layer: total / calls) and the top kernels;
 * **kernels**: one cross layer's forward and backward custom ops alone at the headline shape,
   with the bytes gathered, the atomics issued and the achieved rates, plus ptxas' register and
-  spill counts; with ``--sweep``, the same for a few launch configurations.
+  spill counts; with ``--launch-sweep``, the same for a few launch configurations;
+* **scaling** (``--sweep``): ``forward`` and ``forward_backward`` of the reference (fp32) and the
+  fused path (fp32, bf16) along three axes from the headline shape, one axis at a time: the
+  image 320×96, 640×192, 960×288, 1280×384 (grid h/4 × w/4), D ∈ {16, 32, 64, 128, 256}, batch
+  ∈ {1, 2, 4}. ``quick`` (default): one cross layer (``epipolar_cross_attention``, cotangents on
+  t_out and attn); ``full``: also the 6-layer stack; ``none``: skipped. A run that runs out of
+  memory is recorded as ``{"error": "out of memory"}``;
+* **memory_fit**: the fused layer's measured peak against the two memory models
+  ``B·P·(H·C + H·D)·bytes`` (per-pixel state, DESIGN §5) and ``B·P·D·C·bytes`` (a candidate
+  volume): per-point ratios, a least-squares factor through the origin with its relative RMS
+  residual, and the log-log exponent of the peak along D next to each model's own exponent.
 
 Memory is ``torch.cuda.max_memory_allocated()`` above what was allocated before the call
 (model and inputs). Times are ``triton.testing.do_bench`` medians. Every record names the card,
-versions and commit (helpers shared with ``bench_reference.py``).
+versions and commit (helpers shared with ``bench_reference.py``). The JSON is rewritten
+(atomically) after every section and every scaling point, so a run cut short keeps its numbers
+(``"complete": false``).
 
 Usage::
 
-    python benchmarks/bench_attention.py                    # about 2–3 minutes on an H100
-    python benchmarks/bench_attention.py --no-scaling       # headline and kernels only (~1 min)
-    python benchmarks/bench_attention.py --sweep            # also sweep launch configurations
+    python benchmarks/bench_attention.py                     # headline, profile, kernels, layer sweep
+    python benchmarks/bench_attention.py --sweep none        # no scaling sweep
+    python benchmarks/bench_attention.py --sweep full        # also the 6-layer stack sweep (minutes more)
+    python benchmarks/bench_attention.py --launch-sweep      # also time a few launch configurations
 
 Writes ``benchmarks/results/attention_<card>.json`` (or ``$OUT/attention_<card>.json`` when the
-environment variable ``OUT`` is set, or ``--out``), ``attention_<card>.png`` when matplotlib is
-installed, and prints a table.
+environment variable ``OUT`` is set, or ``--out``), ``attention_<card>.png`` (the layer sweep)
+and ``attention_<card>_stack.png`` (the stack sweep) when matplotlib is installed, and prints a
+table.
 """
 
 from __future__ import annotations
@@ -34,8 +48,11 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import math
 import os
 import sys
+import time
+import traceback
 from dataclasses import replace
 from pathlib import Path
 
@@ -46,31 +63,43 @@ for path in (str(REPO), str(BENCH)):
         sys.path.insert(0, path)
 
 import torch
-from bench_reference import FULL, Shape, card_slug, environment, measure, transformer_inputs
+from attention_cases import PARAM_NAMES, random_params
+from bench_reference import FULL, Shape, _free, card_slug, environment, measure, transformer_inputs
 
 from depthformer.models.attention import EpipolarTransformer
+from depthformer.ops import EpipolarSource, epipolar_cross_attention
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 HEADLINE = replace(FULL, layers=6)
-P_SCALING = [(192, 640), (288, 960), (384, 1280)]  # image height, width
+RESOLUTIONS = [(96, 320), (192, 640), (288, 960), (384, 1280)]  # image height, width
 D_SCALING = [16, 32, 64, 128, 256]
 B_SCALING = [1, 2, 4]
-SWEEP_FWD = [(8, 4), (8, 8), (16, 4), (16, 8), (32, 8)]  # (block_d, num_warps)
-SWEEP_BWD = [(4, 8), (8, 4), (8, 8), (16, 8)]
+SCALING_RUNS = (("torch", "fp32"), ("triton", "fp32"), ("triton", "bf16"))
+SCALING_MEASURES = ("forward", "forward_backward")
+AXIS_FIELD = {"P": "P", "D": "bins", "batch": "batch"}  # the shape field each axis varies
+SWEEP_FWD = [(16, 4), (32, 4), (64, 4), (32, 8), (64, 8)]  # (block_d, num_warps)
+SWEEP_BWD = [(16, 4), (32, 4), (16, 8), (32, 8)]
 
 
 def _cast_inputs(target, source, cotangent, dtype):
-    from depthformer.ops import EpipolarSource
-
     target = target.detach().to(dtype).requires_grad_()
     context = source.context.detach().to(dtype).requires_grad_()
     return target, EpipolarSource(context, source.K, source.T_ctx_tgt, source.depth_bins), cotangent.to(dtype)
 
 
-def bench_stack(
-    shape: Shape, backend: str, dtype: torch.dtype, device, reps: int, warmup: int, measures=None
-) -> dict:
-    """forward / forward_backward / inference of the 6-layer ``target`` stack on one backend."""
+def _measure_all(fns: dict, names, leaves, device, reps: int, warmup: int) -> dict:
+    record = {}
+    for name in names:
+        record[name] = measure(
+            fns[name], device, reps, warmup, leaves if name == "forward_backward" else None
+        )
+        for leaf in leaves:
+            leaf.grad = None
+    return record
+
+
+def stack_fns(shape: Shape, backend: str, dtype: torch.dtype, device):
+    """forward / forward_backward / inference of the 6-layer ``target`` stack, and its leaves."""
     torch.manual_seed(0)
     model = EpipolarTransformer(
         channels=shape.channels, heads=shape.heads, layers=shape.layers, self_attention="target"
@@ -88,23 +117,41 @@ def bench_stack(
         with torch.no_grad():
             forward()
 
-    record = {}
-    fns = {"forward": forward, "forward_backward": forward_backward, "inference": inference}
-    for name in measures or fns:
-        record[name] = measure(
-            fns[name], device, reps, warmup, leaves if name == "forward_backward" else None
-        )
-        for leaf in leaves:
-            leaf.grad = None
-    return record
+    return {"forward": forward, "forward_backward": forward_backward, "inference": inference}, leaves
+
+
+def layer_fns(shape: Shape, backend: str, dtype: torch.dtype, device):
+    """forward / forward_backward of one cross layer (``epipolar_cross_attention``), and its leaves.
+
+    The inputs of :func:`bench_reference.transformer_inputs` (forward motion, SID bins, every
+    candidate valid), random layer parameters, cotangents on ``t_out`` (B, P, C) and ``attn``
+    (B, P, D) (the last layer's outputs that reach the loss).
+    """
+    target, source, _ = _cast_inputs(*transformer_inputs(shape, device, seed=0), dtype)
+    B, C, P, D = shape.batch, shape.channels, shape.h * shape.w, shape.bins
+    t = target.detach().flatten(2).transpose(1, 2).contiguous().requires_grad_()  # (B, C, h, w) → (B, P, C)
+    g = torch.Generator().manual_seed(1)
+    params = random_params(C, shape.heads, g, device)
+    params = replace(params, **{n: getattr(params, n).to(dtype).requires_grad_() for n in PARAM_NAMES})
+    cot_t = torch.randn(B, P, C, generator=g).to(device=device, dtype=dtype)
+    cot_attn = torch.randn(B, P, D, generator=g).to(device=device, dtype=dtype)
+    leaves = [t, source.context, *(getattr(params, n) for n in PARAM_NAMES)]
+
+    def forward():
+        return epipolar_cross_attention(t, source, params, backend=backend)
+
+    def forward_backward():
+        torch.autograd.backward(forward(), [cot_t, cot_attn])
+
+    return {"forward": forward, "forward_backward": forward_backward}, leaves
 
 
 def ratios(reference: dict, fused: dict) -> dict:
     """Speed-up (reference time / fused time) and memory ratio (reference peak / fused peak)."""
     out = {}
-    for name in fused:
-        r, f = reference.get(name, {}), fused[name]
-        if "median_ms" in r and "median_ms" in f:
+    for name, f in fused.items():
+        r = reference.get(name, {})
+        if "median_ms" in r and "median_ms" in f and r.get("peak_bytes") is not None:
             out[name] = {
                 "speedup": round(r["median_ms"] / f["median_ms"], 2),
                 "memory_ratio": round(r["peak_bytes"] / max(f["peak_bytes"], 1), 2),
@@ -115,65 +162,253 @@ def ratios(reference: dict, fused: dict) -> dict:
 def headline(device, reps: int, warmup: int) -> dict:
     runs = {}
     for backend, dtype in (("torch", "fp32"), ("torch", "bf16"), ("triton", "fp32"), ("triton", "bf16")):
-        print(f"headline: {backend} {dtype} ...", flush=True)
-        runs[f"{backend}_{dtype}"] = bench_stack(HEADLINE, backend, DTYPES[dtype], device, reps, warmup)
+        start = time.perf_counter()
+        try:
+            fns, leaves = stack_fns(HEADLINE, backend, DTYPES[dtype], device)
+            runs[f"{backend}_{dtype}"] = _measure_all(fns, fns, leaves, device, reps, warmup)
+        except Exception as error:  # noqa: BLE001 -- a broken run is recorded; the others still run
+            traceback.print_exc()
+            runs[f"{backend}_{dtype}"] = {"error": f"{type(error).__name__}: {error}".splitlines()[0]}
+        fns = leaves = None
+        _free(device)
+        print(f"headline {backend} {dtype}: {time.perf_counter() - start:.1f}s", flush=True)
     base = runs["torch_fp32"]
     return {
         "shape": HEADLINE.as_dict(),
         "runs": runs,
-        "vs_reference_fp32": {k: ratios(base, v) for k, v in runs.items() if k.startswith("triton")},
+        "vs_reference_fp32": {k: ratios(base, v) for k, v in runs.items() if k != "torch_fp32"},
     }
 
 
-def scaling(device, reps: int, warmup: int) -> dict:
-    """forward_backward of reference fp32 / fused fp32 / fused bf16, and fused bf16 forward."""
-    points = [("P", replace(HEADLINE, height=H, width=W)) for H, W in P_SCALING]
-    points += [("D", replace(HEADLINE, bins=D)) for D in D_SCALING]
-    points += [("batch", replace(HEADLINE, batch=B)) for B in B_SCALING]
+def scaling_points(base: Shape = HEADLINE) -> list[tuple[list[str], Shape]]:
+    """The distinct shapes of the three axes from ``base``, each with the axes it lies on."""
+    points: dict[Shape, list[str]] = {}
+    for H, W in RESOLUTIONS:
+        points.setdefault(replace(base, height=H, width=W), []).append("P")
+    for D in D_SCALING:
+        points.setdefault(replace(base, bins=D), []).append("D")
+    for B in B_SCALING:
+        points.setdefault(replace(base, batch=B), []).append("batch")
+    return [(axes, shape) for shape, axes in points.items()]
+
+
+def scaling(kind: str, device, reps: int, warmup: int, on_point=None) -> list[dict]:
+    """``forward`` / ``forward_backward`` of the reference fp32, fused fp32 and fused bf16 per point.
+
+    Args:
+        kind: ``"layer"`` (one cross layer) or ``"stack"`` (the 6-layer ``target`` stack).
+        on_point: called with the list so far after every point (the caller saves the record).
+    """
     out = []
-    for axis, shape in points:
-        print(f"scaling {axis}: {shape.as_dict()} ...", flush=True)
-        entry = {"axis": axis, "shape": shape.as_dict()}
-        entry["torch_fp32"] = bench_stack(
-            shape, "torch", torch.float32, device, reps, warmup, ["forward_backward"]
-        )
-        entry["triton_fp32"] = bench_stack(
-            shape, "triton", torch.float32, device, reps, warmup, ["forward_backward"]
-        )
-        entry["triton_bf16"] = bench_stack(
-            shape, "triton", torch.bfloat16, device, reps, warmup, ["forward", "forward_backward"]
-        )
-        P, D, C, Hh, B = shape.h * shape.w, shape.bins, shape.channels, shape.heads, shape.batch
-        entry["elements"] = {"B*P*D*C": B * P * D * C, "B*P*(H*C+H*D)": B * P * (Hh * C + Hh * D)}
+    for axes, shape in scaling_points(replace(HEADLINE, layers=1) if kind == "layer" else HEADLINE):
+        start = time.perf_counter()
+        entry = {"axes": axes, "shape": shape.as_dict()}
+        for backend, dtype in SCALING_RUNS:
+            make = layer_fns if kind == "layer" else stack_fns
+            try:
+                fns, leaves = make(shape, backend, DTYPES[dtype], device)
+                entry[f"{backend}_{dtype}"] = _measure_all(
+                    fns, SCALING_MEASURES, leaves, device, reps, warmup
+                )
+            except torch.OutOfMemoryError as error:  # building the inputs ran out of memory
+                message = str(error).splitlines()[0]
+                entry[f"{backend}_{dtype}"] = {m: {"error": "out of memory", "message": message} for m in SCALING_MEASURES}  # fmt: skip
+            except Exception as error:  # noqa: BLE001 -- a broken run is recorded; the sweep goes on
+                traceback.print_exc()
+                message = f"{type(error).__name__}: {error}".splitlines()[0]
+                entry[f"{backend}_{dtype}"] = {m: {"error": message} for m in SCALING_MEASURES}
+            fns = leaves = None
+            _free(device)
+        P, D, C, H, B = shape.h * shape.w, shape.bins, shape.channels, shape.heads, shape.batch
+        entry["elements"] = {"B*P*D*C": B * P * D * C, "B*P*(H*C+H*D)": B * P * (H * C + H * D)}
+        entry["seconds"] = round(time.perf_counter() - start, 1)
         out.append(entry)
+        print(f"scaling {kind} {'/'.join(axes):<11} P={P:<6} D={D:<4} B={B}: {entry['seconds']}s", flush=True)
+        if on_point is not None:
+            on_point(out)
     return out
 
 
-def _compiled_stats(kernel) -> list[dict]:
-    """ptxas registers / spills of every compiled variant of a Triton kernel (best effort)."""
+# --------------------------------------------------------------------------- memory models
+
+
+def _lstsq_slope(xs: list[float], ys: list[float]) -> float | None:
+    """Least-squares slope of ``ys`` on ``xs`` (with intercept); None for fewer than two points."""
+    if len(xs) < 2:
+        return None
+    mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+    sxx = sum((x - mx) ** 2 for x in xs)
+    return None if sxx == 0 else sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sxx
+
+
+def _log_log_slope(points: list[dict], x: str, y: str) -> float | None:
+    slope = _lstsq_slope([math.log(p[x]) for p in points], [math.log(p[y]) for p in points])
+    return None if slope is None else round(slope, 3)
+
+
+def _model_fit(measured: list[float], model: list[float]) -> dict:
+    """``measured ≈ factor · model`` through the origin: factor, relative RMS residual, ratios."""
+    factor = sum(m * y for m, y in zip(model, measured)) / sum(m * m for m in model)
+    residual = math.sqrt(sum(((y - factor * m) / y) ** 2 for m, y in zip(model, measured)) / len(measured))
+    ratio = [y / m for m, y in zip(model, measured)]
+    return {
+        "factor": round(factor, 4),
+        "relative_rms_residual": round(residual, 4),
+        "ratio_min": round(min(ratio), 4),
+        "ratio_max": round(max(ratio), 4),
+        "ratio_spread": round(max(ratio) / min(ratio), 3),  # 1.0: measured ∝ model exactly
+    }
+
+
+MEMORY_MODELS = {"per_pixel_state": "B*P*(H*C+H*D)*bytes", "candidate_volume": "B*P*D*C*bytes"}
+
+
+def memory_fit(entries: list[dict]) -> dict:
+    """Measured fused peak memory against ``B·P·(H·C+H·D)·bytes`` and ``B·P·D·C·bytes``.
+
+    For each fused run and measure over every scaling point that ran: the per-point ratios, a
+    fit through the origin per model, and the log-log exponent of the peak along the D axis next
+    to each model's (the claim of DESIGN §5: the peak follows the first, not the second). The
+    reference fp32 is fitted too, as the control that does hold a candidate volume.
+    """
+    out = {"models": MEMORY_MODELS, "runs": {}}
+    for run, dtype in [("torch", "fp32"), ("triton", "fp32"), ("triton", "bf16")]:
+        element = torch.empty((), dtype=DTYPES[dtype]).element_size()
+        for measure_name in SCALING_MEASURES:
+            points = []
+            for e in entries:
+                peak = e.get(f"{run}_{dtype}", {}).get(measure_name, {}).get("peak_bytes")
+                if not peak or peak <= 0:
+                    continue  # out of memory, or not measured
+                s = e["shape"]
+                B, P, D, C, H = s["batch"], s["P"], s["bins"], s["channels"], s["heads"]
+                points.append({
+                    "axes": e["axes"], "P": P, "D": D, "B": B, "peak_bytes": peak,
+                    "per_pixel_state": B * P * (H * C + H * D) * element,
+                    "candidate_volume": B * P * D * C * element,
+                })  # fmt: skip
+            if not points:
+                continue
+            measured = [p["peak_bytes"] for p in points]
+            result = {"bytes_per_element": element, "points": len(points)}
+            for model in MEMORY_MODELS:
+                result[model] = _model_fit(measured, [p[model] for p in points])
+            d_axis = sorted((p for p in points if "D" in p["axes"]), key=lambda p: p["D"])
+            if len(d_axis) >= 2:
+                result["exponent_along_D"] = {
+                    key: _log_log_slope(d_axis, "D", key) for key in ("peak_bytes", *MEMORY_MODELS)
+                }
+                result["exponent_along_D"]["measured"] = result["exponent_along_D"].pop("peak_bytes")
+            fits = {model: result[model]["relative_rms_residual"] for model in MEMORY_MODELS}
+            result["better_model"] = min(fits, key=fits.get)
+            result["per_point"] = [
+                {k: p[k] for k in ("axes", "P", "D", "B", "peak_bytes")}
+                | {f"ratio_{m}": round(p["peak_bytes"] / p[m], 4) for m in MEMORY_MODELS}
+                for p in points
+            ]
+            out["runs"][f"{run}_{dtype}_{measure_name}"] = result
+    return out
+
+
+# --------------------------------------------------------------------------- profile and kernels
+
+
+def _device_us(event, self_only: bool) -> float:
+    """Device time of a profiler event average in µs (the attribute name changed across torch versions)."""
+    names = (
+        ("self_device_time_total", "self_cuda_time_total")
+        if self_only
+        else ("device_time_total", "cuda_time_total")
+    )
+    for name in names:
+        value = getattr(event, name, None)
+        if value is not None:
+            return float(value)
+    return 0.0
+
+
+def profile_stack(device, top: int = 12) -> dict:
+    """Device time per custom op and the top kernels of one fused forward+backward of the stack."""
+    from torch.profiler import ProfilerActivity, profile
+
+    out = {"shape": HEADLINE.as_dict(), "layers": HEADLINE.layers}
+    for dname, dtype in DTYPES.items():
+        fns, leaves = stack_fns(HEADLINE, "triton", dtype, device)
+        for _ in range(2):  # compile and warm up
+            fns["forward_backward"]()
+            for leaf in leaves:
+                leaf.grad = None
+        torch.cuda.synchronize()
+        with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+            fns["forward_backward"]()
+            torch.cuda.synchronize()
+        events = prof.key_averages()
+        ops = {
+            e.key: {
+                "calls": e.count,
+                "device_ms_total": round(_device_us(e, False) / 1e3, 4),
+                "device_ms_per_call": round(_device_us(e, False) / 1e3 / max(e.count, 1), 4),
+            }
+            for e in events
+            if e.key.startswith("depthformer::")
+        }
+        kernels_ = sorted(events, key=lambda e: _device_us(e, True), reverse=True)
+        out[dname] = {
+            "total_device_ms": round(sum(_device_us(e, True) for e in events) / 1e3, 3),
+            "custom_ops": ops,
+            "top_kernels": [
+                {
+                    "name": e.key[:160],
+                    "calls": e.count,
+                    "self_device_ms_total": round(_device_us(e, True) / 1e3, 4),
+                }
+                for e in kernels_[:top]
+                if _device_us(e, True) > 0
+            ],
+        }
+        del fns, leaves, prof
+        _free(device)
+    return out
+
+
+def _compiled_stats() -> list[dict]:
+    """ptxas registers / spills of every compiled variant of every Triton kernel in ``depthformer.kernels``."""
+    import importlib
+    import pkgutil
+
+    import depthformer.kernels as package
+    from triton.runtime.jit import JITFunction
+
     stats = []
-    caches = getattr(kernel, "device_caches", None)
-    try:
-        tables = [entry[0] for entry in caches.values()] if caches else [getattr(kernel, "cache", {})]
-        for table in tables:
-            for compiled in table.values() if isinstance(table, dict) else []:
-                compiled = compiled if hasattr(compiled, "n_regs") else getattr(compiled, "kernel", compiled)
-                stats.append(
-                    {
+    for info in pkgutil.iter_modules(package.__path__):
+        module = importlib.import_module(f"{package.__name__}.{info.name}")
+        for name, obj in vars(module).items():
+            fn = obj if isinstance(obj, JITFunction) else getattr(obj, "fn", None)
+            if (
+                not isinstance(fn, JITFunction)
+                or getattr(fn, "__module__", module.__name__) != module.__name__
+            ):
+                continue
+            caches = getattr(fn, "device_caches", None) or {}
+            for entry in caches.values():
+                table = entry[0] if isinstance(entry, tuple) else entry
+                for compiled in table.values() if isinstance(table, dict) else []:
+                    compiled = (
+                        compiled if hasattr(compiled, "n_regs") else getattr(compiled, "kernel", compiled)
+                    )
+                    stats.append({
+                        "kernel": f"{info.name}.{name}",
                         "n_regs": getattr(compiled, "n_regs", None),
                         "n_spills": getattr(compiled, "n_spills", None),
                         "shared": getattr(getattr(compiled, "metadata", None), "shared", None),
-                        "constants": str(getattr(getattr(compiled, "src", None), "constants", ""))[:300],
-                    }
-                )
-    except Exception as error:  # noqa: BLE001 -- diagnostics only, recorded in the JSON
-        stats.append({"error": f"{type(error).__name__}: {error}"})
+                        "num_warps": getattr(getattr(compiled, "metadata", None), "num_warps", None),
+                    })  # fmt: skip
     return stats
 
 
-def kernels(device, reps: int, warmup: int, sweep: bool) -> dict:
-    """One cross layer's custom ops alone (forward kernel, backward kernel) at the headline shape."""
-    from depthformer.kernels import attention_bwd, attention_fwd, launch
+def kernels(device, reps: int, warmup: int, launch_sweep: bool) -> dict:
+    """One cross layer's custom ops alone (forward, backward) at the headline shape, per dtype."""
+    from depthformer.kernels import launch
 
     from depthformer.ops import triton_backend as tb
 
@@ -194,26 +429,30 @@ def kernels(device, reps: int, warmup: int, sweep: bool) -> dict:
         def fwd(args=args):
             return tb.source_attention_fwd(*args)
 
-        def bwd(with_dattn: bool, args=args, s=s, lse=lse, ds=ds, dattn=dattn):
+        def bwd(with_dattn: bool, need_dx: bool = True, args=args, s=s, lse=lse, ds=ds, dattn=dattn):
             return tb.source_attention_bwd(
-                *args[:7], s, lse, ds, dattn if with_dattn else None, None, H, 1e-5, True
+                *args[:7], s, lse, ds, dattn if with_dattn else None, None, H, 1e-5, need_dx
             )
 
         configs = [({}, {})]
-        if sweep:
+        if launch_sweep:
             configs = [({"block_d_fwd": bd, "num_warps_fwd": nw}, {}) for bd, nw in SWEEP_FWD]
             configs += [({}, {"block_d_bwd": bd, "num_warps_bwd": nw}) for bd, nw in SWEEP_BWD]
+            configs += [({}, {"merge_taps": 1})]
         rows = []
         for fwd_cfg, bwd_cfg in configs:
             launch.OVERRIDES.clear()
             launch.OVERRIDES.update({**fwd_cfg, **bwd_cfg})
-            row = {"overrides": dict(launch.OVERRIDES), "fwd_config": str(launch.launch_config("fwd", D, C, H)),
-                   "bwd_config": str(launch.launch_config("bwd", D, C, H))}  # fmt: skip
+            row = {"overrides": dict(launch.OVERRIDES)}
+            for kernel in ("fwd", "bwd", "bwd_dattn"):
+                row[f"{kernel}_config"] = str(launch.launch_config(kernel, D, C, H, dtype))
             if fwd_cfg or not bwd_cfg:
                 row["forward"] = measure(fwd, device, reps, warmup)
             if bwd_cfg or not fwd_cfg:
                 row["backward"] = measure(lambda: bwd(False), device, reps, warmup)
                 row["backward_with_dattn"] = measure(lambda: bwd(True), device, reps, warmup)
+                # Without the context gradient: no dX, no scatter; the difference is their cost.
+                row["backward_no_dx"] = measure(lambda: bwd(False, False), device, reps, warmup)
             rows.append(row)
         launch.OVERRIDES.clear()
         element = torch.empty((), dtype=dtype).element_size()
@@ -222,57 +461,80 @@ def kernels(device, reps: int, warmup: int, sweep: bool) -> dict:
             "candidates": candidates,
             "gathered_bytes_per_sweep": candidates * 4 * C * element,  # 4 bilinear taps × C channels
             "atomics_per_backward": candidates * 4 * C,  # fp32 atomic adds into the context gradient
-            "sweeps": {"forward": 1, "backward": 1, "backward_with_dattn": 2},
+            "sweeps": {"forward": 1, "backward": 1, "backward_with_dattn": 2, "backward_no_dx": 1},
         }
         for row in rows:
-            for name in ("forward", "backward", "backward_with_dattn"):
+            for name in ("forward", "backward", "backward_with_dattn", "backward_no_dx"):
                 ms = row.get(name, {}).get("median_ms")
                 if ms:
                     sweeps = traffic["sweeps"][name]
                     row[name]["gather_GBps"] = round(
                         sweeps * traffic["gathered_bytes_per_sweep"] / ms / 1e6, 1
                     )
-                    if name != "forward":
+                    if name not in ("forward", "backward_no_dx"):
                         row[name]["Gatomics_per_s"] = round(traffic["atomics_per_backward"] / ms / 1e6, 2)
         out[dname] = {"traffic": traffic, "runs": rows}
-    out["compiled"] = {
-        "forward": _compiled_stats(attention_fwd.epipolar_attention_fwd_kernel),
-        "backward": _compiled_stats(attention_bwd.epipolar_attention_bwd_kernel),
-    }
+        del source, q, w_key, c, args, s, attn, lse, ds, dattn
+        _free(device)
+    try:
+        out["compiled"] = _compiled_stats()
+    except Exception as error:  # noqa: BLE001 -- diagnostics only, recorded in the JSON
+        out["compiled"] = {"error": f"{type(error).__name__}: {error}".splitlines()[0]}
     return out
 
 
+# --------------------------------------------------------------------------- output
+
+
+def _cell(m: dict) -> str:
+    if "median_ms" in m:
+        mib = "-" if m.get("peak_mib") is None else f"{m['peak_mib']:.1f}"
+        return f"{m['median_ms']:9.2f} ms {mib:>7} MiB"
+    return f"{'OOM' if m.get('error') == 'out of memory' else m.get('error', '-'):>20}"
+
+
 def format_table(record: dict) -> str:
-    lines = ["6-layer stack (self_attention='target'), 640x192, D=128, C=128, 8 heads, B=1"]
-    lines.append(f"{'run':<14}{'forward':>22}{'forward+backward':>24}{'inference':>22}")
-    for name, run in record["headline"]["runs"].items():
-        cells = []
-        for measure_name in ("forward", "forward_backward", "inference"):
-            m = run.get(measure_name, {})
-            cells.append(
-                f"{m['median_ms']:9.2f} ms {m['peak_mib']:7.1f} MiB"
-                if "median_ms" in m
-                else f"{m.get('error', '-'):>20}"
+    lines = []
+    if "runs" in record.get("headline", {}):
+        lines.append("6-layer stack (self_attention='target'), 640x192, D=128, C=128, 8 heads, B=1")
+        lines.append(f"{'run':<14}{'forward':>23}{'forward+backward':>23}{'inference':>23}")
+        for name, run in record["headline"]["runs"].items():
+            cells = [_cell(run.get(m, run)) for m in ("forward", "forward_backward", "inference")]
+            lines.append(f"{name:<14}" + "".join(f"{c:>23}" for c in cells))
+        for name, r in record["headline"]["vs_reference_fp32"].items():
+            parts = [f"{k}: {v['speedup']}x faster, {v['memory_ratio']}x less memory" for k, v in r.items()]
+            lines.append(f"{name} vs torch_fp32: " + "; ".join(parts))
+    for dname, prof in (record.get("profile") or {}).items():
+        if isinstance(prof, dict) and "custom_ops" in prof:
+            parts = [
+                f"{k.split('::')[-1]} {v['device_ms_per_call']:.3f} ms x{v['calls']}"
+                for k, v in prof["custom_ops"].items()
+            ]
+            lines.append(f"profile {dname} (per call): " + ", ".join(parts))
+    for kind in ("layer", "stack"):
+        for entry in record.get("scaling", {}).get(kind, []):
+            s = entry["shape"]
+            cells = []
+            for key in ("torch_fp32", "triton_fp32", "triton_bf16"):
+                fb = entry.get(key, {}).get("forward_backward", {})
+                cells.append(f"{key} {_cell(fb).strip()}")
+            lines.append(
+                f"{kind} fwd+bwd {'/'.join(entry['axes']):<11} P={s['P']:<6} D={s['bins']:<4} B={s['batch']}: "
+                + " | ".join(cells)
             )
-        lines.append(f"{name:<14}" + "".join(f"{c:>23}" for c in cells))
-    for name, r in record["headline"]["vs_reference_fp32"].items():
-        parts = [f"{k}: {v['speedup']}x faster, {v['memory_ratio']}x less memory" for k, v in r.items()]
-        lines.append(f"{name} vs torch_fp32: " + "; ".join(parts))
-    for entry in record.get("scaling", []):
-        s = entry["shape"]
-        cells = []
-        for key in ("torch_fp32", "triton_fp32", "triton_bf16"):
-            m = entry[key].get("forward_backward", {})
-            cells.append(
-                f"{key} {m['median_ms']:.2f} ms / {m['peak_mib']:.0f} MiB"
-                if "median_ms" in m
-                else f"{key} {m.get('error')}"
-            )
+    for name, fit in (record.get("memory_fit") or {}).get("runs", {}).items():
+        if not name.startswith("triton"):
+            continue
+        exp = fit.get("exponent_along_D", {})
         lines.append(
-            f"scaling {entry['axis']:<5} P={s['P']:<6} D={s['bins']:<4} B={s['batch']}: " + " | ".join(cells)
+            f"memory fit {name}: per-pixel-state ratio {fit['per_pixel_state']['ratio_min']}-"
+            f"{fit['per_pixel_state']['ratio_max']} (rms {fit['per_pixel_state']['relative_rms_residual']}), "
+            f"volume ratio {fit['candidate_volume']['ratio_min']}-{fit['candidate_volume']['ratio_max']} "
+            f"(rms {fit['candidate_volume']['relative_rms_residual']}); exponent in D: measured "
+            f"{exp.get('measured')}, models {exp.get('per_pixel_state')} / {exp.get('candidate_volume')}"
         )
     for dname in DTYPES:
-        for row in record["kernels"].get(dname, {}).get("runs", []):
+        for row in (record.get("kernels") or {}).get(dname, {}).get("runs", []):
             parts = [
                 f"{k} {row[k]['median_ms']:.3f} ms"
                 for k in ("forward", "backward", "backward_with_dattn")
@@ -282,7 +544,16 @@ def format_table(record: dict) -> str:
     return "\n".join(lines)  # fmt: skip
 
 
-def plot(record: dict, path: Path) -> str | None:
+def _positive(values):
+    """Values with None / non-positive (OOM, not measured) replaced by NaN (a gap in the line)."""
+    return [v if isinstance(v, (int, float)) and v > 0 else float("nan") for v in values]
+
+
+def plot(entries: list[dict], title: str, path: Path) -> str | None:
+    """Time and peak memory against P, D and the batch (log-log); gaps and "OOM" where a run failed.
+
+    Returns the path written, or None without matplotlib or without any measured point.
+    """
     try:
         import matplotlib
 
@@ -290,37 +561,116 @@ def plot(record: dict, path: Path) -> str | None:
         import matplotlib.pyplot as plt
     except ImportError:
         return None
-    fig, axes = plt.subplots(2, 3, figsize=(13, 7))
+    if not entries:
+        return None
+    fig, axes = plt.subplots(2, 3, figsize=(14, 7.5), squeeze=False)
+    colors = {"torch_fp32": "C0", "triton_fp32": "C1", "triton_bf16": "C2"}
+    styles = {"forward_backward": "o-", "forward": "s--"}
+    legend = {}
     for col, axis in enumerate(("P", "D", "batch")):
-        entries = [e for e in record.get("scaling", []) if e["axis"] == axis]
-        xs = [e["shape"][{"P": "P", "D": "bins", "batch": "batch"}[axis]] for e in entries]
-        for key in ("torch_fp32", "triton_fp32", "triton_bf16"):
-            ms = [e[key].get("forward_backward", {}).get("median_ms") for e in entries]
-            mib = [e[key].get("forward_backward", {}).get("peak_mib") for e in entries]
-            axes[0, col].plot(xs, ms, "o-", label=key)
-            axes[1, col].plot(xs, mib, "o-", label=key)
-        axes[0, col].set(title=f"forward+backward vs {axis}", ylabel="ms", xscale="log", yscale="log")
-        axes[1, col].set(xlabel=axis, ylabel="peak MiB", xscale="log", yscale="log")
-    axes[0, 0].legend()
-    fig.suptitle(f"epipolar attention, 6-layer 'target' stack — {record['environment']['card']}")
-    fig.tight_layout()
+        on_axis = sorted(
+            (e for e in entries if axis in e["axes"]), key=lambda e: e["shape"][AXIS_FIELD[axis]]
+        )
+        xs = [e["shape"][AXIS_FIELD[axis]] for e in on_axis]
+        top, bottom = axes[0, col], axes[1, col]
+        drawn, failed = {"top": False, "bottom": False}, []
+        for key, color in colors.items():
+            for measure_name, style in styles.items():
+                cells = [e.get(key, {}).get(measure_name, {}) for e in on_axis]
+                label = f"{key} {measure_name.replace('_', '+')}"
+                failed += [f"{label} at {x}: {c['error']}" for x, c in zip(xs, cells) if "error" in c]
+                for ax, field, where in ((top, "median_ms", "top"), (bottom, "peak_mib", "bottom")):
+                    values = _positive([c.get(field) for c in cells])
+                    if not all(math.isnan(v) for v in values):  # a line with no point is left out
+                        (line,) = ax.plot(xs, values, style, color=color, label=label)
+                        legend.setdefault(label, line)
+                        drawn[where] = True
+        top.set(title=f"vs {axis}", ylabel="median ms")
+        bottom.set(xlabel="P (pixels of the matching grid)" if axis == "P" else AXIS_FIELD[axis],
+                   ylabel="peak MiB above inputs")  # fmt: skip
+        if failed:
+            top.text(
+                0.02, 0.02, "\n".join(failed), transform=top.transAxes, fontsize=7, color="red", va="bottom"
+            )
+        for ax, where in ((top, "top"), (bottom, "bottom")):
+            if drawn[where]:  # a log axis needs positive data (an empty one raises in tight_layout)
+                ax.set_xscale("log", base=2)
+                ax.set_yscale("log")
+                ax.grid(True, which="both", alpha=0.3)
+            else:
+                ax.text(0.5, 0.5, "no measured point", ha="center", va="center", transform=ax.transAxes)
+    if legend:
+        fig.legend(list(legend.values()), list(legend), loc="lower center", ncol=3, fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.08, 1, 0.96))
     fig.savefig(path, dpi=110)
+    plt.close(fig)
     return str(path)
+
+
+def _plots(record: dict, json_path: Path) -> dict:
+    """The scaling plots; a plotting failure is recorded, never fatal (the numbers are in the JSON)."""
+    plots = {}
+    card = record["environment"]["card"]
+    for kind, suffix, what in (
+        ("layer", "", "one cross layer"),
+        ("stack", "_stack", "6-layer 'target' stack"),
+    ):
+        entries = record.get("scaling", {}).get(kind)
+        if not entries:
+            continue
+        path = json_path.with_name(json_path.stem + suffix + ".png")
+        try:
+            plots[kind] = plot(entries, f"epipolar attention, {what} - {card}", path)
+        except Exception as error:  # noqa: BLE001
+            traceback.print_exc()
+            plots[kind] = {"error": f"{type(error).__name__}: {error}".splitlines()[0]}
+    return plots
+
+
+def _save(record: dict, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=2) + "\n")
+    os.replace(tmp, path)
 
 
 def parse_args(argv):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reps", type=int, default=10, help="at least this many timed calls per measure")
     parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--no-scaling", action="store_true", help="skip the P / D / batch scaling")
     parser.add_argument(
-        "--sweep", action="store_true", help="time a few launch configurations of the kernels"
+        "--sweep", choices=("none", "quick", "full"), default="quick",
+        help="scaling sweep: none; quick = one cross layer (default); full = also the 6-layer stack",
+    )  # fmt: skip
+    parser.add_argument("--sweep-reps", type=int, default=5, help="timed calls per measure in the sweep")
+    parser.add_argument("--no-scaling", action="store_true", help="same as --sweep none")
+    parser.add_argument("--skip", nargs="+", default=[], choices=("headline", "profile", "kernels"),
+                        help="sections to leave out")  # fmt: skip
+    parser.add_argument(
+        "--launch-sweep", action="store_true", help="time a few launch configurations of the kernels"
     )
     parser.add_argument(
         "--out", type=Path, default=None, help="JSON path (default: see the module docstring)"
     )
     parser.add_argument("--commit", default=None, help="commit SHA to record when the checkout has no .git")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if args.no_scaling:
+        args.sweep = "none"
+    return args
+
+
+def _section(record: dict, name: str, path: Path, fn) -> None:
+    """Run one section into ``record[name]``; an exception is recorded and the run goes on."""
+    start = time.perf_counter()
+    print(f"== {name} ...", flush=True)
+    try:
+        record[name] = fn()
+    except Exception as error:  # noqa: BLE001 -- one broken section must not cost the others
+        traceback.print_exc()
+        record[name] = {"error": f"{type(error).__name__}: {error}".splitlines()[0]}
+    record["seconds"][name] = round(time.perf_counter() - start, 1)
+    _save(record, path)
+    print(f"== {name}: {record['seconds'][name]}s", flush=True)
 
 
 def main(argv=None) -> dict:
@@ -331,23 +681,61 @@ def main(argv=None) -> dict:
     torch.backends.cuda.matmul.allow_tf32 = False  # the fp32 reference is exact fp32
     torch.backends.cudnn.allow_tf32 = False
     env = environment(device, args.commit)
+    out_dir = Path(os.environ["OUT"]) if os.environ.get("OUT") else REPO / "benchmarks" / "results"
+    path = args.out or out_dir / f"attention_{card_slug(env['card'])}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
     record = {
         "benchmark": "bench_attention",
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "environment": env,
+        "tf32": False,
         "timing": "triton.testing.do_bench median; memory: max_memory_allocated above the inputs",
-        "headline": headline(device, args.reps, args.warmup),
-    }
-    record["kernels"] = kernels(device, args.reps, args.warmup, args.sweep)
-    if not args.no_scaling:
-        record["scaling"] = scaling(device, max(3, args.reps // 2), 1)
-    out_dir = Path(os.environ["OUT"]) if os.environ.get("OUT") else REPO / "benchmarks" / "results"
-    path = args.out or out_dir / f"attention_{card_slug(env['card'])}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    record["plot"] = plot(record, path.with_suffix(".png"))
-    path.write_text(json.dumps(record, indent=2))
+        "options": {"reps": args.reps, "warmup": args.warmup, "sweep": args.sweep, "sweep_reps": args.sweep_reps,
+                    "launch_sweep": args.launch_sweep, "skip": args.skip},
+        "complete": False,
+        "seconds": {},
+    }  # fmt: skip
+    start = time.perf_counter()
+    if "headline" not in args.skip:
+        _section(record, "headline", path, lambda: headline(device, args.reps, args.warmup))
+    if "profile" not in args.skip:
+        _section(record, "profile", path, lambda: profile_stack(device))
+    if "kernels" not in args.skip:
+        _section(record, "kernels", path, lambda: kernels(device, args.reps, args.warmup, args.launch_sweep))
+    if args.sweep != "none":
+        record["scaling"] = {}
+        for kind in ("layer", "stack") if args.sweep == "full" else ("layer",):
+            sweep_start = time.perf_counter()
+            print(f"== scaling {kind} ...", flush=True)
+
+            def save_partial(points, kind=kind):
+                record["scaling"][kind] = points
+                _save(record, path)
+
+            try:
+                record["scaling"][kind] = scaling(kind, device, args.sweep_reps, 1, save_partial)
+            except Exception as error:  # noqa: BLE001 -- the points so far are already saved
+                traceback.print_exc()
+                record["scaling"][f"{kind}_error"] = f"{type(error).__name__}: {error}".splitlines()[0]
+            record["seconds"][f"scaling_{kind}"] = round(time.perf_counter() - sweep_start, 1)
+            _save(record, path)
+            print(f"== scaling {kind}: {record['seconds'][f'scaling_{kind}']}s", flush=True)
+        if record["scaling"].get("layer"):
+            try:
+                record["memory_fit"] = memory_fit(record["scaling"]["layer"])
+            except Exception as error:  # noqa: BLE001
+                traceback.print_exc()
+                record["memory_fit"] = {"error": f"{type(error).__name__}: {error}".splitlines()[0]}
+    record["plots"] = _plots(record, path)
+    record["seconds"]["total"] = round(time.perf_counter() - start, 1)
+    record["complete"] = True
+    _save(record, path)
     print(format_table(record))
-    print(f"wrote {path}" + (f" and {record['plot']}" if record["plot"] else " (no matplotlib: no plot)"))
+    written = [str(p) for p in record["plots"].values() if isinstance(p, str)]
+    print(
+        f"wrote {path}"
+        + (f" and {', '.join(written)}" if written else " (no plot: matplotlib missing or no sweep)")
+    )
     return record
 
 

@@ -63,19 +63,27 @@ OVERRIDES: dict[str, int | str] = {}
 
 
 def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = torch.float32) -> LaunchConfig:
-    """Tile sizes of ``kernel`` (``"fwd"`` or ``"bwd"``) for D bins, C channels, H heads.
+    """Tile sizes of ``kernel`` for D bins, C channels, H heads.
 
-    Defaults (C = 128, H = 8): 32-bin tiles and 8 warps for both kernels; the tile (32, 128)
-    fp32 is 16 registers per thread, ``q̃``, ``ds``, ``dq̃`` (16, 128) 8 each. Pipelining
+    ``kernel``: ``"fwd"``, ``"bwd"`` or ``"bwd_dattn"`` (the backward with the extra sweep for
+    the attention's own gradient, which only the last layer gets).
+
+    Defaults from a sweep of the headline shape (C = 128, H = 8, D = 128, P = 7680) on an H200
+    with Triton 3.6 (benchmarks/results/): 4 warps everywhere (8 were slower in every kernel);
+    forward 64-bin tiles (1.94 ms fp32, 0.84 ms bf16 per layer; 16-bin 2.16 / 1.08);
+    backward 32-bin tiles (4.78 / 2.12 ms; 64-bin spills to local memory in fp32: 38.8 ms);
+    the backward with ``dattn`` 16-bin tiles (6.90 ms fp32 vs 11.4 at 32). Tiles scale down
+    as C grows so a tile stays at the same number of elements. Pipelining
     (``num_stages > 1``) buffers the four gathers in shared memory, so it is off.
     """
     block_c = max(MIN_DOT, triton.next_power_of_2(C))
     block_h = max(MIN_DOT, triton.next_power_of_2(H))
-    budget = 4096  # tile elements (BLOCK_D × BLOCK_C)
-    block_d = int(OVERRIDES.get(f"block_d_{kernel}") or min(max(budget // block_c, MIN_DOT), 64))
+    budget = {"fwd": 8192, "bwd": 4096, "bwd_dattn": 2048}[kernel]  # tile elements (BLOCK_D × BLOCK_C)
+    key = "bwd" if kernel == "bwd_dattn" else kernel
+    block_d = int(OVERRIDES.get(f"block_d_{key}") or min(max(budget // block_c, MIN_DOT), 64))
     block_d = max(MIN_DOT, min(block_d, triton.next_power_of_2(D)))
     num_dblk = triton.next_power_of_2(triton.cdiv(D, block_d))
-    num_warps = int(OVERRIDES.get(f"num_warps_{kernel}") or (8 if block_c >= 128 else 4))
+    num_warps = int(OVERRIDES.get(f"num_warps_{key}") or (8 if block_c >= 256 else 4))
     num_stages = int(OVERRIDES.get("num_stages") or 1)
     precision = str(OVERRIDES.get("precision") or ("ieee" if storage == torch.float32 else "tf32"))
     merge_taps = bool(OVERRIDES.get("merge_taps", MERGE_TAPS_DEFAULT))
@@ -202,7 +210,7 @@ def attention_backward(
     B, P, D, C = dims["B"], dims["P"], dims["D"], dims["C"]
     H = qt.shape[2]
     storage = ops.context.dtype if isinstance(ops, SourceOperands) else ops.x.dtype
-    cfg = launch_config("bwd", D, C, H, storage)
+    cfg = launch_config("bwd" if dattn is None else "bwd_dattn", D, C, H, storage)
     device = qt.device
     dctx = dx = None
     if need_dx and dims["source"]:

@@ -46,7 +46,8 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     if depth.dim() != 4 or depth.shape[1] != 1:
         raise ValueError(f"depth: expected shape (B, 1, H, W), got {tuple(depth.shape)}")
     B, _, H, W = depth.shape
-    rays = torch.linalg.inv(K) @ pixel_grid(H, W, depth.dtype, depth.device).reshape(1, 3, H * W)
+    # inv_ex: the same inverse without inv's error check, which would sync a CUDA stream.
+    rays = torch.linalg.inv_ex(K)[0] @ pixel_grid(H, W, depth.dtype, depth.device).reshape(1, 3, H * W)
     return (rays * depth.reshape(B, 1, H * W)).reshape(B, 3, H, W)
 
 

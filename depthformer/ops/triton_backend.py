@@ -64,7 +64,7 @@ def _geometry(K: Tensor, T_ctx_tgt: Tensor) -> Tensor:
     """(B, 30) fp32 rows ``K⁻¹ | T[:3, :4] | K``, inverted like the reference (fp32)."""
     B = K.shape[0]
     K32 = K.detach().to(torch.float32)
-    K_inv = torch.linalg.inv(K32)
+    K_inv = torch.linalg.inv_ex(K32)[0]  # as the reference; no error check, so no stream sync
     T34 = T_ctx_tgt.detach().to(torch.float32)[:, :3, :4]
     return torch.cat([K_inv.reshape(B, 9), T34.reshape(B, 12), K32.reshape(B, 9)], dim=1).contiguous()
 

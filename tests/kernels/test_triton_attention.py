@@ -1,8 +1,9 @@
 """The Triton backend of the epipolar cross-attention against the reference (DESIGN §5).
 
 Runs on the CPU interpreter (``TRITON_INTERPRET=1``, set by ``tests/conftest.py``) at tiny odd
-shapes, and at the full default shape on a GPU when there is one. The interpreter costs tens
-of milliseconds per program (one program per target pixel), so the CPU shapes stay tiny.
+shapes (and on a GPU when there is one); ``test_triton_gpu.py`` covers the full default shape
+on a GPU. The interpreter costs tens of milliseconds per program (one program per target
+pixel), so the CPU shapes stay tiny.
 """
 
 from __future__ import annotations
@@ -488,31 +489,3 @@ def test_transformer_end_to_end(mode):
     for name, grad in want[2].items():
         scale = max(float(grad.abs().max()), floor)
         assert float((got[2][name] - grad).abs().max()) <= TOL["fp32"] * scale, name
-
-
-# --- GPU: the full default shape ------------------------------------------------------------
-
-
-@pytest.mark.gpu
-@pytest.mark.skipif(not CUDA, reason="needs a CUDA GPU")
-@pytest.mark.parametrize("dtype", ["fp32", "bf16"])
-def test_full_default_shape_on_gpu(dtype):
-    g = torch.Generator().manual_seed(13)
-    B, C, H, D, h, w = 1, 128, 8, 128, 48, 160
-    source = make_source(B, C, h, w, D, g)
-    t = torch.randn(B, h * w, C, generator=g).to(DEVICE)
-    params = random_params(C, H, g)
-    weights = upstream(B, h * w, C, D, g)
-    if dtype == "fp32":
-        got = run_layer("triton", t, source, params, weights, noncontiguous=True)
-        want = run_layer("torch", t, source, params, weights)
-        assert_matches(got, want, TOL["fp32"], "default shape fp32")
-        return
-    bf = torch.bfloat16
-    rounded = EpipolarSource(source.context.to(bf).float(), source.K, source.T_ctx_tgt, source.depth_bins)
-    params_bf = replace(params, **{n: getattr(params, n).to(bf) for n in PARAM_NAMES})
-    params_rounded = replace(params, **{n: getattr(params_bf, n).float() for n in PARAM_NAMES})
-    bf_source = EpipolarSource(source.context.to(bf), source.K, source.T_ctx_tgt, source.depth_bins)
-    got = run_layer("triton", t.to(bf), bf_source, params_bf, weights, dtype=bf)
-    want = run_layer("torch", t.to(bf).float(), rounded, params_rounded, weights)
-    assert_matches(got, want, TOL["bf16"], "default shape bf16", param_tol=TOL["bf16_param"])

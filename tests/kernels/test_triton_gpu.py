@@ -1,0 +1,129 @@
+"""The Triton backend against the reference on a CUDA GPU (issue 6, DESIGN §5).
+
+The cases, the comparison and the tolerances are those of ``benchmarks/gpu_check_attention.py``,
+defined once in ``benchmarks/attention_cases.py``: the full default shape (B=1, C=128, 8 heads,
+D=128, 48×160), batch 2 and 3 with a different pose per sample, out-of-view and behind-camera
+candidates, a sample with no valid candidate (its tokens must pass through exactly),
+non-contiguous inputs, a ``CandidateVolume``; forward and every gradient, fp32 (TF32 off, 1e-4)
+and bf16 (against the fp32 reference on the same bf16-rounded inputs, 5e-3; parameter
+gradients 1e-2); and ``torch.library.opcheck`` on the four custom ops at a small shape.
+
+Skipped without a CUDA GPU, and under ``TRITON_INTERPRET`` (the CPU interpreter would take
+hours at these shapes; ``test_triton_attention.py`` covers it at tiny ones). Only
+:func:`test_cases_cover_the_edge_cases` (geometry, no kernel) runs everywhere.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+_CASES_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "attention_cases.py"
+
+
+def _load_cases():
+    """``benchmarks/attention_cases.py`` (a script folder, not a package), loaded once."""
+    if "attention_cases" not in sys.modules:
+        spec = importlib.util.spec_from_file_location("attention_cases", _CASES_PATH)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module  # dataclasses look their module up there
+        spec.loader.exec_module(module)
+    return sys.modules["attention_cases"]
+
+
+cases = _load_cases()
+
+INTERPRETED = os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
+_SKIP = (
+    "needs a CUDA GPU" if not torch.cuda.is_available()
+    else "TRITON_INTERPRET is set (the interpreter is tested at tiny shapes elsewhere)" if INTERPRETED
+    else "the triton package is not installed" if importlib.util.find_spec("triton") is None
+    else None
+)  # fmt: skip
+requires_gpu = pytest.mark.skipif(_SKIP is not None, reason=_SKIP or "")
+
+
+@pytest.fixture
+def exact_fp32():
+    """TF32 off for the test (the fp32 reference must be true fp32), restored afterwards."""
+    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = False
+    torch.backends.cudnn.allow_tf32 = False
+    yield
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
+
+
+def test_cases_cover_the_edge_cases():
+    """The cases' geometry (no kernel, runs on CPU): each exercises what its name says."""
+    by_name = cases.CASES_BY_NAME
+    default = by_name["default"]
+    assert (default.B, default.C, default.heads, default.D, default.h, default.w) == (1, 128, 8, 128, 48, 160)
+    for case in cases.CASES:
+        if case.volume:
+            continue
+        g = torch.Generator().manual_seed(0)
+        source = cases.make_source(case, "cpu", g)
+        stats = cases.candidate_stats(source)
+        if case.B > 1:  # a different pose per sample
+            T = source.T_ctx_tgt
+            assert all(not torch.equal(T[0], T[b]) for b in range(1, case.B)), case.name
+        if case.name != "default":  # behind the camera and in front but out of view, both present
+            assert stats["behind_camera_fraction"] > 0 and stats["out_of_view_fraction"] > 0, case.name
+        for b, fraction in enumerate(stats["per_sample_valid_fraction"]):
+            if b == case.all_invalid:
+                assert fraction == 0.0, f"{case.name}: sample {b} should have no valid candidate"
+            else:
+                assert fraction > 0.2, f"{case.name}: sample {b} valid fraction {fraction}"
+    assert any(c.all_invalid is not None for c in cases.CASES)
+    assert any(c.noncontiguous for c in cases.CASES) and any(c.volume for c in cases.CASES)
+    assert any(c.B == 3 and c.all_invalid is None for c in cases.CASES)
+
+
+@pytest.mark.gpu
+@requires_gpu
+@pytest.mark.parametrize("dtype", ["fp32", "bf16"])
+@pytest.mark.parametrize("case", cases.CASES, ids=lambda c: c.name)
+def test_triton_matches_reference(case, dtype, exact_fp32):
+    result = cases.parity(case, dtype, "cuda")
+    errors, limits = result["max_rel_err"], result["limits"]
+    bad = {k: (f"{errors[k]:.2e}", limits[k]) for k in errors if not errors[k] <= limits[k]}
+    assert not bad, f"{case.name} {dtype}: relative errors (error, limit) above the limits: {bad}"
+    if case.all_invalid is not None:
+        checks = result["stats"]["all_invalid_sample"]
+        # First that the sample really has no valid candidate in the reference, then exactness.
+        assert checks["reference_valid_fraction"] == 0.0, checks
+        assert checks["t_out_equals_t"], "the all-invalid sample's tokens must pass through exactly"
+        assert checks["attn_zero"] and checks["logits_zero"], checks
+        assert checks["d_features_zero"], checks
+
+
+@pytest.fixture(scope="module")
+def opcheck_inputs():
+    return cases.opcheck_inputs("cuda")
+
+
+_OPCHECK_UTILS = [
+    *cases.OPCHECK_UTILS,
+    *(pytest.param(u, marks=pytest.mark.slow) for u in cases.OPCHECK_SLOW_UTILS),
+]
+_OPS = [
+    "epipolar_source_attention_fwd",
+    "candidate_volume_attention_fwd",
+    "epipolar_source_attention_bwd",
+    "candidate_volume_attention_bwd",
+]
+
+
+@pytest.mark.gpu
+@requires_gpu
+@pytest.mark.parametrize("util", _OPCHECK_UTILS)
+@pytest.mark.parametrize("op_name", _OPS)
+def test_opcheck(op_name, util, opcheck_inputs):
+    assert set(opcheck_inputs) == set(_OPS)
+    op, args = opcheck_inputs[op_name]
+    torch.library.opcheck(op, args, test_utils=(util,))
