@@ -32,6 +32,9 @@ class SyntheticDataConfig:
     val_seeds: tuple[int, ...] = (1000,)
     frames_per_sequence: int = 24
     num_boxes: int = 6
+    # Folder of rendered sequences shared between runs and processes ("" = render in memory
+    # every time); see depthformer.data.synthetic_cache.
+    cache_dir: str = ""
 
 
 @dataclass(frozen=True)
@@ -106,6 +109,9 @@ class TrainConfig:
     lr_gamma: float = 0.5
     epochs: int = 50
     max_steps: int | None = None
+    # Wall-clock budget of the training loop in minutes: stop at the step boundary where the
+    # next step would end past it (None = no budget).
+    max_minutes: float | None = None
     freeze_last_epochs: int = 5
     matching_augmentation: float = 0.0
     precision: Literal["fp32", "bf16"] = "fp32"

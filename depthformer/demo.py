@@ -13,6 +13,7 @@ import time
 from importlib import resources
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
@@ -20,7 +21,7 @@ from torch.utils.data import DataLoader
 from depthformer.config import Config, load_config
 from depthformer.data.batch import collate_frames
 from depthformer.data.factory import build_dataset
-from depthformer.evaluation.evaluate import EvaluationResult, evaluate_model, output_depths
+from depthformer.evaluation.evaluate import EvaluationResult, evaluate_model, predict_all_outputs
 from depthformer.evaluation.protocol import eval_preset
 from depthformer.models.depthformer import DepthFormer
 from depthformer.training.checkpoint import git_commit
@@ -30,6 +31,8 @@ from depthformer.viz.colormap import colorize_depth, write_png
 logger = logging.getLogger(__name__)
 
 PANEL_OUTPUTS = ("decoded_s0", "high_response", "teacher")
+# Ground truth with fewer valid pixels than this fraction (projected LiDAR) is dilated for display.
+SPARSE_GT_FRACTION = 0.5
 
 
 def tiny_config_path() -> Path:
@@ -37,28 +40,59 @@ def tiny_config_path() -> Path:
     return Path(str(resources.files("depthformer.configs") / "tiny.yaml"))
 
 
-def _panel(batch_index: int, image: torch.Tensor, gt: np.ndarray, depths: dict[str, torch.Tensor]) -> np.ndarray:
-    """(rows·H, W, 3) uint8: the image, the ground truth, then each output, stacked vertically."""
+def _visible_ground_truth(gt: np.ndarray, radius: int = 2) -> np.ndarray:
+    """(H, W) ground truth for display: a sparse map (LiDAR points) is dilated by ``radius``
+    pixels, the nearest point winning; a dense map is returned as is. Metres, 0 = invalid."""
+    valid = gt > 0
+    if valid.mean() >= SPARSE_GT_FRACTION:
+        return gt
+    inverse = np.where(valid, 1.0 / np.maximum(gt, 1e-6), 0.0).astype(np.float32)
+    inverse = cv2.dilate(inverse, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
+    return np.where(inverse > 0, 1.0 / np.maximum(inverse, 1e-12), 0.0).astype(np.float32)
+
+
+def _panel(
+    batch_index: int, image: torch.Tensor, gt: np.ndarray, depths: dict[str, torch.Tensor], outputs: tuple[str, ...]
+) -> np.ndarray:
+    """(rows·H, W, 3) uint8 at the ground truth's size H×W: the image, the ground truth, then
+    each output (bilinearly resized), stacked vertically."""
     H, W = gt.shape
-    rows = [(image.permute(1, 2, 0).numpy() * 255).astype(np.uint8), colorize_depth(gt)]
-    for name in PANEL_OUTPUTS:
+    rgb = (image.permute(1, 2, 0).numpy() * 255).astype(np.uint8)
+    if rgb.shape[:2] != (H, W):
+        rgb = cv2.resize(rgb, (W, H), interpolation=cv2.INTER_LINEAR)
+    rows = [rgb, colorize_depth(_visible_ground_truth(gt))]
+    for name in outputs:
         d = torch.nn.functional.interpolate(depths[name][batch_index : batch_index + 1], size=(H, W), mode="bilinear")
         rows.append(colorize_depth(d[0, 0].numpy()))
     return np.concatenate(rows, axis=0)
 
 
 @torch.no_grad()
-def write_depth_images(model: DepthFormer, loader: DataLoader, out_dir: Path, device: torch.device, count: int = 4) -> list[Path]:
-    """Colourised panels (image / ground truth / decoded / high-response / teacher) of a few frames."""
+def write_depth_images(
+    model: DepthFormer, loader: DataLoader, out_dir: Path, device: torch.device, count: int = 4,
+    outputs: tuple[str, ...] = PANEL_OUTPUTS,
+) -> list[Path]:
+    """Colourised panels (image / ground truth / each of ``outputs``) of the first ``count`` samples.
+
+    Args:
+        loader: batches with ground truth: :class:`FrameBatch` with ``depth_gt``, or the
+            ``(batch, maps)`` pairs of :func:`~depthformer.evaluation.evaluate.collate_evaluation`
+            (maps at another size than the input, e.g. KITTI's raw size: panels take the maps' size).
+        outputs: names of :func:`~depthformer.evaluation.evaluate.output_depths` to draw.
+
+    Returns:
+        The PNG paths ``out_dir/depth_00.png``, … (near = bright).
+    """
     model.eval()
     written: list[Path] = []
-    for batch in loader:
-        output = model(batch.to(device))
-        depths = {k: v.float().cpu() for k, v in output_depths(output).items()}
+    for item in loader:
+        batch, maps = item if isinstance(item, tuple) else (item, None)
+        gts = maps if maps is not None else list(batch.depth_gt[:, 0].numpy())
+        depths = {k: v.float().cpu() for k, v in predict_all_outputs(model, batch.to(device)).items()}
         for b in range(batch.batch_size):
             if len(written) == count:
                 return written
-            panel = _panel(b, batch.target[b], batch.depth_gt[b, 0].numpy(), depths)
+            panel = _panel(b, batch.target[b], gts[b], depths, outputs)
             written.append(write_png(out_dir / f"depth_{len(written):02d}.png", panel))
     return written
 

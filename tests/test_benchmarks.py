@@ -5,8 +5,10 @@ from __future__ import annotations
 import importlib.util
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
+import pytest
 import torch
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
@@ -73,3 +75,189 @@ def test_card_slug_names_the_results_file() -> None:
     bench = load_script("bench_reference")
     assert bench.card_slug("NVIDIA H100 80GB HBM3") == "nvidia_h100_80gb_hbm3"
     assert bench.card_slug("cpu") == "cpu"
+
+
+def _fake_layer_sweep(bench) -> list[dict]:
+    """Scaling entries whose fused peak is exactly 3·B·P·(H·C+H·D)·bytes; the reference's ∝ B·P·D·C."""
+    entries = []
+    for axes, shape in bench.scaling_points(replace(bench.HEADLINE, layers=1)):
+        s = shape.as_dict()
+        entry = {"axes": axes, "shape": s}
+        for key, element in (("torch_fp32", 4), ("triton_fp32", 4), ("triton_bf16", 2)):
+            if key == "torch_fp32":
+                peak = 5 * s["batch"] * s["P"] * s["bins"] * s["channels"] * 4
+            else:
+                peak = 3 * s["batch"] * s["P"] * s["heads"] * (s["channels"] + s["bins"]) * element
+            entry[key] = {m: {"median_ms": 1.0 + s["P"] / 1e4, "peak_bytes": peak, "peak_mib": peak / 2**20}
+                          for m in bench.SCALING_MEASURES}  # fmt: skip
+        entries.append(entry)
+    entries[-1]["torch_fp32"]["forward_backward"] = {
+        "error": "out of memory",
+        "message": "CUDA out of memory",
+    }
+    return entries
+
+
+def test_bench_attention_scaling_points() -> None:
+    bench = load_script("bench_attention")
+    points = bench.scaling_points(bench.HEADLINE)
+    shapes = [shape for _, shape in points]
+    assert len(set(shapes)) == len(shapes) == 4 + 5 + 3 - 2  # the headline shape lies on all three axes
+    base = [axes for axes, shape in points if shape == bench.HEADLINE]
+    assert base == [["P", "D", "batch"]]
+    grids = sorted((s.h, s.w) for axes, s in points if "P" in axes)
+    assert grids == [(24, 80), (48, 160), (72, 240), (96, 320)]  # 320×96 … 1280×384, a quarter each
+    assert sorted(s.bins for axes, s in points if "D" in axes) == [16, 32, 64, 128, 256]
+    assert sorted(s.batch for axes, s in points if "batch" in axes) == [1, 2, 4]
+
+
+def test_bench_attention_memory_fit_tells_the_models_apart() -> None:
+    bench = load_script("bench_attention")
+    fit = bench.memory_fit(_fake_layer_sweep(bench))
+    fused = fit["runs"]["triton_bf16_forward_backward"]
+    assert fused["per_pixel_state"]["factor"] == 3.0 and fused["per_pixel_state"]["ratio_spread"] == 1.0
+    assert fused["candidate_volume"]["ratio_spread"] > 2 and fused["better_model"] == "per_pixel_state"
+    exponents = fused["exponent_along_D"]
+    assert exponents["measured"] == exponents["per_pixel_state"] < 0.6 < exponents["candidate_volume"] == 1.0
+    reference = fit["runs"]["torch_fp32_forward_backward"]
+    assert reference["better_model"] == "candidate_volume"
+    assert reference["points"] == fit["runs"]["torch_fp32_forward"]["points"] - 1  # the OOM point is left out
+    json.dumps(fit, allow_nan=False)
+
+
+def test_bench_attention_plot_survives_oom_and_empty_axes(tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    bench = load_script("bench_attention")
+    entries = _fake_layer_sweep(bench)
+    for entry in entries:  # the reference out of memory everywhere: its lines are left out
+        entry["torch_fp32"] = {m: {"error": "out of memory"} for m in bench.SCALING_MEASURES}
+    only_p = [e for e in entries if e["axes"] == ["P"]]  # the D and batch columns get no point
+    for name, subset in (("all", entries), ("only_p", only_p)):
+        path = bench.plot(subset, "test", tmp_path / f"{name}.png")
+        assert path == str(tmp_path / f"{name}.png") and Path(path).stat().st_size > 0
+    assert bench.plot([], "test", tmp_path / "none.png") is None
+    record = {"environment": {"card": "cpu"}, "scaling": {"layer": only_p}}
+    assert bench._plots(record, tmp_path / "attention_cpu.json") == {
+        "layer": str(tmp_path / "attention_cpu.png")
+    }
+    assert "OOM" in bench.format_table(record)
+
+
+def test_gpu_check_record_is_rewritten_atomically(tmp_path: Path) -> None:
+    check = load_script("gpu_check_attention")
+    path = tmp_path / "sub" / "gpu_check_attention.json"
+    record = check.Record(path, {"complete": False, "parity": []})
+    record.save()
+    record.data["parity"].append({"ok": True})
+    record.save()
+    assert json.loads(path.read_text())["parity"] == [{"ok": True}]
+    assert [p.name for p in path.parent.iterdir()] == [path.name]  # no temporary file left behind
+    args = check.parse_args(["--skip-opcheck", "--cases", "default"])
+    assert args.skip_opcheck and not args.opcheck_aot and args.cases == ["default"]
+    assert "test_aot_dispatch_dynamic" not in check.OPCHECK_UTILS
+
+
+# --------------------------------------------------------------------------- issue 7: depth benchmarks
+
+TINY_CONFIG = BENCHMARKS.parent / "configs" / "tiny.yaml"
+OUTPUTS = {"decoded_s0", "decoded_s1", "decoded_s2", "decoded_s3", "high_response", "context", "sad_argmin",
+           "ssim_argmin", "teacher"}
+# Tiny and quick on CPU: batch 1, 2 steps, one thread, no loader workers, one panel.
+TINY_RUN = ["--config", str(TINY_CONFIG), "--steps", "2", "--device", "cpu", "--workers", "0", "--threads", "1",
+            "--images", "1", "--commit", "abc123", "--set", "train.batch_size=1"]
+
+
+def check_depth_record(record: dict, returned: dict, out: Path, benchmark: str, printed: list[str]) -> None:
+    """What both depth benchmarks must write: the environment, the budget and the table of every output."""
+    from depthformer.evaluation.metrics import METRIC_NAMES
+
+    assert record == json.loads(json.dumps(returned))
+    assert record["benchmark"] == benchmark and record["name"] == "tiny"
+    assert record["card"] == "cpu" and record["commit"] == "abc123"
+    assert record["versions"]["torch"] == torch.__version__ and "triton" in record["versions"]
+    assert record["steps_requested"] == record["steps_done"] == 2 and record["stopped_early"] is False
+    assert "train.max_steps=2" in record["overrides"] and "train.batch_size=1" in record["overrides"]
+    assert record["model"]["num_bins"] == 16 and record["model"]["height"] == 64  # the tiny config's sizes
+    assert record["paper_model"]["num_bins"] == 128 and record["parameters"]["total"] > 0
+    assert set(record["wall_seconds"]) == {"prepare", "train", "evaluate", "total"}
+    assert record["training"]["logged_records"] >= 1
+    metrics = record["evaluation"]["metrics"]
+    assert set(metrics) == OUTPUTS
+    assert all(set(m) == set(METRIC_NAMES) and 0 < m["abs_rel"] < 100 for m in metrics.values())
+    assert [(out / p).is_file() for p in record["images"]] == [True]
+    # The table comes last, one row per output.
+    assert printed[-1].startswith("teacher") and any(line.startswith("ssim_argmin") for line in printed[-9:])
+
+
+def test_synthetic_depth_tiny_on_cpu_writes_the_record(tmp_path: Path, capsys) -> None:
+    script = load_script("synthetic_depth")
+    out, cache = tmp_path / "out", tmp_path / "cache"
+    frames = ["--set", "data.synthetic.train_seeds=[0]", "--set", "data.synthetic.val_seeds=[7]",
+              "--set", "data.synthetic.frames_per_sequence=3"]  # 1 training sample, 2 test frames
+    returned = script.main([*TINY_RUN, *frames, "--out", str(out), "--name", "tiny", "--cache", str(cache)])
+    record = json.loads((out / "tiny.json").read_text())
+    check_depth_record(record, returned, out, "synthetic_depth", capsys.readouterr().out.strip().splitlines())
+    assert record["data"]["train_seeds"] == [0] and record["data"]["test_seeds"] == [7]
+    assert record["data"]["train_samples"] == 1 and record["evaluation"]["num_images"] == 2
+    assert record["evaluation"]["protocol"]["garg_crop"] is False  # the synthetic preset
+    assert len([p for p in cache.iterdir() if p.is_dir()]) == 2  # one entry per seed, shared by later runs
+
+    summarise = load_script("summarise_depth")
+    table = summarise.main([str(out), "--outputs", "decoded_s0", "teacher", "--markdown", str(tmp_path / "t.md")])
+    row = next(line for line in table.splitlines() if line.startswith("| tiny |"))
+    assert row.count("|") == 13 and "| candidates | 16 | 16 | 192x64 | 2 |" in row
+    assert (tmp_path / "t.md").read_text() == table
+
+
+def test_synthetic_depth_refuses_shared_train_and_test_seeds(tmp_path: Path) -> None:
+    from depthformer.errors import InputError
+
+    script = load_script("synthetic_depth")
+    with pytest.raises(InputError, match="share seeds"):
+        script.main([*TINY_RUN, "--set", "data.synthetic.val_seeds=[0]", "--out", str(tmp_path), "--cache", ""])
+
+
+def test_kitti_mini_tiny_on_cpu_writes_the_record(tmp_path: Path, capsys, shared_data: Path) -> None:
+    script = load_script("kitti_mini")
+    test_list = tmp_path / "test_files.txt"
+    test_list.write_text("2011_09_26/2011_09_26_drive_0013_sync 0000000100 l\n")  # one test frame
+    out = tmp_path / "out"
+    returned = script.main([*TINY_RUN, "--data", str(shared_data / "kitti_raw_mini"), "--test-list", str(test_list),
+                            "--out", str(out), "--name", "tiny"])
+    printed = capsys.readouterr().out.strip().splitlines()
+    record = json.loads((out / "tiny.json").read_text())
+    check_depth_record(record, returned, out, "kitti_mini", printed)
+    assert "same-drive" in record["setting"] and any("same-drive" in line for line in printed)
+    assert record["evaluation"]["num_images"] == 1 and record["evaluation"]["protocol"]["garg_crop"] is True
+    train_lines = (out / "tiny" / "train_files.txt").read_text().splitlines()
+    # Frames 97-142 of both cameras have both neighbours; frame 100 is the test frame.
+    assert len(train_lines) == record["data"]["train_samples"] == 2 * 46 - 2
+    assert not any(" 0000000100 " in line for line in train_lines)
+    assert (out / "tiny" / "gt_depths.npz").is_file()
+
+
+def test_synthetic_ablation_lists_equal_budget_runs(tmp_path: Path, capsys) -> None:
+    driver = load_script("synthetic_ablation")
+    assert driver.main(["--dry-run", "--steps", "7", "--max-minutes", "3", "--out", str(tmp_path),
+                        "--run-root", str(tmp_path / "runs"), "--commit", "abc123"]) == 0
+    commands = capsys.readouterr().out.strip().splitlines()
+    assert "--prepare-only" in commands[0] and len(commands) == 1 + len(driver.RUNS)
+    for name, command in zip(driver.RUNS, commands[1:]):
+        assert f"--name {name} " in command and "--steps 7 " in command and "--max-minutes 3.0" in command
+        assert f"--run-dir {tmp_path / 'runs' / name}" in command
+    assert "model.self_attention=target" in commands[2] and "model.num_bins=128" in commands[5]
+
+
+def test_summary_marks_runs_stopped_early() -> None:
+    summarise = load_script("summarise_depth")
+    metrics = {name: {"abs_rel": 0.25, "a1": 0.5} for name in ("decoded_s0", "teacher")}
+    record = {
+        "benchmark": "synthetic_depth", "name": "bins_128", "setting": "s", "card": "x", "commit": "c",
+        "model": {"self_attention": "none", "num_bins": 128, "matching_channels": 64, "width": 320, "height": 96},
+        "steps_done": 3, "stopped_early": True, "wall_seconds": {"train": 60.0},
+        "evaluation": {"metrics": metrics, "num_images": 5,
+                       "protocol": {"median_scaling": True, "min_depth": 0.001, "max_depth": 80.0, "garg_crop": False}},
+    }
+    table = summarise.markdown_table([record], outputs=("decoded_s0", "ssim_argmin"), metrics=("abs_rel",))
+    assert "| bins_128 | synthetic_depth | none | 128 | 64 | 320x96 | 3* | 1.0 | 0.250 | – |" in table
+    assert "stopped early" in table

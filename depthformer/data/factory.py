@@ -13,6 +13,7 @@ from depthformer.data.folder import FolderDataset
 from depthformer.data.kitti import KittiRawDataset, PrecomputedDepths, split_path
 from depthformer.data.sequence import FrameSequence, SequenceDataset
 from depthformer.data.synthetic import SyntheticSceneSpec, generate_sequence
+from depthformer.data.synthetic_cache import cached_sequence
 from depthformer.data.transforms import Augmentation
 from depthformer.errors import InputError
 
@@ -26,18 +27,25 @@ FOLDER_INTRINSICS_FILE = "intrinsics.txt"
 _KITTI_AVERAGE_SPEC = "0.58,1.92,0.5,0.5"
 
 
-def synthetic_sequences(cfg: DataConfig, split: str) -> list[FrameSequence]:
-    """Render the synthetic sequences of a split (train or val seeds) at the config's size."""
-    seeds = cfg.synthetic.train_seeds if split == "train" else cfg.synthetic.val_seeds
-    spec = SyntheticSceneSpec(
+def synthetic_spec(cfg: DataConfig) -> SyntheticSceneSpec:
+    """The scene knobs of the synthetic sequences: the config's size, frames and boxes."""
+    return SyntheticSceneSpec(
         height=cfg.height,
         width=cfg.width,
         num_frames=cfg.synthetic.frames_per_sequence,
         num_boxes=cfg.synthetic.num_boxes,
     )
+
+
+def synthetic_sequences(cfg: DataConfig, split: str) -> list[FrameSequence]:
+    """Render the synthetic sequences of a split (train or val seeds) at the config's size
+    (once per ``cfg.synthetic.cache_dir`` when it is set, see :mod:`depthformer.data.synthetic_cache`)."""
+    seeds = cfg.synthetic.train_seeds if split == "train" else cfg.synthetic.val_seeds
+    spec = synthetic_spec(cfg)
     sequences = []
     for seed in seeds:
-        seq = generate_sequence(seed, spec)
+        cache = cfg.synthetic.cache_dir
+        seq = cached_sequence(seed, spec, cache) if cache else generate_sequence(seed, spec)
         sequences.append(
             FrameSequence(
                 images=seq.images,

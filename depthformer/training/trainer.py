@@ -4,7 +4,8 @@ Reproducibility: the sample order of epoch ``e`` comes from a generator seeded w
 ``(seed, e)``, augmentation draws from ``(seed, e, index)`` and every step re-seeds torch's RNG
 with ``seed + step`` (auto-masking noise, matching augmentation), so ``--resume`` continues the
 same sequence of batches, schedule and random draws as an uninterrupted run.
-Ctrl-C or SIGTERM finishes the current step, writes a checkpoint, and exits.
+Ctrl-C or SIGTERM finishes the current step, writes a checkpoint, and exits; so does a
+``train.max_minutes`` wall-clock budget, at the step boundary where the next step would overrun it.
 """
 
 from __future__ import annotations
@@ -39,12 +40,14 @@ logger = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class TrainResult:
-    """Where a run ended: its last step, checkpoint and whether it was interrupted."""
+    """Where a run ended: its last step, checkpoint, and whether a stop signal (``interrupted``)
+    or the ``train.max_minutes`` budget (``out_of_time``) ended it before ``total_steps``."""
 
     step: int
     checkpoint: Path
     interrupted: bool
     last_losses: dict[str, float]
+    out_of_time: bool = False
 
 
 def loss_weights(cfg: Config) -> LossWeights:
@@ -104,6 +107,25 @@ class _StopFlag:
             signal.signal(sig, handler)
 
 
+class _Deadline:
+    """The ``train.max_minutes`` budget of one ``run``: is there time for one more step?
+
+    The next step is assumed to take as long as the last one (data loading included), so the
+    run ends before the budget rather than after it; at least one step always runs.
+    """
+
+    def __init__(self, minutes: float | None) -> None:
+        self.minutes = minutes
+        self._last = time.perf_counter()  # end of the previous step (start of the run at first)
+        self._end = None if minutes is None else self._last + 60.0 * minutes
+
+    def step_done(self) -> bool:
+        """Record the end of a step; True if the next one would end past the budget."""
+        now = time.perf_counter()
+        last_step, self._last = now - self._last, now
+        return self._end is not None and now + last_step > self._end
+
+
 class Trainer:
     """Owns the model, optimiser, schedule and data of one run (one process of a DDP job).
 
@@ -130,6 +152,9 @@ class Trainer:
             self.dataset, num_replicas=self.dist.world_size, rank=self.dist.rank, shuffle=True, seed=t.seed, drop_last=True
         )
         self.steps_per_epoch = len(self.sampler) // t.batch_size
+        if t.max_minutes is not None and not t.max_minutes > 0:
+            raise InputError(f"train.max_minutes: expected a positive number of minutes or null, "
+                             f"got {t.max_minutes}")
         if self.steps_per_epoch == 0:
             raise InputError(
                 f"dataset has {len(self.dataset)} samples: fewer than train.batch_size={t.batch_size} per process "
@@ -230,16 +255,17 @@ class Trainer:
         """Pose network and teacher are frozen for the last ``freeze_last_epochs`` epochs."""
         return self.epoch >= self.cfg.train.epochs - self.cfg.train.freeze_last_epochs
 
-    def _any_rank_stopping(self, stop: bool) -> bool:
-        """A stop signal seen by one rank stops all of them after the same step."""
+    def _any_rank_stopping(self, signalled: bool, out_of_time: bool) -> tuple[bool, bool]:
+        """A stop signal or an exhausted budget seen by one rank stops all of them after the same step."""
         if not self.dist.enabled:
-            return stop
-        flag = torch.tensor([float(stop)], device=self.device)
-        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-        return bool(flag.item())
+            return signalled, out_of_time
+        flags = torch.tensor([float(signalled), float(out_of_time)], device=self.device)
+        dist.all_reduce(flags, op=dist.ReduceOp.MAX)
+        return bool(flags[0].item()), bool(flags[1].item())
 
     def run(self) -> TrainResult:
-        """Train until ``total_steps`` or a stop signal; always ends with a checkpoint."""
+        """Train until ``total_steps``, a stop signal or the ``train.max_minutes`` budget;
+        always ends with a checkpoint."""
         main = self.dist.is_main
         if main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -249,7 +275,8 @@ class Trainer:
         logs: dict[str, float] = {}
         bar = tqdm(total=self.total_steps, initial=self.step, desc="train", dynamic_ncols=True, disable=not main)
         start, start_step = time.perf_counter(), self.step
-        stopped = False
+        deadline = _Deadline(self.cfg.train.max_minutes)
+        stopped = signalled = out_of_time = False
         with _StopFlag() as flag:
             while self.step < self.total_steps and not stopped:
                 for i, batch in enumerate(self._loader(self.epoch, self.epoch_batch), start=self.epoch_batch):
@@ -261,7 +288,8 @@ class Trainer:
                         self.save()
                     if self.cfg.train.val_every and self.step % self.cfg.train.val_every == 0:
                         self.validate(run_log)
-                    stopped = self._any_rank_stopping(flag.stop)
+                    signalled, out_of_time = self._any_rank_stopping(flag.stop, deadline.step_done())
+                    stopped = signalled or out_of_time
                     if self.step >= self.total_steps or stopped or self.epoch_batch >= self.steps_per_epoch:
                         break
                 if self.epoch_batch >= self.steps_per_epoch:
@@ -270,8 +298,13 @@ class Trainer:
         bar.close()
         if run_log is not None:
             run_log.close()
+        # The budget ended the run only if it stopped it short (and no signal did first).
+        out_of_time = out_of_time and not signalled and self.step < self.total_steps
+        if out_of_time:
+            logger.warning("train.max_minutes=%g reached: stopping at step %d of %d",
+                           deadline.minutes, self.step, self.total_steps)
         path = self.save()
-        return TrainResult(self.step, path, stopped, logs)
+        return TrainResult(self.step, path, signalled, logs, out_of_time=out_of_time)
 
     def _log(self, logs: dict[str, float], run_log: RunLogger | None, bar: tqdm, start: float, start_step: int) -> None:
         """Progress bar and ``metrics.jsonl`` (rank 0; losses are rank 0's own batch)."""
@@ -321,6 +354,8 @@ def train(
         result = trainer.run()
     finally:
         shutdown(trainer.dist)
-    logger.info("training %s at step %d; checkpoint %s",
-                "interrupted" if result.interrupted else "finished", result.step, result.checkpoint)
+    ending = "finished"
+    if result.interrupted or result.out_of_time:
+        ending = "interrupted" if result.interrupted else "stopped by train.max_minutes"
+    logger.info("training %s at step %d; checkpoint %s", ending, result.step, result.checkpoint)
     return result

@@ -140,3 +140,32 @@ def test_group_sigterm_with_loader_workers_still_checkpoints(tmp_path):
     result = train(cfg, tmp_path, device="cpu", dataset=GroupSignal())
     assert result.interrupted and 1 <= result.step < 4
     assert load_checkpoint(tmp_path / "checkpoints" / "last.pt").step == result.step
+
+
+def test_max_minutes_stops_after_the_step_that_would_overrun_it(tmp_path):
+    # A budget shorter than any step: the first step ends past it, so the run stops there.
+    result = train(small_config(4, "train.max_minutes=0.000001"), tmp_path, device="cpu")
+    assert result.out_of_time and not result.interrupted and result.step == 1
+    assert load_checkpoint(tmp_path / "checkpoints" / "last.pt").step == 1
+
+
+def test_deadline_expects_the_next_step_to_last_as_long_as_the_last(monkeypatch):
+    from depthformer.training import trainer
+
+    clock = {"now": 100.0}
+    monkeypatch.setattr(trainer.time, "perf_counter", lambda: clock["now"])
+    deadline = trainer._Deadline(1.0)  # 60 s from t = 100 s
+    steps = []
+    for _ in range(5):
+        clock["now"] += 25.0  # every step takes 25 s
+        steps.append(deadline.step_done())
+    # After 2 steps (t = 150 s) a third would end at 175 s > 160 s.
+    assert steps[:2] == [False, True]
+    unlimited = trainer._Deadline(None)
+    clock["now"] += 1e6
+    assert not unlimited.step_done()
+
+
+def test_max_minutes_must_be_positive(tmp_path):
+    with pytest.raises(InputError, match="train.max_minutes"):
+        train(small_config(2, "train.max_minutes=0"), tmp_path, device="cpu")

@@ -1,0 +1,297 @@
+"""Shared by ``synthetic_depth.py`` and ``kitti_mini.py`` (issue 7, "Show that it learns").
+
+One benchmark run: train DepthFormer for a fixed number of steps (``train(cfg, run_dir)``, with
+the trainer's ``train.max_minutes`` as a safety stop), evaluate **every** output with the
+protocol of ``depthformer evaluate`` (:func:`~depthformer.evaluation.evaluate.run_evaluation`),
+draw a few depth panels (:func:`~depthformer.demo.write_depth_images`) and write one JSON
+record: card, versions and commit (``bench_reference.environment``), the config and its
+overrides, steps requested and done, wall times, the training-loss summary
+(``train_curve.summarise``) and the metrics table, which is printed last in the layout of the
+paper's Table 2.
+
+Outputs of a run named ``NAME`` under ``--out OUT``: ``OUT/NAME.json``,
+``OUT/NAME/depth/depth_*.png`` and, unless ``--run-dir`` puts it elsewhere, the training folder
+``OUT/NAME/run`` (``config.yaml``, ``metrics.jsonl``, ``checkpoints/last.pt``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+BENCH = Path(__file__).resolve().parent
+REPO = BENCH.parent
+for _path in (str(REPO), str(BENCH)):
+    if _path not in sys.path:  # run as a script from a checkout without an installed package
+        sys.path.insert(0, _path)
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from bench_reference import environment  # noqa: E402
+from torch.utils.data import DataLoader, Subset  # noqa: E402
+from train_curve import summarise  # noqa: E402
+
+from depthformer.config import Config, config_to_dict, load_config  # noqa: E402
+from depthformer.demo import write_depth_images  # noqa: E402
+from depthformer.errors import DepthFormerError  # noqa: E402
+from depthformer.evaluation.evaluate import (  # noqa: E402
+    EvaluationResult,
+    collate_evaluation,
+    evaluation_dataset,
+    run_evaluation,
+)
+from depthformer.evaluation.loading import load_model  # noqa: E402
+from depthformer.models.factory import build_model, count_parameters  # noqa: E402
+from depthformer.training.trainer import TrainResult, resolve_device, train  # noqa: E402
+from depthformer.viz.files import write_json  # noqa: E402
+
+# Rows of the depth panels: image, ground truth, then these outputs.
+PANEL_OUTPUTS = ("decoded_s0", "high_response", "ssim_argmin", "teacher")
+# Epochs never end a benchmark run: its budget is --steps (and --max-minutes).
+UNLIMITED_EPOCHS = 1_000_000
+
+
+def add_run_arguments(parser: argparse.ArgumentParser, config: Path, out: Path) -> None:
+    """The options both scripts share (see ``benchmarks/README.md``)."""
+    parser.add_argument("--config", type=Path, default=config,
+                        help=f"YAML differences from the defaults (default: {config.relative_to(REPO)})")
+    parser.add_argument("--steps", type=int, default=500, help="training steps (the budget; default 500)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override applied last, e.g. --set model.num_bins=128 (repeatable)")
+    parser.add_argument("--out", type=Path, default=out, help="output folder (default: %(default)s)")
+    parser.add_argument("--name", default="main", help="run name: OUT/NAME.json and OUT/NAME/ (default: main)")
+    parser.add_argument("--run-dir", type=Path, default=None,
+                        help="training folder with the checkpoint (default: OUT/NAME/run)")
+    parser.add_argument("--max-minutes", type=float, default=None,
+                        help="safety stop: end training at the step boundary where the next step would pass M minutes "
+                             "(recorded as stopped_early), then evaluate")
+    parser.add_argument("--device", default=None, help="torch device (default: cuda if available)")
+    parser.add_argument("--commit", default=None, help="commit to record when the checkout has no .git")
+    parser.add_argument("--workers", type=int, default=2, help="data loader workers per run (default 2)")
+    parser.add_argument("--images", type=int, default=4, help="depth panels to write (default 4)")
+    parser.add_argument("--threads", type=int, default=4,
+                        help="torch CPU threads of this process (concurrent runs share the cores; default 4)")
+    parser.add_argument("--matmul-precision", choices=("highest", "high"), default="high",
+                        help="torch.set_float32_matmul_precision: 'high' allows TF32 on the GPU (default)")
+
+
+def check_run_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Reject budgets and counts that cannot run."""
+    if args.steps < 1 or args.threads < 1 or args.workers < 0 or args.images < 0:
+        parser.error("--steps and --threads must be >= 1, --workers and --images >= 0")
+    if args.max_minutes is not None and args.max_minutes <= 0:
+        parser.error("--max-minutes must be > 0")
+    if not args.name or "/" in args.name:
+        parser.error("--name must be a plain file name")
+
+
+def run_config(args: argparse.Namespace, script_overrides: Sequence[str]) -> tuple[Config, list[str]]:
+    """The config of the run: ``--config``, then the budget and the script's settings, then ``--set``.
+
+    Returns:
+        The resolved config and the overrides applied on top of the file, in order.
+    """
+    budget = [f"train.max_steps={args.steps}", f"train.epochs={UNLIMITED_EPOCHS}", f"data.num_workers={args.workers}"]
+    if args.max_minutes is not None:
+        budget.append(f"train.max_minutes={args.max_minutes:f}")  # YAML reads '1e-06' as a string
+    overrides = [*budget, *script_overrides, *args.overrides]
+    return load_config(args.config, overrides), overrides
+
+
+def eval_overrides(overrides: Sequence[str]) -> list[str]:
+    """The ``eval.*`` overrides: they change the split's protocol preset (as in ``depthformer evaluate``)."""
+    return [item for item in overrides if item.strip().startswith("eval.")]
+
+
+def run_folder(args: argparse.Namespace) -> Path:
+    """``OUT/NAME``: depth panels and per-run inputs (split lists, ground truth)."""
+    return args.out / args.name
+
+
+@dataclass(frozen=True)
+class Training:
+    """A finished (or stopped) training run.
+
+    Attributes:
+        result: the trainer's result (last step, checkpoint, interrupted, out_of_time).
+        seconds: wall time of ``train`` (model building and the loop), seconds.
+        peak_memory_gib: peak of ``torch.cuda.max_memory_allocated``, GiB (None on CPU).
+        run_dir: the training folder.
+    """
+
+    result: TrainResult
+    seconds: float
+    peak_memory_gib: float | None
+    run_dir: Path
+
+
+def train_for_budget(cfg: Config, run_dir: Path, device: torch.device) -> Training:
+    """Train with ``cfg`` (``train.max_steps``, ``train.max_minutes``) into ``run_dir``."""
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    start = time.perf_counter()
+    result = train(cfg, run_dir, device=str(device))
+    seconds = time.perf_counter() - start
+    peak = torch.cuda.max_memory_allocated(device) / 2**30 if device.type == "cuda" else None
+    return Training(result, seconds, peak, run_dir)
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Every output evaluated on the test set, and the panels drawn.
+
+    Attributes:
+        result: the metrics per output.
+        report: ``run_evaluation``'s JSON report (protocol, split, ground truth, …).
+        images: the depth panel PNGs.
+        seconds: wall time of evaluation and panels, seconds.
+    """
+
+    result: EvaluationResult
+    report: dict[str, Any]
+    images: list[Path]
+    seconds: float
+
+
+def evaluate_run(
+    checkpoint: Path, split: str, device: torch.device, image_dir: Path, images: int,
+    overrides: Sequence[str] = (), data_root: str | Path | None = None, gt_path: Path | None = None,
+    split_file: Path | None = None,
+) -> Evaluation:
+    """``depthformer evaluate`` on the checkpoint, then ``images`` panels of evenly spaced test frames.
+
+    Args:
+        checkpoint: the trained checkpoint.
+        split: a protocol preset and test set (``synthetic``, ``eigen``, …).
+        device: where the model runs.
+        image_dir: folder of the panels.
+        images: number of panels.
+        overrides: ``eval.*`` overrides of the preset.
+        data_root, gt_path, split_file: as for ``run_evaluation``.
+    """
+    start = time.perf_counter()
+    result, report = run_evaluation(checkpoint, split, data_root, out=None, gt_path=gt_path, split_file=split_file,
+                                    device=str(device), overrides=overrides)
+    loaded = load_model(checkpoint, device)
+    dataset = evaluation_dataset(loaded.config, split, data_root, gt_path, split_file)
+    picked = np.unique(np.linspace(0, len(dataset) - 1, num=min(images, len(dataset))).round().astype(int))
+    loader = DataLoader(Subset(dataset, picked.tolist()), batch_size=1, collate_fn=collate_evaluation)
+    paths = write_depth_images(loaded.model, loader, image_dir, device, images, PANEL_OUTPUTS) if images else []
+    return Evaluation(result, report, paths, time.perf_counter() - start)
+
+
+def model_sizes(cfg: Config) -> dict[str, Any]:
+    """Input size and the model's sizes (the paper's are ``model_sizes(Config())``: 640×192, D = C = 128, …)."""
+    m = cfg.model
+    return {
+        "height": cfg.data.height, "width": cfg.data.width, "num_bins": m.num_bins,
+        "matching_channels": m.matching_channels, "attention_layers": m.attention_layers,
+        "attention_heads": m.attention_heads, "self_attention": m.self_attention,
+    }
+
+
+def model_summary(cfg: Config) -> dict[str, Any]:
+    """:func:`model_sizes` plus how the run computed (backend, batch, precision)."""
+    return {
+        **model_sizes(cfg), "attention_backend": cfg.model.attention_backend, "batch_size": cfg.train.batch_size,
+        "precision": cfg.train.precision, "float32_matmul_precision": torch.get_float32_matmul_precision(),
+    }
+
+
+def _training_summary(run_dir: Path) -> dict[str, Any] | None:
+    """First-10 % vs last-10 % losses and the logged curve (None when nothing was logged)."""
+    metrics = run_dir / "metrics.jsonl"
+    if not metrics.is_file() or not metrics.read_text().strip():
+        return None
+    summary = summarise(metrics)
+    return summary if summary["logged_records"] else None
+
+
+def build_record(
+    benchmark: str, setting: str, args: argparse.Namespace, command: Sequence[str], cfg: Config,
+    overrides: Sequence[str], data: dict[str, Any], training: Training, evaluation: Evaluation,
+    device: torch.device, prepare_seconds: float, total_seconds: float,
+) -> dict[str, Any]:
+    """The JSON record of one run (fields listed in ``benchmarks/README.md``)."""
+    result = training.result
+    report = {k: v for k, v in evaluation.report.items() if k not in ("config", "commit", "torch", "device")}
+    return {
+        "benchmark": benchmark,
+        "name": args.name,
+        "setting": setting,
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        **environment(device, args.commit),
+        "command": " ".join(command),
+        "config_file": str(args.config),
+        "overrides": list(overrides),
+        "model": model_summary(cfg),
+        "paper_model": model_sizes(Config()),
+        "parameters": count_parameters(build_model(cfg.model)),
+        "data": data,
+        "steps_requested": args.steps,
+        "steps_done": result.step,
+        "stopped_early": result.out_of_time or result.interrupted,
+        "stop_reason": "max_minutes" if result.out_of_time else "signal" if result.interrupted else None,
+        "max_minutes": args.max_minutes,
+        "wall_seconds": {"prepare": round(prepare_seconds, 1), "train": round(training.seconds, 1),
+                         "evaluate": round(evaluation.seconds, 1), "total": round(total_seconds, 1)},
+        "train_samples_per_s": round(result.step * cfg.train.batch_size / max(training.seconds, 1e-9), 2),
+        "peak_memory_gib": None if training.peak_memory_gib is None else round(training.peak_memory_gib, 2),
+        "run_dir": str(training.run_dir),
+        "training": _training_summary(training.run_dir),
+        "evaluation": report,
+        "table": evaluation.result.table(),
+        "images": [os.path.relpath(p, args.out) for p in evaluation.images],  # relative to the record's folder
+        "config": config_to_dict(cfg),
+    }
+
+
+def setup_device(args: argparse.Namespace) -> torch.device:
+    """The run's device; sets ``--threads`` and the float32 matmul precision of ``--matmul-precision``."""
+    torch.set_num_threads(args.threads)
+    torch.set_float32_matmul_precision(args.matmul_precision)
+    device = resolve_device(args.device)
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", torch.cuda.current_device())
+    return device
+
+
+def run_script(main: Callable[[], object]) -> None:
+    """Run a script's ``main``; bad input (a missing file, a config error) prints one line and exits 2."""
+    try:
+        main()
+    except DepthFormerError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def write_and_print(record: dict[str, Any], out: Path, headline: str) -> Path:
+    """Write ``OUT/NAME.json``, then print the headline, the file names and the table (last)."""
+    path = write_json(out / f"{record['name']}.json", record)
+    steps = f"{record['steps_done']} of {record['steps_requested']} steps"
+    if record["stopped_early"]:
+        steps += f" (stopped early: {record['stop_reason']})"
+    m, p = record["model"], record["evaluation"]["protocol"]
+    print(f"\n{headline}")
+    print(f"{record['benchmark']} '{record['name']}' on {record['card']}: {steps} "
+          f"in {record['wall_seconds']['train']:.0f} s; "
+          f"model {m['width']}x{m['height']}, D={m['num_bins']}, C={m['matching_channels']}, "
+          f"{m['attention_layers']} layers x {m['attention_heads']} heads, self-attention {m['self_attention']}, "
+          f"batch {m['batch_size']}")
+    print(f"evaluated {record['evaluation']['num_images']} test frames: median scaling "
+          f"{'on' if p['median_scaling'] else 'off'}, depth cap {p['min_depth']:g}-{p['max_depth']:g} m, "
+          f"Garg crop {'on' if p['garg_crop'] else 'off'}")
+    print(f"record: {path}")
+    if record["images"]:
+        print(f"depth panels (image / ground truth / {' / '.join(PANEL_OUTPUTS)}): "
+              f"{', '.join(str(out / p) for p in record['images'])}")
+    print()
+    print(record["table"])
+    return path

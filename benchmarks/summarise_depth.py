@@ -1,0 +1,121 @@
+"""One markdown table of the depth benchmark records (``synthetic_depth.py``, ``kitti_mini.py``).
+
+Reads every record ``*.json`` in the given folders (or the given files), one row per run: its
+setting (self-attention mode, D, C, input size, steps done) and, for each chosen output, the
+chosen metrics. Runs stopped early by ``--max-minutes`` are marked: they did fewer steps than
+asked, so their budget is not equal to the others'. Below the table: the cards, commits and
+evaluation protocols the records name.
+
+    python benchmarks/summarise_depth.py OUT [OUT2 ...] [--outputs decoded_s0 high_response ...]
+        [--metrics abs_rel a1] [--markdown FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+BENCHMARKS = ("synthetic_depth", "kitti_mini")
+OUTPUT_LABELS = {
+    "decoded_s0": "decoded", "decoded_s1": "decoded 1/2", "decoded_s2": "decoded 1/4", "decoded_s3": "decoded 1/8",
+    "high_response": "D_H", "context": "D_C", "sad_argmin": "SAD", "ssim_argmin": "SSIM", "teacher": "teacher",
+}
+METRIC_LABELS = {"abs_rel": "AbsRel", "sq_rel": "SqRel", "rmse": "RMSE", "rmse_log": "RMSElog",
+                 "a1": "δ<1.25", "a2": "δ<1.25²", "a3": "δ<1.25³"}
+DEFAULT_OUTPUTS = ("decoded_s0", "high_response", "context", "sad_argmin", "ssim_argmin", "teacher")
+DEFAULT_METRICS = ("abs_rel", "a1")
+
+
+def load_records(paths: Sequence[Path]) -> list[dict[str, Any]]:
+    """The benchmark records among ``paths`` (files, or folders of ``*.json``), main runs first.
+
+    Raises:
+        FileNotFoundError: a path that does not exist.
+    """
+    files: list[Path] = []
+    for path in paths:
+        if path.is_dir():
+            files += sorted(path.glob("*.json"))
+        elif path.is_file():
+            files.append(path)
+        else:
+            raise FileNotFoundError(f"{path}: no such record or folder")
+    records = []
+    for file in files:
+        record = json.loads(file.read_text())
+        if isinstance(record, dict) and record.get("benchmark") in BENCHMARKS:
+            records.append(record)
+    return sorted(records, key=lambda r: (BENCHMARKS.index(r["benchmark"]), r["name"] != "main", r["name"]))
+
+
+def _steps(record: dict[str, Any]) -> str:
+    steps = str(record["steps_done"])
+    return f"{steps}*" if record["stopped_early"] else steps
+
+
+def _row(record: dict[str, Any], outputs: Sequence[str], metrics: Sequence[str]) -> list[str]:
+    m = record["model"]
+    cells = [record["name"], record["benchmark"], m["self_attention"], str(m["num_bins"]), str(m["matching_channels"]),
+             f"{m['width']}x{m['height']}", _steps(record), f"{record['wall_seconds']['train'] / 60:.1f}"]
+    values = record["evaluation"]["metrics"]
+    for output in outputs:
+        for metric in metrics:
+            cells.append(f"{values[output][metric]:.3f}" if output in values else "–")
+    return cells
+
+
+def _notes(records: list[dict[str, Any]]) -> list[str]:
+    """Cards, commits, protocols and the early-stop mark, one line each."""
+    lines = []
+    for key, label in (("card", "cards"), ("commit", "commits")):
+        lines.append(f"{label}: {', '.join(sorted({str(r[key]) for r in records}))}")
+    for benchmark in dict.fromkeys(r["benchmark"] for r in records):
+        first = next(r for r in records if r["benchmark"] == benchmark)
+        p, n = first["evaluation"]["protocol"], first["evaluation"]["num_images"]
+        lines.append(f"{benchmark}: {n} test frames, median scaling {'on' if p['median_scaling'] else 'off'}, "
+                     f"{p['min_depth']:g}–{p['max_depth']:g} m, Garg crop {'on' if p['garg_crop'] else 'off'}; "
+                     f"{first['setting']}")
+    if any(r["stopped_early"] for r in records):
+        lines.append("\\* stopped early (by --max-minutes or a signal): fewer steps than asked, not an equal budget")
+    return lines
+
+
+def markdown_table(
+    records: list[dict[str, Any]], outputs: Sequence[str] = DEFAULT_OUTPUTS, metrics: Sequence[str] = DEFAULT_METRICS
+) -> str:
+    """The table (GitHub markdown) and its notes."""
+    header = ["run", "benchmark", "self-attention", "D", "C", "input", "steps", "train min"]
+    header += [f"{OUTPUT_LABELS.get(o, o)} {METRIC_LABELS[k]}" for o in outputs for k in metrics]
+    rows = [header, ["---"] * len(header), *(_row(r, outputs, metrics) for r in records)]
+    table = "\n".join("| " + " | ".join(row) + " |" for row in rows)
+    return table + "\n\n" + "\n".join(f"- {line}" for line in _notes(records)) + "\n"
+
+
+def main(argv: list[str] | None = None) -> str:
+    """Print the table (and write it with ``--markdown``); returns it."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("paths", nargs="+", type=Path, help="record files or folders of them")
+    parser.add_argument("--outputs", nargs="+", default=list(DEFAULT_OUTPUTS), choices=list(OUTPUT_LABELS))
+    parser.add_argument("--metrics", nargs="+", default=list(DEFAULT_METRICS), choices=list(METRIC_LABELS))
+    parser.add_argument("--markdown", type=Path, default=None, help="also write the table to this file")
+    args = parser.parse_args(argv)
+    try:
+        records = load_records(args.paths)
+    except FileNotFoundError as err:
+        parser.error(str(err))
+    if not records:
+        parser.error(f"no {' or '.join(BENCHMARKS)} records in {', '.join(map(str, args.paths))}")
+    text = markdown_table(records, args.outputs, args.metrics)
+    if args.markdown is not None:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(text)
+    sys.stdout.write(text)
+    return text
+
+
+if __name__ == "__main__":
+    main()

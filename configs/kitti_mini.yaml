@@ -1,0 +1,20 @@
+# Issue 7 "Show that it learns" on real frames (benchmarks/kitti_mini.py): self-supervised training
+# on the 48 consecutive KITTI raw frames of ../shared/data/kitti_raw_mini (one drive), the model of
+# configs/synthetic_benchmark.yaml (320x96, D = 64, C = 64 in 4 heads of 16, 6 layers, reference
+# backend, constant learning rate). data.root and data.split are set by the script.
+data:
+  dataset: kitti
+  height: 96
+  width: 320
+  num_workers: 2
+model:
+  matching_channels: 64
+  attention_heads: 4
+  num_bins: 64
+  attention_backend: torch
+train:
+  batch_size: 2
+  lr_step_epochs: 1000
+  freeze_last_epochs: 0
+  checkpoint_every: 1000000
+  log_every: 25

@@ -1,0 +1,25 @@
+# Issue 7 "Show that it learns" on synthetic scenes (benchmarks/synthetic_depth.py): the default
+# architecture at reduced size, for a few minutes of a GPU shared by about five runs. Half the
+# paper's resolution (320x96: the same aspect ratio, a 24x80 matching grid), D = 64 bins, C = 64
+# matching channels in 4 heads of 16 (the paper's head width), all 6 layers; the reference
+# attention backend; a constant learning rate (the run is far shorter than the paper's schedule).
+data:
+  dataset: synthetic
+  height: 96
+  width: 320
+  num_workers: 2
+  synthetic:
+    train_seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15]
+    val_seeds: [1000, 1001, 1002, 1003]
+    frames_per_sequence: 48
+model:
+  matching_channels: 64
+  attention_heads: 4
+  num_bins: 64
+  attention_backend: torch
+train:
+  batch_size: 2
+  lr_step_epochs: 1000
+  freeze_last_epochs: 0
+  checkpoint_every: 1000000
+  log_every: 25
