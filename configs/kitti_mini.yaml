@@ -18,3 +18,5 @@ train:
   freeze_last_epochs: 0
   checkpoint_every: 1000000
   log_every: 25
+loss:
+  automask_warmup_steps: 50  # from scratch: see LossConfig.automask_warmup_steps

@@ -8,3 +8,5 @@ data:
 train:
   batch_size: 4
   max_steps: 5000
+loss:
+  automask_warmup_steps: 50  # from scratch: see LossConfig.automask_warmup_steps

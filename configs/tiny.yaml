@@ -17,3 +17,5 @@ train:
   checkpoint_every: 100
   log_every: 10
   lr_step_epochs: 1000
+loss:
+  automask_warmup_steps: 50  # from scratch: see LossConfig.automask_warmup_steps

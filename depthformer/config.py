@@ -94,6 +94,11 @@ class LossConfig:
     context: float = 0.5
     teacher: float = 1.0
     automask: bool = True
+    # Steps at the start of training without auto-masking (0 = the paper). From scratch (no
+    # ImageNet weights) auto-masking rewards the first, sideways pose guesses: pixels a wrong
+    # motion makes worse drop out of the loss, so the pose locks into a near-identity warp for
+    # ~1000 steps; a few dozen unmasked steps point it forward first (issue 7 diagnosis).
+    automask_warmup_steps: int = 0
     teacher_ratio: float = 2.0
     use_teacher_mask: bool = True
 

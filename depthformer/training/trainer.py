@@ -233,9 +233,12 @@ class Trainer:
         autocast = (
             torch.autocast(self.device.type, dtype=torch.bfloat16) if t.precision == "bf16" else nullcontext()
         )
+        weights = self.weights
+        if self.step < self.cfg.loss.automask_warmup_steps:
+            weights = replace(weights, automask=False)
         with autocast:
             output = self.net(batch)
-            terms = compute_objective(output, batch, self.weights)
+            terms = compute_objective(output, batch, weights)
         self.optimizer.zero_grad(set_to_none=True)
         terms.total.backward()
         if self._frozen():

@@ -169,3 +169,16 @@ def test_deadline_expects_the_next_step_to_last_as_long_as_the_last(monkeypatch)
 def test_max_minutes_must_be_positive(tmp_path):
     with pytest.raises(InputError, match="train.max_minutes"):
         train(small_config(2, "train.max_minutes=0"), tmp_path, device="cpu")
+
+
+def test_automask_warmup_steps_train_unmasked_first(tmp_path):
+    """``loss.automask_warmup_steps=N``: no pixel is auto-masked in steps 0..N−1, some after."""
+    import json
+
+    cfg = small_config(3, "loss.automask_warmup_steps=2")
+    train(cfg, tmp_path, device="cpu")
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    fractions = [r["automasked_fraction"] for r in records if r.get("kind", "train") == "train"]
+    assert len(fractions) == 3
+    assert fractions[0] == 0.0 and fractions[1] == 0.0
+    assert fractions[2] > 0.0
