@@ -66,13 +66,44 @@ def project_bins(geo_ptr, bins_ptr, b, p, d_offs, D, W_img, min_depth, lo, u_hi,
 
 
 @triton.jit
-def gather_bilinear(ctx_ptr, b, u_ctx, v_ctx, valid, c_offs, c_mask, C, H_img, W_img):
-    """Bilinear samples of the channels-last context map at ``(u', v')``, zero padding.
+def bilinear_taps(u_ctx, v_ctx, valid, H_img, W_img, C):
+    """The four bilinear taps of each candidate: offsets, weights and in-image masks.
 
-    Corner ``(x0, y0) = ⌊(u', v')⌋`` and grid_sample's weights ``(x0 + 1 − u', u' − x0)``.
-    Invalid candidates are moved to ``(0, 0)`` (their taps are masked by ``valid``), which keeps
-    the float → int conversion in range for far-away projections. The four taps are written
-    out (no helper call per tap: each device-function call is costly in the interpreter).
+    Corner ``(x0, y0) = ⌊(u', v')⌋`` and grid_sample's weights ``(x0 + 1 − u', u' − x0)``
+    (``align_corners=False``, zero padding). Invalid candidates are moved to ``(0, 0)`` (their
+    taps are masked by ``valid``), which keeps the float → int conversion in range for far-away
+    projections.
+
+    Returns:
+        row00: (BLOCK_D, 1) int64 element offset of tap ``(x0, y0)`` in a (h, w, C) map; the
+            other taps are ``+ C`` (x0 + 1), ``+ w·C`` (y0 + 1), ``+ (w + 1)·C``;
+        w00, w01, w10, w11: (BLOCK_D,) fp32 weights of taps (x0, y0), (x0+1, y0), (x0, y0+1),
+            (x0+1, y0+1); m00 … m11: (BLOCK_D,) bool, the tap is inside the map and valid.
+    """
+    u_ctx = tl.where(valid, u_ctx, 0.0)
+    v_ctx = tl.where(valid, v_ctx, 0.0)
+    x0f = tl.floor(u_ctx)
+    y0f = tl.floor(v_ctx)
+    wx0 = (x0f + 1.0) - u_ctx
+    wx1 = u_ctx - x0f
+    wy0 = (y0f + 1.0) - v_ctx
+    wy1 = v_ctx - y0f
+    x0 = x0f.to(tl.int32)
+    y0 = y0f.to(tl.int32)
+    in_x0 = (x0 >= 0) & (x0 < W_img)
+    in_x1 = (x0 + 1 >= 0) & (x0 + 1 < W_img)
+    in_y0 = valid & (y0 >= 0) & (y0 < H_img)
+    in_y1 = valid & (y0 + 1 >= 0) & (y0 + 1 < H_img)
+    row00 = (y0 * W_img + x0).to(tl.int64)[:, None] * C
+    return (
+        row00, wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1,
+        in_y0 & in_x0, in_y0 & in_x1, in_y1 & in_x0, in_y1 & in_x1,
+    )  # fmt: skip
+
+
+@triton.jit
+def gather_bilinear(ctx_ptr, b, u_ctx, v_ctx, valid, c_offs, c_mask, C, H_img, W_img):
+    """Bilinear samples of the channels-last context map at ``(u', v')`` (:func:`bilinear_taps`).
 
     Args:
         ctx_ptr: (B, h, w, C) contiguous context map (fp32 or bf16).
@@ -80,84 +111,45 @@ def gather_bilinear(ctx_ptr, b, u_ctx, v_ctx, valid, c_offs, c_mask, C, H_img, W
     Returns:
         X: (BLOCK_D, BLOCK_C) fp32 samples, 0 at invalid rows and padded channels.
     """
-    u_ctx = tl.where(valid, u_ctx, 0.0)
-    v_ctx = tl.where(valid, v_ctx, 0.0)
-    x0f = tl.floor(u_ctx)
-    y0f = tl.floor(v_ctx)
-    wx0 = (x0f + 1.0) - u_ctx
-    wx1 = u_ctx - x0f
-    wy0 = (y0f + 1.0) - v_ctx
-    wy1 = v_ctx - y0f
-    x0 = x0f.to(tl.int32)
-    y0 = y0f.to(tl.int32)
-    x1 = x0 + 1
-    y1 = y0 + 1
-    in_x0 = (x0 >= 0) & (x0 < W_img)
-    in_x1 = (x1 >= 0) & (x1 < W_img)
-    in_y0 = valid & (y0 >= 0) & (y0 < H_img)
-    in_y1 = valid & (y1 >= 0) & (y1 < H_img)
-    base = ctx_ptr + b.to(tl.int64) * H_img * W_img * C + c_offs[None, :]
-    row00 = (y0 * W_img + x0).to(tl.int64)[:, None] * C
+    row00, w00, w01, w10, w11, m00, m01, m10, m11 = bilinear_taps(u_ctx, v_ctx, valid, H_img, W_img, C)
+    base = ctx_ptr + b.to(tl.int64) * H_img * W_img * C + c_offs[None, :] + row00
     cm = c_mask[None, :]
-    x = (wy0 * wx0)[:, None] * tl.load(base + row00, mask=(in_y0 & in_x0)[:, None] & cm, other=0.0).to(
-        tl.float32
-    )
-    x += (wy0 * wx1)[:, None] * tl.load(base + row00 + C, mask=(in_y0 & in_x1)[:, None] & cm, other=0.0).to(
-        tl.float32
-    )
-    row10 = row00 + W_img * C
-    x += (wy1 * wx0)[:, None] * tl.load(base + row10, mask=(in_y1 & in_x0)[:, None] & cm, other=0.0).to(
-        tl.float32
-    )
-    x += (wy1 * wx1)[:, None] * tl.load(base + row10 + C, mask=(in_y1 & in_x1)[:, None] & cm, other=0.0).to(
-        tl.float32
-    )
+    down = W_img * C
+    x = w00[:, None] * tl.load(base, mask=m00[:, None] & cm, other=0.0).to(tl.float32)
+    x += w01[:, None] * tl.load(base + C, mask=m01[:, None] & cm, other=0.0).to(tl.float32)
+    x += w10[:, None] * tl.load(base + down, mask=m10[:, None] & cm, other=0.0).to(tl.float32)
+    x += w11[:, None] * tl.load(base + down + C, mask=m11[:, None] & cm, other=0.0).to(tl.float32)
     return x
+
+
+@triton.jit
+def _scatter_taps(
+    dctx_ptr, b, row00, g00, g01, g10, g11, m00, m01, m10, m11, c_offs, c_mask, C, H_img, W_img
+):
+    """``dctx[tap] += g_tap`` for the four taps, relaxed fp32 atomics (nothing reads the buffer
+    before the kernel ends, so no ordering is needed; the default ``acq_rel`` fences each one)."""
+    base = dctx_ptr + b.to(tl.int64) * H_img * W_img * C + c_offs[None, :] + row00
+    cm = c_mask[None, :]
+    down = W_img * C
+    tl.atomic_add(base, g00, mask=m00[:, None] & cm, sem="relaxed")
+    tl.atomic_add(base + C, g01, mask=m01[:, None] & cm, sem="relaxed")
+    tl.atomic_add(base + down, g10, mask=m10[:, None] & cm, sem="relaxed")
+    tl.atomic_add(base + down + C, g11, mask=m11[:, None] & cm, sem="relaxed")
 
 
 @triton.jit
 def scatter_bilinear(dctx_ptr, b, u_ctx, v_ctx, valid, grad, c_offs, c_mask, C, H_img, W_img):
     """Adjoint of :func:`gather_bilinear`: ``dctx[tap] += weight · grad`` with fp32 atomics.
 
-    The atomics are ``relaxed``: nothing reads the buffer before the kernel ends, so no
-    ordering is needed (the default ``acq_rel`` would fence every one of them).
-
     Args:
         dctx_ptr: (B, h, w, C) contiguous fp32 accumulation buffer.
         grad: (BLOCK_D, BLOCK_C) fp32 gradient of the samples (0 at invalid rows).
     """
-    u_ctx = tl.where(valid, u_ctx, 0.0)
-    v_ctx = tl.where(valid, v_ctx, 0.0)
-    x0f = tl.floor(u_ctx)
-    y0f = tl.floor(v_ctx)
-    wx0 = (x0f + 1.0) - u_ctx
-    wx1 = u_ctx - x0f
-    wy0 = (y0f + 1.0) - v_ctx
-    wy1 = v_ctx - y0f
-    x0 = x0f.to(tl.int32)
-    y0 = y0f.to(tl.int32)
-    x1 = x0 + 1
-    y1 = y0 + 1
-    in_x0 = (x0 >= 0) & (x0 < W_img)
-    in_x1 = (x1 >= 0) & (x1 < W_img)
-    in_y0 = valid & (y0 >= 0) & (y0 < H_img)
-    in_y1 = valid & (y1 >= 0) & (y1 < H_img)
-    base = dctx_ptr + b.to(tl.int64) * H_img * W_img * C + c_offs[None, :]
-    row00 = (y0 * W_img + x0).to(tl.int64)[:, None] * C
-    row10 = row00 + W_img * C
-    cm = c_mask[None, :]
-    tl.atomic_add(
-        base + row00, (wy0 * wx0)[:, None] * grad, mask=(in_y0 & in_x0)[:, None] & cm, sem="relaxed"
-    )
-    tl.atomic_add(
-        base + row00 + C, (wy0 * wx1)[:, None] * grad, mask=(in_y0 & in_x1)[:, None] & cm, sem="relaxed"
-    )
-    tl.atomic_add(
-        base + row10, (wy1 * wx0)[:, None] * grad, mask=(in_y1 & in_x0)[:, None] & cm, sem="relaxed"
-    )
-    tl.atomic_add(
-        base + row10 + C, (wy1 * wx1)[:, None] * grad, mask=(in_y1 & in_x1)[:, None] & cm, sem="relaxed"
-    )
+    row00, w00, w01, w10, w11, m00, m01, m10, m11 = bilinear_taps(u_ctx, v_ctx, valid, H_img, W_img, C)
+    _scatter_taps(
+        dctx_ptr, b, row00, w00[:, None] * grad, w01[:, None] * grad, w10[:, None] * grad, w11[:, None] * grad,
+        m00, m01, m10, m11, c_offs, c_mask, C, H_img, W_img,
+    )  # fmt: skip
 
 
 @triton.jit
@@ -267,34 +259,14 @@ def scatter_bilinear_merged(
     start = ~(valid & valid_prev & (corner == prev)) | (row == 0)
     end = ~(valid & valid_next & (corner == nxt)) | (row == BLOCK_D - 1)
 
-    u_ctx = tl.where(valid, u_ctx, 0.0)
-    v_ctx = tl.where(valid, v_ctx, 0.0)
-    x0f = tl.floor(u_ctx)
-    y0f = tl.floor(v_ctx)
-    wx0 = (x0f + 1.0) - u_ctx
-    wx1 = u_ctx - x0f
-    wy0 = (y0f + 1.0) - v_ctx
-    wy1 = v_ctx - y0f
+    row00, w00, w01, w10, w11, m00, m01, m10, m11 = bilinear_taps(u_ctx, v_ctx, valid, H_img, W_img, C)
     flags = tl.broadcast_to(start[:, None], grad.shape)
     _, g00, g01, g10, g11 = tl.associative_scan(
-        (flags, (wy0 * wx0)[:, None] * grad, (wy0 * wx1)[:, None] * grad, (wy1 * wx0)[:, None] * grad,
-         (wy1 * wx1)[:, None] * grad),
+        (flags, w00[:, None] * grad, w01[:, None] * grad, w10[:, None] * grad, w11[:, None] * grad),
         0, _segmented_add,
     )  # fmt: skip
-    x0 = x0f.to(tl.int32)
-    y0 = y0f.to(tl.int32)
-    x1 = x0 + 1
-    y1 = y0 + 1
-    last = valid & end
-    in_x0 = (x0 >= 0) & (x0 < W_img)
-    in_x1 = (x1 >= 0) & (x1 < W_img)
-    in_y0 = last & (y0 >= 0) & (y0 < H_img)
-    in_y1 = last & (y1 >= 0) & (y1 < H_img)
-    base = dctx_ptr + b.to(tl.int64) * H_img * W_img * C + c_offs[None, :]
-    row00 = (y0 * W_img + x0).to(tl.int64)[:, None] * C
-    row10 = row00 + W_img * C
-    cm = c_mask[None, :]
-    tl.atomic_add(base + row00, g00, mask=(in_y0 & in_x0)[:, None] & cm, sem="relaxed")
-    tl.atomic_add(base + row00 + C, g01, mask=(in_y0 & in_x1)[:, None] & cm, sem="relaxed")
-    tl.atomic_add(base + row10, g10, mask=(in_y1 & in_x0)[:, None] & cm, sem="relaxed")
-    tl.atomic_add(base + row10 + C, g11, mask=(in_y1 & in_x1)[:, None] & cm, sem="relaxed")
+    last = end  # only the last row of a run writes; its masks are the run's (one corner)
+    _scatter_taps(
+        dctx_ptr, b, row00, g00, g01, g10, g11, m00 & last, m01 & last, m10 & last, m11 & last,
+        c_offs, c_mask, C, H_img, W_img,
+    )  # fmt: skip
