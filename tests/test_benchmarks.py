@@ -261,3 +261,14 @@ def test_summary_marks_runs_stopped_early() -> None:
     table = summarise.markdown_table([record], outputs=("decoded_s0", "ssim_argmin"), metrics=("abs_rel",))
     assert "| bins_128 | synthetic_depth | none | 128 | 64 | 320x96 | 3* | 1.0 | 0.250 | – |" in table
     assert "stopped early" in table
+
+
+def test_synthetic_parallax_grows_with_resolution():
+    import numpy as np
+
+    parallax = load_script("synthetic_parallax")
+    small = parallax.grid_parallax(64, 192, frames=3)
+    large = parallax.grid_parallax(192, 640, frames=3)
+    assert small.size > 0 and (small >= 0).all()
+    # Same scene and motion, 3.3x the grid: the median parallax scales with the grid.
+    assert 2.0 < float(np.median(large)) / float(np.median(small)) < 4.5
