@@ -267,8 +267,8 @@ def test_synthetic_parallax_grows_with_resolution():
     import numpy as np
 
     parallax = load_script("synthetic_parallax")
-    small = parallax.grid_parallax(64, 192, frames=3)
-    large = parallax.grid_parallax(192, 640, frames=3)
+    small = parallax.grid_parallax(64, 192, frames=8)  # the sequence starts with a static stretch
+    large = parallax.grid_parallax(192, 640, frames=8)
     assert small.size > 0 and (small >= 0).all()
-    # Same scene and motion, 3.3x the grid: the median parallax scales with the grid.
-    assert 2.0 < float(np.median(large)) / float(np.median(small)) < 4.5
+    # Same scene and motion on a 3.3x larger grid: the parallax scales with the grid.
+    assert 2.0 < float(np.percentile(large, 90)) / float(np.percentile(small, 90)) < 4.5
