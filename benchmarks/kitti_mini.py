@@ -18,8 +18,8 @@ prediction resized to it, Garg crop, valid ``1e-3 < gt < 80`` m, per-image media
 output (decoded depth at 4 scales, high-response, context-adjusted, SAD and SSIM arg-min,
 teacher).
 
-Defaults (``configs/kitti_mini.yaml``) are the model of ``synthetic_depth.py`` (320×96, about
-KITTI's aspect ratio; D = 64; C = 64 in 4 heads of 16; 6 layers; batch 2; 500 steps, i.e. about
+Defaults (``configs/kitti_mini.yaml``) are the model of ``synthetic_depth.py`` (640×192, the paper's
+input; D = 64; C = 64 in 4 heads of 16; 6 layers; batch 2; 500 steps, i.e. about
 13 passes over the 74 training samples of the default data; constant learning rate; reference
 backend), for the same shared-GPU budget (see that script's docstring).
 

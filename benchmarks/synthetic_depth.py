@@ -13,18 +13,19 @@ synthetic depth is dense; ``--set eval.garg_crop=true`` adds it).
 Defaults (``configs/synthetic_benchmark.yaml``) are sized for a few minutes of one GPU shared by
 about five concurrent runs (the main run and the ablations of ``synthetic_ablation.py``):
 
-* 320×96, half the paper's 640×192 with the same aspect ratio, so the matching grid is 24×80
-  (a quarter of the paper's pixels);
+* the paper's 640×192 input (matching grid 48×160): at half that size the true median parallax
+  on the grid is 1.1 px, against 2.1 px here (``benchmarks/synthetic_parallax.py``), and at the
+  tiny config's 64×192 it is 0.65 px, where no cost volume resolved depth on the CPU;
 * D = 64 SID bins over 0.1–100 m (each bin 11.6 % deeper than the last, against 5.6 % with the
   paper's 128) and C = 64 matching channels in 4 heads of 16 (the paper's head width), all 6
   layers. The candidate self-attention grows with P·D² and the cross-attention with P·D·C,
-  so these sizes cut them about 32× and 16× from the paper's, whose transformer alone took
+  so these sizes cut them about 8× and 4× from the paper's, whose transformer alone took
   408 ms forward and backward on an H200 (``benchmarks/results/reference_nvidia_h200.json``);
 * batch 2, 500 steps (about 1.4 epochs of the 736 training samples of 16 sequences of 48
   frames), a constant learning rate of 2e-4 and the reference attention backend; test: 4
   sequences, 188 frames. The step budget is a guess for that shared time, not a measurement;
-  the tiny CPU curve (``benchmarks/results/tiny_cpu_curve.json``, batch 2) learnt nothing in its
-  first ~1000 steps, so a run that shows no learning needs more steps before it says anything.
+  since the auto-mask warm-up (``loss.automask_warmup_steps``) the tiny CPU model learns depth
+  within 250 steps (``benchmarks/results/tiny_cpu_curve_warmup.json``).
 
 Frames are rendered on the CPU (tens of ms each) once per ``--cache`` folder, shared safely by
 concurrent runs (``depthformer.data.synthetic_cache``); training then reads them from memory.

@@ -1,11 +1,11 @@
 # Issue 7 "Show that it learns" on real frames (benchmarks/kitti_mini.py): self-supervised training
 # on the 48 consecutive KITTI raw frames of ../shared/data/kitti_raw_mini (one drive), the model of
-# configs/synthetic_benchmark.yaml (320x96, D = 64, C = 64 in 4 heads of 16, 6 layers, reference
+# configs/synthetic_benchmark.yaml (640x192, D = 64, C = 64 in 4 heads of 16, 6 layers, reference
 # backend, constant learning rate). data.root and data.split are set by the script.
 data:
   dataset: kitti
-  height: 96
-  width: 320
+  height: 192
+  width: 640
   num_workers: 2
 model:
   matching_channels: 64

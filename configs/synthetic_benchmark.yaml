@@ -1,12 +1,13 @@
 # Issue 7 "Show that it learns" on synthetic scenes (benchmarks/synthetic_depth.py): the default
-# architecture at reduced size, for a few minutes of a GPU shared by about five runs. Half the
-# paper's resolution (320x96: the same aspect ratio, a 24x80 matching grid), D = 64 bins, C = 64
+# architecture at reduced size, for a few minutes of a GPU shared by about five runs. The
+# paper's resolution (640x192, a 48x160 matching grid: at 320x96 the true median parallax on the
+# grid is only 1.1 px, benchmarks/results/synthetic_parallax.json), D = 64 bins, C = 64
 # matching channels in 4 heads of 16 (the paper's head width), all 6 layers; the reference
 # attention backend; a constant learning rate (the run is far shorter than the paper's schedule).
 data:
   dataset: synthetic
-  height: 96
-  width: 320
+  height: 192
+  width: 640
   num_workers: 2
   synthetic:
     train_seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15]
