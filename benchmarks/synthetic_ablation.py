@@ -4,11 +4,12 @@ Every run is the same script with the same ``--steps`` (and ``--max-minutes`` sa
 and seeds, differing only by its ``--set`` items (:data:`RUNS`):
 
 ==========================  ====================================================================
-``main``                    ``configs/synthetic_benchmark.yaml``: candidate self-attention, D = 64
+``main``                    ``configs/synthetic_benchmark.yaml``: candidate self-attention, D = 64, adaptive bins
 ``self_attention_target``   ``model.self_attention=target`` (the released code's refinement)
 ``self_attention_none``     ``model.self_attention=none``
 ``bins_48``                 ``model.num_bins=48``
 ``bins_128``                ``model.num_bins=128``
+``fixed_bins``              ``model.adaptive_bins=false`` (the paper's fixed 0.1–100 m range)
 ==========================  ====================================================================
 
 The driver first renders the sequences once into ``--cache`` (``synthetic_depth.py
@@ -42,6 +43,7 @@ RUNS: dict[str, tuple[str, ...]] = {
     "self_attention_none": ("model.self_attention=none",),
     "bins_48": ("model.num_bins=48",),
     "bins_128": ("model.num_bins=128",),
+    "fixed_bins": ("model.adaptive_bins=false",),
 }
 
 

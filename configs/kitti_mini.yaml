@@ -12,6 +12,10 @@ model:
   attention_heads: 4
   num_bins: 64
   attention_backend: torch
+  # From scratch the self-supervised scale is arbitrary: on the tiny CPU run the teacher's depth
+  # sat at 0.13-1.2 m (true median 15.9 m), so only 5 of 16 fixed 0.1-100 m bins fell inside the
+  # scene. The ManyDepth range (EMA of the teacher's min/max) follows the network's scale.
+  adaptive_bins: true
 train:
   batch_size: 2
   lr_step_epochs: 1000
