@@ -45,13 +45,24 @@ def depth_bins(
     hi = torch.as_tensor(max_depth, dtype=torch.float64, device=device).reshape(-1, 1)
     if bool((lo <= 0).any()) or bool((hi <= lo).any()):
         raise ValueError(f"depth range: expected 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
-    steps = torch.arange(num_bins, dtype=torch.float64, device=device)
+    bins = spaced_bins(lo, hi, num_bins, spacing).to(dtype)
+    return bins if batched else bins[0]
+
+
+def spaced_bins(lo: torch.Tensor, hi: torch.Tensor, num_bins: int, spacing: str = "sid") -> torch.Tensor:
+    """The maths of :func:`depth_bins` without its checks (no host sync: device tensors stay put).
+
+    Args:
+        lo, hi: (..., 1) depth limits in metres, ``0 < lo < hi`` (not checked).
+        num_bins: D ≥ 1; spacing: as for :func:`depth_bins`.
+
+    Returns:
+        (..., D) bins in the dtype of ``lo``.
+    """
+    steps = torch.arange(num_bins, dtype=lo.dtype, device=lo.device)
     frac = steps / (num_bins - 1) if num_bins > 1 else steps  # (D,)
     if spacing == "sid":
-        bins = torch.exp(torch.log(lo) + torch.log(hi / lo) * frac)
-    elif spacing == "linear":
-        bins = lo + (hi - lo) * frac
-    else:
-        bins = 1.0 / (1.0 / lo + (1.0 / hi - 1.0 / lo) * frac)
-    bins = bins.to(dtype)
-    return bins if batched else bins[0]
+        return torch.exp(torch.log(lo) + torch.log(hi / lo) * frac)
+    if spacing == "linear":
+        return lo + (hi - lo) * frac
+    return 1.0 / (1.0 / lo + (1.0 / hi - 1.0 / lo) * frac)

@@ -20,6 +20,7 @@ import torch.nn as nn
 
 from depthformer.data.batch import FrameBatch
 from depthformer.geometry import depth_bins, invert_se3, pose_vector_to_matrix, scale_intrinsics
+from depthformer.geometry.bins import spaced_bins
 from depthformer.models.attention import EpipolarTransformer
 from depthformer.models.decoding import ContextAdjustment, high_response_depth, mask_low_confidence
 from depthformer.models.depth_net import DepthNet
@@ -121,9 +122,11 @@ class DepthFormer(nn.Module):
         m = self.adaptive_momentum
         observed = torch.stack([teacher_depth.min(), teacher_depth.max()]).float()
         self.bin_range.mul_(m).add_((1 - m) * observed)
-        lo, hi = self.bin_range.tolist()
-        # In place, so DistributedDataParallel's buffer broadcast keeps seeing the same tensor.
-        self.bins.copy_(depth_bins(self.num_bins, lo, hi, self.bin_spacing, device=self.bins.device))
+        # On the device (no .tolist(): that would sync the stream every training step), in float64
+        # like depth_bins; in place, so DistributedDataParallel's buffer broadcast keeps seeing
+        # the same tensor. The range stays inside the decoder's (0, ∞): no check needed.
+        lo, hi = self.bin_range.double().reshape(2, 1)
+        self.bins.copy_(spaced_bins(lo, hi, self.num_bins, self.bin_spacing))
 
     # ------------------------------------------------------------------ forward
 
