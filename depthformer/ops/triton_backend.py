@@ -108,6 +108,11 @@ def _fake_outputs(q: Tensor, storage: torch.dtype, B: int, P: int, D: int, C: in
     )
 
 
+def _fake_grads(features: Tensor, q: Tensor, w_key: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Fake outputs of both backward ops: contiguous tensors shaped like their inputs."""
+    return tuple(torch.empty_like(t, memory_format=torch.contiguous_format) for t in (features, q, w_key, c))
+
+
 # --- EpipolarSource ---------------------------------------------------------------------------
 
 
@@ -170,12 +175,7 @@ source_attention_bwd = torch.library.custom_op(
 
 @source_attention_bwd.register_fake
 def _(context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse, ds, dattn, dlogits, heads, eps, need_dcontext):
-    return (
-        torch.empty_like(context, memory_format=torch.contiguous_format),
-        torch.empty_like(q, memory_format=torch.contiguous_format),
-        torch.empty_like(w_key, memory_format=torch.contiguous_format),
-        torch.empty_like(c, memory_format=torch.contiguous_format),
-    )
+    return _fake_grads(context, q, w_key, c)
 
 
 def _setup_source(ctx, inputs, output) -> None:
@@ -263,12 +263,7 @@ volume_attention_bwd = torch.library.custom_op(
 
 @volume_attention_bwd.register_fake
 def _(x, valid, q, w_key, c, s, lse, ds, dattn, dlogits, heads, eps, need_dx):
-    return (
-        torch.empty_like(x, memory_format=torch.contiguous_format),
-        torch.empty_like(q, memory_format=torch.contiguous_format),
-        torch.empty_like(w_key, memory_format=torch.contiguous_format),
-        torch.empty_like(c, memory_format=torch.contiguous_format),
-    )
+    return _fake_grads(x, q, w_key, c)
 
 
 def _setup_volume(ctx, inputs, output) -> None:
