@@ -14,11 +14,13 @@ At the headline shape (640×192 → 48×160 grid, D = 128, C = 128, 8 heads, bat
   fused path's relative error against the fp32 reference.
 
 Times are ``triton.testing.do_bench`` medians (ms). Writes ``$OUT/probe.json`` (or
-``/tmp/probe.json``). ``benchmarks/results/kernel_probe_nvidia_h200.json`` is this script's
-output on an H200 at commit 91ec733 (kernels of that commit: 32-bin tiles and 8 warps by
-default, ``torch.linalg.inv`` per layer), with the card, commit and versions added around it.
+``/tmp/probe.json``) with the card, versions and commit (``--commit SHA`` without ``.git``).
+``benchmarks/results/kernel_probe_nvidia_h200.json`` is this script's output on an H200 at
+commit 91ec733 (kernels of that commit: 32-bin tiles and 8 warps by default,
+``torch.linalg.inv`` per layer), from a version that recorded only the card and torch: the
+commit and the image's Triton/CUDA versions were added around it by hand.
 
-    PYTHONPATH=$PWD python benchmarks/kernel_probe.py
+    PYTHONPATH=$PWD python benchmarks/kernel_probe.py [--commit SHA]
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ for path in (str(BENCH.parent), str(BENCH)):
         sys.path.insert(0, path)
 
 import torch
-from bench_reference import FULL, transformer_inputs
+from bench_reference import FULL, environment, transformer_inputs
 from depthformer.kernels import launch
 from depthformer.kernels.attention_bwd import epipolar_attention_bwd_kernel
 from depthformer.kernels.attention_fwd import epipolar_attention_fwd_kernel
@@ -150,7 +152,8 @@ def main() -> None:
     torch.backends.cuda.matmul.allow_tf32 = False
     torch.backends.cudnn.allow_tf32 = False
     dev = torch.device("cuda")
-    out = {"card": torch.cuda.get_device_name(0), "torch": torch.__version__, "ops": ops(dev)}
+    commit = sys.argv[sys.argv.index("--commit") + 1] if "--commit" in sys.argv else None
+    out = {**environment(dev, commit), "ops": ops(dev)}
     out["regs_fwd"] = registers(epipolar_attention_fwd_kernel)
     out["regs_bwd"] = registers(epipolar_attention_bwd_kernel)
     out["stack"] = stack(dev)
