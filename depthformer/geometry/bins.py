@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import torch
 
+from depthformer.geometry.precision import full_precision
+
 SPACINGS = ("sid", "linear", "inverse")
 
 
@@ -49,6 +51,7 @@ def depth_bins(
     return bins if batched else bins[0]
 
 
+@full_precision
 def spaced_bins(lo: torch.Tensor, hi: torch.Tensor, num_bins: int, spacing: str = "sid") -> torch.Tensor:
     """The maths of :func:`depth_bins` without its checks (no host sync: device tensors stay put).
 

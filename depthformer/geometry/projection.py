@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from depthformer.geometry.precision import full_precision, small_matmul
+
 MIN_PROJECTED_DEPTH = 1e-3
 # Validity bounds are widened by this many pixels: a pixel that maps onto itself under the identity
 # pose must stay valid, yet ``K⁻¹`` and back round the border column to e.g. ``u' = W − 1 + 2e-5``.
@@ -33,6 +35,7 @@ def pixel_grid(
     return torch.stack([u, v, torch.ones_like(u)], dim=0)
 
 
+@full_precision
 def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Lift every pixel of a depth map to a 3-D point.
 
@@ -47,10 +50,11 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"depth: expected shape (B, 1, H, W), got {tuple(depth.shape)}")
     B, _, H, W = depth.shape
     # inv_ex: the same inverse without inv's error check, which would sync a CUDA stream.
-    rays = torch.linalg.inv_ex(K)[0] @ pixel_grid(H, W, depth.dtype, depth.device).reshape(1, 3, H * W)
+    rays = small_matmul(torch.linalg.inv_ex(K)[0], pixel_grid(H, W, depth.dtype, depth.device).reshape(1, 3, H * W))
     return (rays * depth.reshape(B, 1, H * W)).reshape(B, 3, H, W)
 
 
+@full_precision
 def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Apply rigid transforms to point sets.
 
@@ -63,10 +67,11 @@ def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """
     B = points.shape[0]
     flat = points.reshape(B, 3, -1)
-    out = T[:, :3, :3] @ flat + T[:, :3, 3:]
+    out = small_matmul(T[:, :3, :3], flat) + T[:, :3, 3:]
     return out.reshape(points.shape)
 
 
+@full_precision
 def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Project camera-frame points to pixels.
 
@@ -80,7 +85,7 @@ def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.
         z: (B, 1, *S) projected depth in metres; ``z > MIN_PROJECTED_DEPTH`` marks validity.
     """
     B = points.shape[0]
-    flat = K @ points.reshape(B, 3, -1)  # (B, 3, N)
+    flat = small_matmul(K, points.reshape(B, 3, -1))  # (B, 3, N)
     z = flat[:, 2:3]
     uv = flat[:, :2] / z.clamp(min=MIN_PROJECTED_DEPTH)
     spatial = points.shape[2:]

@@ -11,9 +11,12 @@ from __future__ import annotations
 
 import torch
 
+from depthformer.geometry.precision import full_precision, small_matmul
+
 ROTATIONS = ("euler", "axis_angle")
 
 
+@full_precision
 def invert_se3(T: torch.Tensor) -> torch.Tensor:
     """Inverse of rigid transforms ``[R | t] → [Rᵀ | −Rᵀ t]``.
 
@@ -26,7 +29,7 @@ def invert_se3(T: torch.Tensor) -> torch.Tensor:
     if T.shape[-2:] != (4, 4):
         raise ValueError(f"T: expected shape (..., 4, 4), got {tuple(T.shape)}")
     R_inv = T[..., :3, :3].transpose(-1, -2)
-    t_inv = -(R_inv @ T[..., :3, 3:])
+    t_inv = -small_matmul(R_inv, T[..., :3, 3:])
     out = torch.zeros_like(T)
     out[..., :3, :3] = R_inv
     out[..., :3, 3:] = t_inv
@@ -47,6 +50,7 @@ def _axis_rotation(angle: torch.Tensor, axis: int) -> torch.Tensor:
     return torch.stack(rows, dim=-1).reshape(*angle.shape, 3, 3)
 
 
+@full_precision
 def euler_to_matrix(angles: torch.Tensor) -> torch.Tensor:
     """Rotation matrices from Euler angles.
 
@@ -56,11 +60,8 @@ def euler_to_matrix(angles: torch.Tensor) -> torch.Tensor:
     Returns:
         (..., 3, 3) ``Rx(rx) @ Ry(ry) @ Rz(rz)``.
     """
-    return (
-        _axis_rotation(angles[..., 0], 0)
-        @ _axis_rotation(angles[..., 1], 1)
-        @ _axis_rotation(angles[..., 2], 2)
-    )
+    rx, ry, rz = (_axis_rotation(angles[..., i], i) for i in range(3))
+    return small_matmul(small_matmul(rx, ry), rz)
 
 
 def matrix_to_euler(R: torch.Tensor) -> torch.Tensor:
@@ -87,6 +88,7 @@ def _skew(v: torch.Tensor) -> torch.Tensor:
     return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(*v.shape, 3)
 
 
+@full_precision
 def axis_angle_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
     """Rodrigues' formula, smooth through zero.
 
@@ -105,7 +107,7 @@ def axis_angle_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
     b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / safe2)
     K = _skew(rotvec)
     eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device).expand_as(K)
-    return eye + a * K + b * (K @ K)
+    return eye + a * K + b * small_matmul(K, K)
 
 
 def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
@@ -128,6 +130,7 @@ def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
     return axis * scale[..., None]
 
 
+@full_precision
 def pose_vector_to_matrix(vec: torch.Tensor, rotation: str = "euler") -> torch.Tensor:
     """Rigid transforms from 6-DoF vectors.
 

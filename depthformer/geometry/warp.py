@@ -11,9 +11,17 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from depthformer.geometry.projection import backproject, in_view_mask, pixel_to_grid, project, transform_points
+from depthformer.geometry.precision import full_precision
+from depthformer.geometry.projection import (
+    backproject,
+    in_view_mask,
+    pixel_to_grid,
+    project,
+    transform_points,
+)
 
 
+@full_precision
 def inverse_warp(
     image_ctx: torch.Tensor,
     depth_tgt: torch.Tensor,

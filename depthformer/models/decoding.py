@@ -163,4 +163,5 @@ class ContextAdjustment(nn.Module):
         for block in self.blocks:
             x = block(x, depth_norm)
         refined = depth_norm + self.head(x)
-        return (refined * std + mean).exp().clamp(min=self.min_depth)
+        # Capped in log depth (e^20 m) so that a diverging residual gives a finite depth, not inf.
+        return (refined * std + mean).clamp(max=20.0).exp().clamp(min=self.min_depth)

@@ -2,13 +2,32 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
+from typing import Self
 
 import torch
 
 
+def _as_float32(value):
+    if isinstance(value, torch.Tensor):
+        return value.float() if value.dtype in (torch.float16, torch.bfloat16) else value
+    if isinstance(value, list):
+        return [_as_float32(v) for v in value]
+    if isinstance(value, (CostVolumeOutput, DepthFormerOutput)):
+        return value.float32()
+    return value
+
+
+class _Float32:
+    """``float32()``: the same record with every bf16/fp16 tensor cast to float32 (the loss of a
+    mixed-precision step is computed in full precision; other tensors are kept as they are)."""
+
+    def float32(self) -> Self:
+        return replace(self, **{f.name: _as_float32(getattr(self, f.name)) for f in fields(self)})
+
+
 @dataclass(frozen=True)
-class CostVolumeOutput:
+class CostVolumeOutput(_Float32):
     """Output of the epipolar transformer (DESIGN §2.2) at the matching resolution h×w.
 
     Attributes:
@@ -27,7 +46,7 @@ class CostVolumeOutput:
 
 
 @dataclass(frozen=True)
-class DepthFormerOutput:
+class DepthFormerOutput(_Float32):
     """Every output of :class:`~depthformer.models.depthformer.DepthFormer` for one batch.
 
     Resolutions: H×W is the input size, h×w = H/4×W/4 the matching resolution.

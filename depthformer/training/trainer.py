@@ -238,7 +238,8 @@ class Trainer:
             weights = replace(weights, automask=False)
         with autocast:
             output = self.net(batch)
-            terms = compute_objective(output, batch, weights)
+        # The loss runs in float32 outside autocast (its warps and SSIM statistics need it).
+        terms = compute_objective(output.float32(), batch, weights)
         self.optimizer.zero_grad(set_to_none=True)
         terms.total.backward()
         if self._frozen():
