@@ -54,6 +54,7 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results/train_curve")
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     parser.add_argument("--device", default=None)
+    parser.add_argument("--commit", default=None, help="commit to record when the checkout has no .git")
     args = parser.parse_args()
 
     overrides = [f"train.max_steps={args.steps}", "train.log_every=10", "train.checkpoint_every=100000", *args.overrides]
@@ -68,7 +69,7 @@ def main() -> None:
         "card": _card(),
         "torch": torch.__version__,
         "cuda": torch.version.cuda,
-        "commit": git_commit(),
+        "commit": args.commit or git_commit(),
         "config_file": args.config,
         "overrides": overrides,
         "model": config_to_dict(cfg.model),

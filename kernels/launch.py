@@ -158,7 +158,9 @@ def attention_forward(
         out_dtype: dtype of ``attn`` and ``logits``.
 
     Returns:
-        s: (B, P, H, C) storage dtype, ``Σ_i α_{h,i} x̂_i``; attn, logits: (B, P, D) out_dtype;
+        s: (B, P, H, C) fp32 ``Σ_i α_{h,i} x̂_i`` (fp32 even with bf16 storage: the backward's
+        ``δ = ds·s`` cancels against ``dα``, and a bf16 ``s`` put the bf16 volume gradient at a
+        5.6e-3 relative error on an H100); attn, logits: (B, P, D) out_dtype;
         lse: (B, P, H) fp32 per-head log-sum-exp (``+inf`` without valid candidates).
     """
     args, dims = _candidate_args(ops, qt)
@@ -166,7 +168,7 @@ def attention_forward(
     H = qt.shape[2]
     storage = ops.context.dtype if isinstance(ops, SourceOperands) else ops.x.dtype
     cfg = launch_config("fwd", D, C, H, storage)
-    s = torch.empty(B, P, H, C, dtype=storage, device=qt.device)
+    s = torch.empty(B, P, H, C, dtype=torch.float32, device=qt.device)
     attn = torch.empty(B, P, D, dtype=out_dtype, device=qt.device)
     logits = torch.empty(B, P, D, dtype=out_dtype, device=qt.device)
     lse = torch.empty(B, P, H, dtype=torch.float32, device=qt.device)

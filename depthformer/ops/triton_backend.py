@@ -99,9 +99,9 @@ def _attention_bwd(ops, q, w_key, c, s, lse, ds, dattn, dlogits, heads, eps, nee
     return dx, dq, dw, dc.to(c.dtype)
 
 
-def _fake_outputs(q: Tensor, storage: torch.dtype, B: int, P: int, D: int, C: int, heads: int):
+def _fake_outputs(q: Tensor, B: int, P: int, D: int, C: int, heads: int):
     return (
-        q.new_empty(B, P, heads, C, dtype=storage),
+        q.new_empty(B, P, heads, C, dtype=torch.float32),
         q.new_empty(B, P, D),
         q.new_empty(B, P, D),
         q.new_empty(B, P, heads, dtype=torch.float32),
@@ -144,7 +144,7 @@ source_attention_fwd = torch.library.custom_op(
 @source_attention_fwd.register_fake
 def _(context, K, T_ctx_tgt, depth_bins, q, w_key, c, heads, eps):
     B, C, h, w = context.shape
-    return _fake_outputs(q, context.dtype, B, h * w, depth_bins.shape[1], C, heads)
+    return _fake_outputs(q, B, h * w, depth_bins.shape[1], C, heads)
 
 
 def _source_bwd(
@@ -240,7 +240,7 @@ volume_attention_fwd = torch.library.custom_op(
 @volume_attention_fwd.register_fake
 def _(x, valid, q, w_key, c, heads, eps):
     B, P, D, C = x.shape
-    return _fake_outputs(q, x.dtype, B, P, D, C, heads)
+    return _fake_outputs(q, B, P, D, C, heads)
 
 
 def _volume_bwd(
@@ -308,8 +308,8 @@ def epipolar_cross_attention_triton(
 
     Args:
         t: (B, P, C) target tokens, P = h·w row-major; fp32 or bf16, like the source and params
-            (bf16: bf16 storage of inputs, outputs and the kernels' ``s``; fp32 statistics,
-            softmax, accumulation and dense projections).
+            (bf16: bf16 storage of inputs and outputs; fp32 statistics, softmax, accumulation,
+            the kernels' per-pixel output ``s`` and the dense projections).
         source: :class:`EpipolarSource` or :class:`CandidateVolume`.
         params: the layer's tensors.
 
@@ -322,8 +322,8 @@ def epipolar_cross_attention_triton(
     H = params.heads
     Ch = C // H
     scale = 1.0 / math.sqrt(Ch)
-    # The dense parts run in fp32 whatever the storage dtype (they are O(P·C) and cheap); only
-    # the kernels' per-pixel (B, P, H, C) output s stays in the storage dtype.
+    # The dense parts run in fp32 whatever the storage dtype (they are O(P·C) and cheap), and so
+    # does the kernels' per-pixel (B, P, H, C) output s, which the backward needs exactly.
     f32 = {name: getattr(params, name).float() for name in _PARAM_NAMES}
     t32 = t.float()
     t_norm = F.layer_norm(t32, (C,), f32["ln_t_weight"], f32["ln_t_bias"], params.eps)
