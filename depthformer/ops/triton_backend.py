@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 
 from depthformer import kernels
+from depthformer.geometry.precision import full_precision
 from depthformer.geometry.projection import MIN_PROJECTED_DEPTH, VALIDITY_TOLERANCE_PX
 from depthformer.ops.epipolar_attention import AttentionParams, CandidateVolume, EpipolarSource
 
@@ -108,7 +109,9 @@ def _fake_outputs(q: Tensor, B: int, P: int, D: int, C: int, heads: int):
     )
 
 
-def _fake_grads(features: Tensor, q: Tensor, w_key: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _fake_grads(
+    features: Tensor, q: Tensor, w_key: Tensor, c: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Fake outputs of both backward ops: contiguous tensors shaped like their inputs."""
     return tuple(torch.empty_like(t, memory_format=torch.contiguous_format) for t in (features, q, w_key, c))
 
@@ -187,6 +190,7 @@ def _setup_source(ctx, inputs, output) -> None:
     ctx.set_materialize_grads(False)  # unused attn/logits (5 of 6 layers) skip a sweep over D
 
 
+@full_precision  # a CPU backward runs on the calling thread, under its autocast
 def _backward_source(ctx, ds, dattn, dlogits, _dlse):
     context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse = ctx.saved_tensors
     need = ctx.needs_input_grad
@@ -275,6 +279,7 @@ def _setup_volume(ctx, inputs, output) -> None:
     ctx.set_materialize_grads(False)
 
 
+@full_precision  # a CPU backward runs on the calling thread, under its autocast
 def _backward_volume(ctx, ds, dattn, dlogits, _dlse):
     x, valid, q, w_key, c, s, lse = ctx.saved_tensors
     need = ctx.needs_input_grad
@@ -318,6 +323,15 @@ def epipolar_cross_attention_triton(
         logits, 0 at invalid candidates. See
         :func:`~depthformer.ops.epipolar_attention.epipolar_cross_attention_reference`.
     """
+    # Under autocast (mixed-precision training) the dense parts would run in bf16 and hand the
+    # kernels bf16 queries beside fp32 candidates: they are computed here in fp32 by hand.
+    with torch.autocast(t.device.type, enabled=False):
+        return _layer(t, source, params)
+
+
+def _layer(
+    t: Tensor, source: EpipolarSource | CandidateVolume, params: AttentionParams
+) -> tuple[Tensor, Tensor, Tensor]:
     B, P, C = t.shape
     H = params.heads
     Ch = C // H

@@ -489,3 +489,24 @@ def test_transformer_end_to_end(mode):
     for name, grad in want[2].items():
         scale = max(float(grad.abs().max()), floor)
         assert float((got[2][name] - grad).abs().max()) <= TOL["fp32"] * scale, name
+
+
+def test_transformer_under_autocast_matches_reference():
+    """Mixed-precision training runs the layer under ``torch.autocast``: the triton wrapper's
+    dense parts must stay fp32 (autocast once turned its effective queries into bf16, which the
+    kernels' ``tl.dot`` refused beside fp32 candidates)."""
+    from depthformer.models.attention import EpipolarTransformer
+
+    g = torch.Generator().manual_seed(13)
+    B, C, H, D, h, w = 2, 16, 2, 5, 3, 4
+    source = make_source(B, C, h, w, D, g)
+    target = torch.randn(B, C, h, w, generator=g).to(DEVICE)
+    torch.manual_seed(0)
+    model = EpipolarTransformer(C, H, layers=2, self_attention="target").to(DEVICE)
+    with torch.no_grad():
+        want = model(target, source, backend="torch")
+    with torch.autocast(DEVICE, dtype=torch.bfloat16):
+        got = model(target, source, backend="triton")
+        (got.tokens.float().square().mean() + got.attention.float().sum()).backward()
+    assert rel_err(got.attention.float(), want.attention) <= 5e-2
+    assert rel_err(got.tokens.float(), want.tokens) <= 5e-2
