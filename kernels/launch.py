@@ -158,9 +158,11 @@ def attention_forward(
         out_dtype: dtype of ``attn`` and ``logits``.
 
     Returns:
-        s: (B, P, H, C) fp32 ``Σ_i α_{h,i} x̂_i`` (fp32 even with bf16 storage: the backward's
-        ``δ = ds·s`` cancels against ``dα``, and a bf16 ``s`` put the bf16 volume gradient at a
-        5.6e-3 relative error on an H100); attn, logits: (B, P, D) out_dtype;
+        s: (B, P, H, C) fp32 ``Σ_i α_{h,i} x̂_i``, also with bf16 storage: the output projection
+        and the backward's ``δ = ds·s`` (which cancels against ``dα``) use it; on an H100 the
+        fp32 ``s`` lowered the worst bf16 errors of ``t_out`` from 3.5e-3 to 2.8e-3 and of
+        ``dW_o`` from 6.5e-3 to 4.0e-3 (``gpu_check_attention.py``, f1bd1de vs 0fab718), for
+        2 more bytes per element saved; attn, logits: (B, P, D) out_dtype;
         lse: (B, P, H) fp32 per-head log-sum-exp (``+inf`` without valid candidates).
     """
     args, dims = _candidate_args(ops, qt)
