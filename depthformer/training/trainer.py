@@ -236,6 +236,9 @@ class Trainer:
         weights = self.weights
         if self.step < self.cfg.loss.automask_warmup_steps:
             weights = replace(weights, automask=False)
+        threshold = self.confidence_threshold(self.step)
+        self.model.confidence_threshold = threshold
+        weights = replace(weights, confidence_threshold=threshold)
         with autocast:
             output = self.net(batch)
         # The loss runs in float32 outside autocast (its warps and SSIM statistics need it).
@@ -254,6 +257,11 @@ class Trainer:
         if not math.isfinite(logs["total"]):
             raise FloatingPointError(f"non-finite loss at step {self.step}: {logs}")
         return logs
+
+    def confidence_threshold(self, step: int) -> float:
+        """``λ_min`` at ``step``: ``loss.confidence_warmup_steps`` ramp from 0, then the model's."""
+        full, ramp = self.cfg.model.confidence_threshold, self.cfg.loss.confidence_warmup_steps
+        return full if ramp <= 0 else full * min(1.0, step / ramp)
 
     def _frozen(self) -> bool:
         """Pose network and teacher are frozen for the last ``freeze_last_epochs`` epochs."""
@@ -337,7 +345,9 @@ class Trainer:
         if self._val_loader is None:
             val_set = build_dataset(self.cfg.data, "val", self.cfg.train.seed)
             self._val_loader = DataLoader(val_set, batch_size=self.cfg.train.batch_size, collate_fn=collate_frames)
-        result = evaluate_model(self.model, self._val_loader, protocol, self.device)
+        ramped, self.model.confidence_threshold = self.model.confidence_threshold, self.cfg.model.confidence_threshold
+        result = evaluate_model(self.model, self._val_loader, protocol, self.device)  # with the full λ_min
+        self.model.confidence_threshold = ramped
         self.net.train()
         record = {f"{name}/{k}": v for name, m in result.metrics.items() for k, v in m.as_dict().items()}
         run_log.write(self.step, record, prefix="val")
