@@ -15,7 +15,9 @@ and seeds, differing only by its ``--set`` items (:data:`RUNS`):
 The driver first renders the sequences once into ``--cache`` (``synthetic_depth.py
 --prepare-only``), then starts every run at once (logs in ``OUT/logs/NAME.log``), waits for all,
 and writes the combined table ``OUT/summary.md`` (``summarise_depth.py``), which it prints last.
-A run stopped by ``--max-minutes`` is marked in the table: it did not get the equal budget.
+A run stopped by ``--max-minutes`` is marked in the table: it did not get the equal step budget.
+With ``--max-minutes`` well below what the steps need, every run is stopped by it and the runs
+compare at equal wall-clock time on the shared GPU instead (``benchmarks/results/synthetic_h100/``).
 
     python benchmarks/synthetic_ablation.py --steps 500 --max-minutes 6 --out OUT [--only main bins_128]
         [--set key=value ...] [--run-root DIR] [--cache DIR] [--workers 2] [--device cuda] [--commit SHA]

@@ -20,12 +20,18 @@ the public op, which picks a backend through :mod:`depthformer.ops._dispatch`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import torch
 import torch.nn.functional as F
 
-from depthformer.geometry.projection import backproject, in_view_mask, pixel_to_grid, project, transform_points
+from depthformer.geometry.projection import (
+    backproject,
+    in_view_mask,
+    pixel_to_grid,
+    project,
+    transform_points,
+)
 from depthformer.ops import _dispatch
 
 
@@ -106,7 +112,9 @@ class CandidateVolume:
         if self.valid.dtype != torch.bool:
             raise ValueError(f"CandidateVolume.valid: expected dtype torch.bool, got {self.valid.dtype}")
         if self.valid.device != self.x.device:
-            raise ValueError(f"CandidateVolume.valid: on {self.valid.device}, expected {self.x.device} (x's device)")
+            raise ValueError(
+                f"CandidateVolume.valid: on {self.valid.device}, expected {self.x.device} (x's device)"
+            )
 
 
 @dataclass(frozen=True)
@@ -144,7 +152,9 @@ class AttentionParams:
         for name in ("ln_t_weight", "ln_t_bias", "ln_x_weight", "ln_x_bias", "b_q", "b_k", "b_v", "b_o"):
             _expect(f"AttentionParams.{name}", getattr(self, name), (channels,), f"(C={channels},)")
         for name in ("w_q", "w_k", "w_v", "w_o"):
-            _expect(f"AttentionParams.{name}", getattr(self, name), (channels, channels), f"(C={channels}, C)")
+            _expect(
+                f"AttentionParams.{name}", getattr(self, name), (channels, channels), f"(C={channels}, C)"
+            )
 
 
 def epipolar_coordinates(source: EpipolarSource) -> tuple[torch.Tensor, torch.Tensor]:
@@ -260,10 +270,34 @@ def _check_inputs(t: torch.Tensor, source: EpipolarSource | CandidateVolume, par
     else:
         raise TypeError(f"source: expected EpipolarSource or CandidateVolume, got {type(source).__name__}")
     if tuple(t.shape) != (Bs, Ps, Cs):
-        raise ValueError(f"t: expected shape (B, P, C) = {(Bs, Ps, Cs)} to match the source, got {tuple(t.shape)}")
+        raise ValueError(
+            f"t: expected shape (B, P, C) = {(Bs, Ps, Cs)} to match the source, got {tuple(t.shape)}"
+        )
     if t.device != device:
         raise ValueError(f"t: on {t.device}, expected the source's device {device}")
     params.validate(Cs)
+
+
+def _autocast_inputs(
+    t: torch.Tensor, source: EpipolarSource | CandidateVolume, params: AttentionParams
+) -> tuple[torch.Tensor, EpipolarSource | CandidateVolume, AttentionParams]:
+    """Under ``torch.autocast`` the layer runs like an op of autocast's low-precision list: the
+    tokens, candidate features and parameters are cast to the autocast dtype (the geometry —
+    ``K``, ``T_ctx_tgt``, bins — stays as it is). Without autocast the inputs are unchanged."""
+    device = t.device.type
+    if not torch.is_autocast_enabled(device):
+        return t, source, params
+    dtype = torch.get_autocast_dtype(device)
+    if isinstance(source, EpipolarSource):
+        source = replace(source, context=source.context.to(dtype))
+    else:
+        source = replace(source, x=source.x.to(dtype))
+    cast = {
+        f.name: getattr(params, f.name).to(dtype)
+        for f in fields(params)
+        if isinstance(getattr(params, f.name), torch.Tensor)
+    }
+    return t.to(dtype), source, replace(params, **cast)
 
 
 def epipolar_cross_attention(
@@ -294,6 +328,7 @@ def epipolar_cross_attention(
         BackendUnavailableError: the named backend cannot run these inputs (with reasons).
     """
     _check_inputs(t, source, params)
+    t, source, params = _autocast_inputs(t, source, params)
     implementation = _dispatch.select_backend(t, source, params, backend).load()
     t_out, attn, logits = implementation(t, source, params)
     return (t_out, attn, logits) if return_logits else (t_out, attn)

@@ -492,9 +492,9 @@ def test_transformer_end_to_end(mode):
 
 
 def test_transformer_under_autocast_matches_reference():
-    """Mixed-precision training runs the layer under ``torch.autocast``: the triton wrapper's
-    dense parts must stay fp32 (autocast once turned its effective queries into bf16, which the
-    kernels' ``tl.dot`` refused beside fp32 candidates)."""
+    """Mixed-precision training runs the layer under ``torch.autocast``: its inputs are cast to
+    bf16 like an autocast op's, and the triton wrapper's dense parts stay fp32 (autocast once
+    turned its effective queries into bf16, which the kernels' ``tl.dot`` refused)."""
     from depthformer.models.attention import EpipolarTransformer
 
     g = torch.Generator().manual_seed(13)
@@ -506,7 +506,9 @@ def test_transformer_under_autocast_matches_reference():
     with torch.no_grad():
         want = model(target, source, backend="torch")
     with torch.autocast(DEVICE, dtype=torch.bfloat16):
-        got = model(target, source, backend="triton")
+        # bf16 tokens beside fp32 parameters, as a conv under autocast hands them over (the
+        # dispatcher once refused this mix instead of casting like an autocast op).
+        got = model(target.to(torch.bfloat16), source, backend="triton")
         (got.tokens.float().square().mean() + got.attention.float().sum()).backward()
     assert rel_err(got.attention.float(), want.attention) <= 5e-2
     assert rel_err(got.tokens.float(), want.tokens) <= 5e-2

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 from pathlib import Path
@@ -198,3 +199,17 @@ def test_automask_warmup_steps_train_unmasked_first(tmp_path):
     assert len(fractions) == 3
     assert fractions[0] == 0.0 and fractions[1] == 0.0
     assert fractions[2] > 0.0
+
+
+def test_bf16_step_matches_fp32_step(tmp_path):
+    """``train.precision=bf16`` (autocast) runs end to end and its first loss is fp32's up to the
+    networks' bf16 rounding. At this 64×192 size bf16 geometry would pass too: its own test is
+    ``tests/geometry/test_precision.py``; the triton backend under autocast is tested in
+    ``tests/kernels/test_triton_attention.py`` (a whole step on the interpreter takes minutes)."""
+    losses = {}
+    for precision in ("fp32", "bf16"):
+        cfg = small_config(1, f"train.precision={precision}")
+        losses[precision] = train(cfg, tmp_path / precision, device="cpu").last_losses
+    assert math.isfinite(losses["bf16"]["total"])
+    assert losses["bf16"]["teacher"] == pytest.approx(losses["fp32"]["teacher"], rel=0.03)
+    assert losses["bf16"]["multi_scale/0"] == pytest.approx(losses["fp32"]["multi_scale/0"], rel=0.1)
