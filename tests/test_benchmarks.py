@@ -57,6 +57,20 @@ def test_bench_reference_tiny_on_cpu_writes_the_record(tmp_path: Path, capsys) -
     assert printed[-1].startswith("parameters: ") and any(line.startswith("candidates") for line in printed)
 
 
+def test_bench_candidate_attention_tiny_on_cpu(tmp_path: Path, capsys) -> None:
+    bench = load_script("bench_candidate_attention")
+    out = tmp_path / "candidate.json"
+    bench.main(["--tiny", "--device", "cpu", "--reps", "1", "--warmup", "0", "--out", str(out), "--commit", "abc"])
+    record = json.loads(out.read_text())
+    assert record["card"] == "cpu" and record["commit"] == "abc"
+    assert 0 < record["shape"]["invalid_fraction"] < 0.05  # a real key mask, mostly valid
+    combos = {(e["chunk_size"], e["precision"], e["kernel"]) for e in record["results"]}
+    assert combos == {(c, "fp32", k) for c in bench.CHUNKS for k in ("default", "math")}
+    for entry in record["results"]:
+        assert entry["forward_backward"]["median_ms"] > 0 and entry["forward"]["median_ms"] > 0
+    assert "record: " in capsys.readouterr().out
+
+
 def test_bench_reference_records_out_of_memory(monkeypatch) -> None:
     bench = load_script("bench_reference")
 
