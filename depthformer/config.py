@@ -32,6 +32,8 @@ class SyntheticDataConfig:
     val_seeds: tuple[int, ...] = (1000,)
     frames_per_sequence: int = 24
     num_boxes: int = 6
+    # Forward speed of the camera, metres per frame, drawn per sequence (the parallax grows with it).
+    speed_range: tuple[float, float] = (0.5, 1.5)
     # Folder of rendered sequences shared between runs and processes ("" = render in memory
     # every time); see depthformer.data.synthetic_cache.
     cache_dir: str = ""

@@ -34,6 +34,7 @@ def synthetic_spec(cfg: DataConfig) -> SyntheticSceneSpec:
         width=cfg.width,
         num_frames=cfg.synthetic.frames_per_sequence,
         num_boxes=cfg.synthetic.num_boxes,
+        speed_range=tuple(cfg.synthetic.speed_range),
     )
 
 
