@@ -110,13 +110,22 @@ def run(args: argparse.Namespace) -> dict:
         for precision in PRECISIONS if device.type == "cuda" else ("fp32",):
             for kernel in kernels:
                 entry = {"chunk_size": chunk, "precision": precision, "kernel": kernel}
-                entry.update(bench_one(layer, x, valid, cotangent, precision, kernel, device, args.reps, args.warmup))
+                entry.update(
+                    bench_one(layer, x, valid, cotangent, precision, kernel, device, args.reps, args.warmup)
+                )
                 results.append(entry)
                 print(_row(entry), flush=True)
     return {
         "benchmark": "bench_candidate_attention",
         **environment(device, args.commit),
-        "shape": {"B": B, "P": P, "D": D, "C": C, "heads": H, "invalid_fraction": round(1 - float(valid.float().mean()), 4)},
+        "shape": {
+            "B": B,
+            "P": P,
+            "D": D,
+            "C": C,
+            "heads": H,
+            "invalid_fraction": round(1 - float(valid.float().mean()), 4),
+        },
         "results": results,
     }
 
@@ -148,7 +157,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     record = run(args)
-    out = args.out or BENCH / "results" / f"candidate_attention_{card_slug(record['card'])}{'_tiny' if args.tiny else ''}.json"
+    out = (
+        args.out
+        or BENCH
+        / "results"
+        / f"candidate_attention_{card_slug(record['card'])}{'_tiny' if args.tiny else ''}.json"
+    )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(record, indent=1))
     print(f"\n{record['card']}, shape {record['shape']}; record: {out}")

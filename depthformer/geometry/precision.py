@@ -4,7 +4,7 @@
 numbers 512–1024 four apart: a pixel coordinate of a 640-wide image comes back up to 4 px off.
 Under bf16 autocast the projection of a 640×192 depth map with a small forward motion was
 off by 0.9 px on average and 7.2 px at worst (``tests/geometry/test_precision.py``), and the
-photometric loss diverged within 80 steps on an H100. Every camera-geometry function therefore
+photometric loss diverged within 77–101 steps on an H100. Every camera-geometry function therefore
 runs with autocast disabled and half-precision inputs promoted to float32 (:func:`full_precision`);
 float64 inputs (gradcheck) stay float64. Its small matrix products go through
 :func:`small_matmul`, a sum of elementwise products, because CUDA may run float32 matrix
@@ -20,7 +20,7 @@ from typing import Any, TypeVar
 
 import torch
 
-F = TypeVar("F", bound=Callable[..., Any])
+_Fn = TypeVar("_Fn", bound=Callable[..., Any])
 
 _HALF = (torch.float16, torch.bfloat16)
 
@@ -31,7 +31,7 @@ def _promote(value: Any) -> Any:
     return value
 
 
-def full_precision(fn: F) -> F:
+def full_precision(fn: _Fn) -> _Fn:
     """Decorator: call ``fn`` with autocast off and bf16/fp16 tensor arguments cast to float32.
 
     The device type of autocast is taken from the first tensor argument (``"cpu"`` if none).

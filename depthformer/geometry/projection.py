@@ -50,7 +50,8 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"depth: expected shape (B, 1, H, W), got {tuple(depth.shape)}")
     B, _, H, W = depth.shape
     # inv_ex: the same inverse without inv's error check, which would sync a CUDA stream.
-    rays = small_matmul(torch.linalg.inv_ex(K)[0], pixel_grid(H, W, depth.dtype, depth.device).reshape(1, 3, H * W))
+    pixels = pixel_grid(H, W, depth.dtype, depth.device).reshape(1, 3, H * W)
+    rays = small_matmul(torch.linalg.inv_ex(K)[0], pixels)
     return (rays * depth.reshape(B, 1, H * W)).reshape(B, 3, H, W)
 
 

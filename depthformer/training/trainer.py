@@ -345,8 +345,9 @@ class Trainer:
         if self._val_loader is None:
             val_set = build_dataset(self.cfg.data, "val", self.cfg.train.seed)
             self._val_loader = DataLoader(val_set, batch_size=self.cfg.train.batch_size, collate_fn=collate_frames)
-        ramped, self.model.confidence_threshold = self.model.confidence_threshold, self.cfg.model.confidence_threshold
-        result = evaluate_model(self.model, self._val_loader, protocol, self.device)  # with the full λ_min
+        ramped = self.model.confidence_threshold  # validate with the full λ_min, not the ramp's
+        self.model.confidence_threshold = self.cfg.model.confidence_threshold
+        result = evaluate_model(self.model, self._val_loader, protocol, self.device)
         self.model.confidence_threshold = ramped
         self.net.train()
         record = {f"{name}/{k}": v for name, m in result.metrics.items() for k, v in m.as_dict().items()}
