@@ -73,10 +73,24 @@ def _precision_context(precision: str, device: torch.device):
     return contextlib.nullcontext()
 
 
+@contextlib.contextmanager
+def _tf32(enabled: bool):
+    """TF32 matrix products on or off for the block, restoring the process's settings after."""
+    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = enabled
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
+
+
 def bench_one(layer, x, valid, cotangent, precision, kernel, device, reps, warmup) -> dict:
+    with _tf32(precision == "tf32"):
+        return _bench_one(layer, x, valid, cotangent, precision, kernel, device, reps, warmup)
+
+
+def _bench_one(layer, x, valid, cotangent, precision, kernel, device, reps, warmup) -> dict:
     """Forward+backward and forward-only of ``layer``; an unsupported kernel gives its reason."""
-    torch.backends.cuda.matmul.allow_tf32 = precision == "tf32"
-    torch.backends.cudnn.allow_tf32 = precision == "tf32"
 
     def forward():
         with _kernel_context(kernel), _precision_context(precision, device):
@@ -95,7 +109,7 @@ def bench_one(layer, x, valid, cotangent, precision, kernel, device, reps, warmu
         return {"error": str(error).splitlines()[0][:300]}
     params = [x, *layer.parameters()]
     return {"forward_backward": measure(forward_backward, device, reps, warmup, params),
-            "forward": measure(lambda: forward(), device, reps, warmup)}  # fmt: skip
+            "forward": measure(forward, device, reps, warmup)}  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> dict:

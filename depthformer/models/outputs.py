@@ -7,15 +7,15 @@ from typing import Self
 
 import torch
 
+from depthformer.geometry.precision import promote_half
+
 
 def _as_float32(value):
-    if isinstance(value, torch.Tensor):
-        return value.float() if value.dtype in (torch.float16, torch.bfloat16) else value
     if isinstance(value, list):
         return [_as_float32(v) for v in value]
     if isinstance(value, (CostVolumeOutput, DepthFormerOutput)):
         return value.float32()
-    return value
+    return promote_half(value)
 
 
 class _Float32:

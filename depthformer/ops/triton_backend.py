@@ -352,12 +352,9 @@ def _layer(
         )
     else:
         s, attn, logits, lse = volume_attention_fwd(source.x, source.valid, q, w_key, c, H, params.eps)
-    w_val = (f32["w_v"] * gamma[None, :]).reshape(H, Ch, C).to(s.dtype)  # W_v diag(γ), rows by head
+    w_val = (f32["w_v"] * gamma[None, :]).reshape(H, Ch, C)  # W_v diag(γ), rows by head
     b_val = f32["w_v"] @ beta + f32["b_v"]  # (C,)
-    # In s's dtype, so autograd keeps s itself (saved by the op anyway), not an fp32 copy.
-    mixed = (
-        torch.einsum("bphc,hkc->bphk", s, w_val).reshape(B, P, C).float() + b_val
-    )  # (B, P, H, C_h) → (B, P, C)
+    mixed = torch.einsum("bphc,hkc->bphk", s, w_val).reshape(B, P, C) + b_val  # (B, P, H, C_h) → (B, P, C)
     update = F.linear(mixed, f32["w_o"], f32["b_o"])
     any_valid = torch.isfinite(lse[..., :1])  # (B, P, 1): +inf marks a pixel without valid candidates
     t_out = torch.where(any_valid, t32 + update, t32).to(t.dtype)
