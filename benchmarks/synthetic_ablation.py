@@ -10,6 +10,8 @@ and seeds, differing only by its ``--set`` items (:data:`RUNS`):
 ``bins_48``                 ``model.num_bins=48``
 ``bins_128``                ``model.num_bins=128``
 ``fixed_bins``              ``model.adaptive_bins=false`` (the paper's fixed 0.1–100 m range)
+``volume_confidence``       ``model.volume_mask=confidence`` (DESIGN §2.3: columns below λ_min zeroed)
+``volume_valid``            ``model.volume_mask=valid`` (the released code: columns with an invalid candidate)
 ==========================  ====================================================================
 
 The driver first renders the sequences once into ``--cache`` (``synthetic_depth.py
@@ -46,6 +48,8 @@ RUNS: dict[str, tuple[str, ...]] = {
     "bins_48": ("model.num_bins=48",),
     "bins_128": ("model.num_bins=128",),
     "fixed_bins": ("model.adaptive_bins=false",),
+    "volume_confidence": ("model.volume_mask=confidence",),
+    "volume_valid": ("model.volume_mask=valid",),
 }
 
 

@@ -78,6 +78,9 @@ class ModelConfig:
     adaptive_bins_momentum: float = 0.99
     high_response_radius: int = 1
     confidence_threshold: float = 0.1
+    # The decoder's cost-volume mask (models.decoding.mask_cost_volume): "confidence" zeroes
+    # columns below λ_min (DESIGN §2.3), "valid" those with an invalid candidate (released code).
+    volume_mask: Literal["confidence", "valid", "none"] = "confidence"
     context_blocks: int = 8
     context_channels: int = 16
     num_scales: int = 4

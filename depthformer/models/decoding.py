@@ -3,7 +3,8 @@
 * :func:`high_response_depth` (DESIGN §2.3): ``h* = argmax_i A[i]``, a window of ``2s + 1``
   bins around it clipped to the bin range, ``D̂_H = Σ_window d_i A_i / Σ_window A_i``, and the
   confidence ``c = max_i A[i]``.
-* :func:`mask_low_confidence`: zeroes the cost-volume column of pixels with ``c < λ_min``.
+* :func:`mask_low_confidence`: zeroes the cost-volume column of pixels with ``c < λ_min``;
+  :func:`mask_cost_volume` picks that or the released code's validity mask for the decoder.
 * :class:`ContextAdjustment` (DESIGN §2.4): a small residual CNN that refines the normalised
   ``D̂_H`` with the target image, giving ``D̂_C``.
 """
@@ -84,6 +85,49 @@ def mask_low_confidence(
         raise ValueError(f"confidence: expected shape (B={B}, 1, h={h}, w={w}), got {tuple(confidence.shape)}")
     mask = confidence >= threshold
     return attention * mask, mask
+
+
+VOLUME_MASKS = ("confidence", "valid", "none")
+
+
+def mask_cost_volume(
+    attention: torch.Tensor,
+    confidence: torch.Tensor,
+    valid: torch.Tensor,
+    mode: str = "confidence",
+    threshold: float = 0.1,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The cost volume the multi-frame depth network sees (DESIGN §2.3, §2.5).
+
+    Modes:
+        ``"confidence"``: DESIGN's reading of the paper, columns with ``c < λ_min`` zeroed
+            (:func:`mask_low_confidence`).
+        ``"valid"``: the released code's (and ManyDepth's) mask, columns zeroed where any of the
+            D candidates is invalid (out of view or behind the camera); the mask does not depend
+            on the attention, so the decoder's loss reaches the matcher from the first step.
+        ``"none"``: the volume as it is (invalid candidates already carry zero weight).
+
+    Args:
+        attention: (B, D, h, w) cost volume.
+        confidence: (B, 1, h, w) ``max_i A[i]``.
+        valid: (B, D, h, w) bool candidate validity.
+        mode: one of :data:`VOLUME_MASKS`.
+        threshold: λ_min, used by ``"confidence"`` only.
+
+    Returns:
+        masked_attention: (B, D, h, w); mask: (B, 1, h, w) bool, True where the column is kept.
+    """
+    _check_volume(attention)
+    if mode == "confidence":
+        return mask_low_confidence(attention, confidence, threshold)
+    if tuple(valid.shape) != tuple(attention.shape):
+        raise ValueError(f"valid: expected shape {tuple(attention.shape)}, got {tuple(valid.shape)}")
+    if mode == "valid":
+        mask = valid.all(dim=1, keepdim=True)
+        return attention * mask, mask
+    if mode == "none":
+        return attention, torch.ones_like(confidence, dtype=torch.bool)
+    raise ValueError(f"volume mask: expected one of {VOLUME_MASKS}, got {mode!r}")
 
 
 class _ConditionedResidualBlock(nn.Module):

@@ -6,7 +6,7 @@ Read top to bottom, one forward pass is:
 2. matching features of the target and of the matching context ``t−1`` (§2.1), at H/4×W/4;
 3. the epipolar transformer's cross-attention cost volume over the depth bins, with the
    detached predicted pose (§2.2);
-4. high-response depth ``D̂_H`` and confidence; unconfident columns zeroed (§2.3);
+4. high-response depth ``D̂_H`` and confidence; columns masked for the decoder (§2.3, ``volume_mask``);
 5. context adjustment ``D̂_H → D̂_C`` (§2.4);
 6. the multi-frame depth network fed the masked cost volume (§2.5), and the single-frame
    teacher (§2.6);
@@ -22,7 +22,7 @@ from depthformer.data.batch import FrameBatch
 from depthformer.geometry import depth_bins, invert_se3, pose_vector_to_matrix, scale_intrinsics
 from depthformer.geometry.bins import spaced_bins
 from depthformer.models.attention import EpipolarTransformer
-from depthformer.models.decoding import ContextAdjustment, high_response_depth, mask_low_confidence
+from depthformer.models.decoding import VOLUME_MASKS, ContextAdjustment, high_response_depth, mask_cost_volume
 from depthformer.models.depth_net import DepthNet
 from depthformer.models.matching import MatchingFeatureNet
 from depthformer.models.outputs import DepthFormerOutput
@@ -44,6 +44,8 @@ class DepthFormer(nn.Module):
         num_bins, min_depth, max_depth, bin_spacing: the depth candidates (DESIGN §1).
         high_response_radius: window half-width ``s`` of ``D̂_H``.
         confidence_threshold: ``λ_min``.
+        volume_mask: which cost-volume columns the depth network sees
+            (:func:`~depthformer.models.decoding.mask_cost_volume`).
         pose_rotation: ``"euler"`` or ``"axis_angle"``, how the pose vector is read.
         matching_offset: the context frame used for the cost volume (``-1``).
         adaptive_bins: track the teacher's depth range with an EMA (ManyDepth), else fixed.
@@ -64,6 +66,7 @@ class DepthFormer(nn.Module):
         bin_spacing: str = "sid",
         high_response_radius: int = 1,
         confidence_threshold: float = 0.1,
+        volume_mask: str = "confidence",
         pose_rotation: str = "euler",
         matching_offset: int = -1,
         adaptive_bins: bool = False,
@@ -72,12 +75,15 @@ class DepthFormer(nn.Module):
         super().__init__()
         if depth_net.num_bins != num_bins or teacher.num_bins != 0:
             raise ValueError(f"depth_net must take {num_bins} bins and the teacher none")
+        if volume_mask not in VOLUME_MASKS:
+            raise ValueError(f"volume_mask: expected one of {VOLUME_MASKS}, got {volume_mask!r}")
         self.matching, self.transformer = matching, transformer
         self.context_adjustment, self.depth_net, self.teacher, self.pose_net = (
             context_adjustment, depth_net, teacher, pose_net
         )
         self.num_bins, self.bin_spacing = num_bins, bin_spacing
         self.high_response_radius, self.confidence_threshold = high_response_radius, confidence_threshold
+        self.volume_mask = volume_mask
         self.pose_rotation, self.matching_offset = pose_rotation, matching_offset
         self.adaptive_bins, self.adaptive_momentum = adaptive_bins, adaptive_momentum
         # The bin range lives in buffers so an adaptive range is saved with the weights.
@@ -161,7 +167,9 @@ class DepthFormer(nn.Module):
         cost = self.transformer(f_tgt, source, backend=backend)
 
         depth_hr, confidence = high_response_depth(cost.attention, bins, self.high_response_radius)
-        masked_volume, _ = mask_low_confidence(cost.attention, confidence, self.confidence_threshold)
+        masked_volume, _ = mask_cost_volume(
+            cost.attention, confidence, cost.valid, self.volume_mask, self.confidence_threshold
+        )
         depth_ctx = self.context_adjustment(depth_hr, target)
         depths = self.depth_net(target, masked_volume)
         teacher_depths = self.teacher(target)

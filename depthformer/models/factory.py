@@ -49,6 +49,7 @@ def build_model(cfg: ModelConfig, pretrained: str | Path | None = None) -> Depth
         bin_spacing=cfg.bin_spacing,
         high_response_radius=cfg.high_response_radius,
         confidence_threshold=cfg.confidence_threshold,
+        volume_mask=cfg.volume_mask,
         pose_rotation=cfg.pose_rotation,
         adaptive_bins=cfg.adaptive_bins,
         adaptive_momentum=cfg.adaptive_bins_momentum,

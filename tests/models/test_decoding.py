@@ -5,7 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from depthformer.models.decoding import ContextAdjustment, high_response_depth, mask_low_confidence
+from depthformer.models.decoding import (
+    ContextAdjustment,
+    high_response_depth,
+    mask_cost_volume,
+    mask_low_confidence,
+)
 
 TOL = {
     "exact": {"atol": 1e-12, "rtol": 1e-12},  # hand-computed float64 answers
@@ -80,6 +85,26 @@ def test_mask_low_confidence():
     assert bool((masked[0, :, 1, 2] == 0).all())
     keep = mask.expand_as(attention)
     assert torch.equal(masked[keep], attention[keep])
+
+
+def test_mask_cost_volume_modes():
+    attention = torch.rand(2, 5, 3, 4, dtype=F64, requires_grad=True)
+    confidence = torch.zeros(2, 1, 3, 4, dtype=F64)  # nothing confident, as from scratch
+    valid = torch.ones(2, 5, 3, 4, dtype=torch.bool)
+    valid[1, 3, 2, 1] = False  # one candidate out of view
+    masked, mask = mask_cost_volume(attention, confidence, valid, "confidence", 0.1)
+    assert not bool(mask.any()) and bool((masked == 0).all())
+    masked, mask = mask_cost_volume(attention, confidence, valid, "valid", 0.1)
+    assert int((~mask).sum()) == 1 and not bool(mask[1, 0, 2, 1])
+    assert bool((masked[1, :, 2, 1] == 0).all())
+    masked.sum().backward()  # the decoder's gradient reaches every kept column of A
+    assert int((attention.grad == 0).sum()) == 5
+    masked, mask = mask_cost_volume(attention, confidence, valid, "none")
+    assert bool(mask.all()) and torch.equal(masked, attention)
+    with pytest.raises(ValueError, match="volume mask"):
+        mask_cost_volume(attention, confidence, valid, "soft")
+    with pytest.raises(ValueError, match="valid"):
+        mask_cost_volume(attention, confidence, valid[:, :4], "valid")
 
 
 def test_context_adjustment_shapes_and_positivity():
