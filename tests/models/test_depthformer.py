@@ -227,6 +227,19 @@ def test_every_parameter_gets_a_gradient_from_the_objective(samples, mode: str) 
     assert not zero, f"zero gradient: {zero}"
 
 
+@pytest.mark.parametrize("volume_mask", ["confidence", "valid", "none"])
+def test_volume_mask_decides_whether_the_decoder_trains_the_matcher(samples, volume_mask: str) -> None:
+    """From scratch no pixel reaches λ_min: the decoded depth then reaches the transformer only
+    when the decoder's volume is not confidence-masked (``model.volume_mask``)."""
+    model = tiny_model(0, f"model.volume_mask={volume_mask}").train()
+    model.confidence_threshold = 1.5  # no pixel confident (the tiny grid has single-candidate pixels)
+    batch = collate_frames(samples[:2])
+    out = model(batch)
+    sum(d.mean() for d in out.depths).backward()
+    reached = any(p.grad is not None and p.grad.any() for p in model.transformer.parameters())
+    assert reached == (volume_mask != "confidence")
+
+
 def test_matching_pose_is_detached_and_the_objective_trains_the_pose(samples) -> None:
     """No output but ``T_ctx_tgt`` reaches the pose network (DESIGN §2.7: the matching pose is detached)."""
     model = tiny_model().train()
