@@ -23,6 +23,12 @@ atomically after every case, so a run cut short keeps what it finished (``"compl
 until the end). Exit status 1 when a check fails::
 
     OUT=out python benchmarks/gpu_check_attention.py [--skip-opcheck] [--opcheck-aot] [--cases default volume]
+        [--dot-precision ieee]
+
+``--dot-precision`` forces the kernels' ``tl.dot`` input precision for every storage dtype
+(``kernels.launch.OVERRIDES["precision"]``; by default ``ieee`` for fp32 and ``tf32`` for bf16):
+``ieee`` with bf16 storage tells whether a bf16 miss comes from the TF32 products or from the
+bf16 storage itself.
 """
 
 from __future__ import annotations
@@ -190,6 +196,8 @@ def parse_args(argv):
         "--out", type=Path, default=None,
         help="JSON path (default: $OUT/gpu_check_attention.json, OUT defaulting to ./out)",
     )  # fmt: skip
+    parser.add_argument("--dot-precision", choices=("ieee", "tf32", "tf32x3"), default=None,
+                        help="force the kernels' tl.dot input precision (default: by storage dtype)")
     parser.add_argument("--commit", default=None, help="commit SHA to record (the GPU box has no .git)")
     return parser.parse_args(argv)
 
@@ -202,12 +210,17 @@ def main(argv=None) -> int:
     torch.backends.cudnn.allow_tf32 = False
     import triton
 
+    from kernels import launch
+
+    if args.dot_precision is not None:
+        launch.OVERRIDES["precision"] = args.dot_precision
     path = args.out or Path(os.environ.get("OUT", "out")) / "gpu_check_attention.json"
     record = Record(path, {
         "benchmark": "gpu_check_attention",
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "card": torch.cuda.get_device_name(), "torch": torch.__version__, "triton": triton.__version__,
         "cuda": torch.version.cuda, "commit": args.commit, "tf32": False, "tolerances": TOL,
+        "dot_precision": args.dot_precision or "by storage dtype (ieee fp32, tf32 bf16)",
         "complete": False, "parity": [],
     })  # fmt: skip
     record.save()
