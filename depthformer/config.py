@@ -107,8 +107,9 @@ class LossConfig:
     # Steps over which λ_min (model.confidence_threshold) ramps linearly from 0 to its value, in
     # both of its uses: D̂_H's photometric mask and, under model.volume_mask=confidence, the
     # zeroing of the decoder's cost-volume columns (0 = the paper). From scratch the attention
-    # starts near uniform (max ≈ 1/D): at D = 64 only 0.01 % of pixels reach λ_min = 0.1 (H100 runs of issue 7), so the decoder sees
-    # an all-zero volume and D̂_H gets no photometric signal until the matcher is already peaked.
+    # starts near uniform (max ≈ 1/D): at D = 64 only 0.01 % of pixels reach λ_min = 0.1 (H100
+    # runs of issue 7), so the decoder sees an all-zero volume and D̂_H gets no photometric
+    # signal until the matcher is already peaked.
     confidence_warmup_steps: int = 0
     teacher_ratio: float = 2.0
     use_teacher_mask: bool = True
