@@ -5,6 +5,11 @@ data:
   synthetic:
     train_seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15]
     frames_per_sequence: 48
+model:
+  # From scratch the self-supervised scale is arbitrary (about 1/300 of the truth on the tiny CPU
+  # runs, benchmarks/results/tiny_cpu_volume_mask_fast.json), so fixed 0.1-100 m bins leave the
+  # scene to the first few; ManyDepth's range (EMA of the teacher's min/max) follows the scale.
+  adaptive_bins: true
 train:
   batch_size: 4
   max_steps: 5000
