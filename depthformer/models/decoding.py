@@ -120,9 +120,9 @@ def mask_cost_volume(
     _check_volume(attention)
     if mode == "confidence":
         return mask_low_confidence(attention, confidence, threshold)
-    if tuple(valid.shape) != tuple(attention.shape):
-        raise ValueError(f"valid: expected shape {tuple(attention.shape)}, got {tuple(valid.shape)}")
     if mode == "valid":
+        if tuple(valid.shape) != tuple(attention.shape):
+            raise ValueError(f"valid: expected shape {tuple(attention.shape)}, got {tuple(valid.shape)}")
         mask = valid.all(dim=1, keepdim=True)
         return attention * mask, mask
     if mode == "none":
