@@ -286,3 +286,23 @@ def test_synthetic_parallax_grows_with_resolution():
     assert small.size > 0 and (small >= 0).all()
     # Same scene and motion on a 3.3x larger grid: the parallax scales with the grid.
     assert 2.0 < float(np.percentile(large, 90)) / float(np.percentile(small, 90)) < 4.5
+
+
+def test_probe_bins_reports_where_a_checkpoint_puts_its_depths(tmp_path: Path, capsys) -> None:
+    from depthformer.config import load_config
+    from depthformer.models.factory import build_model
+    from depthformer.training.checkpoint import Checkpoint, save_checkpoint
+
+    cfg = load_config(BENCHMARKS.parent / "configs" / "tiny.yaml",
+                      ["data.synthetic.frames_per_sequence=6", "data.synthetic.num_boxes=2"])
+    torch.manual_seed(0)
+    model = build_model(cfg.model)
+    path = save_checkpoint(tmp_path / "ckpt.pt", Checkpoint(model.state_dict(), cfg, step=7, epoch=0, epoch_batch=0))
+    report = load_script("probe_bins").main([str(path), "--frames", "2"])
+    assert report["step"] == 7 and len(report["bins_m"]) == cfg.model.num_bins
+    h, w = cfg.data.height // 4, cfg.data.width // 4
+    assert sum(report["argmax_bin_counts"]) == 2 * h * w  # every pixel of both frames peaks somewhere
+    q05, q50, q95 = report["teacher_q05_q50_q95_m"]
+    assert cfg.model.min_depth <= q05 <= q50 <= q95 <= cfg.model.max_depth
+    assert 0.0 <= report["confident_fraction"] <= 1.0
+    assert "argmax_bin_counts: " in capsys.readouterr().out

@@ -1,0 +1,62 @@
+"""Where a checkpoint's depths sit among its depth bins (issue 7 diagnosis).
+
+Runs a few validation frames of the checkpoint's own data config through the model and prints
+the bins, the predicted translation per frame, quantiles of the teacher, decoded and
+high-response depths, the confident fraction, and the histogram of the cost volume's arg-max
+bin. From scratch the self-supervised scale is arbitrary: when the scene occupies only the
+first few fixed bins, no cost volume can resolve depth (``tiny_cpu_volume_mask_fast.json``).
+
+    python benchmarks/probe_bins.py RUN_DIR/checkpoints/last.pt [--frames 6]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from depthformer.data.batch import collate_frames
+from depthformer.data.factory import build_dataset
+from depthformer.models.factory import build_model
+from depthformer.training.checkpoint import load_checkpoint
+
+
+def _quantiles(values: torch.Tensor) -> list[float]:
+    q = torch.quantile(values.flatten().float(), torch.tensor([0.05, 0.5, 0.95]))
+    return [round(float(v), 3) for v in q]
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("checkpoint")
+    parser.add_argument("--frames", type=int, default=6, help="validation frames, spread over the set")
+    args = parser.parse_args(argv)
+
+    ckpt = load_checkpoint(args.checkpoint)
+    model = build_model(ckpt.config.model)
+    model.load_state_dict(ckpt.model)
+    model.eval()
+    dataset = build_dataset(ckpt.config.data, "val")
+    stride = max(1, len(dataset) // args.frames)
+    batch = collate_frames([dataset[i] for i in range(0, len(dataset), stride)][: args.frames])
+    with torch.no_grad():
+        out = model(batch)
+    bins = out.depth_bins[0]
+    peak = out.cost_volume.attention.argmax(dim=1)
+    report = {
+        "step": ckpt.step,
+        "bins_m": [round(float(b), 3) for b in bins],
+        "translation_per_frame": [round(float(t), 4) for t in out.T_ctx_tgt[:, :, :3, 3].norm(dim=-1).flatten()],
+        "teacher_q05_q50_q95_m": _quantiles(out.teacher_depths[0]),
+        "decoded_q05_q50_q95_m": _quantiles(out.depths[0]),
+        "high_response_q05_q50_q95_m": _quantiles(out.high_response_depth),
+        "confident_fraction": float((out.confidence >= model.confidence_threshold).float().mean()),
+        "argmax_bin_counts": torch.bincount(peak.flatten(), minlength=len(bins)).tolist(),
+    }
+    for key, value in report.items():
+        print(f"{key}: {value}")
+    return report
+
+
+if __name__ == "__main__":
+    main()
