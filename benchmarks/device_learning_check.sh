@@ -14,10 +14,10 @@ set -u
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1
 SHA=${SHA:-unknown}; MINUTES=${MINUTES:-6}; MASK=${MASK:-valid}; R=${R:-/tmp/R}; OUT=${OUT:-out}
 mkdir -p "$R" "$OUT"
-LIMIT=$(python -c "print(int($MINUTES * 60 + 150))")  # training + rendering + evaluation
+LIMIT=$(python -c "print(int($MINUTES * 60 + 210))")  # training + rendering + evaluation
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/gpu.txt"; cat "$R/gpu.txt"
 (nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 5 > "$R/gpu_util.csv" 2>&1 &)
-common=(--set train.precision=bf16 --set model.attention_backend=triton)
+common=(--set train.precision=${PRECISION:-bf16} --set model.attention_backend=${BACKEND:-triton})
 timeout "$LIMIT" python benchmarks/train_curve.py --steps 100000 --out /tmp/curve --commit "$SHA" "${common[@]}" \
   --set model.volume_mask="$MASK" --set train.max_minutes="$MINUTES" --set train.batch_size=2 \
   --set data.num_workers=3 > "$R/curve.log" 2>&1 &
