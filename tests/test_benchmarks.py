@@ -306,3 +306,18 @@ def test_probe_bins_reports_where_a_checkpoint_puts_its_depths(tmp_path: Path, c
     assert cfg.model.min_depth <= q05 <= q50 <= q95 <= cfg.model.max_depth
     assert 0.0 <= report["confident_fraction"] <= 1.0
     assert "argmax_bin_counts: " in capsys.readouterr().out
+
+
+def test_oracle_cost_volume_ranks_the_bin_floor_above_matching(tmp_path: Path, capsys) -> None:
+    argv = ["--seeds", "1000", "--frames", "2", "--height", "64", "--width", "192", "--bins", "16",
+            "--scales", "1", "0.01", "--out", str(tmp_path / "oracle.json")]  # fmt: skip
+    record = load_script("oracle_cost_volume").main(argv)
+    written = json.loads((tmp_path / "oracle.json").read_text())["results"]
+    assert written == json.loads(json.dumps(record["results"]))
+    rows = {(str(r["setting"]["range"]), r["setting"]["scale"]): r for r in written}
+    assert set(rows) == {("gt", 1.0), ("[0.1, 100.0]", 1.0), ("[0.1, 100.0]", 0.01)}
+    for row in rows.values():
+        assert row["frames"] >= 1
+        # Snapping the truth to the bins scores better than any arg-min (the probe can tell).
+        assert row["bin_floor"]["abs_rel"] < min(row["sad"]["abs_rel"], row["ssim"]["abs_rel"])
+    assert "bin_floor AbsRel" in capsys.readouterr().out
