@@ -148,7 +148,9 @@ def environment(device: torch.device, commit: str | None) -> dict[str, object]:
             "depthformer": depthformer_version,
         },
         "commit": commit if commit is not None else git_commit(),
-        "dirty": None if status is None else bool(status),
+        # A commit given on the command line means a copy without its own .git (the GPU box),
+        # where `git status` answers for whatever repository encloses it: unknown, not dirty.
+        "dirty": None if status is None or commit is not None else bool(status),
     }
 
 

@@ -3,8 +3,11 @@
 Runs a few validation frames of the checkpoint's own data config through the model and prints
 the bins, the predicted translation per frame, quantiles of the teacher, decoded and
 high-response depths, the confident fraction, and the histogram of the cost volume's arg-max
-bin. From scratch the self-supervised scale is arbitrary: when the scene occupies only the
-first few fixed bins, no cost volume can resolve depth (``tiny_cpu_volume_mask_fast.json``).
+bin. Where the frames carry ground truth (synthetic data) it also prints the scale against
+the truth, per frame: predicted over true translation (the first context), and the teacher's
+median depth over the true median (pixels with 0 < depth < 80 m). From scratch the
+self-supervised scale is arbitrary: when the scene occupies only the first few fixed bins, no
+cost volume can resolve depth (``tiny_cpu_volume_mask_fast.json``).
 
     python benchmarks/probe_bins.py RUN_DIR/checkpoints/last.pt [--frames 6]
 """
@@ -26,6 +29,25 @@ def _quantiles(values: torch.Tensor) -> list[float]:
     return [round(float(v), 3) for v in q]
 
 
+def _scale_against_truth(samples, out) -> dict:
+    """Per-frame ``|t̂| / |t|`` and ``median(teacher) / median(gt)``; frames without motion skipped."""
+    translation, depth = [], []
+    for n, sample in enumerate(samples):
+        if sample.depth_gt is None or sample.T_ctx_tgt_gt is None:
+            continue
+        t_true = float(sample.T_ctx_tgt_gt[0, :3, 3].norm())
+        gt = sample.depth_gt[0]
+        teacher = torch.nn.functional.interpolate(
+            out.teacher_depths[0][n : n + 1], size=gt.shape, mode="bilinear"
+        )
+        mask = (gt > 0) & (gt < 80)
+        if t_true < 1e-6 or not mask.any():
+            continue
+        translation.append(round(float(out.T_ctx_tgt[n, 0, :3, 3].norm()) / t_true, 4))
+        depth.append(round(float(teacher[0, 0][mask].median() / gt[mask].median()), 4))
+    return {"translation_over_truth": translation, "teacher_median_over_truth": depth}
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoint")
@@ -38,7 +60,8 @@ def main(argv: list[str] | None = None) -> dict:
     model.eval()
     dataset = build_dataset(ckpt.config.data, "val")
     stride = max(1, len(dataset) // args.frames)
-    batch = collate_frames([dataset[i] for i in range(0, len(dataset), stride)][: args.frames])
+    samples = [dataset[i] for i in range(0, len(dataset), stride)][: args.frames]
+    batch = collate_frames(samples)
     with torch.no_grad():
         out = model(batch)
     bins = out.depth_bins[0]
@@ -46,12 +69,15 @@ def main(argv: list[str] | None = None) -> dict:
     report = {
         "step": ckpt.step,
         "bins_m": [round(float(b), 3) for b in bins],
-        "translation_per_frame": [round(float(t), 4) for t in out.T_ctx_tgt[:, :, :3, 3].norm(dim=-1).flatten()],
+        "translation_per_frame": [
+            round(float(t), 4) for t in out.T_ctx_tgt[:, :, :3, 3].norm(dim=-1).flatten()
+        ],
         "teacher_q05_q50_q95_m": _quantiles(out.teacher_depths[0]),
         "decoded_q05_q50_q95_m": _quantiles(out.depths[0]),
         "high_response_q05_q50_q95_m": _quantiles(out.high_response_depth),
         "confident_fraction": float((out.confidence >= model.confidence_threshold).float().mean()),
         "argmax_bin_counts": torch.bincount(peak.flatten(), minlength=len(bins)).tolist(),
+        **_scale_against_truth(samples, out),
     }
     for key, value in report.items():
         print(f"{key}: {value}")
