@@ -306,6 +306,9 @@ def test_probe_bins_reports_where_a_checkpoint_puts_its_depths(tmp_path: Path, c
     assert cfg.model.min_depth <= q05 <= q50 <= q95 <= cfg.model.max_depth
     assert 0.0 <= report["confident_fraction"] <= 1.0
     assert "argmax_bin_counts: " in capsys.readouterr().out
+    # Synthetic frames carry their truth: one positive ratio per moving frame.
+    assert len(report["translation_over_truth"]) == len(report["teacher_median_over_truth"]) >= 1
+    assert all(r > 0 for r in report["translation_over_truth"] + report["teacher_median_over_truth"])
 
 
 def test_oracle_cost_volume_ranks_the_bin_floor_above_matching(tmp_path: Path, capsys) -> None:
