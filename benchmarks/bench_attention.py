@@ -98,8 +98,13 @@ def _measure_all(fns: dict, names, leaves, device, reps: int, warmup: int) -> di
     return record
 
 
-def stack_fns(shape: Shape, backend: str, dtype: torch.dtype, device):
-    """forward / forward_backward / inference of the 6-layer ``target`` stack, and its leaves."""
+def stack_fns(shape: Shape, backend: str, dtype: torch.dtype, device, compile_mode: str | None = None):
+    """forward / forward_backward / inference of the 6-layer ``target`` stack, and its leaves.
+
+    ``compile_mode``: run the stack under ``torch.compile(mode=compile_mode)`` (the custom ops
+    stay opaque; the dense parts around them are fused and, with ``"reduce-overhead"``, the
+    whole call is replayed as a CUDA graph). The warm-up calls of :func:`measure` compile it.
+    """
     torch.manual_seed(0)
     model = EpipolarTransformer(
         channels=shape.channels, heads=shape.heads, layers=shape.layers, self_attention="target"
@@ -107,8 +112,15 @@ def stack_fns(shape: Shape, backend: str, dtype: torch.dtype, device):
     target, source, cotangent = _cast_inputs(*transformer_inputs(shape, device, seed=0), dtype)
     leaves = [target, source.context, *model.parameters()]
 
+    def run(t, context):
+        rebuilt = EpipolarSource(context, source.K, source.T_ctx_tgt, source.depth_bins)
+        return model(t, rebuilt, backend=backend).attention
+
+    if compile_mode is not None:
+        run = torch.compile(run, mode=compile_mode)
+
     def forward():
-        return model(target, source, backend=backend).attention
+        return run(target, source.context)
 
     def forward_backward():
         torch.autograd.backward(forward(), cotangent)
@@ -159,19 +171,36 @@ def ratios(reference: dict, fused: dict) -> dict:
     return out
 
 
-def headline(device, reps: int, warmup: int) -> dict:
+def headline_runs(compile_modes: tuple[str, ...] = ()) -> list[tuple[str, str, str | None]]:
+    """(backend, dtype, compile mode) of every headline run; compiled runs are the fused path's."""
+    runs = [
+        ("torch", "fp32", None),
+        ("torch", "bf16", None),
+        ("triton", "fp32", None),
+        ("triton", "bf16", None),
+    ]
+    runs += [("triton", dtype, mode) for mode in compile_modes for dtype in ("fp32", "bf16")]
+    return runs
+
+
+def _run_name(backend: str, dtype: str, mode: str | None) -> str:
+    return f"{backend}_{dtype}" + ("" if mode is None else f"_compiled_{mode.replace('-', '_')}")
+
+
+def headline(device, reps: int, warmup: int, compile_modes: tuple[str, ...] = ()) -> dict:
     runs = {}
-    for backend, dtype in (("torch", "fp32"), ("torch", "bf16"), ("triton", "fp32"), ("triton", "bf16")):
+    for backend, dtype, mode in headline_runs(compile_modes):
+        name = _run_name(backend, dtype, mode)
         start = time.perf_counter()
         try:
-            fns, leaves = stack_fns(HEADLINE, backend, DTYPES[dtype], device)
-            runs[f"{backend}_{dtype}"] = _measure_all(fns, fns, leaves, device, reps, warmup)
+            fns, leaves = stack_fns(HEADLINE, backend, DTYPES[dtype], device, mode)
+            runs[name] = _measure_all(fns, fns, leaves, device, max(reps, 1), warmup + (3 if mode else 0))
         except Exception as error:  # noqa: BLE001 -- a broken run is recorded; the others still run
             traceback.print_exc()
-            runs[f"{backend}_{dtype}"] = {"error": f"{type(error).__name__}: {error}".splitlines()[0]}
+            runs[name] = {"error": f"{type(error).__name__}: {error}".splitlines()[0]}
         fns = leaves = None
         _free(device)
-        print(f"headline {backend} {dtype}: {time.perf_counter() - start:.1f}s", flush=True)
+        print(f"headline {name}: {time.perf_counter() - start:.1f}s", flush=True)
     base = runs["torch_fp32"]
     return {
         "shape": HEADLINE.as_dict(),
@@ -497,10 +526,11 @@ def format_table(record: dict) -> str:
     lines = []
     if "runs" in record.get("headline", {}):
         lines.append("6-layer stack (self_attention='target'), 640x192, D=128, C=128, 8 heads, B=1")
-        lines.append(f"{'run':<14}{'forward':>23}{'forward+backward':>23}{'inference':>23}")
+        width = max(14, *(len(name) + 1 for name in record["headline"]["runs"]))
+        lines.append(f"{'run':<{width}}{'forward':>23}{'forward+backward':>23}{'inference':>23}")
         for name, run in record["headline"]["runs"].items():
             cells = [_cell(run.get(m, run)) for m in ("forward", "forward_backward", "inference")]
-            lines.append(f"{name:<14}" + "".join(f"{c:>23}" for c in cells))
+            lines.append(f"{name:<{width}}" + "".join(f"{c:>23}" for c in cells))
         for name, r in record["headline"]["vs_reference_fp32"].items():
             parts = [f"{k}: {v['speedup']}x faster, {v['memory_ratio']}x less memory" for k, v in r.items()]
             lines.append(f"{name} vs torch_fp32: " + "; ".join(parts))
@@ -652,6 +682,10 @@ def parse_args(argv):
     parser.add_argument(
         "--out", type=Path, default=None, help="JSON path (default: see the module docstring)"
     )
+    parser.add_argument(
+        "--compile", nargs="+", default=[], choices=("default", "reduce-overhead"), metavar="MODE",
+        help="also time the fused stack under torch.compile with these modes (default, reduce-overhead)",
+    )  # fmt: skip
     parser.add_argument("--commit", default=None, help="commit SHA to record when the checkout has no .git")
     args = parser.parse_args(argv)
     if args.no_scaling:
@@ -691,13 +725,15 @@ def main(argv=None) -> dict:
         "tf32": False,
         "timing": "triton.testing.do_bench median; memory: max_memory_allocated above the inputs",
         "options": {"reps": args.reps, "warmup": args.warmup, "sweep": args.sweep, "sweep_reps": args.sweep_reps,
-                    "launch_sweep": args.launch_sweep, "skip": args.skip},
+                    "launch_sweep": args.launch_sweep, "skip": args.skip, "compile": args.compile},
         "complete": False,
         "seconds": {},
     }  # fmt: skip
     start = time.perf_counter()
     if "headline" not in args.skip:
-        _section(record, "headline", path, lambda: headline(device, args.reps, args.warmup))
+        _section(
+            record, "headline", path, lambda: headline(device, args.reps, args.warmup, tuple(args.compile))
+        )
     if "profile" not in args.skip:
         _section(record, "profile", path, lambda: profile_stack(device))
     if "kernels" not in args.skip:

@@ -125,6 +125,18 @@ def test_bench_attention_scaling_points() -> None:
     assert sorted(s.batch for axes, s in points if "batch" in axes) == [1, 2, 4]
 
 
+def test_bench_attention_compiled_runs_are_named_apart() -> None:
+    bench = load_script("bench_attention")
+    plain = bench.headline_runs()
+    assert [bench._run_name(*r) for r in plain] == ["torch_fp32", "torch_bf16", "triton_fp32", "triton_bf16"]
+    both = [bench._run_name(*r) for r in bench.headline_runs(("default", "reduce-overhead"))]
+    assert len(set(both)) == len(both) == 8
+    assert "triton_bf16_compiled_reduce_overhead" in both
+    assert bench.parse_args(["--compile", "reduce-overhead"]).compile == ["reduce-overhead"]
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--compile", "max-autotune"])
+
+
 def test_bench_attention_memory_fit_tells_the_models_apart() -> None:
     bench = load_script("bench_attention")
     fit = bench.memory_fit(_fake_layer_sweep(bench))

@@ -512,3 +512,39 @@ def test_transformer_under_autocast_matches_reference():
         (got.tokens.float().square().mean() + got.attention.float().sum()).backward()
     assert rel_err(got.attention.float(), want.attention) <= 5e-2
     assert rel_err(got.tokens.float(), want.tokens) <= 5e-2
+
+
+def test_transformer_under_torch_compile_matches_eager():
+    """``torch.compile`` traces the stack around the opaque custom ops (their fake kernels give
+    the shapes) without a graph break, and the compiled forward and backward equal eager ones.
+    ``bench_attention.py --compile`` times this path on the GPU."""
+    import torch._dynamo
+
+    from depthformer.models.attention import EpipolarTransformer
+
+    g = torch.Generator().manual_seed(14)
+    B, C, H, D, h, w = 1, 16, 2, 5, 3, 4
+    source = make_source(B, C, h, w, D, g)
+    target = torch.randn(B, C, h, w, generator=g).to(DEVICE).requires_grad_()
+    torch.manual_seed(0)
+    model = EpipolarTransformer(C, H, layers=2, self_attention="target").to(DEVICE)
+
+    def run(t, context):
+        src = EpipolarSource(context, source.K, source.T_ctx_tgt, source.depth_bins)
+        return model(t, src, backend="triton").attention
+
+    def grads(fn):
+        model.zero_grad()
+        target.grad = None
+        context = source.context.clone().requires_grad_()
+        out = fn(target, context)
+        (out * out.detach().roll(1, 1)).sum().backward()
+        return out.detach(), target.grad.clone(), context.grad.clone(), model.cross[0].q.weight.grad.clone()
+
+    want = grads(run)
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    got = grads(torch.compile(run))
+    assert not torch._dynamo.utils.counters["graph_break"], dict(torch._dynamo.utils.counters["graph_break"])
+    for a, b in zip(got, want, strict=True):
+        assert rel_err(a, b) <= TOL["fp32"]
