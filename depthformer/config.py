@@ -86,6 +86,9 @@ class ModelConfig:
     num_scales: int = 4
     resnet_layers: int = 18
     pose_rotation: Literal["euler", "axis_angle"] = "euler"
+    # Scale of the pose network's translation outputs (DESIGN §2.7: ×0.01, like the rotation).
+    # From scratch it sets the self-supervised scale; see README, Results.
+    pose_translation_scale: float = 0.01
     pretrained: str | None = None
 
 

@@ -42,7 +42,7 @@ def build_model(cfg: ModelConfig, pretrained: str | Path | None = None) -> Depth
         context_adjustment=ContextAdjustment(num_blocks=cfg.context_blocks, channels=cfg.context_channels),
         depth_net=DepthNet(cfg.num_bins, cfg.min_depth, cfg.max_depth, cfg.resnet_layers, cfg.num_scales),
         teacher=DepthNet(0, cfg.min_depth, cfg.max_depth, cfg.resnet_layers, cfg.num_scales),
-        pose_net=PoseNet(cfg.resnet_layers),
+        pose_net=PoseNet(cfg.resnet_layers, cfg.pose_translation_scale),
         num_bins=cfg.num_bins,
         min_depth=cfg.min_depth,
         max_depth=cfg.max_depth,

@@ -29,10 +29,16 @@ class PoseNet(nn.Module):
 
     Args:
         num_layers: ResNet depth, 18 or 34.
+        translation_scale: the scale of the translation outputs (the rotation keeps
+            ``POSE_SCALE``); DESIGN's ×0.01 by default.
     """
 
-    def __init__(self, num_layers: int = 18) -> None:
+    def __init__(self, num_layers: int = 18, translation_scale: float = POSE_SCALE) -> None:
         super().__init__()
+        if translation_scale <= 0:
+            raise ValueError(f"translation_scale: expected > 0, got {translation_scale}")
+        scale = torch.tensor([translation_scale] * 3 + [POSE_SCALE] * 3)
+        self.register_buffer("output_scale", scale, persistent=False)
         self.encoder = ResNetEncoder(num_layers=num_layers, in_channels=6)
         deepest = self.encoder.num_ch_enc[-1]
         self.decoder = nn.Sequential(
@@ -64,4 +70,4 @@ class PoseNet(nn.Module):
             )
         deepest = self.encoder(torch.cat([image_a, image_b], dim=1))[-1]  # (B, 512, H/32, W/32)
         out = self.decoder(deepest)  # (B, 6, H/32, W/32)
-        return POSE_SCALE * out.mean(dim=(2, 3))  # (B, 6)
+        return self.output_scale.to(out.dtype) * out.mean(dim=(2, 3))  # (B, 6)

@@ -36,6 +36,20 @@ def test_output_is_scaled_small_at_init(net: PoseNet) -> None:
     assert 0 < pose.abs().max() < 0.1
 
 
+def test_translation_scale_scales_the_translation_only() -> None:
+    a, b = torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64)
+    torch.manual_seed(0)
+    default = PoseNet().eval()
+    torch.manual_seed(0)
+    scaled = PoseNet(translation_scale=1.0).eval()  # same weights (same seed), 100× the translation
+    with torch.no_grad():
+        p0, p1 = default(a, b), scaled(a, b)
+    torch.testing.assert_close(p1[:, :3], 100.0 * p0[:, :3], rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(p1[:, 3:], p0[:, 3:])
+    with pytest.raises(ValueError, match="translation_scale"):
+        PoseNet(translation_scale=0.0)
+
+
 def test_input_order_matters(net: PoseNet) -> None:
     a, b = torch.rand(1, 3, 64, 192), torch.rand(1, 3, 64, 192)
     with torch.no_grad():
