@@ -4,7 +4,7 @@ Every run is the same script with the same ``--steps`` (and ``--max-minutes`` sa
 and seeds, differing only by its ``--set`` items (:data:`RUNS`):
 
 ==========================  ====================================================================
-``main``                    ``configs/synthetic_benchmark.yaml``: candidate self-attention, D = 64, adaptive bins, validity mask
+``main``                    ``configs/synthetic_benchmark.yaml`` (D = 64, adaptive bins, valid mask)
 ``self_attention_target``   ``model.self_attention=target`` (the released code's refinement)
 ``self_attention_none``     ``model.self_attention=none``
 ``bins_48``                 ``model.num_bins=48``
