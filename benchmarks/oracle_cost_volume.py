@@ -8,9 +8,9 @@ intrinsics, and evaluates their arg-min depth with the benchmark's protocol (med
 0.001–80 m, no Garg crop). It also reports the *bin floor*: the true depth rounded to the
 nearest bin (what a perfect matcher would score with those bins).
 
-Compared per setting (``--bins`` D, SID range ``--range`` in metres or ``gt`` for the range of
-the true depth of each frame, ``--scale`` multiplying the true translation, which is what a
-self-supervised model with the wrong metric scale sees against fixed bins):
+Settings, for each ``--bins`` D: SID bins over each frame's true depth range, and fixed SID
+0.1–100 m bins with the true translation (and depth) multiplied by each of ``--scales`` — what a
+self-supervised model whose scale is that fraction of the truth sees against fixed bins:
 
     python benchmarks/oracle_cost_volume.py --seeds 1000 1001 --frames 6 --out oracle.json
 
@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -37,9 +36,11 @@ import torch.nn.functional as F
 
 from depthformer.data.synthetic import SyntheticSceneSpec, generate_sequence
 from depthformer.evaluation.metrics import DepthMetrics, evaluate_image
+from depthformer.geometry import scale_intrinsics
 from depthformer.geometry.bins import depth_bins
 from depthformer.models.plane_sweep import sad_argmin_depth, ssim_argmin_depth
 from depthformer.ops import EpipolarSource
+from depthformer.training.checkpoint import git_commit
 
 PROTOCOL = {"min_depth": 1e-3, "max_depth": 80.0, "garg_crop": False, "median_scaling": True}
 
@@ -50,52 +51,58 @@ def _grid(image: np.ndarray, factor: int = 4) -> torch.Tensor:
     return F.avg_pool2d(x, factor)
 
 
-def _grid_intrinsics(K: np.ndarray, factor: int = 4) -> torch.Tensor:
-    """K at H×W (pixel centres at integers) → K at H/f×W/f, (1, 3, 3) float64."""
-    K = torch.from_numpy(K).clone()
-    K[:2] /= factor
-    K[0, 2] -= 0.5 - 0.5 / factor  # centre of the first pooled pixel: (f − 1)/2 in full pixels
-    K[1, 2] -= 0.5 - 0.5 / factor
-    return K[None]
-
-
-def _bins(setting: dict, gt: np.ndarray) -> torch.Tensor:
-    lo, hi = setting["range"] if setting["range"] != "gt" else (float(gt.min()), float(min(gt.max(), 100.0)))
+def _bins(setting: dict, depth: np.ndarray) -> torch.Tensor:
+    """(1, D) SID bins: the fixed range of ``setting``, or that of ``depth`` (metres) for ``"gt"``."""
+    if setting["range"] == "gt":
+        lo, hi = float(depth.min()), float(min(depth.max(), 100.0 * setting["scale"]))
+    else:
+        lo, hi = setting["range"]
     return depth_bins(setting["bins"], lo, hi, dtype=torch.float64)[None]
 
 
-def _bin_floor(gt: np.ndarray, bins: torch.Tensor) -> np.ndarray:
-    """The true depth snapped to its nearest bin in log depth."""
+def _bin_floor(depth: np.ndarray, bins: torch.Tensor) -> np.ndarray:
+    """``depth`` snapped to its nearest bin in log depth."""
     b = bins[0].numpy()
-    idx = np.abs(np.log(gt[..., None]) - np.log(b)).argmin(-1)
+    idx = np.abs(np.log(depth[..., None]) - np.log(b)).argmin(-1)
     return b[idx]
 
 
+def _frame_pairs(seeds: list[int], frames: int, spec: SyntheticSceneSpec) -> list[dict]:
+    """Rendered once: per moving (t−1, t) pair, the grid images, K at the grid, T and the depth."""
+    pairs = []
+    for seed in seeds:
+        seq = generate_sequence(seed, spec)
+        K = scale_intrinsics(torch.from_numpy(seq.K), 0.25, 0.25)[None]  # the matching grid's K
+        for tgt in range(1, min(frames + 1, len(seq.images))):
+            T = torch.from_numpy(seq.T_ctx_tgt(tgt - 1, tgt))[None]
+            if float(T[0, :3, 3].norm()) < 1e-6:
+                continue  # static stretch: no parallax, nothing to match
+            pairs.append({"context": _grid(seq.images[tgt - 1]), "target": _grid(seq.images[tgt]),
+                          "K": K, "T": T, "depth": seq.depths[tgt]})  # fmt: skip
+    return pairs
+
+
 def probe(seeds: list[int], frames: int, settings: list[dict], spec: SyntheticSceneSpec) -> list[dict]:
+    pairs = _frame_pairs(seeds, frames, spec)
     results = []
     for setting in settings:
+        scale = setting["scale"]
         scores: dict[str, list[DepthMetrics]] = {"sad": [], "ssim": [], "bin_floor": []}
-        for seed in seeds:
-            seq = generate_sequence(seed, spec)
-            K = _grid_intrinsics(seq.K)
-            for tgt in range(1, min(frames + 1, len(seq.images))):
-                T = torch.from_numpy(seq.T_ctx_tgt(tgt - 1, tgt))[None].clone()
-                if float(T[0, :3, 3].norm()) < 1e-6:
-                    continue  # static stretch: no parallax, nothing to match
-                T[0, :3, 3] *= setting["scale"]
-                gt = seq.depths[tgt]
-                bins = _bins(setting, gt) * (setting["scale"] if setting["range"] == "gt" else 1.0)
-                source = EpipolarSource(_grid(seq.images[tgt - 1]), K, T, bins)
-                target = _grid(seq.images[tgt])
-                preds = {
-                    "sad": sad_argmin_depth(target, source)[0, 0],
-                    "ssim": ssim_argmin_depth(target, source)[0, 0],
-                    "bin_floor": torch.from_numpy(_bin_floor(gt, bins / setting["scale"])),
-                }
-                for name, pred in preds.items():
-                    out = evaluate_image(gt, pred.float(), **PROTOCOL)
-                    if out is not None:
-                        scores[name].append(out[0])
+        for pair in pairs:
+            T = pair["T"].clone()
+            T[0, :3, 3] *= scale  # the model's units: depth and translation both × scale
+            gt = pair["depth"]
+            bins = _bins(setting, gt * scale)
+            source = EpipolarSource(pair["context"], pair["K"], T, bins)
+            preds = {
+                "sad": sad_argmin_depth(pair["target"], source)[0, 0],
+                "ssim": ssim_argmin_depth(pair["target"], source)[0, 0],
+                "bin_floor": torch.from_numpy(_bin_floor(gt * scale, bins)),
+            }
+            for name, pred in preds.items():
+                out = evaluate_image(gt, pred.float(), **PROTOCOL)  # median scaling undoes × scale
+                if out is not None:
+                    scores[name].append(out[0])
         row = {"setting": setting, "frames": len(scores["sad"])}
         row.update({name: DepthMetrics.mean(items).as_dict() for name, items in scores.items() if items})
         results.append(row)
@@ -110,15 +117,6 @@ def _line(row: dict) -> str:
         m = row.get(name)
         cells.append(f"{name} AbsRel {m['abs_rel']:.3f} d1 {m['a1']:.3f}" if m else f"{name} -")
     return " | ".join(cells)
-
-
-def _commit() -> str:
-    try:
-        return subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def parse_args(argv):
@@ -159,7 +157,7 @@ def main(argv=None) -> dict:
     record = {
         "benchmark": "benchmarks/oracle_cost_volume.py (plane sweeps of RGB with the true pose, issue 7)",
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "commit": _commit(),
+        "commit": git_commit(),
         "torch": torch.__version__,
         "spec": {"height": spec.height, "width": spec.width, "speed_range": list(spec.speed_range)},
         "seeds": args.seeds,
