@@ -194,7 +194,8 @@ def headline(device, reps: int, warmup: int, compile_modes: tuple[str, ...] = ()
         start = time.perf_counter()
         try:
             fns, leaves = stack_fns(HEADLINE, backend, DTYPES[dtype], device, mode)
-            runs[name] = _measure_all(fns, fns, leaves, device, max(reps, 1), warmup + (3 if mode else 0))
+            extra = 3 if mode else 0  # compiled runs: warm-up calls that compile and record graphs
+            runs[name] = _measure_all(fns, fns, leaves, device, reps, warmup + extra)
         except Exception as error:  # noqa: BLE001 -- a broken run is recorded; the others still run
             traceback.print_exc()
             runs[name] = {"error": f"{type(error).__name__}: {error}".splitlines()[0]}

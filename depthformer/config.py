@@ -87,7 +87,7 @@ class ModelConfig:
     resnet_layers: int = 18
     pose_rotation: Literal["euler", "axis_angle"] = "euler"
     # Scale of the pose network's translation outputs (DESIGN §2.7: ×0.01, like the rotation).
-    # From scratch it sets the self-supervised scale; see README, Results.
+    # 1 helped at fast motion and made the pose overshoot at normal speed (README, Results).
     pose_translation_scale: float = 0.01
     pretrained: str | None = None
 
