@@ -336,3 +336,15 @@ def test_oracle_cost_volume_ranks_the_bin_floor_above_matching(tmp_path: Path, c
         # Snapping the truth to the bins scores better than any arg-min (the probe can tell).
         assert row["bin_floor"]["abs_rel"] < min(row["sad"]["abs_rel"], row["ssim"]["abs_rel"])
     assert "bin_floor AbsRel" in capsys.readouterr().out
+
+
+def test_count_ops_sees_one_custom_op_per_layer(tmp_path: Path, capsys) -> None:
+    record = load_script("count_ops").main(["--layers", "2", "--out", str(tmp_path / "ops.json")])
+    assert json.loads((tmp_path / "ops.json").read_text())["counts"] == record["counts"]
+    fp32, bf16 = record["counts"]["fp32"], record["counts"]["bf16"]
+    for c in (fp32, bf16):
+        assert c["custom_ops"] == 2 == c["by_op"]["depthformer.epipolar_source_attention_fwd"]
+        assert c["total"] == c["view_like"] + c["custom_ops"] + c["kernel_launching_aten"]
+    # bf16 storage adds the casts of the fp32 dense parts: more launching calls than fp32.
+    assert bf16["kernel_launching_aten"] > fp32["kernel_launching_aten"] > 0
+    assert "custom ops" in capsys.readouterr().out
