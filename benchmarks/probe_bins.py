@@ -5,7 +5,8 @@ the bins, the predicted translation per frame, quantiles of the teacher, decoded
 high-response depths, the confident fraction, and the histogram of the cost volume's arg-max
 bin. Where the frames carry ground truth (synthetic data) it also prints the scale against
 the truth, per frame: predicted over true translation (the first context), and the teacher's
-median depth over the true median (pixels with 0 < depth < 80 m). From scratch the
+median depth over the true median (pixels with 0 < depth < 80 m), and the quantiles of the
+true depth beside the teacher's. From scratch the
 self-supervised scale is arbitrary: when the scene occupies only the first few fixed bins, no
 cost volume can resolve depth (``tiny_cpu_volume_mask_fast.json``).
 
@@ -31,7 +32,7 @@ def _quantiles(values: torch.Tensor) -> list[float]:
 
 def _scale_against_truth(samples, out) -> dict:
     """Per-frame ``|t̂| / |t|`` and ``median(teacher) / median(gt)``; frames without motion skipped."""
-    translation, depth = [], []
+    translation, depth, gt_depths = [], [], []
     for n, sample in enumerate(samples):
         if sample.depth_gt is None or sample.T_ctx_tgt_gt is None:
             continue
@@ -45,7 +46,13 @@ def _scale_against_truth(samples, out) -> dict:
             continue
         translation.append(round(float(out.T_ctx_tgt[n, 0, :3, 3].norm()) / t_true, 4))
         depth.append(round(float(teacher[0, 0][mask].median() / gt[mask].median()), 4))
-    return {"translation_over_truth": translation, "teacher_median_over_truth": depth}
+        gt_depths.append(gt[mask])
+    gt_q = _quantiles(torch.cat(gt_depths)) if gt_depths else None
+    return {
+        "translation_over_truth": translation,
+        "teacher_median_over_truth": depth,
+        "gt_q05_q50_q95_m": gt_q,
+    }
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -321,6 +321,8 @@ def test_probe_bins_reports_where_a_checkpoint_puts_its_depths(tmp_path: Path, c
     # Synthetic frames carry their truth: one positive ratio per moving frame.
     assert len(report["translation_over_truth"]) == len(report["teacher_median_over_truth"]) >= 1
     assert all(r > 0 for r in report["translation_over_truth"] + report["teacher_median_over_truth"])
+    g05, g50, g95 = report["gt_q05_q50_q95_m"]
+    assert 0 < g05 <= g50 <= g95 < 80
 
 
 def test_oracle_cost_volume_ranks_the_bin_floor_above_matching(tmp_path: Path, capsys) -> None:
