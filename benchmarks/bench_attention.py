@@ -77,6 +77,10 @@ B_SCALING = [1, 2, 4]
 SCALING_RUNS = (("torch", "fp32"), ("triton", "fp32"), ("triton", "bf16"))
 SCALING_MEASURES = ("forward", "forward_backward")
 AXIS_FIELD = {"P": "P", "D": "bins", "batch": "batch"}  # the shape field each axis varies
+GRAPH_POOL_NOTE = (
+    "not measured: CUDA graphs allocate their memory pool while recording (warm-up), before the "
+    "measured call, so max_memory_allocated above the inputs misses it"
+)
 SWEEP_FWD = [(16, 4), (32, 4), (64, 4), (32, 8), (64, 8)]  # (block_d, num_warps)
 SWEEP_BWD = [(16, 4), (32, 4), (16, 8), (32, 8)]
 
@@ -120,6 +124,12 @@ def stack_fns(shape: Shape, backend: str, dtype: torch.dtype, device, compile_mo
         run = torch.compile(run, mode=compile_mode)
 
     def forward():
+        if compile_mode == "reduce-overhead":
+            # A new iteration: without this, a forward whose backward never runs (the
+            # "forward" timing) leaves CUDA-graph trees a pending backward, and every further
+            # call leaves the graph's fast path (168 ms instead of 14 for bf16 on an H200,
+            # attention_compiled_nvidia_h200.json).
+            torch.compiler.cudagraph_mark_step_begin()
         return run(target, source.context)
 
     def forward_backward():
@@ -163,11 +173,10 @@ def ratios(reference: dict, fused: dict) -> dict:
     out = {}
     for name, f in fused.items():
         r = reference.get(name, {})
-        if "median_ms" in r and "median_ms" in f and r.get("peak_bytes") is not None:
-            out[name] = {
-                "speedup": round(r["median_ms"] / f["median_ms"], 2),
-                "memory_ratio": round(r["peak_bytes"] / max(f["peak_bytes"], 1), 2),
-            }
+        if "median_ms" in r and "median_ms" in f:
+            out[name] = {"speedup": round(r["median_ms"] / f["median_ms"], 2)}
+            if r.get("peak_bytes") is not None and f.get("peak_bytes") is not None:
+                out[name]["memory_ratio"] = round(r["peak_bytes"] / max(f["peak_bytes"], 1), 2)
     return out
 
 
@@ -196,6 +205,9 @@ def headline(device, reps: int, warmup: int, compile_modes: tuple[str, ...] = ()
             fns, leaves = stack_fns(HEADLINE, backend, DTYPES[dtype], device, mode)
             extra = 3 if mode else 0  # compiled runs: warm-up calls that compile and record graphs
             runs[name] = _measure_all(fns, fns, leaves, device, reps, warmup + extra)
+            if mode == "reduce-overhead":
+                for entry in runs[name].values():  # the graphs' memory pool predates the measured call
+                    entry.update(peak_bytes=None, peak_mib=None, peak_note=GRAPH_POOL_NOTE)
         except Exception as error:  # noqa: BLE001 -- a broken run is recorded; the others still run
             traceback.print_exc()
             runs[name] = {"error": f"{type(error).__name__}: {error}".splitlines()[0]}
@@ -533,7 +545,11 @@ def format_table(record: dict) -> str:
             cells = [_cell(run.get(m, run)) for m in ("forward", "forward_backward", "inference")]
             lines.append(f"{name:<{width}}" + "".join(f"{c:>23}" for c in cells))
         for name, r in record["headline"]["vs_reference_fp32"].items():
-            parts = [f"{k}: {v['speedup']}x faster, {v['memory_ratio']}x less memory" for k, v in r.items()]
+            parts = [
+                f"{k}: {v['speedup']}x faster"
+                + (f", {v['memory_ratio']}x less memory" if "memory_ratio" in v else ", memory not measured")
+                for k, v in r.items()
+            ]
             lines.append(f"{name} vs torch_fp32: " + "; ".join(parts))
     for dname, prof in (record.get("profile") or {}).items():
         if isinstance(prof, dict) and "custom_ops" in prof:

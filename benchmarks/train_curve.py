@@ -6,6 +6,11 @@ differences, per-logged-step losses, windowed summaries, step time and peak memo
 the run's ``metrics.jsonl``.
 
     python benchmarks/train_curve.py --steps 600 --out OUT_DIR [--set key=value ...]
+
+A run stopped from outside (a device call's time limit) leaves its ``metrics.jsonl`` but no
+record; ``--from-metrics FILE --card NAME --note TEXT`` (with the run's ``--set`` options)
+writes the record from that file instead of training, with the steps and peak memory its
+last logged line states and ``wall_seconds: null``.
 """
 
 from __future__ import annotations
@@ -55,33 +60,45 @@ def main() -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     parser.add_argument("--device", default=None)
     parser.add_argument("--commit", default=None, help="commit to record when the checkout has no .git")
+    parser.add_argument("--from-metrics", default=None, help="summarise this metrics.jsonl instead of training")
+    parser.add_argument("--card", default=None, help="with --from-metrics: the card the run used")
+    parser.add_argument("--note", default=None, help="with --from-metrics: how the run ended")
     args = parser.parse_args()
 
     overrides = [f"train.max_steps={args.steps}", "train.log_every=10", "train.checkpoint_every=100000", *args.overrides]
     cfg = load_config(args.config, overrides)
     out = Path(args.out)
-    if torch.cuda.is_available():
-        torch.cuda.reset_peak_memory_stats()
-    start = time.perf_counter()
-    result = train(cfg, out / "run", device=args.device)
-    seconds = time.perf_counter() - start
+    if args.from_metrics is not None:
+        metrics = Path(args.from_metrics)
+        last = json.loads(metrics.read_text().splitlines()[-1])
+        steps, seconds, peak, card = last["step"], None, last.get("peak_mem_gib"), args.card
+    else:
+        if torch.cuda.is_available():
+            torch.cuda.reset_peak_memory_stats()
+        start = time.perf_counter()
+        steps = train(cfg, out / "run", device=args.device).step
+        seconds = round(time.perf_counter() - start, 1)
+        peak = torch.cuda.max_memory_allocated() / 2**30 if torch.cuda.is_available() else None
+        metrics, card = out / "run" / "metrics.jsonl", _card()
     summary = {
-        "card": _card(),
-        "torch": torch.__version__,
-        "cuda": torch.version.cuda,
+        "card": card,
+        "torch": torch.__version__ if args.from_metrics is None else None,
+        "cuda": torch.version.cuda if args.from_metrics is None else None,
         "commit": args.commit or git_commit(),
         "config_file": args.config,
         "overrides": overrides,
         "model": config_to_dict(cfg.model),
         "batch_size": cfg.train.batch_size,
-        "steps": result.step,
-        "wall_seconds": round(seconds, 1),
-        "peak_memory_gib": torch.cuda.max_memory_allocated() / 2**30 if torch.cuda.is_available() else None,
-        **summarise(out / "run" / "metrics.jsonl"),
+        "steps": steps,
+        "wall_seconds": seconds,
+        "peak_memory_gib": peak,
+        **({"note": args.note} if args.note else {}),
+        **summarise(metrics),
     }
+    out.mkdir(parents=True, exist_ok=True)
     (out / "train_curve.json").write_text(json.dumps(summary, indent=1))
     f, l = summary["first_10pct"], summary["last_10pct"]
-    print(f"\n{summary['card']}: {result.step} steps in {seconds:.0f} s, peak {summary['peak_memory_gib']} GiB")
+    print(f"\n{summary['card']}: {steps} steps in {seconds} s, peak {summary['peak_memory_gib']} GiB")
     for key in ("total", "multi_scale/0", "high_response", "confident_fraction"):
         print(f"  {key:20s} first 10% {f[key]:.4f}  last 10% {l[key]:.4f}")
 

@@ -350,3 +350,14 @@ def test_count_ops_sees_one_custom_op_per_layer(tmp_path: Path, capsys) -> None:
     # bf16 storage adds the casts of the fp32 dense parts: more launching calls than fp32.
     assert bf16["kernel_launching_aten"] > fp32["kernel_launching_aten"] > 0
     assert "custom ops" in capsys.readouterr().out
+
+
+def test_bench_attention_ratios_without_a_peak_keep_the_speedup() -> None:
+    """A CUDA-graph run has no comparable peak: its speed-up is still reported, its memory
+    ratio left out (not divided by a missing number)."""
+    bench = load_script("bench_attention")
+    reference = {"forward": {"median_ms": 40.0, "peak_bytes": 1000}}
+    fused = {"forward": {"median_ms": 8.0, "peak_bytes": None, "peak_note": bench.GRAPH_POOL_NOTE}}
+    assert bench.ratios(reference, fused) == {"forward": {"speedup": 5.0}}
+    fused["forward"]["peak_bytes"] = 100
+    assert bench.ratios(reference, fused) == {"forward": {"speedup": 5.0, "memory_ratio": 10.0}}
