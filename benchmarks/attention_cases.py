@@ -244,13 +244,18 @@ def _all_invalid_checks(case: Case, t, got_out, got_grad, stats, dtype) -> dict:
     return checks
 
 
-def parity(case: Case, dtype_name: str, device, reference_in_dtype: bool = False) -> dict:
+def parity(
+    case: Case, dtype_name: str, device, reference_in_dtype: bool = False, fused_tf32: bool = False
+) -> dict:
     """``backend="triton"`` against the fp32 reference, forward and every gradient.
 
     Args:
         case: sizes and edge cases; dtype_name: ``"fp32"`` or ``"bf16"``; device: a CUDA device;
         reference_in_dtype: bf16 only: also run the reference itself in bf16 and record its
             error on the same metric (context for the fused numbers).
+        fused_tf32: run the fused layer with TF32 cuBLAS products for its fp32 dense parts
+            (``torch.backends.cuda.matmul.allow_tf32``, the ``train.tf32`` option); the
+            reference runs keep the caller's setting.
 
     Returns:
         A JSON-ready record: ``ok``, ``max_rel_err`` and ``limits`` per tensor (``t_out``,
@@ -261,7 +266,12 @@ def parity(case: Case, dtype_name: str, device, reference_in_dtype: bool = False
     t, source, params, weights = make_inputs(case, device)
     dtype = DTYPES[dtype_name]
     start = time.perf_counter()
-    got_out, got_grad = run_layer("triton", t, source, params, weights, dtype, case.noncontiguous)
+    saved_tf32 = torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = fused_tf32 or saved_tf32
+    try:
+        got_out, got_grad = run_layer("triton", t, source, params, weights, dtype, case.noncontiguous)
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = saved_tf32
     if torch.device(device).type == "cuda":
         torch.cuda.synchronize()
     fused_s = time.perf_counter() - start

@@ -180,27 +180,38 @@ def ratios(reference: dict, fused: dict) -> dict:
     return out
 
 
-def headline_runs(compile_modes: tuple[str, ...] = ()) -> list[tuple[str, str, str | None]]:
-    """(backend, dtype, compile mode) of every headline run; compiled runs are the fused path's."""
+def headline_runs(
+    compile_modes: tuple[str, ...] = (), tf32: bool = False
+) -> list[tuple[str, str, str | None, bool]]:
+    """(backend, dtype, compile mode, TF32) of every headline run.
+
+    Compiled runs are the fused path's. ``tf32``: every fused run once more with TF32 cuBLAS
+    products (``torch.backends.cuda.matmul.allow_tf32``, the ``train.tf32`` option) for its fp32
+    dense parts; the reference runs always use exact fp32 products.
+    """
     runs = [
-        ("torch", "fp32", None),
-        ("torch", "bf16", None),
-        ("triton", "fp32", None),
-        ("triton", "bf16", None),
+        ("torch", "fp32", None, False),
+        ("torch", "bf16", None, False),
+        ("triton", "fp32", None, False),
+        ("triton", "bf16", None, False),
     ]
-    runs += [("triton", dtype, mode) for mode in compile_modes for dtype in ("fp32", "bf16")]
+    runs += [("triton", dtype, mode, False) for mode in compile_modes for dtype in ("fp32", "bf16")]
+    if tf32:
+        runs += [(backend, dtype, mode, True) for backend, dtype, mode, _ in runs if backend == "triton"]
     return runs
 
 
-def _run_name(backend: str, dtype: str, mode: str | None) -> str:
-    return f"{backend}_{dtype}" + ("" if mode is None else f"_compiled_{mode.replace('-', '_')}")
+def _run_name(backend: str, dtype: str, mode: str | None, tf32: bool = False) -> str:
+    compiled = "" if mode is None else f"_compiled_{mode.replace('-', '_')}"
+    return f"{backend}_{dtype}{compiled}" + ("_tf32" if tf32 else "")
 
 
-def headline(device, reps: int, warmup: int, compile_modes: tuple[str, ...] = ()) -> dict:
+def headline(device, reps: int, warmup: int, compile_modes: tuple[str, ...] = (), tf32: bool = False) -> dict:
     runs = {}
-    for backend, dtype, mode in headline_runs(compile_modes):
-        name = _run_name(backend, dtype, mode)
+    for backend, dtype, mode, tf32_run in headline_runs(compile_modes, tf32):
+        name = _run_name(backend, dtype, mode, tf32_run)
         start = time.perf_counter()
+        torch.backends.cuda.matmul.allow_tf32 = tf32_run
         try:
             fns, leaves = stack_fns(HEADLINE, backend, DTYPES[dtype], device, mode)
             extra = 3 if mode else 0  # compiled runs: warm-up calls that compile and record graphs
@@ -211,6 +222,7 @@ def headline(device, reps: int, warmup: int, compile_modes: tuple[str, ...] = ()
         except Exception as error:  # noqa: BLE001 -- a broken run is recorded; the others still run
             traceback.print_exc()
             runs[name] = {"error": f"{type(error).__name__}: {error}".splitlines()[0]}
+        torch.backends.cuda.matmul.allow_tf32 = False
         fns = leaves = None
         _free(device)
         print(f"headline {name}: {time.perf_counter() - start:.1f}s", flush=True)
@@ -703,6 +715,10 @@ def parse_args(argv):
         "--compile", nargs="+", default=[], choices=("default", "reduce-overhead"), metavar="MODE",
         help="also time the fused stack under torch.compile with these modes (default, reduce-overhead)",
     )  # fmt: skip
+    parser.add_argument(
+        "--tf32", action="store_true",
+        help="also time every fused headline run with TF32 cuBLAS products for its dense parts",
+    )  # fmt: skip
     parser.add_argument("--commit", default=None, help="commit SHA to record when the checkout has no .git")
     args = parser.parse_args(argv)
     if args.no_scaling:
@@ -739,17 +755,18 @@ def main(argv=None) -> dict:
         "benchmark": "bench_attention",
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "environment": env,
-        "tf32": False,
+        "tf32": "off, except the headline runs named *_tf32 (--tf32)" if args.tf32 else False,
         "timing": "triton.testing.do_bench median; memory: max_memory_allocated above the inputs",
         "options": {"reps": args.reps, "warmup": args.warmup, "sweep": args.sweep, "sweep_reps": args.sweep_reps,
-                    "launch_sweep": args.launch_sweep, "skip": args.skip, "compile": args.compile},
+                    "launch_sweep": args.launch_sweep, "skip": args.skip, "compile": args.compile,
+                    "tf32_runs": args.tf32},
         "complete": False,
         "seconds": {},
     }  # fmt: skip
     start = time.perf_counter()
     if "headline" not in args.skip:
         _section(
-            record, "headline", path, lambda: headline(device, args.reps, args.warmup, tuple(args.compile))
+            record, "headline", path, lambda: headline(device, args.reps, args.warmup, tuple(args.compile), args.tf32)
         )
     if "profile" not in args.skip:
         _section(record, "profile", path, lambda: profile_stack(device))

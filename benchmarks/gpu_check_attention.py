@@ -87,14 +87,14 @@ def _status(ok: bool) -> str:
     return "ok" if ok else "FAIL"
 
 
-def parity_section(record: Record, cases) -> bool:
+def parity_section(record: Record, cases, fused_tf32: bool = False) -> bool:
     ok = True
     for case in cases:
         for dtype_name in ("fp32", "bf16"):
             print(f"[..] parity {case.name:<24} {dtype_name} (t={record.elapsed():.0f}s)", flush=True)
             start = time.perf_counter()
             try:
-                result = parity_case(case, dtype_name, DEVICE, reference_in_dtype=True)
+                result = parity_case(case, dtype_name, DEVICE, reference_in_dtype=True, fused_tf32=fused_tf32)
             except Exception as error:  # noqa: BLE001 -- a failing case is reported, the rest still run
                 traceback.print_exc()
                 result = {"case": case.as_dict(), "dtype": dtype_name, "ok": False, "error": repr(error)}
@@ -198,6 +198,8 @@ def parse_args(argv):
     )  # fmt: skip
     parser.add_argument("--dot-precision", choices=("ieee", "tf32", "tf32x3"), default=None,
                         help="force the kernels' tl.dot input precision (default: by storage dtype)")
+    parser.add_argument("--tf32-dense", action="store_true",
+                        help="run the fused layer with TF32 cuBLAS products for its dense parts")
     parser.add_argument("--commit", default=None, help="commit SHA to record (the GPU box has no .git)")
     return parser.parse_args(argv)
 
@@ -219,13 +221,14 @@ def main(argv=None) -> int:
         "benchmark": "gpu_check_attention",
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "card": torch.cuda.get_device_name(), "torch": torch.__version__, "triton": triton.__version__,
-        "cuda": torch.version.cuda, "commit": args.commit, "tf32": False, "tolerances": TOL,
+        "cuda": torch.version.cuda, "commit": args.commit,
+        "tf32": "fused layer's dense parts only (--tf32-dense)" if args.tf32_dense else False, "tolerances": TOL,
         "dot_precision": args.dot_precision or "by storage dtype (ieee fp32, tf32 bf16)",
         "complete": False, "parity": [],
     })  # fmt: skip
     record.save()
     print(f"gpu_check_attention on {record.data['card']}: writing {path} after every case", flush=True)
-    ok = parity_section(record, [CASES_BY_NAME[name] for name in args.cases])
+    ok = parity_section(record, [CASES_BY_NAME[name] for name in args.cases], args.tf32_dense)
     if args.skip_opcheck:
         record.data["opcheck"] = "skipped (--skip-opcheck)"
         print("opcheck: skipped (--skip-opcheck)", flush=True)

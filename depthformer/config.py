@@ -135,6 +135,11 @@ class TrainConfig:
     freeze_last_epochs: int = 5
     matching_augmentation: float = 0.0
     precision: Literal["fp32", "bf16"] = "fp32"
+    # CUDA only: let cuBLAS run fp32 matrix products (linear layers, batched products) on TF32
+    # tensor cores: 10-bit-mantissa inputs, fp32 accumulation. This covers the fp32 dense parts
+    # of the fused attention layer, which run in fp32 also under bf16 autocast. Off: exact fp32
+    # products, PyTorch's default (cuDNN convolutions use TF32 by PyTorch's default either way).
+    tf32: bool = False
     grad_clip: float | None = None
     seed: int = 0
     deterministic: bool = False

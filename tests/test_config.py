@@ -80,3 +80,11 @@ def test_optional_values_and_round_trip(tmp_path):
 def test_config_is_frozen():
     with pytest.raises(Exception):
         Config().model.num_bins = 3  # type: ignore[misc]
+
+
+def test_tf32_is_off_unless_asked():
+    """Exact fp32 products by default (PyTorch's own); ``train.tf32`` is a bool option."""
+    assert Config().train.tf32 is False
+    assert load_config(None, ["train.tf32=true"]).train.tf32 is True
+    with pytest.raises(ConfigError):
+        load_config(None, ["train.tf32=3"])

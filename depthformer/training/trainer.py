@@ -145,6 +145,8 @@ class Trainer:
         torch.manual_seed(cfg.train.seed)
         if cfg.train.deterministic:
             torch.use_deterministic_algorithms(True, warn_only=True)
+        if device.type == "cuda":  # process-wide, as PyTorch's switch is
+            torch.backends.cuda.matmul.allow_tf32 = cfg.train.tf32
         self.dataset = dataset if dataset is not None else build_dataset(cfg.data, "train", cfg.train.seed)
         t = cfg.train
         # Every rank draws the same permutation per epoch and takes its shard (world size 1: all).
