@@ -81,7 +81,7 @@ GRAPH_POOL_NOTE = (
     "not measured: CUDA graphs allocate their memory pool while recording (warm-up), before the "
     "measured call, so max_memory_allocated above the inputs misses it"
 )
-SWEEP_FWD = [(16, 4), (32, 4), (64, 4), (32, 8), (64, 8)]  # (block_d, num_warps)
+SWEEP_FWD = [(16, 4), (32, 4), (64, 4), (32, 8), (64, 8), (128, 8)]  # (block_d, num_warps)
 SWEEP_BWD = [(16, 4), (32, 4), (16, 8), (32, 8)]
 
 
@@ -492,7 +492,7 @@ def kernels(device, reps: int, warmup: int, launch_sweep: bool) -> dict:
         if launch_sweep:
             configs = [({"block_d_fwd": bd, "num_warps_fwd": nw}, {}) for bd, nw in SWEEP_FWD]
             configs += [({}, {"block_d_bwd": bd, "num_warps_bwd": nw}) for bd, nw in SWEEP_BWD]
-            configs += [({}, {"merge_taps": 1})]
+            configs += [({}, {"merge_taps": 1}), ({}, {"fuse_dots": 1}), ({}, {"fuse_dots": 1, "merge_taps": 1})]
         rows = []
         for fwd_cfg, bwd_cfg in configs:
             launch.OVERRIDES.clear()

@@ -198,6 +198,8 @@ def parse_args(argv):
     )  # fmt: skip
     parser.add_argument("--dot-precision", choices=("ieee", "tf32", "tf32x3"), default=None,
                         help="force the kernels' tl.dot input precision (default: by storage dtype)")
+    parser.add_argument("--override", action="append", default=[], metavar="KEY=INT",
+                        help="a kernels.launch.OVERRIDES entry for every case, e.g. fuse_dots=1 (repeatable)")
     parser.add_argument("--tf32-dense", action="store_true",
                         help="run the fused layer with TF32 cuBLAS products for its dense parts")
     parser.add_argument("--commit", default=None, help="commit SHA to record (the GPU box has no .git)")
@@ -216,6 +218,12 @@ def main(argv=None) -> int:
 
     if args.dot_precision is not None:
         launch.OVERRIDES["precision"] = args.dot_precision
+    for entry in args.override:
+        key, _, value = entry.partition("=")
+        allowed = [k for k in launch.OVERRIDE_KEYS if k != "precision"]  # precision: --dot-precision
+        if key not in allowed or not value.isdigit():
+            raise SystemExit(f"--override {entry!r}: expected KEY=INT with KEY one of {allowed}")
+        launch.OVERRIDES[key] = int(value)
     path = args.out or Path(os.environ.get("OUT", "out")) / "gpu_check_attention.json"
     record = Record(path, {
         "benchmark": "gpu_check_attention",
@@ -224,6 +232,7 @@ def main(argv=None) -> int:
         "cuda": torch.version.cuda, "commit": args.commit,
         "tf32": "fused layer's dense parts only (--tf32-dense)" if args.tf32_dense else False, "tolerances": TOL,
         "dot_precision": args.dot_precision or "by storage dtype (ieee fp32, tf32 bf16)",
+        "launch_overrides": dict(launch.OVERRIDES),
         "complete": False, "parity": [],
     })  # fmt: skip
     record.save()

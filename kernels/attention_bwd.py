@@ -28,7 +28,7 @@ def epipolar_attention_bwd_kernel(
     P, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, HAS_DATTN: tl.constexpr, HAS_DLOGITS: tl.constexpr,
     NEED_DX: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_H: tl.constexpr,
-    PRECISION: tl.constexpr, MERGE_TAPS: tl.constexpr,
+    PRECISION: tl.constexpr, MERGE_TAPS: tl.constexpr, FUSE_DOTS: tl.constexpr,
 ):  # fmt: skip
     """Gradients of one target pixel's attention: ``dq̃``, ``dc`` and the candidates' ``dX``.
 
@@ -51,7 +51,11 @@ def epipolar_attention_bwd_kernel(
     ``α`` to finish ``δ``; the second sweep recomputes them again and produces every gradient.
     Per tile the products are five ``tl.dot`` (``PRECISION`` as in the forward): ``ℓ = x̂ q̃ᵀ``,
     ``ds·x̂ = x̂ dsᵀ``, ``dq̃ += dℓᵀ x̂``, ``dx̂ = α ds + dℓ q̃`` (heads padded to
-    ``BLOCK_H ≥ 16`` with zero rows). Nothing of size ``D·C`` per pixel is stored. Invalid
+    ``BLOCK_H ≥ 16`` with zero rows). With ``FUSE_DOTS`` the two products that share an operand
+    run as one of twice the width: ``[ℓ | ds·x̂] = x̂ [q̃ | ds]ᵀ`` and
+    ``dx̂ = [α | dℓ] [ds ; q̃]`` (columns / rows of the two interleaved per head by
+    ``tl.join``), three ``tl.dot`` per tile instead of five; same sums, other rounding order
+    inside each product. Nothing of size ``D·C`` per pixel is stored. Invalid
     candidates contribute nothing and get ``dX = 0``; no gradient reaches the geometry.
     Per-pixel state: ``q̃``, ``ds``, ``dq̃`` (H, C), a tile ``X`` (BLOCK_D, C) and its ``dX``.
     """
@@ -73,6 +77,11 @@ def epipolar_attention_bwd_kernel(
     c_h = tl.load(c_ptr + row * HEADS + h_offs, mask=h_mask, other=0.0)
     lse = tl.load(lse_ptr + row * HEADS + h_offs, mask=h_mask, other=float("inf"))
     delta = tl.sum(ds_h * s_h, axis=1)  # (BLOCK_H,) ds_h·s_h
+    if FUSE_DOTS:
+        # column 2h: q̃_h, column 2h + 1: ds_h — (BLOCK_C, 2·BLOCK_H)
+        qd_t = tl.reshape(tl.join(q_t, ds_t), (BLOCK_C, 2 * BLOCK_H))
+        # row 2h: ds_h, row 2h + 1: q̃_h — (2·BLOCK_H, BLOCK_C)
+        dq_rows = tl.reshape(tl.permute(tl.join(ds_h, q_h), (0, 2, 1)), (2 * BLOCK_H, BLOCK_C))
 
     if HAS_DATTN:
         attn_part = tl.zeros([BLOCK_H], tl.float32)  # Σ_j α_{h,j} dattn_j
@@ -99,9 +108,14 @@ def epipolar_attention_bwd_kernel(
         )  # fmt: skip
         x_hat, rstd = layer_norm_rows(x, c_mask, C, eps)
         keep = valid[:, None] & h_mask[None, :]
-        ell = tl.dot(x_hat, q_t, input_precision=PRECISION) + c_h[None, :]  # (BLOCK_D, BLOCK_H)
+        if FUSE_DOTS:
+            both = tl.dot(x_hat, qd_t, input_precision=PRECISION)  # (BLOCK_D, 2·BLOCK_H)
+            ell, d_alpha = tl.split(tl.reshape(both, (BLOCK_D, BLOCK_H, 2)))
+            ell += c_h[None, :]
+        else:
+            ell = tl.dot(x_hat, q_t, input_precision=PRECISION) + c_h[None, :]  # (BLOCK_D, BLOCK_H)
+            d_alpha = tl.dot(x_hat, ds_t, input_precision=PRECISION)  # (BLOCK_D, BLOCK_H)
         alpha = tl.where(keep, tl.exp(ell - lse[None, :]), 0.0)
-        d_alpha = tl.dot(x_hat, ds_t, input_precision=PRECISION)  # (BLOCK_D, BLOCK_H)
         if HAS_DATTN:
             g_attn = tl.load(dattn_ptr + row * D + d_offs, mask=d_offs < D, other=0.0).to(tl.float32)
             d_alpha += g_attn[:, None] * (1.0 / HEADS)
@@ -113,8 +127,12 @@ def epipolar_attention_bwd_kernel(
         dc += tl.sum(d_ell, axis=0)
         dqt += tl.dot(tl.trans(d_ell), x_hat, input_precision=PRECISION)
         if NEED_DX:
-            d_xhat = tl.dot(alpha, ds_h, input_precision=PRECISION)
-            d_xhat = tl.dot(d_ell, q_h, d_xhat, input_precision=PRECISION)  # (BLOCK_D, BLOCK_C)
+            if FUSE_DOTS:
+                weights = tl.reshape(tl.join(alpha, d_ell), (BLOCK_D, 2 * BLOCK_H))
+                d_xhat = tl.dot(weights, dq_rows, input_precision=PRECISION)  # (BLOCK_D, BLOCK_C)
+            else:
+                d_xhat = tl.dot(alpha, ds_h, input_precision=PRECISION)
+                d_xhat = tl.dot(d_ell, q_h, d_xhat, input_precision=PRECISION)  # (BLOCK_D, BLOCK_C)
             mean_g = tl.sum(d_xhat, axis=1) / C
             mean_gx = tl.sum(d_xhat * x_hat, axis=1) / C
             dx = rstd[:, None] * (d_xhat - mean_g[:, None] - x_hat * mean_gx[:, None])

@@ -24,6 +24,7 @@ MAX_CHANNELS = 512  # register tiles (BLOCK_D, C) and (H, C) per program
 MAX_BINS = 512  # the forward kernel keeps the per-head logits of all bins in registers
 MIN_DOT = 16  # tl.dot needs every dimension ≥ 16
 MERGE_TAPS_DEFAULT = False
+FUSE_DOTS_DEFAULT = False
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,8 @@ class LaunchConfig:
         merge_taps: backward only: sum the context-gradient contributions of consecutive bins
             that share a bilinear corner before the atomics (fewer atomics, a segmented scan
             per tile).
+        fuse_dots: backward only: the two pairs of products that share an operand run as one
+            ``tl.dot`` of twice the width each (three per tile instead of five).
     """
 
     block_d: int
@@ -54,12 +57,17 @@ class LaunchConfig:
     num_stages: int
     precision: str
     merge_taps: bool
+    fuse_dots: bool
 
 
 # Benchmarks may set entries to sweep launch configurations; empty by default. Keys:
 # "block_d_fwd", "block_d_bwd", "num_warps_fwd", "num_warps_bwd", "num_stages", and
-# "precision" (a string, overriding the storage-dtype choice), "merge_taps" (0 or 1).
+# "precision" (a string, overriding the storage-dtype choice), "merge_taps", "fuse_dots" (0 or 1).
 OVERRIDES: dict[str, int | str] = {}
+OVERRIDE_KEYS = (
+    "block_d_fwd", "block_d_bwd", "num_warps_fwd", "num_warps_bwd", "num_stages", "precision", "merge_taps",
+    "fuse_dots",
+)  # fmt: skip
 
 
 def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = torch.float32) -> LaunchConfig:
@@ -87,7 +95,10 @@ def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = to
     num_stages = int(OVERRIDES.get("num_stages") or 1)
     precision = str(OVERRIDES.get("precision") or ("ieee" if storage == torch.float32 else "tf32"))
     merge_taps = bool(OVERRIDES.get("merge_taps", MERGE_TAPS_DEFAULT))
-    return LaunchConfig(block_d, block_c, block_h, num_dblk, num_warps, num_stages, precision, merge_taps)
+    fuse_dots = bool(OVERRIDES.get("fuse_dots", FUSE_DOTS_DEFAULT))
+    return LaunchConfig(
+        block_d, block_c, block_h, num_dblk, num_warps, num_stages, precision, merge_taps, fuse_dots
+    )
 
 
 def _bounds(ops: Operands, h: int, w: int) -> tuple[float, float, float, float]:
@@ -232,6 +243,7 @@ def attention_backward(
         P, D, C, dims["h"], dims["w"], *_bounds(ops, dims["h"], dims["w"]), eps,
         SOURCE=dims["source"], HEADS=H, HAS_DATTN=dattn is not None, HAS_DLOGITS=dlogits is not None,
         NEED_DX=need_dx, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
-        PRECISION=cfg.precision, MERGE_TAPS=cfg.merge_taps, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+        PRECISION=cfg.precision, MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots,
+        num_warps=cfg.num_warps, num_stages=cfg.num_stages,
     )  # fmt: skip
     return (dctx if dims["source"] else dx), dqt, dc

@@ -195,6 +195,27 @@ def test_merged_scatter_matches_reference(monkeypatch):
     assert_matches(got, want, TOL["fp32"], "merged scatter fp32")
 
 
+@pytest.mark.parametrize("kind", ["source", "volume"])
+def test_fused_dots_match_reference(kind, monkeypatch):
+    """The backward with its paired products fused (``fuse_dots``): odd sizes, C and H padded,
+    several bin tiles, gradients of all three outputs (so the ``dattn`` sweep runs too)."""
+    monkeypatch.setitem(launch.OVERRIDES, "fuse_dots", 1)
+    monkeypatch.setitem(launch.OVERRIDES, "block_d_bwd", 16)
+    g = torch.Generator().manual_seed(12)
+    B, C, heads, D, h, w = 2, 24, 3, 37, 3, 5
+    if kind == "source":
+        source = make_source(B, C, h, w, D, g)
+    else:
+        x = torch.randn(B, h * w, D, C, generator=g).to(DEVICE)
+        source = CandidateVolume(x, (torch.rand(B, h * w, D, generator=g) > 0.4).to(DEVICE))
+    t = torch.randn(B, h * w, C, generator=g).to(DEVICE)
+    params = random_params(C, heads, g)
+    weights = upstream(B, h * w, C, D, g)
+    got = run_layer("triton", t, source, params, weights)
+    want = run_layer("torch", t, source, params, weights)
+    assert_matches(got, want, TOL["fp32"], f"fused dots, {kind}, fp32")
+
+
 def test_all_invalid_sample_keeps_tokens():
     g = torch.Generator().manual_seed(3)
     B, C, H, D, h, w = 2, 16, 2, 5, 3, 4
