@@ -460,8 +460,12 @@ def _compiled_stats() -> list[dict]:
     return stats
 
 
-def kernels(device, reps: int, warmup: int, launch_sweep: bool) -> dict:
-    """One cross layer's custom ops alone (forward, backward) at the headline shape, per dtype."""
+def kernels(device, reps: int, warmup: int, launch_sweep: bool, on_dtype=None) -> dict:
+    """One cross layer's custom ops alone (forward, backward) at the headline shape, per dtype.
+
+    bf16 first (the training mode); ``on_dtype(partial)`` is called after each dtype so a run cut
+    short keeps what it measured.
+    """
     from depthformer.kernels import launch
 
     from depthformer.ops import triton_backend as tb
@@ -469,7 +473,8 @@ def kernels(device, reps: int, warmup: int, launch_sweep: bool) -> dict:
     shape = HEADLINE
     B, C, H, D, P = shape.batch, shape.channels, shape.heads, shape.bins, shape.h * shape.w
     out = {}
-    for dname, dtype in DTYPES.items():
+    for dname in ("bf16", "fp32"):
+        dtype = DTYPES[dname]
         _, source, _ = _cast_inputs(*transformer_inputs(shape, device, seed=1), dtype)
         g = torch.Generator(device=device).manual_seed(2)
         q = torch.randn(B, P, C, device=device, generator=g).to(dtype)
@@ -530,6 +535,8 @@ def kernels(device, reps: int, warmup: int, launch_sweep: bool) -> dict:
         out[dname] = {"traffic": traffic, "runs": rows}
         del source, q, w_key, c, args, s, attn, lse, ds, dattn
         _free(device)
+        if on_dtype is not None:
+            on_dtype(out)
     try:
         out["compiled"] = _compiled_stats()
     except Exception as error:  # noqa: BLE001 -- diagnostics only, recorded in the JSON
@@ -771,7 +778,14 @@ def main(argv=None) -> dict:
     if "profile" not in args.skip:
         _section(record, "profile", path, lambda: profile_stack(device))
     if "kernels" not in args.skip:
-        _section(record, "kernels", path, lambda: kernels(device, args.reps, args.warmup, args.launch_sweep))
+
+        def save_partial(partial):
+            record["kernels"] = {**partial, "complete": False}
+            _save(record, path)
+
+        _section(
+            record, "kernels", path, lambda: kernels(device, args.reps, args.warmup, args.launch_sweep, save_partial)
+        )
     if args.sweep != "none":
         record["scaling"] = {}
         for kind in ("layer", "stack") if args.sweep == "full" else ("layer",):

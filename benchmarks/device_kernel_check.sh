@@ -11,11 +11,11 @@ export PYTHONPATH=$PWD PYTHONUNBUFFERED=1
 SHA=${SHA:-unknown}; R=${R:-/tmp/R}; OUT=${OUT:-out}
 mkdir -p "$R" "$OUT"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/gpu.txt"; cat "$R/gpu.txt"
-timeout 100 python benchmarks/gpu_check_attention.py --cases default volume --skip-opcheck --skip-memory \
+timeout 80 python benchmarks/gpu_check_attention.py --cases default volume --skip-opcheck --skip-memory \
   --override fuse_dots=1 --commit "$SHA" --out "$R/gpu_check_fuse_dots.json" > "$R/gpu_check_fuse_dots.log" 2>&1
 tail -9 "$R/gpu_check_fuse_dots.log"
 tar czf "$OUT/json.tgz" -C "$R" .
-timeout 330 python benchmarks/bench_attention.py --sweep none --skip headline profile --launch-sweep \
+timeout 230 python benchmarks/bench_attention.py --sweep none --skip headline profile --launch-sweep \
   --commit "$SHA" --out "$R/kernels.json" > "$R/kernels.log" 2>&1
 tar czf "$OUT/json.tgz" -C "$R" .
 python - "$R/kernels.json" <<'PY'
