@@ -497,7 +497,8 @@ def kernels(device, reps: int, warmup: int, launch_sweep: bool, on_dtype=None) -
         if launch_sweep:
             configs = [({"block_d_fwd": bd, "num_warps_fwd": nw}, {}) for bd, nw in SWEEP_FWD]
             configs += [({}, {"block_d_bwd": bd, "num_warps_bwd": nw}) for bd, nw in SWEEP_BWD]
-            configs += [({}, {"merge_taps": 1}), ({}, {"fuse_dots": 1}), ({}, {"fuse_dots": 1, "merge_taps": 1})]
+            configs += [({}, {"merge_taps": 1}), ({}, {"fuse_dots": 1})]
+            configs += [({}, {"fuse_dots": 1, "merge_taps": 1})]
         rows = []
         for fwd_cfg, bwd_cfg in configs:
             launch.OVERRIDES.clear()
@@ -773,7 +774,8 @@ def main(argv=None) -> dict:
     start = time.perf_counter()
     if "headline" not in args.skip:
         _section(
-            record, "headline", path, lambda: headline(device, args.reps, args.warmup, tuple(args.compile), args.tf32)
+            record, "headline", path,
+            lambda: headline(device, args.reps, args.warmup, tuple(args.compile), args.tf32),
         )
     if "profile" not in args.skip:
         _section(record, "profile", path, lambda: profile_stack(device))
@@ -784,7 +786,8 @@ def main(argv=None) -> dict:
             _save(record, path)
 
         _section(
-            record, "kernels", path, lambda: kernels(device, args.reps, args.warmup, args.launch_sweep, save_partial)
+            record, "kernels", path,
+            lambda: kernels(device, args.reps, args.warmup, args.launch_sweep, save_partial),
         )
     if args.sweep != "none":
         record["scaling"] = {}

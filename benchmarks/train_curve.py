@@ -60,7 +60,9 @@ def main() -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     parser.add_argument("--device", default=None)
     parser.add_argument("--commit", default=None, help="commit to record when the checkout has no .git")
-    parser.add_argument("--from-metrics", default=None, help="summarise this metrics.jsonl instead of training")
+    parser.add_argument(
+        "--from-metrics", default=None, help="summarise this metrics.jsonl instead of training"
+    )
     parser.add_argument("--card", default=None, help="with --from-metrics: the card the run used")
     parser.add_argument("--note", default=None, help="with --from-metrics: how the run ended")
     args = parser.parse_args()

@@ -364,3 +364,28 @@ def test_bench_attention_ratios_without_a_peak_keep_the_speedup() -> None:
     assert bench.ratios(reference, fused) == {"forward": {"speedup": 5.0}}
     fused["forward"]["peak_bytes"] = 100
     assert bench.ratios(reference, fused) == {"forward": {"speedup": 5.0, "memory_ratio": 10.0}}
+
+
+def test_train_curve_from_metrics_writes_the_record(tmp_path, monkeypatch) -> None:
+    """A run stopped from outside: the record comes from its metrics.jsonl, steps and peak from
+    the last logged line, no wall time, and the note kept."""
+    curve = load_script("train_curve")
+    keys = ("total", "multi_scale/0", "high_response", "context", "teacher")
+    keys += ("confident_fraction", "unreliable_fraction")
+    lines = [
+        {"step": 10 * (i + 1), "kind": "train", "peak_mem_gib": 1.5, **{k: float(i) for k in keys}}
+        for i in range(20)
+    ]
+    metrics = tmp_path / "metrics.jsonl"
+    metrics.write_text("\n".join(json.dumps(line) for line in lines) + "\n")
+    argv = ["train_curve.py", "--from-metrics", str(metrics), "--card", "GPU X", "--note", "cut"]
+    argv += ["--commit", "abc", "--out", str(tmp_path / "out")]
+    argv += ["--config", str(BENCHMARKS.parent / "configs" / "tiny.yaml")]
+    monkeypatch.setattr(sys, "argv", argv)
+    curve.main()
+    record = json.loads((tmp_path / "out" / "train_curve.json").read_text())
+    assert (record["steps"], record["peak_memory_gib"], record["wall_seconds"]) == (200, 1.5, None)
+    assert record["card"] == "GPU X" and record["note"] == "cut" and record["commit"] == "abc"
+    assert record["first_10pct"]["confident_fraction"] == 0.5  # mean of steps 10, 20 (values 0, 1)
+    assert record["last_10pct"]["confident_fraction"] == 18.5
+    assert len(record["curve"]) == 20
