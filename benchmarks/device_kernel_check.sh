@@ -8,14 +8,14 @@
 #   SHA=$(git rev-parse --short HEAD) bash benchmarks/device_kernel_check.sh
 set -u
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1
-SHA=${SHA:-unknown}; R=${R:-/tmp/R}; OUT=${OUT:-out}
+SHA=${SHA:-unknown}; R=${R:-/tmp/R}; OUT=${OUT:-out}; PARITY_S=${PARITY_S:-80}; KERNELS_S=${KERNELS_S:-230}
 mkdir -p "$R" "$OUT"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/gpu.txt"; cat "$R/gpu.txt"
-timeout 80 python benchmarks/gpu_check_attention.py --cases default volume --skip-opcheck --skip-memory \
+timeout "$PARITY_S" python benchmarks/gpu_check_attention.py --cases default volume --skip-opcheck --skip-memory \
   --override fuse_dots=1 --commit "$SHA" --out "$R/gpu_check_fuse_dots.json" > "$R/gpu_check_fuse_dots.log" 2>&1
 tail -9 "$R/gpu_check_fuse_dots.log"
 tar czf "$OUT/json.tgz" -C "$R" .
-timeout 230 python benchmarks/bench_attention.py --sweep none --skip headline profile --launch-sweep \
+timeout "$KERNELS_S" python benchmarks/bench_attention.py --sweep none --skip headline profile --launch-sweep \
   --commit "$SHA" --out "$R/kernels.json" > "$R/kernels.log" 2>&1
 tar czf "$OUT/json.tgz" -C "$R" .
 python - "$R/kernels.json" <<'PY'
