@@ -463,8 +463,8 @@ def _compiled_stats() -> list[dict]:
 def kernels(device, reps: int, warmup: int, launch_sweep: bool, on_dtype=None) -> dict:
     """One cross layer's custom ops alone (forward, backward) at the headline shape, per dtype.
 
-    bf16 first (the training mode); ``on_dtype(partial)`` is called after each dtype so a run cut
-    short keeps what it measured.
+    bf16 first (the training mode); ``on_dtype(partial)`` is called after every row and every
+    dtype, so a run cut short keeps what it measured.
     """
     from depthformer.kernels import launch
 
@@ -494,11 +494,10 @@ def kernels(device, reps: int, warmup: int, launch_sweep: bool, on_dtype=None) -
             )
 
         configs = [({}, {})]
-        if launch_sweep:
-            configs = [({"block_d_fwd": bd, "num_warps_fwd": nw}, {}) for bd, nw in SWEEP_FWD]
+        if launch_sweep:  # the defaults first, then the backward's options, then the tile sweeps
+            configs += [({}, {"fuse_dots": 1}), ({}, {"merge_taps": 1}), ({}, {"fuse_dots": 1, "merge_taps": 1})]
+            configs += [({"block_d_fwd": bd, "num_warps_fwd": nw}, {}) for bd, nw in SWEEP_FWD]
             configs += [({}, {"block_d_bwd": bd, "num_warps_bwd": nw}) for bd, nw in SWEEP_BWD]
-            configs += [({}, {"merge_taps": 1}), ({}, {"fuse_dots": 1})]
-            configs += [({}, {"fuse_dots": 1, "merge_taps": 1})]
         rows = []
         for fwd_cfg, bwd_cfg in configs:
             launch.OVERRIDES.clear()
@@ -514,6 +513,8 @@ def kernels(device, reps: int, warmup: int, launch_sweep: bool, on_dtype=None) -
                 # Without the context gradient: no dX, no scatter; the difference is their cost.
                 row["backward_no_dx"] = measure(lambda: bwd(False, False), device, reps, warmup)
             rows.append(row)
+            if on_dtype is not None:
+                on_dtype({**out, dname: {"runs": rows, "complete": False}})
         launch.OVERRIDES.clear()
         element = torch.empty((), dtype=dtype).element_size()
         candidates = B * P * D
