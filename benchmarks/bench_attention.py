@@ -495,7 +495,8 @@ def kernels(device, reps: int, warmup: int, launch_sweep: bool, on_dtype=None) -
 
         configs = [({}, {})]
         if launch_sweep:  # the defaults first, then the backward's options, then the tile sweeps
-            configs += [({}, {"fuse_dots": 1}), ({}, {"merge_taps": 1}), ({}, {"fuse_dots": 1, "merge_taps": 1})]
+            configs += [({}, {"fuse_dots": 1}), ({}, {"merge_taps": 1})]
+            configs += [({}, {"fuse_dots": 1, "merge_taps": 1})]
             configs += [({"block_d_fwd": bd, "num_warps_fwd": nw}, {}) for bd, nw in SWEEP_FWD]
             configs += [({}, {"block_d_bwd": bd, "num_warps_bwd": nw}) for bd, nw in SWEEP_BWD]
         rows = []
