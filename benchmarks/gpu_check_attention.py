@@ -206,15 +206,16 @@ def parse_args(argv):
     return parser.parse_args(argv)
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    if not torch.cuda.is_available():
-        raise SystemExit("gpu_check_attention.py needs a CUDA GPU")
-    torch.backends.cuda.matmul.allow_tf32 = False
-    torch.backends.cudnn.allow_tf32 = False
-    import triton
+def apply_launch_options(args):
+    """``--dot-precision`` and ``--override`` into the launch module the ops use; returns it.
 
-    from kernels import launch
+    It must be ``depthformer.kernels.launch``: with the checkout on ``PYTHONPATH``,
+    ``import kernels.launch`` loads a second copy of the file whose ``OVERRIDES`` the ops never
+    read. From efc389d until this was fixed in session 6 the script imported that copy, so its
+    ``--dot-precision`` had no effect: ``gpu_check_attention_ieee_nvidia_h100.json`` ran with the
+    default precisions (TF32 products with bf16 storage), not exact fp32 ones.
+    """
+    from depthformer.kernels import launch
 
     if args.dot_precision is not None:
         launch.OVERRIDES["precision"] = args.dot_precision
@@ -224,6 +225,18 @@ def main(argv=None) -> int:
         if key not in allowed or not value.isdigit():
             raise SystemExit(f"--override {entry!r}: expected KEY=INT with KEY one of {allowed}")
         launch.OVERRIDES[key] = int(value)
+    return launch
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if not torch.cuda.is_available():
+        raise SystemExit("gpu_check_attention.py needs a CUDA GPU")
+    torch.backends.cuda.matmul.allow_tf32 = False
+    torch.backends.cudnn.allow_tf32 = False
+    import triton
+
+    launch = apply_launch_options(args)
     path = args.out or Path(os.environ.get("OUT", "out")) / "gpu_check_attention.json"
     record = Record(path, {
         "benchmark": "gpu_check_attention",

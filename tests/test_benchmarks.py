@@ -389,3 +389,19 @@ def test_train_curve_from_metrics_writes_the_record(tmp_path, monkeypatch) -> No
     assert record["first_10pct"]["confident_fraction"] == 0.5  # mean of steps 10, 20 (values 0, 1)
     assert record["last_10pct"]["confident_fraction"] == 18.5
     assert len(record["curve"]) == 20
+
+
+def test_gpu_check_launch_options_reach_the_ops_launch_module(monkeypatch) -> None:
+    """``--dot-precision`` / ``--override`` must land in the module the ops read (a second copy
+    of ``kernels/launch.py`` imported as ``kernels.launch`` would silently ignore them)."""
+    pytest.importorskip("triton")
+    from depthformer.kernels import launch
+
+    check = load_script("gpu_check_attention")
+    monkeypatch.setattr(launch, "OVERRIDES", {})
+    args = check.parse_args(["--dot-precision", "ieee", "--override", "fuse_dots=1"])
+    assert check.apply_launch_options(args) is launch
+    config = launch.launch_config("bwd", 128, 128, 8, torch.bfloat16)
+    assert config.precision == "ieee" and config.fuse_dots
+    with pytest.raises(SystemExit):
+        check.apply_launch_options(check.parse_args(["--override", "precision=1"]))

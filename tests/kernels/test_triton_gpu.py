@@ -102,6 +102,21 @@ def test_triton_matches_reference(case, dtype, exact_fp32):
         assert checks["d_features_zero"], checks
 
 
+@pytest.mark.gpu
+@requires_gpu
+@pytest.mark.parametrize("dtype", ["fp32", "bf16"])
+@pytest.mark.parametrize("name", ["default", "volume"])
+def test_fused_dots_backward_matches_reference(name, dtype, exact_fp32, monkeypatch):
+    """The backward's ``fuse_dots`` launch option at the full default shape and on a volume."""
+    from depthformer.kernels import launch
+
+    monkeypatch.setitem(launch.OVERRIDES, "fuse_dots", 1)
+    result = cases.parity(cases.CASES_BY_NAME[name], dtype, "cuda")
+    errors, limits = result["max_rel_err"], result["limits"]
+    bad = {k: (f"{errors[k]:.2e}", limits[k]) for k in errors if not errors[k] <= limits[k]}
+    assert not bad, f"fuse_dots {name} {dtype}: relative errors (error, limit) above the limits: {bad}"
+
+
 @pytest.fixture(scope="module")
 def opcheck_inputs():
     return cases.opcheck_inputs("cuda")
