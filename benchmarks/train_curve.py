@@ -10,7 +10,7 @@ the run's ``metrics.jsonl``.
 A run stopped from outside (a device call's time limit) leaves its ``metrics.jsonl`` but no
 record; ``--from-metrics FILE --card NAME --note TEXT`` (with the run's ``--set`` options)
 writes the record from that file instead of training, with the steps and peak memory its
-last logged line states and ``wall_seconds: null``.
+last logged training line states and ``wall_seconds: null``.
 """
 
 from __future__ import annotations
@@ -72,7 +72,8 @@ def main() -> None:
     out = Path(args.out)
     if args.from_metrics is not None:
         metrics = Path(args.from_metrics)
-        last = json.loads(metrics.read_text().splitlines()[-1])
+        records = [json.loads(line) for line in metrics.read_text().splitlines()]
+        last = [r for r in records if r.get("kind", "train") == "train"][-1]  # a val line has no peak
         steps, seconds, peak, card = last["step"], None, last.get("peak_mem_gib"), args.card
     else:
         if torch.cuda.is_available():

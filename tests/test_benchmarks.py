@@ -368,7 +368,7 @@ def test_bench_attention_ratios_without_a_peak_keep_the_speedup() -> None:
 
 def test_train_curve_from_metrics_writes_the_record(tmp_path, monkeypatch) -> None:
     """A run stopped from outside: the record comes from its metrics.jsonl, steps and peak from
-    the last logged line, no wall time, and the note kept."""
+    the last logged training line (not a validation line), no wall time, and the note kept."""
     curve = load_script("train_curve")
     keys = ("total", "multi_scale/0", "high_response", "context", "teacher")
     keys += ("confident_fraction", "unreliable_fraction")
@@ -377,6 +377,7 @@ def test_train_curve_from_metrics_writes_the_record(tmp_path, monkeypatch) -> No
         for i in range(20)
     ]
     metrics = tmp_path / "metrics.jsonl"
+    lines.append({"step": 200, "kind": "val", "decoded_s0/abs_rel": 0.5})  # a validation line last
     metrics.write_text("\n".join(json.dumps(line) for line in lines) + "\n")
     argv = ["train_curve.py", "--from-metrics", str(metrics), "--card", "GPU X", "--note", "cut"]
     argv += ["--commit", "abc", "--out", str(tmp_path / "out")]
