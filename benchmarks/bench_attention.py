@@ -460,10 +460,10 @@ def _compiled_stats() -> list[dict]:
     return stats
 
 
-def kernels(device, reps: int, warmup: int, launch_sweep: bool, on_dtype=None) -> dict:
+def kernels(device, reps: int, warmup: int, launch_sweep: bool, on_progress=None) -> dict:
     """One cross layer's custom ops alone (forward, backward) at the headline shape, per dtype.
 
-    bf16 first (the training mode); ``on_dtype(partial)`` is called after every row and every
+    bf16 first (the training mode); ``on_progress(partial)`` is called after every row and every
     dtype, so a run cut short keeps what it measured.
     """
     from depthformer.kernels import launch
@@ -514,8 +514,8 @@ def kernels(device, reps: int, warmup: int, launch_sweep: bool, on_dtype=None) -
                 # Without the context gradient: no dX, no scatter; the difference is their cost.
                 row["backward_no_dx"] = measure(lambda: bwd(False, False), device, reps, warmup)
             rows.append(row)
-            if on_dtype is not None:
-                on_dtype({**out, dname: {"runs": rows, "complete": False}})
+            if on_progress is not None:
+                on_progress({**out, dname: {"runs": rows, "complete": False}})
         launch.OVERRIDES.clear()
         element = torch.empty((), dtype=dtype).element_size()
         candidates = B * P * D
@@ -538,8 +538,8 @@ def kernels(device, reps: int, warmup: int, launch_sweep: bool, on_dtype=None) -
         out[dname] = {"traffic": traffic, "runs": rows}
         del source, q, w_key, c, args, s, attn, lse, ds, dattn
         _free(device)
-        if on_dtype is not None:
-            on_dtype(out)
+        if on_progress is not None:
+            on_progress(out)
     try:
         out["compiled"] = _compiled_stats()
     except Exception as error:  # noqa: BLE001 -- diagnostics only, recorded in the JSON
