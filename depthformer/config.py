@@ -116,6 +116,8 @@ class LossConfig:
     confidence_warmup_steps: int = 0
     teacher_ratio: float = 2.0
     use_teacher_mask: bool = True
+    # Apply the ratio test only where the matcher is confident (c ≥ λ_min); see LossWeights.
+    teacher_mask_confident_only: bool = False
 
 
 @dataclass(frozen=True)

@@ -60,6 +60,10 @@ class LossWeights:
         use_teacher_mask: apply the ``teacher_ratio`` test (ManyDepth's motion masking). When
             False, only pixels without candidates and matching-augmented samples fall back to
             the teacher.
+        teacher_mask_confident_only: apply the ratio test only where the matcher is confident
+            (``c ≥ λ_min``), where a disagreement means matching is confidently wrong (moving
+            objects, ManyDepth's intent); unconfident pixels stay photometric. From scratch the
+            plain test sends most pixels to the teacher for a long time (issue 7).
     """
 
     ssim_alpha: float = 0.85
@@ -71,6 +75,7 @@ class LossWeights:
     teacher_ratio: float = 2.0
     confidence_threshold: float = 0.1
     use_teacher_mask: bool = True
+    teacher_mask_confident_only: bool = False
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.ssim_alpha <= 1.0:
@@ -218,15 +223,16 @@ def _matching_masks(
     pixels whose matching means something (a valid candidate, not a matching-augmented
     sample); confident (B,1,H,W) and its h×w original (B,1,h,w)."""
     matching_valid = output.cost_volume.valid.any(dim=1, keepdim=True)  # (B, 1, h, w)
+    confident_low = output.confidence.detach() >= weights.confidence_threshold
     ratio = weights.teacher_ratio if weights.use_teacher_mask else math.inf
     unreliable = unreliable_matching_mask(
         output.high_response_depth, upsample_depth(output.teacher_depths[0], size).detach(),
         matching_valid, batch.matching_augmented, ratio,
+        tested=confident_low if weights.teacher_mask_confident_only else None,
     )
     augmented = batch.matching_augmented.to(matching_valid.device)[:, None, None, None]
     matchable_low = matching_valid & ~augmented
     matchable = F.interpolate(matchable_low.float(), size=size, mode="nearest") > 0.5
-    confident_low = output.confidence.detach() >= weights.confidence_threshold
     confident = F.interpolate(confident_low.float(), size=size, mode="nearest") > 0.5
     return unreliable, matchable, confident & matchable, confident_low
 

@@ -22,6 +22,7 @@ def unreliable_matching_mask(
     matching_valid: torch.Tensor,
     matching_augmented: torch.Tensor,
     ratio: float = 2.0,
+    tested: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Pixels where multi-frame matching must not be trusted, at full resolution.
 
@@ -37,6 +38,9 @@ def unreliable_matching_mask(
             image is unreliable).
         ratio: disagreement factor above which a pixel is unreliable (``math.inf`` disables the
             test).
+        tested: (B, 1, h, w) bool, the cells the ratio test applies to (e.g. the confident
+            ones, ``c ≥ λ_min``); None applies it everywhere (ManyDepth). Cells without a
+            candidate and augmented samples are unreliable either way.
 
     Returns:
         (B, 1, H, W) bool, True where matching is unreliable.
@@ -51,6 +55,10 @@ def unreliable_matching_mask(
             f"matching_valid: expected shape {tuple(high_response_depth.shape)}, "
             f"got {tuple(matching_valid.shape)}"
         )
+    if tested is not None and tested.shape != high_response_depth.shape:
+        raise ValueError(
+            f"tested: expected shape {tuple(high_response_depth.shape)}, got {tuple(tested.shape)}"
+        )
     if matching_augmented.shape != (B,):
         raise ValueError(f"matching_augmented: expected shape ({B},), got {tuple(matching_augmented.shape)}")
     teacher = teacher_depth.detach()
@@ -58,8 +66,11 @@ def unreliable_matching_mask(
     has_candidate = F.interpolate(matching_valid.float(), size=(H, W), mode="nearest") > 0.5
     eps = 1e-7
     disagreement = torch.maximum(matching / (teacher + eps), teacher / (matching + eps))
+    disagrees = disagreement > ratio
+    if tested is not None:
+        disagrees &= F.interpolate(tested.float(), size=(H, W), mode="nearest") > 0.5
     augmented = matching_augmented.to(teacher.device).view(B, 1, 1, 1)
-    return (disagreement > ratio) | ~has_candidate | augmented
+    return disagrees | ~has_candidate | augmented
 
 
 def l1_to_teacher(depth: torch.Tensor, teacher_depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -158,6 +158,12 @@ def test_switches_change_the_masks(batch: FrameBatch) -> None:
     no_ratio = compute_objective(output, batch, LossWeights(use_teacher_mask=False))
     assert no_ratio.unreliable_fraction < default.unreliable_fraction  # only the top rows remain
     assert math.isclose(no_ratio.unreliable_fraction.item(), 2 / h, rel_tol=1e-6)
+    only_confident = LossWeights(teacher_mask_confident_only=True)
+    none_confident = replace(output, confidence=torch.zeros(B, 1, h, w))
+    all_confident = replace(output, confidence=torch.ones(B, 1, h, w))
+    assert compute_objective(none_confident, batch, only_confident).unreliable_fraction == pytest.approx(2 / h)
+    assert compute_objective(all_confident, batch, only_confident).unreliable_fraction == pytest.approx(
+        default.unreliable_fraction.item())
     no_automask = compute_objective(output, batch, LossWeights(automask=False))
     assert no_automask.automasked_fraction == 0 and default.automasked_fraction > 0
 

@@ -39,6 +39,22 @@ def test_disagreement_beyond_ratio_flags_the_covered_pixels() -> None:
     assert not unreliable_matching_mask(hr, teacher, valid, aug, ratio=3.0).any()
 
 
+def test_ratio_test_only_on_the_tested_cells() -> None:
+    hr, teacher, valid, aug = _inputs()
+    hr[0, 0, 1, 2] = 25.0  # disagrees, tested
+    hr[1, 0, 3, 5] = 4.0  # disagrees, not tested
+    valid[1, 0, 0, 0] = False  # no candidate: unreliable whether tested or not
+    tested = torch.zeros(B, 1, h, w, dtype=torch.bool)
+    tested[0, 0, 1, 2] = True
+    mask = unreliable_matching_mask(hr, teacher, valid, aug, tested=tested)
+    expected = torch.zeros(B, 1, H, W, dtype=torch.bool)
+    expected[0, 0, 4:8, 8:12] = True
+    expected[1, 0, 0:4, 0:4] = True
+    assert torch.equal(mask, expected)
+    with pytest.raises(ValueError, match="tested"):
+        unreliable_matching_mask(hr, teacher, valid, aug, tested=tested[:, :, :1])
+
+
 def test_matching_augmented_flags_the_whole_image() -> None:
     hr, teacher, valid, aug = _inputs()
     aug[1] = True
