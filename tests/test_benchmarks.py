@@ -406,3 +406,48 @@ def test_gpu_check_launch_options_reach_the_ops_launch_module(monkeypatch) -> No
     assert config.precision == "ieee" and config.fuse_dots
     with pytest.raises(SystemExit):
         check.apply_launch_options(check.parse_args(["--override", "precision=1"]))
+
+
+def test_kernel_resources_occupancy_arithmetic() -> None:
+    resources = load_script("kernel_resources")
+    # 255 registers a thread: ceil(255·32 / 256)·256 = 8192 a warp, so 65536 / (8192·4) = 2 programs.
+    limits = resources.programs_per_sm(255, 48 * 1024, 4)
+    assert limits["registers"] == 2 and limits["shared"] == 4 and limits["resident"] == 2
+    assert resources.programs_per_sm(128, 0, 4)["resident"] == 4
+    assert resources.programs_per_sm(32, 200 * 1024, 4)["resident"] == 1  # shared-memory bound
+
+
+def _cuda_compiler_available() -> bool:
+    try:
+        import triton
+        from triton.backends.compiler import GPUTarget  # noqa: F401
+    except ImportError:
+        return False
+    return (Path(triton.__file__).parent / "backends" / "nvidia" / "bin" / "cuobjdump").exists()
+
+
+@pytest.mark.skipif(not _cuda_compiler_available(), reason="Triton's NVIDIA backend (ptxas, cuobjdump) missing")
+def test_kernel_resources_compiles_the_backward_for_hopper(tmp_path: Path) -> None:
+    """Ahead-of-time compile for sm_90a on the CPU (a subprocess: the tests run under the
+    interpreter, which compiles nothing)."""
+    import os
+    import subprocess
+
+    out = tmp_path / "resources.json"
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    subprocess.run(
+        [sys.executable, str(BENCHMARKS / "kernel_resources.py"), "--only", "bwd", "--dtypes", "bfloat16",
+         "--D", "32", "--C", "32", "--heads", "2", "--grid", "5", "16", "--out", str(out), "--commit", "abc"],
+        check=True, env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    record = json.loads(out.read_text())
+    assert record["arch"] == "sm_90" and record["commit"] == "abc"
+    (row,) = record["variants"]
+    assert "error" not in row, row
+    assert 0 < row["regs"] <= 255 and row["stack"] >= 0 and row["shared"] >= 0
+    assert row["config"]["precision"] == "tf32" and row["config"]["block_d"] == 32
+    # The context-gradient scatter: Hopper's 16-byte vector reductions, relaxed, never atomics with a result.
+    reductions = {k: v for k, v in row["sass"].items() if k.startswith(("REDG", "ATOMG"))}
+    assert reductions and all(k.startswith("REDG.E.ADD.F32x4") for k in reductions), reductions
+    assert any(k.startswith(("HMMA", "HGMMA")) for k in row["sass"])  # the products on tensor cores
+    assert 1 <= row["programs_per_sm"]["resident"] <= 32
