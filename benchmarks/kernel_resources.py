@@ -45,13 +45,14 @@ BENCH = Path(__file__).resolve().parent
 if str(BENCH.parent) not in sys.path:
     sys.path.insert(0, str(BENCH.parent))
 
-import triton  # noqa: E402
-from triton.backends.compiler import GPUTarget  # noqa: E402
-from triton.compiler import ASTSource  # noqa: E402
-
-from depthformer.kernels import launch  # noqa: E402
-from depthformer.kernels.attention_bwd import epipolar_attention_bwd_kernel  # noqa: E402
-from depthformer.kernels.attention_fwd import epipolar_attention_fwd_kernel  # noqa: E402
+import triton
+from depthformer.kernels import launch
+from depthformer.kernels.attention_bwd import epipolar_attention_bwd_kernel
+from depthformer.kernels.attention_fwd import epipolar_attention_fwd_kernel
+from triton.backends.compiler import GPUTarget
+from triton.compiler import ASTSource
+from triton.compiler.errors import CompilationError
+from triton.errors import TritonError
 
 # Per-SM limits of compute capability 9.0 (CUDA programming guide, "Technical Specifications").
 REGISTERS_PER_SM = 65536
@@ -140,7 +141,9 @@ def cubin_facts(cubin: bytes, workdir: Path) -> dict[str, Any]:
     path = workdir / "kernel.cubin"
     path.write_bytes(cubin)
     tool = _cuobjdump()
-    usage = subprocess.run([tool, "--dump-resource-usage", str(path)], capture_output=True, text=True, check=True)
+    usage = subprocess.run(
+        [tool, "--dump-resource-usage", str(path)], capture_output=True, text=True, check=True
+    )
     regs = re.search(r"REG:(\d+)", usage.stdout)
     stack = re.search(r"STACK:(\d+)", usage.stdout)
     sass = subprocess.run([tool, "-sass", str(path)], capture_output=True, text=True, check=True).stdout
@@ -199,13 +202,22 @@ def variants(sweep: bool) -> list[Variant]:
 
 def format_table(rows: list[dict[str, Any]]) -> str:
     """One line per variant: regs, spill stack, shared, resident programs and the SASS counts that matter."""
-    lines = [f"{'kernel':9} {'dtype':8} {'overrides':34} {'tile':>4} {'warps':>5} {'regs':>4} {'stack':>5} "
-             f"{'shared':>6} {'prog/SM':>7} {'occ':>5}  sass"]  # fmt: skip
+    header = (
+        f"{'kernel':9} {'dtype':8} {'overrides':34} {'tile':>4} {'warps':>5} {'regs':>4} {'stack':>5} "
+        f"{'shared':>6} {'prog/SM':>7} {'occ':>5}  sass"
+    )
+    lines = [header]
     for r in rows:
         if "error" in r:
-            lines.append(f"{r['kernel']:9} {r['dtype']:8} {json.dumps(r['overrides']):34} error: {r['error']}")
+            lines.append(
+                f"{r['kernel']:9} {r['dtype']:8} {json.dumps(r['overrides']):34} error: {r['error']}"
+            )
             continue
-        keep = {k: v for k, v in r["sass"].items() if k.split(".")[0] in ("HMMA", "HGMMA", "REDG", "ATOMG", "LDL", "STL")}
+        keep = {
+            k: v
+            for k, v in r["sass"].items()
+            if k.split(".")[0] in ("HMMA", "HGMMA", "REDG", "ATOMG", "LDL", "STL")
+        }
         cfg = r["config"]
         lines.append(
             f"{r['kernel']:9} {r['dtype']:8} {json.dumps(r['overrides']):34} {cfg['block_d']:>4} {cfg['num_warps']:>5} "
@@ -229,7 +241,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--D", type=int, default=128, help="depth bins")
     parser.add_argument("--C", type=int, default=128, help="channels")
     parser.add_argument("--heads", type=int, default=8)
-    parser.add_argument("--grid", type=int, nargs=2, default=(48, 160), metavar=("h", "w"), help="target grid")
+    parser.add_argument(
+        "--grid", type=int, nargs=2, default=(48, 160), metavar=("h", "w"), help="target grid"
+    )
     parser.add_argument("--sweep", action="store_true", help="also the launch options of --launch-sweep")
     parser.add_argument("--only", nargs="*", default=None, help="kernels to keep: fwd bwd bwd_dattn")
     parser.add_argument("--dtypes", nargs="*", default=None, help="storage dtypes to keep: bfloat16 float32")
@@ -248,11 +262,13 @@ def main(argv: list[str] | None = None) -> int:
     workdir.mkdir(parents=True, exist_ok=True)
     rows = []
     for variant in variants(args.sweep):
-        if (args.only and variant.kernel not in args.only) or (args.dtypes and variant.dtype not in args.dtypes):
+        if (args.only and variant.kernel not in args.only) or (
+            args.dtypes and variant.dtype not in args.dtypes
+        ):
             continue
         try:
             rows.append(inspect_variant(variant, shape, args.arch, workdir))
-        except Exception as error:  # a variant that does not compile is a result too
+        except (CompilationError, TritonError, subprocess.CalledProcessError) as error:  # a result too
             rows.append({"kernel": variant.kernel, "dtype": variant.dtype, "overrides": dict(variant.overrides),
                          "error": f"{type(error).__name__}: {str(error).splitlines()[0][:200]}"})  # fmt: skip
         print(format_table(rows[-1:]).splitlines()[-1], flush=True)
