@@ -451,3 +451,32 @@ def test_kernel_resources_compiles_the_backward_for_hopper(tmp_path: Path) -> No
     assert reductions and all(k.startswith("REDG.E.ADD.F32x4") for k in reductions), reductions
     assert any(k.startswith(("HMMA", "HGMMA")) for k in row["sass"])  # the products on tensor cores
     assert 1 <= row["programs_per_sm"]["resident"] <= 32
+
+
+def test_learning_record_from_a_log_and_an_evaluation(tmp_path: Path) -> None:
+    script = load_script("learning_record")
+    lines = [{"step": s, "kind": "train", "unreliable_fraction": s / 1000, "confident_fraction": 0.5,
+              "multi_scale/0": 0.1} for s in range(10, 410, 10)]  # fmt: skip
+    lines.insert(20, {"step": 200, "kind": "val", "decoded_s0/abs_rel": 0.5, "decoded_s0/a1": 0.3,
+                      "teacher/abs_rel": 0.6, "teacher/a1": 0.2})  # fmt: skip
+    log = tmp_path / "metrics.jsonl"
+    log.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    evaluation = tmp_path / "eval.json"
+    evaluation.write_text(json.dumps({
+        "step": 400, "protocol": {"median_scaling": True},
+        "metrics": {"decoded_s0": {"abs_rel": 0.41234, "a1": 0.4, "rmse": 3.0}, "teacher": {"abs_rel": 0.5, "a1": 0.3}},
+        "median_scale_mean": {"decoded_s0": 74.123},
+    }))  # fmt: skip
+    out = tmp_path / "record.json"
+    script.main([str(log), str(evaluation), "--benchmark", "b", "--device", "cpu", "--commit", "abc",
+                 "--command", "c", "--torch", "2.x", "--out", str(out)])  # fmt: skip
+    record = json.loads(out.read_text())
+    assert record["steps_done"] == 400 and record["commit"] == "abc" and record["torch"] == "2.x"
+    assert [v["step"] for v in record["validation"]] == [200, 400]
+    assert record["validation"][0]["decoded_s0"] == {"abs_rel": 0.5, "a1": 0.3}
+    assert record["validation"][1]["decoded_s0"] == {"abs_rel": 0.4123, "a1": 0.4}
+    means = record["unreliable_fraction_mean"]
+    assert list(means) == ["steps_1_100", "steps_201_300", "steps_301_400"]
+    assert means["steps_1_100"] == pytest.approx(0.055)  # steps 10..100
+    assert means["steps_301_400"] == pytest.approx(0.355)
+    assert record["median_scale_mean"] == {"decoded_s0": 74.12}
