@@ -186,14 +186,15 @@ def inspect_variant(variant: Variant, shape: dict[str, int], arch: int, workdir:
 
 
 def variants(sweep: bool) -> list[Variant]:
-    """The defaults of each kernel and dtype; with ``sweep`` also the launch options of ``--launch-sweep``."""
+    """The defaults of each kernel and dtype; with ``sweep`` also the launch options of ``--launch-sweep``
+    (``main`` skips a variant whose launch config equals an earlier one's, e.g. a default tile)."""
     out = [Variant(k, dt) for dt in ("bfloat16", "float32") for k in ("fwd", "bwd", "bwd_dattn")]
     if not sweep:
         return out
     for dt in ("bfloat16", "float32"):
-        out += [Variant("fwd", dt, (("block_d_fwd", bd),)) for bd in (16, 32, 128)]
+        out += [Variant("fwd", dt, (("block_d_fwd", bd),)) for bd in (16, 32, 64, 128)]
         out += [Variant("fwd", dt, (("num_warps_fwd", 8),))]
-        out += [Variant("bwd", dt, (("block_d_bwd", bd),)) for bd in (16, 64)]
+        out += [Variant("bwd", dt, (("block_d_bwd", bd),)) for bd in (16, 32, 64)]
         out += [Variant("bwd", dt, (("num_warps_bwd", 8),))]
         out += [Variant("bwd", dt, (("block_d_bwd", 64), ("num_warps_bwd", 8)))]
         out += [Variant("bwd", dt, (("fuse_dots", 1),)), Variant("bwd", dt, (("merge_taps", 1),))]
@@ -261,11 +262,16 @@ def main(argv: list[str] | None = None) -> int:
     workdir = Path(os.environ.get("TMPDIR", "/tmp")) / f"kernel_resources_{os.getpid()}"
     workdir.mkdir(parents=True, exist_ok=True)
     rows = []
+    seen: set[tuple[str, str, launch.LaunchConfig]] = set()
     for variant in variants(args.sweep):
         if (args.only and variant.kernel not in args.only) or (
             args.dtypes and variant.dtype not in args.dtypes
         ):
             continue
+        key = (variant.kernel, variant.dtype, _config(variant, shape["D"], shape["C"], shape["heads"]))
+        if key in seen:
+            continue
+        seen.add(key)
         try:
             rows.append(inspect_variant(variant, shape, args.arch, workdir))
         except (CompilationError, TritonError, subprocess.CalledProcessError) as error:  # a result too
