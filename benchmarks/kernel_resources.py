@@ -129,8 +129,13 @@ def _source(variant: Variant, cfg: launch.LaunchConfig, shape: dict[str, int]) -
     return ASTSource(fn, signature, constexprs, attrs)
 
 
+def cuobjdump_path() -> Path:
+    """Where the installed Triton keeps its bundled ``cuobjdump`` (it may be missing)."""
+    return Path(triton.__file__).parent / "backends" / "nvidia" / "bin" / "cuobjdump"
+
+
 def _cuobjdump() -> str:
-    tool = Path(triton.__file__).parent / "backends" / "nvidia" / "bin" / "cuobjdump"
+    tool = cuobjdump_path()
     if not tool.exists():
         raise FileNotFoundError(f"{tool}: this Triton has no bundled cuobjdump (NVIDIA backend missing?)")
     return str(tool)
@@ -168,9 +173,10 @@ def programs_per_sm(regs: int, shared: int, num_warps: int) -> dict[str, int]:
     return limits
 
 
-def inspect_variant(variant: Variant, shape: dict[str, int], arch: int, workdir: Path) -> dict[str, Any]:
-    """Compile one variant and return its launch config and static resource facts."""
-    cfg = _config(variant, shape["D"], shape["C"], shape["heads"])
+def inspect_variant(
+    variant: Variant, cfg: launch.LaunchConfig, shape: dict[str, int], arch: int, workdir: Path
+) -> dict[str, Any]:
+    """Compile one variant with its launch config ``cfg`` and return its static resource facts."""
     compiled = triton.compile(
         _source(variant, cfg, shape), target=GPUTarget("cuda", arch, 32),
         options={"num_warps": cfg.num_warps, "num_stages": cfg.num_stages},
@@ -268,12 +274,12 @@ def main(argv: list[str] | None = None) -> int:
             args.dtypes and variant.dtype not in args.dtypes
         ):
             continue
-        key = (variant.kernel, variant.dtype, _config(variant, shape["D"], shape["C"], shape["heads"]))
-        if key in seen:
+        cfg = _config(variant, shape["D"], shape["C"], shape["heads"])
+        if (variant.kernel, variant.dtype, cfg) in seen:
             continue
-        seen.add(key)
+        seen.add((variant.kernel, variant.dtype, cfg))
         try:
-            rows.append(inspect_variant(variant, shape, args.arch, workdir))
+            rows.append(inspect_variant(variant, cfg, shape, args.arch, workdir))
         except (CompilationError, TritonError, subprocess.CalledProcessError) as error:  # a result too
             rows.append({"kernel": variant.kernel, "dtype": variant.dtype, "overrides": dict(variant.overrides),
                          "error": f"{type(error).__name__}: {str(error).splitlines()[0][:200]}"})  # fmt: skip

@@ -417,16 +417,6 @@ def test_kernel_resources_occupancy_arithmetic() -> None:
     assert resources.programs_per_sm(32, 200 * 1024, 4)["resident"] == 1  # shared-memory bound
 
 
-def _cuda_compiler_available() -> bool:
-    try:
-        import triton
-        from triton.backends.compiler import GPUTarget  # noqa: F401
-    except ImportError:
-        return False
-    return (Path(triton.__file__).parent / "backends" / "nvidia" / "bin" / "cuobjdump").exists()
-
-
-@pytest.mark.skipif(not _cuda_compiler_available(), reason="Triton's NVIDIA backend (ptxas, cuobjdump) missing")
 def test_kernel_resources_compiles_the_backward_for_hopper(tmp_path: Path) -> None:
     """Ahead-of-time compile for sm_90a on the CPU (a subprocess: the tests run under the
     interpreter, which compiles nothing)."""
