@@ -29,8 +29,8 @@ train:
   log_every: 25
 loss:
   automask_warmup_steps: 50  # from scratch: see LossConfig.automask_warmup_steps
-  # From scratch, ManyDepth's ratio test only where the matcher is confident (c >= lambda_min):
-  # with the plain test 2 of 3 tiny 2200-step runs failed, 54-69 % of their pixels sent to the teacher
-  # (decoded AbsRel 1.26, 1.29); with it none failed and the cost volume learnt (D_C 0.46-0.81;
-  # benchmarks/results/tiny_cpu_long_seed*_*teacher_mask.json).
+  # From scratch, ManyDepth's ratio test only where the matcher is confident (c >= lambda_min).
+  # With the plain test 2 of 3 tiny 2200-step runs failed (decoded AbsRel 1.26, 1.29; 54-69 % of
+  # their pixels sent to the teacher); with the confident-only test none failed and the cost
+  # volume learnt (D_C 0.46-0.81; benchmarks/results/tiny_cpu_long_seed*_*teacher_mask.json).
   teacher_mask_confident_only: true

@@ -77,14 +77,15 @@ def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = to
     the attention's own gradient, which only the last layer gets).
 
     Defaults from sweeps of the headline shape (C = 128, H = 8, D = 128, P = 7680) with Triton
-    3.6 (benchmarks/results/): 4 warps everywhere (8 were slower in every kernel); forward
+    3.6 (benchmarks/results/): 4 warps everywhere (8 were slower in every kernel but the fp32
+    last-layer backward, 6.38 vs 6.44 ms, within noise); forward
     64-bin tiles (H100, commit b0781a4, ``kernel_sweep_nvidia_h100.json``: 1.51 ms fp32, 0.59 ms
     bf16 per layer; 32-bin 1.85 / 0.61, 16-bin 1.73 / 0.67); backward 16-bin tiles, also with
     ``dattn`` (same record: 3.92 ms fp32, 1.78 ms bf16; 32-bin 4.10 / 1.90; with ``dattn``
     32-bin tiles took 12.3 ms in fp32 against 6.4; on an H200 at commit 91ec733 32-bin tiles had
     been ahead, 4.78 / 2.12 ms against 5.28 / 2.17). Tiles scale down as C grows so a tile
-    stays at the same number of elements. Pipelining
-    (``num_stages > 1``) buffers the four gathers in shared memory, so it is off.
+    stays at the same number of elements. Pipelining (``num_stages > 1``) buffers the four
+    gathers in shared memory, so it is off.
     """
     block_c = max(MIN_DOT, triton.next_power_of_2(C))
     block_h = max(MIN_DOT, triton.next_power_of_2(H))
