@@ -8,7 +8,8 @@
 #   confident  loss.teacher_mask_confident_only=true (the test only where c >= lambda_min);
 #   off        loss.use_teacher_mask=false (only pixels without candidates go to the teacher).
 # Training stops at MINUTES (train.max_minutes) if the steps take longer; the metrics log says
-# how far each run got. Results: $OUT/json.tgz (evaluations, metrics.jsonl, logs).
+# how far each run got. Results: $OUT/json.tgz (evaluations, metrics.jsonl, logs, and one
+# benchmarks/learning_record.py record per run).
 #
 #   SHA=$(git rev-parse --short HEAD) SEEDS="0 1 2" MINUTES=6 bash benchmarks/device_teacher_mask_check.sh
 set -u
@@ -43,6 +44,14 @@ for seed in $SEEDS; do for v in $VARIANTS; do
     --out "$R/eval_${v}_s$seed.json" --run-dir "/tmp/eval/${v}_s$seed" > "$R/eval_${v}_s$seed.log" 2>&1 &
 done; done
 wait
+card=$(cut -d, -f1 "$R/gpu.txt")
+for seed in $SEEDS; do for v in $VARIANTS; do
+  python benchmarks/learning_record.py "$R/metrics_${v}_s$seed.jsonl" "$R/eval_${v}_s$seed.json" \
+    --benchmark "tiny config, teacher mask '$v', train.seed=$seed, train.max_minutes=$MINUTES (issue 7)" \
+    --device "$card, the runs of SEEDS='$SEEDS' x VARIANTS='$VARIANTS' side by side" --commit "$SHA" \
+    --command "SHA=$SHA SEEDS='$SEEDS' MINUTES=$MINUTES bash benchmarks/device_teacher_mask_check.sh" \
+    --out "$R/record_${v}_s$seed.json" > /dev/null 2>&1
+done; done
 tar czf "$OUT/json.tgz" -C "$R" .
 python - "$R" <<'PY'
 import json, pathlib, sys
