@@ -8,6 +8,8 @@ the library.
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -34,3 +36,9 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"shared data folder not found (looked in {', '.join(map(str, _CANDIDATES))})")
     return SHARED_DATA
+
+
+def pytest_report_header(config) -> str:
+    """Free space where the tests write (training tests write ~0.5 GB checkpoints each)."""
+    tmp = tempfile.gettempdir()
+    return f"free disk in {tmp}: {shutil.disk_usage(tmp).free / 2**30:.1f} GiB"
