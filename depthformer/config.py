@@ -81,6 +81,9 @@ class ModelConfig:
     # The decoder's cost-volume mask (models.decoding.mask_cost_volume): "confidence" zeroes
     # columns below λ_min (DESIGN §2.3), "valid" those with an invalid candidate (released code).
     volume_mask: Literal["confidence", "valid", "none"] = "confidence"
+    # The volume fed to the depth network: "probability" (attention as is, 1/D per bin when
+    # uniform) or "bins" (× D, on the scale of the layer1 features it is concatenated with).
+    volume_scale: Literal["probability", "bins"] = "probability"
     context_blocks: int = 8
     context_channels: int = 16
     num_scales: int = 4

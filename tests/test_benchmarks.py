@@ -470,3 +470,32 @@ def test_learning_record_from_a_log_and_an_evaluation(tmp_path: Path) -> None:
     assert means["steps_1_100"] == pytest.approx(0.055)  # steps 10..100
     assert means["steps_301_400"] == pytest.approx(0.355)
     assert record["median_scale_mean"] == {"decoded_s0": 74.12}
+
+
+def test_probe_volume_use_tells_an_ignored_volume_from_a_used_one(tmp_path: Path, capsys) -> None:
+    from depthformer.config import load_config
+    from depthformer.models.factory import build_model
+    from depthformer.training.checkpoint import Checkpoint, save_checkpoint
+
+    cfg = load_config(BENCHMARKS.parent / "configs" / "tiny.yaml",
+                      ["data.synthetic.frames_per_sequence=5", "data.synthetic.num_boxes=2",
+                       "data.synthetic.val_seeds=[7]", "model.volume_mask=none"])  # fmt: skip
+    torch.manual_seed(0)
+    model = build_model(cfg.model)
+    conv = model.depth_net.fusion[0]
+    probe = load_script("probe_volume_use")
+    reports = {}
+    for gain in (0.0, 30.0):  # the fusion conv's weights on the volume channels, zeroed or large
+        with torch.no_grad():
+            conv.weight[:, conv.in_channels - cfg.model.num_bins :] = gain * torch.randn_like(
+                conv.weight[:, conv.in_channels - cfg.model.num_bins :]
+            )
+        path = save_checkpoint(tmp_path / f"g{gain}.pt", Checkpoint(model.state_dict(), cfg, 3, 0, 0))
+        reports[gain] = probe.main([str(path), "--batch-size", "2", "--out", str(tmp_path / f"g{gain}.json")])
+    ignored, used = reports[0.0], reports[30.0]
+    assert set(ignored["decoded"]) == {"as_computed", "zero", "uniform", "other_frame"}
+    assert len({m["abs_rel"] for m in ignored["decoded"].values()}) == 1  # the volume changes nothing
+    assert ignored["fusion_output_std"]["volume"] == 0.0 < ignored["fusion_output_std"]["features"]
+    assert used["decoded"]["zero"]["abs_rel"] != used["decoded"]["as_computed"]["abs_rel"]
+    assert json.loads((tmp_path / "g0.0.json").read_text())["step"] == 3
+    assert "volume zero" in capsys.readouterr().out

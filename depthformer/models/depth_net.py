@@ -7,6 +7,14 @@ the ``layer1`` output (64 ch at H/4) is concatenated with the masked cost volume
 output, also as in ManyDepth). With ``num_bins == 0`` it is the single-frame teacher, the same
 network without the cost volume.
 
+The volume is head-averaged attention, a distribution over the ``D`` bins (``1/D`` per bin when
+uniform), beside ``layer1`` features of order 1. ``volume_scale="bins"`` multiplies it by ``D``
+before the fusion (uniform = 1 per bin, a zeroed column stays 0), so the two inputs start on
+the same scale; ``"probability"`` feeds it as it is. Unscaled, the tiny CPU runs of issue 7
+learnt to ignore it: after 2200 steps their decoded depth was the same with the volume zeroed,
+uniform or another frame's, and it was 2–4 % of the fusion conv's output
+(``benchmarks/probe_volume_use.py``, ``benchmarks/results/probe_volume_use_tiny_cpu.json``).
+
 Decoder (Monodepth2-style, supp. Table a): at each level a 3×3 conv, nearest ×2 upsampling,
 concatenation with the encoder skip and a second 3×3 conv; every conv is reflection-padded and
 followed by batch norm and ReLU (DESIGN §2.5; Monodepth2 uses ELU without norm). Channels
@@ -21,6 +29,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from depthformer.models.resnet import ResNetEncoder
+
+# How the cost volume is scaled before the fusion conv (see the module docstring).
+VOLUME_SCALES = ("probability", "bins")
 
 # Decoder channels at level i (resolution H / 2**i), i = 0 … 4.
 DECODER_CHANNELS = (32, 32, 64, 128, 256)
@@ -123,6 +134,7 @@ class DepthNet(nn.Module):
         max_depth: farthest predictable depth in metres.
         num_layers: ResNet depth, 18 or 34.
         num_scales: output scales (1 … 5), finest first.
+        volume_scale: ``"probability"`` (the volume as given) or ``"bins"`` (× ``num_bins``).
     """
 
     def __init__(
@@ -132,15 +144,19 @@ class DepthNet(nn.Module):
         max_depth: float = 100.0,
         num_layers: int = 18,
         num_scales: int = 4,
+        volume_scale: str = "probability",
     ) -> None:
         super().__init__()
         if num_bins < 0:
             raise ValueError(f"num_bins: expected >= 0, got {num_bins}")
+        if volume_scale not in VOLUME_SCALES:
+            raise ValueError(f"volume_scale: expected one of {VOLUME_SCALES}, got {volume_scale!r}")
         if not 0.0 < min_depth < max_depth:
             raise ValueError(
                 f"min_depth, max_depth: expected 0 < min_depth < max_depth, got {min_depth}, {max_depth}"
             )
         self.num_bins = num_bins
+        self.volume_scale = volume_scale
         self.encoder = ResNetEncoder(num_layers=num_layers, in_channels=3)
         layer1_channels = self.encoder.num_ch_enc[1]
         self.fusion: nn.Sequential | None = None
@@ -185,6 +201,8 @@ class DepthNet(nn.Module):
         features.append(encoder.layer1(encoder.maxpool(features[-1])))
         x = features[-1]
         if self.fusion is not None:
+            if self.volume_scale == "bins":
+                cost_volume = cost_volume * self.num_bins
             x = self.fusion(torch.cat([x, cost_volume], dim=1))  # (B, 64, H/4, W/4)
         features.append(encoder.layer2(x))
         features.append(encoder.layer3(features[-1]))

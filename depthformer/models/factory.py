@@ -40,7 +40,9 @@ def build_model(cfg: ModelConfig, pretrained: str | Path | None = None) -> Depth
             backend=cfg.attention_backend,
         ),
         context_adjustment=ContextAdjustment(num_blocks=cfg.context_blocks, channels=cfg.context_channels),
-        depth_net=DepthNet(cfg.num_bins, cfg.min_depth, cfg.max_depth, cfg.resnet_layers, cfg.num_scales),
+        depth_net=DepthNet(
+            cfg.num_bins, cfg.min_depth, cfg.max_depth, cfg.resnet_layers, cfg.num_scales, cfg.volume_scale
+        ),
         teacher=DepthNet(0, cfg.min_depth, cfg.max_depth, cfg.resnet_layers, cfg.num_scales),
         pose_net=PoseNet(cfg.resnet_layers, cfg.pose_translation_scale),
         num_bins=cfg.num_bins,

@@ -1,0 +1,108 @@
+"""How much the multi-frame depth network uses its cost volume (issue 7 diagnosis).
+
+Evaluates a checkpoint's decoded depth on the synthetic test split four times, changing only
+the masked cost volume the depth network receives: as computed, all zero (every column
+masked), uniform (``1/D`` in every bin) and another test frame's volume (the batch rolled by
+one). If the decoded depth is the same under all four, the network ignores the volume and is
+a second single-frame network. It also splits the fusion conv (``layer1`` features ⊕ volume →
+64 channels) into the part fed by the features and the part fed by the volume, and prints the
+standard deviation of each part's output over the test frames: the volume's share of what
+reaches ``layer2``.
+
+    python benchmarks/probe_volume_use.py RUN_DIR/checkpoints/last.pt [--set key=value ...]
+        [--out probe.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader
+
+from depthformer.evaluation.evaluate import collate_evaluation, evaluate_model, evaluation_dataset
+from depthformer.evaluation.loading import load_model
+from depthformer.evaluation.protocol import eval_preset
+from depthformer.viz.files import write_json
+
+VolumeEdit = Callable[[torch.Tensor], torch.Tensor]
+
+EDITS: dict[str, VolumeEdit | None] = {
+    "as_computed": None,
+    "zero": torch.zeros_like,
+    "uniform": lambda v: torch.full_like(v, 1.0 / v.shape[1]),
+    "other_frame": lambda v: v.roll(1, dims=0),
+}
+
+
+def _fusion_shares(model, loader, device) -> dict[str, float]:
+    """Std over the test frames of the fusion conv's output from the features and from the volume."""
+    conv = model.depth_net.fusion[0]
+    num_feat = conv.in_channels - model.depth_net.num_bins
+    parts: dict[str, list[torch.Tensor]] = {"features": [], "volume": []}
+
+    def hook(_module, args):
+        x = args[0]
+        w_feat, w_vol = conv.weight[:, :num_feat], conv.weight[:, num_feat:]
+        parts["features"].append(F.conv2d(x[:, :num_feat], w_feat, padding=1).flatten())
+        parts["volume"].append(F.conv2d(x[:, num_feat:], w_vol, padding=1).flatten())
+
+    handle = conv.register_forward_pre_hook(hook)
+    try:
+        with torch.no_grad():
+            for batch, _ in loader:
+                model(batch.to(device))
+    finally:
+        handle.remove()
+    return {k: float(torch.cat(v).std()) for k, v in parts.items()}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("checkpoint")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--batch-size", type=int, default=4, help="frames per batch (other_frame rolls within it)")
+    parser.add_argument("--out", default=None, help="write the report as JSON here")
+    args = parser.parse_args(argv)
+
+    device = torch.device("cpu")
+    loaded = load_model(args.checkpoint, device, None, args.overrides)
+    model = loaded.model.eval()
+    if model.depth_net.fusion is None:
+        raise SystemExit("probe_volume_use: the checkpoint's depth network takes no cost volume")
+    dataset = evaluation_dataset(loaded.config, "synthetic", None)
+    loader = DataLoader(dataset, batch_size=args.batch_size, collate_fn=collate_evaluation)
+    protocol = eval_preset("synthetic")
+
+    report: dict = {"checkpoint": str(args.checkpoint), "step": loaded.step, "frames": len(dataset), "decoded": {}}
+    for name, edit in EDITS.items():
+        handle = None
+        if edit is not None:
+            handle = model.depth_net.register_forward_pre_hook(lambda _m, a, e=edit: (a[0], e(a[1])))
+        try:
+            result = evaluate_model(model, loader, protocol, device)
+        finally:
+            if handle is not None:
+                handle.remove()
+        decoded = result.metrics["decoded_s0"]
+        report["decoded"][name] = {"abs_rel": decoded.abs_rel, "a1": decoded.a1}
+        if name == "as_computed":
+            teacher = result.metrics["teacher"]
+            report["teacher"] = {"abs_rel": teacher.abs_rel, "a1": teacher.a1}
+            report["context"] = {"abs_rel": result.metrics["context"].abs_rel}
+    report["fusion_output_std"] = _fusion_shares(model, loader, device)
+
+    print(f"step {report['step']}, {report['frames']} frames; teacher AbsRel {report['teacher']['abs_rel']:.3f}")
+    for name, m in report["decoded"].items():
+        print(f"  decoded, volume {name:12s} AbsRel {m['abs_rel']:.3f}  d<1.25 {m['a1']:.3f}")
+    shares = report["fusion_output_std"]
+    print(f"  fusion conv output std: from features {shares['features']:.4f}, from volume {shares['volume']:.4f}")
+    if args.out:
+        write_json(args.out, report)
+    return report
+
+
+if __name__ == "__main__":
+    main()
