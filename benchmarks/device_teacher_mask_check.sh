@@ -7,6 +7,8 @@
 #   ratio      the library default (every pixel where D_H and the teacher disagree > 2x);
 #   confident  loss.teacher_mask_confident_only=true (the test only where c >= lambda_min);
 #   off        loss.use_teacher_mask=false (only pixels without candidates go to the teacher).
+# A variant ending in _bins adds model.volume_scale=bins (the cost volume x D before the depth
+# network; without it the tiny runs' depth network ignored its volume), e.g. confident_bins.
 # Training stops at MINUTES (train.max_minutes) if the steps take longer; the metrics log says
 # how far each run got. Results: $OUT/json.tgz (evaluations, metrics.jsonl, logs, and one
 # benchmarks/learning_record.py record per run).
@@ -23,12 +25,17 @@ common=(--config configs/tiny.yaml --set train.max_steps=4000 --set train.val_ev
         --set 'data.synthetic.val_seeds=[1000]' --set 'data.synthetic.speed_range=[3.0,5.0]'
         --set model.adaptive_bins=true --set model.volume_mask=valid)
 variant_sets() {
-  case "$1" in
+  case "${1%_bins}" in
     ratio) ;;
     confident) echo "--set loss.teacher_mask_confident_only=true" ;;
     off) echo "--set loss.use_teacher_mask=false" ;;
+    *) return 1 ;;
   esac
+  if [[ "$1" == *_bins ]]; then echo "--set model.volume_scale=bins"; fi
 }
+for v in $VARIANTS; do
+  variant_sets "$v" > /dev/null || { echo "unknown variant $v (ratio, confident, off, each with _bins)"; exit 2; }
+done
 for seed in $SEEDS; do for v in $VARIANTS; do
   # shellcheck disable=SC2046
   python -m depthformer.cli train "${common[@]}" $(variant_sets "$v") --set train.seed="$seed" \

@@ -12,6 +12,8 @@ and seeds, differing only by its ``--set`` items (:data:`RUNS`):
 ``fixed_bins``              ``model.adaptive_bins=false`` (the paper's fixed 0.1–100 m range)
 ``volume_confidence``       ``model.volume_mask=confidence`` (DESIGN §2.3: columns below λ_min zeroed)
 ``volume_valid``            ``model.volume_mask=valid`` (the released code: columns with an invalid candidate)
+``volume_probability``      ``model.volume_scale=probability`` (the attention fed as it is, ``1/D`` per bin when uniform)
+``volume_bins``             ``model.volume_scale=bins`` (× ``D``, on the scale of the features beside it)
 ==========================  ====================================================================
 
 The driver first renders the sequences once into ``--cache`` (``synthetic_depth.py
@@ -50,6 +52,8 @@ RUNS: dict[str, tuple[str, ...]] = {
     "fixed_bins": ("model.adaptive_bins=false",),
     "volume_confidence": ("model.volume_mask=confidence",),
     "volume_valid": ("model.volume_mask=valid",),
+    "volume_probability": ("model.volume_scale=probability",),
+    "volume_bins": ("model.volume_scale=bins",),
 }
 
 
