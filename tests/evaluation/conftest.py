@@ -32,13 +32,15 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
     """A checkpoint of the tiny config trained for 2 steps on synthetic scenes (CPU, ~8 s).
 
     Saved again without the optimiser state, as a model for inference: a third of the size,
-    so each of the many loads below is faster.
+    so each of the many loads below is faster; the full checkpoint is deleted.
     """
     cfg = load_config(CONFIGS / "tiny.yaml", TINY)
     result = train(cfg, tmp_path_factory.mktemp("tiny_run"), device="cpu")
     ckpt = load_checkpoint(result.checkpoint)
     ckpt.optimizer = ckpt.scheduler = None
-    return save_checkpoint(result.checkpoint.with_name("model.pt"), ckpt)
+    model = save_checkpoint(result.checkpoint.with_name("model.pt"), ckpt)
+    result.checkpoint.unlink()  # 0.5 GB that would stay on disk until the session ends
+    return model
 
 
 @pytest.fixture(scope="session")
