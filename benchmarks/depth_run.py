@@ -35,10 +35,11 @@ for _path in (str(REPO), str(BENCH)):
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from bench_reference import environment  # noqa: E402
+from probe_volume_use import volume_use  # noqa: E402
 from torch.utils.data import DataLoader, Subset  # noqa: E402
 from train_curve import summarise  # noqa: E402
 
-from depthformer.config import Config, config_to_dict, load_config  # noqa: E402
+from depthformer.config import Config, EvalConfig, config_to_dict, load_config  # noqa: E402
 from depthformer.demo import write_depth_images  # noqa: E402
 from depthformer.errors import DepthFormerError  # noqa: E402
 from depthformer.evaluation.evaluate import (  # noqa: E402
@@ -152,12 +153,15 @@ class Evaluation:
         report: ``run_evaluation``'s JSON report (protocol, split, ground truth, …).
         images: the depth panel PNGs.
         seconds: wall time of evaluation and panels, seconds.
+        volume_use: the decoded depth with the cost volume as computed, zeroed, uniform and another
+            frame's (``probe_volume_use.volume_use``): whether the multi-frame network uses it.
     """
 
     result: EvaluationResult
     report: dict[str, Any]
     images: list[Path]
     seconds: float
+    volume_use: dict[str, Any]
 
 
 def evaluate_run(
@@ -165,7 +169,8 @@ def evaluate_run(
     overrides: Sequence[str] = (), data_root: str | Path | None = None, gt_path: Path | None = None,
     split_file: Path | None = None,
 ) -> Evaluation:
-    """``depthformer evaluate`` on the checkpoint, then ``images`` panels of evenly spaced test frames.
+    """``depthformer evaluate`` on the checkpoint, the volume-use probe, then ``images`` panels of
+    evenly spaced test frames.
 
     Args:
         checkpoint: the trained checkpoint.
@@ -181,10 +186,12 @@ def evaluate_run(
                                     device=str(device), overrides=overrides)
     loaded = load_model(checkpoint, device)
     dataset = evaluation_dataset(loaded.config, split, data_root, gt_path, split_file)
+    batches = DataLoader(dataset, batch_size=loaded.config.train.batch_size, collate_fn=collate_evaluation)
+    volume = volume_use(loaded.model, batches, EvalConfig(**report["protocol"]), device)
     picked = np.unique(np.linspace(0, len(dataset) - 1, num=min(images, len(dataset))).round().astype(int))
     loader = DataLoader(Subset(dataset, picked.tolist()), batch_size=1, collate_fn=collate_evaluation)
     paths = write_depth_images(loaded.model, loader, image_dir, device, images, PANEL_OUTPUTS) if images else []
-    return Evaluation(result, report, paths, time.perf_counter() - start)
+    return Evaluation(result, report, paths, time.perf_counter() - start, volume)
 
 
 def model_sizes(cfg: Config) -> dict[str, Any]:
@@ -248,6 +255,7 @@ def build_record(
         "training": _training_summary(training.run_dir),
         "evaluation": report,
         "table": evaluation.result.table(),
+        "volume_use": evaluation.volume_use,
         "images": [os.path.relpath(p, args.out) for p in evaluation.images],  # relative to the record's folder
         "config": config_to_dict(cfg),
     }
@@ -292,6 +300,9 @@ def write_and_print(record: dict[str, Any], out: Path, headline: str) -> Path:
     if record["images"]:
         print(f"depth panels (image / ground truth / {' / '.join(PANEL_OUTPUTS)}): "
               f"{', '.join(str(out / p) for p in record['images'])}")
+    use = record["volume_use"]["decoded"]
+    print("decoded AbsRel with the cost volume " + ", ".join(f"{k} {v['abs_rel']:.3f}" for k, v in use.items())
+          + " (equal values: the depth network does not use its volume)")
     print()
     print(record["table"])
     return path

@@ -10,7 +10,7 @@ standard deviation of each part's output over the test frames: the volume's shar
 reaches ``layer2``.
 
     python benchmarks/probe_volume_use.py RUN_DIR/checkpoints/last.pt [--set key=value ...]
-        [--out probe.json]
+        [--out probe.json] [--device cuda]
 """
 
 from __future__ import annotations
@@ -59,24 +59,22 @@ def _fusion_shares(model, loader, device) -> dict[str, float]:
     return {k: float(torch.cat(v).std()) for k, v in parts.items()}
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("checkpoint")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--batch-size", type=int, default=4, help="frames per batch (other_frame rolls within it)")
-    parser.add_argument("--out", default=None, help="write the report as JSON here")
-    args = parser.parse_args(argv)
+def volume_use(model, loader: DataLoader, protocol, device: torch.device) -> dict:
+    """The decoded depth under each of :data:`EDITS`, the teacher and ``D̂_C`` beside it, and the
+    fusion conv's output std from the features and from the volume.
 
-    device = torch.device("cpu")
-    loaded = load_model(args.checkpoint, device, None, args.overrides)
-    model = loaded.model.eval()
-    if model.depth_net.fusion is None:
-        raise SystemExit("probe_volume_use: the checkpoint's depth network takes no cost volume")
-    dataset = evaluation_dataset(loaded.config, "synthetic", None)
-    loader = DataLoader(dataset, batch_size=args.batch_size, collate_fn=collate_evaluation)
-    protocol = eval_preset("synthetic")
+    Args:
+        model: a :class:`~depthformer.models.depthformer.DepthFormer` on ``device``.
+        loader: test batches (``collate_evaluation``); ``other_frame`` rolls within a batch.
+        protocol: the evaluation preset (caps, median scaling).
+        device: where the model runs.
 
-    report: dict = {"checkpoint": str(args.checkpoint), "step": loaded.step, "frames": len(dataset), "decoded": {}}
+    Returns:
+        ``{"decoded": {edit: {abs_rel, a1}}, "teacher": {abs_rel, a1}, "context": {abs_rel},
+        "fusion_output_std": {features, volume}}``.
+    """
+    model.eval()
+    report: dict = {"decoded": {}}
     for name, edit in EDITS.items():
         handle = None
         if edit is not None:
@@ -93,6 +91,29 @@ def main(argv: list[str] | None = None) -> dict:
             report["teacher"] = {"abs_rel": teacher.abs_rel, "a1": teacher.a1}
             report["context"] = {"abs_rel": result.metrics["context"].abs_rel}
     report["fusion_output_std"] = _fusion_shares(model, loader, device)
+    return report
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("checkpoint")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--batch-size", type=int, default=4, help="frames per batch (other_frame rolls within it)")
+    parser.add_argument("--out", default=None, help="write the report as JSON here")
+    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    args = parser.parse_args(argv)
+
+    device = torch.device(args.device)
+    loaded = load_model(args.checkpoint, device, None, args.overrides)
+    model = loaded.model.eval()
+    if model.depth_net.fusion is None:
+        raise SystemExit("probe_volume_use: the checkpoint's depth network takes no cost volume")
+    dataset = evaluation_dataset(loaded.config, "synthetic", None)
+    loader = DataLoader(dataset, batch_size=args.batch_size, collate_fn=collate_evaluation)
+    protocol = eval_preset("synthetic")
+
+    report = {"checkpoint": str(args.checkpoint), "step": loaded.step, "frames": len(dataset),
+              **volume_use(model, loader, protocol, device)}  # fmt: skip
 
     print(f"step {report['step']}, {report['frames']} frames; teacher AbsRel {report['teacher']['abs_rel']:.3f}")
     for name, m in report["decoded"].items():
