@@ -499,3 +499,26 @@ def test_probe_volume_use_tells_an_ignored_volume_from_a_used_one(tmp_path: Path
     assert used["decoded"]["zero"]["abs_rel"] != used["decoded"]["as_computed"]["abs_rel"]
     assert json.loads((tmp_path / "g0.0.json").read_text())["step"] == 3
     assert "volume zero" in capsys.readouterr().out
+
+
+def test_oracle_volume_is_one_hot_at_the_scaled_true_depth() -> None:
+    oracle = load_script("oracle_volume_run")
+    bins = torch.tensor([1.0, 2.0, 4.0, 8.0])
+    depth = torch.tensor([[[[10.0, 0.0], [40.0, 150.0]]]])  # (1, 1, 2, 2) metres, one unknown pixel
+    volume = oracle.oracle_volume(depth, torch.tensor([0.1]), bins, (2, 2))  # 1, -, 4, 15 run units
+    assert volume.shape == (1, 4, 2, 2)
+    assert volume[0, :, 0, 1].sum() == 0  # no ground truth: a zero column
+    assert volume[0, :, 0, 0].argmax() == 0 and volume[0, :, 1, 0].argmax() == 2
+    assert volume[0, :, 1, 1].argmax() == 3  # beyond the last bin: the last bin
+    assert volume.sum(dim=1).tolist() == [[[1.0, 0.0], [1.0, 1.0]]]
+
+
+def test_oracle_volume_run_trains_and_evaluates_tiny_on_cpu(tmp_path: Path, capsys) -> None:
+    argv = ["--config", str(BENCHMARKS.parent / "configs" / "tiny.yaml"), "--run-dir", str(tmp_path / "run"),
+            "--set", "train.max_steps=2", "--set", "data.synthetic.frames_per_sequence=5",
+            "--set", "data.synthetic.num_boxes=2", "--set", "data.synthetic.val_seeds=[7]",
+            "--out", str(tmp_path / "oracle.json")]  # fmt: skip
+    record = load_script("oracle_volume_run").main(argv)
+    assert record["step"] == 2 and set(record["evaluation"]) == {"oracle", "uniform", "matcher"}
+    assert json.loads((tmp_path / "oracle.json").read_text())["evaluation"]["oracle"]["decoded_s0"]["abs_rel"] > 0
+    assert "volume oracle" in capsys.readouterr().out

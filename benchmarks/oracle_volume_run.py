@@ -1,0 +1,158 @@
+"""Can the multi-frame depth network learn to use a cost volume that holds the answer? (issue 7)
+
+Trains the model as ``depthformer train`` does, except that the masked cost volume the depth
+network receives is replaced by an **oracle**: one-hot at the depth bin nearest to the true
+depth, converted to the run's own self-supervised scale (the true depth × ``|t̂| / |t|``, the
+predicted over the true translation to the matching context of that sample; pixels without
+ground truth get a zero column). Everything else — the matcher, its losses, the teacher, the
+photometric objective of the decoded depth — is unchanged. Synthetic data only (it needs the
+true depth and poses of the training frames). At the end the decoded depth of the last
+checkpoint is evaluated on the test split with the oracle volume and with a uniform one.
+
+If the decoded depth then beats its single-frame teacher and loses that lead with the uniform
+volume, the network can learn to use a volume from this objective, and a learned volume that
+is not used (``probe_volume_use.py``) is not informative enough yet; if not, the fault is in
+the network or its objective.
+
+    python benchmarks/oracle_volume_run.py --config configs/tiny.yaml --run-dir DIR [--set k=v ...]
+        [--out record.json] [--device cpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader
+
+BENCH = Path(__file__).resolve().parent
+if str(BENCH.parent) not in sys.path:
+    sys.path.insert(0, str(BENCH.parent))
+
+from depthformer.config import config_to_dict, load_config  # noqa: E402
+from depthformer.data.batch import FrameBatch, collate_frames  # noqa: E402
+from depthformer.evaluation.evaluate import evaluate_model, evaluation_dataset  # noqa: E402
+from depthformer.evaluation.loading import load_model  # noqa: E402
+from depthformer.evaluation.protocol import eval_preset  # noqa: E402
+from depthformer.models.depthformer import DepthFormer  # noqa: E402
+from depthformer.training import trainer as trainer_module  # noqa: E402
+from depthformer.viz.files import write_json  # noqa: E402
+
+
+def oracle_volume(
+    depth_gt: torch.Tensor, scale: torch.Tensor, bins: torch.Tensor, size: tuple[int, int]
+) -> torch.Tensor:
+    """One-hot volume at the bin nearest (in log depth) to ``depth_gt × scale``.
+
+    Args:
+        depth_gt: (B, 1, H, W) true z-depth in metres, 0 where unknown.
+        scale: (B,) the run's depth units per metre.
+        bins: (D,) or (B, D) depth candidates in the run's units, increasing.
+        size: (h, w) of the volume.
+
+    Returns:
+        (B, D, h, w) float volume, one 1 per column, zero columns where the depth is unknown.
+    """
+    gt = F.interpolate(depth_gt, size=size, mode="nearest")[:, 0]  # (B, h, w)
+    B, D = gt.shape[0], bins.shape[-1]
+    bins = bins.expand(B, D).to(gt)
+    depth = gt * scale.to(gt)[:, None, None]
+    log_gap = (depth.clamp_min(1e-9).log()[:, None] - bins.log()[:, :, None, None]).abs()  # (B, D, h, w)
+    nearest = log_gap.argmin(dim=1, keepdim=True)
+    volume = torch.zeros_like(log_gap).scatter_(1, nearest, 1.0)
+    return volume * (gt > 0)[:, None]
+
+
+class OracleHooks:
+    """Installs the oracle on a model: remembers each forward's batch and predicted poses, and
+    swaps the depth network's volume (``mode``: ``"oracle"``, ``"uniform"`` or ``"matcher"``, the volume as computed)."""
+
+    def __init__(self, model: DepthFormer, mode: str = "oracle") -> None:
+        self.model, self.mode = model, mode
+        self.batch: FrameBatch | None = None
+        self.poses: torch.Tensor | None = None
+        forward, predict_poses = model.forward, model.predict_poses
+
+        def remember_batch(batch, *args, **kwargs):
+            self.batch = batch
+            return forward(batch, *args, **kwargs)
+
+        def remember_poses(*args, **kwargs):
+            self.poses = predict_poses(*args, **kwargs)
+            return self.poses
+
+        model.forward, model.predict_poses = remember_batch, remember_poses
+        model.depth_net.register_forward_pre_hook(self._swap)
+
+    def _swap(self, _module, args):
+        image, volume = args
+        if self.mode == "matcher":
+            return None
+        if self.mode == "uniform":
+            return image, torch.full_like(volume, 1.0 / volume.shape[1])
+        batch = self.batch
+        if batch is None or batch.depth_gt is None or batch.T_ctx_tgt_gt is None:
+            raise RuntimeError("oracle volume: the batch carries no true depth and poses (synthetic data only)")
+        m = batch.context_index(self.model.matching_offset)
+        t_pred = self.poses[:, m, :3, 3].detach().norm(dim=-1)
+        t_true = batch.T_ctx_tgt_gt[:, m, :3, 3].to(t_pred).norm(dim=-1).clamp_min(1e-6)
+        oracle = oracle_volume(batch.depth_gt.to(volume.device), t_pred / t_true, self.model.bins, volume.shape[-2:])
+        return image, oracle.to(volume.dtype)
+
+
+def _evaluate(checkpoint: Path, device: torch.device, mode: str) -> dict:
+    loaded = load_model(checkpoint, device)
+    hooks = OracleHooks(loaded.model, mode)
+    dataset = evaluation_dataset(loaded.config, "synthetic", None)
+    loader = DataLoader(dataset, batch_size=4, collate_fn=collate_frames)  # keeps depth_gt in the batch
+    result = evaluate_model(hooks.model, loader, eval_preset("synthetic"), device)
+    return {name: {"abs_rel": m.abs_rel, "a1": m.a1} for name, m in result.metrics.items()}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", type=Path, required=True)
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--run-dir", type=Path, required=True)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--out", type=Path, default=None, help="JSON record")
+    parser.add_argument("--eval-only", action="store_true", help="evaluate RUN_DIR's last checkpoint only")
+    args = parser.parse_args(argv)
+
+    cfg = load_config(args.config, args.overrides)
+    if cfg.data.dataset != "synthetic":
+        raise SystemExit("oracle_volume_run: needs data.dataset=synthetic (true depth and poses)")
+    device = torch.device(args.device)
+    if not args.eval_only:
+        build = trainer_module.build_model
+
+        def build_with_oracle(model_cfg):
+            model = build(model_cfg)
+            OracleHooks(model, "oracle")
+            return model
+
+        trainer_module.build_model = build_with_oracle
+        try:
+            trainer_module.train(cfg, args.run_dir, device=str(device))
+        finally:
+            trainer_module.build_model = build
+    checkpoint = args.run_dir / "checkpoints" / "last.pt"
+    record = {
+        "benchmark": "oracle_volume_run", "command": ["python", "benchmarks/oracle_volume_run.py", *(argv or sys.argv[1:])],
+        "step": load_model(checkpoint, device).step,
+        "evaluation": {mode: _evaluate(checkpoint, device, mode) for mode in ("oracle", "uniform", "matcher")},
+        "config": config_to_dict(cfg),
+    }  # fmt: skip
+    for mode, metrics in record["evaluation"].items():
+        print(f"volume {mode:8s} decoded {metrics['decoded_s0']['abs_rel']:.3f} / {metrics['decoded_s0']['a1']:.3f}"
+              f"  teacher {metrics['teacher']['abs_rel']:.3f} / {metrics['teacher']['a1']:.3f}")
+    if args.out is not None:
+        write_json(args.out, record)
+    return record
+
+
+if __name__ == "__main__":
+    main()
