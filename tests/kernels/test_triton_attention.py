@@ -216,6 +216,16 @@ def test_fused_dots_match_reference(kind, monkeypatch):
     assert_matches(got, want, TOL["fp32"], f"fused dots, {kind}, fp32")
 
 
+def test_fused_dots_default_only_for_the_fp32_last_layer_backward(monkeypatch):
+    """``fuse_dots`` is a default only where it was timed faster (``launch.FUSE_DOTS_DEFAULT``);
+    an override still decides."""
+    on = {(k, dt) for k in ("fwd", "bwd", "bwd_dattn") for dt in (torch.float32, torch.bfloat16)
+          if launch.launch_config(k, 128, 128, 8, dt).fuse_dots}  # fmt: skip
+    assert on == {("bwd_dattn", torch.float32)}
+    monkeypatch.setitem(launch.OVERRIDES, "fuse_dots", 0)
+    assert not launch.launch_config("bwd_dattn", 128, 128, 8, torch.float32).fuse_dots
+
+
 def test_all_invalid_sample_keeps_tokens():
     g = torch.Generator().manual_seed(3)
     B, C, H, D, h, w = 2, 16, 2, 5, 3, 4
