@@ -4,8 +4,8 @@ Trains the model as ``depthformer train`` does, except that the masked cost volu
 network receives is replaced by an **oracle**: one-hot at the depth bin nearest to the true
 depth, converted to the run's own self-supervised scale (the true depth × ``|t̂| / |t|``, the
 predicted over the true translation to the matching context of that sample; pixels without
-ground truth get a zero column). Everything else — the matcher, its losses, the teacher, the
-photometric objective of the decoded depth — is unchanged. Synthetic data only (it needs the
+ground truth, and samples whose camera did not move, get zero columns). Everything else — the
+matcher, its losses, the teacher, the photometric objective of the decoded depth — is unchanged. Synthetic data only (it needs the
 true depth and poses of the training frames). At the end the decoded depth of the last
 checkpoint is evaluated on the test split with the oracle volume and with a uniform one.
 
@@ -40,6 +40,8 @@ from depthformer.evaluation.protocol import eval_preset  # noqa: E402
 from depthformer.models.depthformer import DepthFormer  # noqa: E402
 from depthformer.training import trainer as trainer_module  # noqa: E402
 from depthformer.viz.files import write_json  # noqa: E402
+
+MIN_TRANSLATION_M = 1e-3  # true translations below this are a pause of the synthetic camera
 
 
 def oracle_volume(
@@ -98,9 +100,13 @@ class OracleHooks:
             raise RuntimeError("oracle volume: the batch carries no true depth and poses (synthetic data only)")
         m = batch.context_index(self.model.matching_offset)
         t_pred = self.poses[:, m, :3, 3].detach().norm(dim=-1)
-        t_true = batch.T_ctx_tgt_gt[:, m, :3, 3].to(t_pred).norm(dim=-1).clamp_min(1e-6)
-        oracle = oracle_volume(batch.depth_gt.to(volume.device), t_pred / t_true, self.model.bins, volume.shape[-2:])
-        return image, oracle.to(volume.dtype)
+        t_true = batch.T_ctx_tgt_gt[:, m, :3, 3].to(t_pred).norm(dim=-1)
+        # The synthetic sequences pause for a frame: without true motion there is no scale (and
+        # no parallax for a matcher either), so such a sample gets zero columns.
+        moving = t_true > MIN_TRANSLATION_M
+        scale = t_pred / t_true.clamp_min(MIN_TRANSLATION_M)
+        oracle = oracle_volume(batch.depth_gt.to(volume.device), scale, self.model.bins, volume.shape[-2:])
+        return image, (oracle * moving[:, None, None, None].to(oracle)).to(volume.dtype)
 
 
 def _evaluate(checkpoint: Path, device: torch.device, mode: str) -> dict:

@@ -522,3 +522,25 @@ def test_oracle_volume_run_trains_and_evaluates_tiny_on_cpu(tmp_path: Path, caps
     assert record["step"] == 2 and set(record["evaluation"]) == {"oracle", "uniform", "matcher"}
     assert json.loads((tmp_path / "oracle.json").read_text())["evaluation"]["oracle"]["decoded_s0"]["abs_rel"] > 0
     assert "volume oracle" in capsys.readouterr().out
+
+
+def test_oracle_hooks_give_a_sample_without_true_motion_zero_columns() -> None:
+    from depthformer.config import load_config
+    from depthformer.data.batch import collate_frames
+    from depthformer.data.factory import build_dataset
+    from depthformer.models.factory import build_model
+
+    cfg = load_config(BENCHMARKS.parent / "configs" / "tiny.yaml",
+                      ["data.synthetic.frames_per_sequence=5", "data.synthetic.num_boxes=2"])  # fmt: skip
+    torch.manual_seed(0)
+    model = build_model(cfg.model).eval()
+    hooks = load_script("oracle_volume_run").OracleHooks(model, "oracle")
+    batch = collate_frames([build_dataset(cfg.data, "train")[i] for i in (0, 1)])
+    batch.T_ctx_tgt_gt[1, :, :3, 3] = 0.0  # the second sample's camera paused
+    seen = {}
+    model.depth_net.register_forward_pre_hook(lambda _m, a: seen.update(volume=a[1]))  # after the oracle's
+    with torch.no_grad():
+        model(batch)
+    assert hooks.batch is batch and hooks.poses is not None
+    columns = seen["volume"].sum(dim=1)  # (B, h, w)
+    assert columns[1].abs().max() == 0 and columns[0].max() == 1
