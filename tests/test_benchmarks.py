@@ -518,7 +518,16 @@ def test_oracle_volume_run_trains_and_evaluates_tiny_on_cpu(tmp_path: Path, caps
             "--set", "train.max_steps=2", "--set", "data.synthetic.frames_per_sequence=5",
             "--set", "data.synthetic.num_boxes=2", "--set", "data.synthetic.val_seeds=[7]",
             "--out", str(tmp_path / "oracle.json")]  # fmt: skip
-    record = load_script("oracle_volume_run").main(argv)
+    oracle = load_script("oracle_volume_run")
+    swaps, swap = [], oracle.OracleHooks._swap
+
+    def counting(self, module, args):
+        swaps.append(self.mode)
+        return swap(self, module, args)
+
+    oracle.OracleHooks._swap = counting  # a fresh module object per load_script: no leak
+    record = oracle.main(argv)
+    assert swaps[:2] == ["oracle", "oracle"]  # the two training steps ran on the oracle volume
     assert record["step"] == 2 and set(record["evaluation"]) == {"oracle", "uniform", "matcher"}
     assert json.loads((tmp_path / "oracle.json").read_text())["evaluation"]["oracle"]["decoded_s0"]["abs_rel"] > 0
     assert "volume oracle" in capsys.readouterr().out
