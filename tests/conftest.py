@@ -38,7 +38,27 @@ def shared_data() -> Path:
     return SHARED_DATA
 
 
-def pytest_report_header(config) -> str:
-    """Free space where the tests write (training tests write ~0.5 GB checkpoints each)."""
-    tmp = tempfile.gettempdir()
-    return f"free disk in {tmp}: {shutil.disk_usage(tmp).free / 2**30:.1f} GiB"
+
+# Free disk where the tests write, lowest after any test (training tests write ~0.5 GB of
+# checkpoints each; a full disk once failed CI in its last tests): printed in the summary, which
+# `pytest -q` keeps.
+_DISK = {"start": 0.0, "lowest": float("inf")}
+
+
+def _free_gib() -> float:
+    return shutil.disk_usage(tempfile.gettempdir()).free / 2**30
+
+
+def pytest_sessionstart(session) -> None:
+    _DISK["start"] = _DISK["lowest"] = _free_gib()
+
+
+def pytest_runtest_teardown(item, nextitem) -> None:
+    _DISK["lowest"] = min(_DISK["lowest"], _free_gib())
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    terminalreporter.write_line(
+        f"free disk in {tempfile.gettempdir()}: {_DISK['start']:.1f} GiB at the start, "
+        f"{_DISK['lowest']:.1f} GiB at the lowest after a test, {_free_gib():.1f} GiB now"
+    )
