@@ -110,12 +110,25 @@ class OracleHooks:
 
 
 def _evaluate(checkpoint: Path, device: torch.device, mode: str) -> dict:
+    """Every output's AbsRel / δ<1.25 with the depth network's volume swapped as ``mode`` says;
+    for the oracle also where its one-hots fell: the fraction of the test pixels with a column
+    at the first and at the last bin (depths the bins do not reach)."""
     loaded = load_model(checkpoint, device)
     hooks = OracleHooks(loaded.model, mode)
+    counts = torch.zeros(loaded.model.num_bins, dtype=torch.float64)
+
+    def count(_module, args):
+        counts.add_(args[1].sum(dim=(0, 2, 3)).double().cpu())
+
+    loaded.model.depth_net.register_forward_pre_hook(count)  # after the swap: sees what the net sees
     dataset = evaluation_dataset(loaded.config, "synthetic", None)
     loader = DataLoader(dataset, batch_size=4, collate_fn=collate_frames)  # keeps depth_gt in the batch
     result = evaluate_model(hooks.model, loader, eval_preset("synthetic"), device)
-    return {name: {"abs_rel": m.abs_rel, "a1": m.a1} for name, m in result.metrics.items()}
+    report = {name: {"abs_rel": m.abs_rel, "a1": m.a1} for name, m in result.metrics.items()}
+    if mode == "oracle":
+        share = counts / counts.sum().clamp_min(1.0)
+        report["oracle_first_bin_share"], report["oracle_last_bin_share"] = float(share[0]), float(share[-1])
+    return report
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -152,6 +165,9 @@ def main(argv: list[str] | None = None) -> dict:
         "evaluation": {mode: _evaluate(checkpoint, device, mode) for mode in ("oracle", "uniform", "matcher")},
         "config": config_to_dict(cfg),
     }  # fmt: skip
+    oracle = record["evaluation"]["oracle"]
+    print(f"oracle columns at the first bin {oracle['oracle_first_bin_share']:.1%}, "
+          f"at the last {oracle['oracle_last_bin_share']:.1%}")
     for mode, metrics in record["evaluation"].items():
         print(f"volume {mode:8s} decoded {metrics['decoded_s0']['abs_rel']:.3f} / {metrics['decoded_s0']['a1']:.3f}"
               f"  teacher {metrics['teacher']['abs_rel']:.3f} / {metrics['teacher']['a1']:.3f}")

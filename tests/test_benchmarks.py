@@ -529,6 +529,8 @@ def test_oracle_volume_run_trains_and_evaluates_tiny_on_cpu(tmp_path: Path, caps
     record = oracle.main(argv)
     assert swaps[:2] == ["oracle", "oracle"]  # the two training steps ran on the oracle volume
     assert record["step"] == 2 and set(record["evaluation"]) == {"oracle", "uniform", "matcher"}
+    shares = record["evaluation"]["oracle"]
+    assert 0.0 <= shares["oracle_first_bin_share"] + shares["oracle_last_bin_share"] <= 1.0
     assert json.loads((tmp_path / "oracle.json").read_text())["evaluation"]["oracle"]["decoded_s0"]["abs_rel"] > 0
     assert "volume oracle" in capsys.readouterr().out
 
