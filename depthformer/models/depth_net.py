@@ -10,9 +10,10 @@ network without the cost volume.
 The volume is head-averaged attention, a distribution over the ``D`` bins (``1/D`` per bin when
 uniform), beside ``layer1`` features of order 1. ``volume_scale="bins"`` multiplies it by ``D``
 before the fusion (uniform = 1 per bin, a zeroed column stays 0), so the two inputs start on
-the same scale; ``"probability"`` feeds it as it is. Unscaled, the tiny CPU runs of issue 7
-learnt to ignore it: after 2200 steps their decoded depth was the same with the volume zeroed,
-uniform or another frame's, and it was 2–4 % of the fusion conv's output
+the same scale; ``"probability"`` feeds it as it is. Under either, the tiny CPU runs of issue 7
+learnt to ignore the volume's content: after 2200 steps their decoded depth was the same with
+the volume uniform (the std of the fusion conv's output from the volume was 2–4 % of that from
+the features unscaled, 31–55 % scaled)
 (``benchmarks/probe_volume_use.py``, ``benchmarks/results/probe_volume_use_tiny_cpu.json``).
 
 Decoder (Monodepth2-style, supp. Table a): at each level a 3×3 conv, nearest ×2 upsampling,
