@@ -109,12 +109,13 @@ class OracleHooks:
         return image, (oracle * moving[:, None, None, None].to(oracle)).to(volume.dtype)
 
 
-def _evaluate(checkpoint: Path, device: torch.device, mode: str) -> dict:
-    """Every output's AbsRel / δ<1.25 with the depth network's volume swapped as ``mode`` says;
-    for the oracle also where its one-hots fell: the fraction of the test pixels with a column
-    at the first and at the last bin (depths the bins do not reach)."""
+def _evaluate(checkpoint: Path, device: torch.device) -> tuple[int, dict]:
+    """The checkpoint's step, and every output's AbsRel / δ<1.25 with the depth network's volume
+    swapped as each mode says (one load, the hooks' mode switched); for the oracle also where its
+    one-hots fell: the fraction of the test columns at the first and at the last bin (depths the
+    bins do not reach)."""
     loaded = load_model(checkpoint, device)
-    hooks = OracleHooks(loaded.model, mode)
+    hooks = OracleHooks(loaded.model)
     counts = torch.zeros(loaded.model.num_bins, dtype=torch.float64)
 
     def count(_module, args):
@@ -123,12 +124,17 @@ def _evaluate(checkpoint: Path, device: torch.device, mode: str) -> dict:
     loaded.model.depth_net.register_forward_pre_hook(count)  # after the swap: sees what the net sees
     dataset = evaluation_dataset(loaded.config, "synthetic", None)
     loader = DataLoader(dataset, batch_size=4, collate_fn=collate_frames)  # keeps depth_gt in the batch
-    result = evaluate_model(hooks.model, loader, eval_preset("synthetic"), device)
-    report = {name: {"abs_rel": m.abs_rel, "a1": m.a1} for name, m in result.metrics.items()}
-    if mode == "oracle":
-        share = counts / counts.sum().clamp_min(1.0)
-        report["oracle_first_bin_share"], report["oracle_last_bin_share"] = float(share[0]), float(share[-1])
-    return report
+    reports = {}
+    for mode in ("oracle", "uniform", "matcher"):
+        hooks.mode = mode
+        counts.zero_()
+        result = evaluate_model(hooks.model, loader, eval_preset("synthetic"), device)
+        reports[mode] = {name: {"abs_rel": m.abs_rel, "a1": m.a1} for name, m in result.metrics.items()}
+        if mode == "oracle":
+            share = counts / counts.sum().clamp_min(1.0)
+            reports[mode]["oracle_first_bin_share"] = float(share[0])
+            reports[mode]["oracle_last_bin_share"] = float(share[-1])
+    return loaded.step, reports
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -159,10 +165,11 @@ def main(argv: list[str] | None = None) -> dict:
         finally:
             trainer_module.build_model = build
     checkpoint = args.run_dir / "checkpoints" / "last.pt"
+    step, evaluation = _evaluate(checkpoint, device)
     record = {
         "benchmark": "oracle_volume_run", "command": ["python", "benchmarks/oracle_volume_run.py", *(argv or sys.argv[1:])],
-        "step": load_model(checkpoint, device).step,
-        "evaluation": {mode: _evaluate(checkpoint, device, mode) for mode in ("oracle", "uniform", "matcher")},
+        "step": step,
+        "evaluation": evaluation,
         "config": config_to_dict(cfg),
     }  # fmt: skip
     oracle = record["evaluation"]["oracle"]
