@@ -12,16 +12,19 @@ checkpoint is evaluated on the test split with the oracle volume and with a unif
 If the decoded depth then beats its single-frame teacher and loses that lead with the uniform
 volume, the network can learn to use a volume from this objective, and a learned volume that
 is not used (``probe_volume_use.py``) is not informative enough yet; if not, the fault is in
-the network or its objective.
+the network or its objective. ``--supervised-weight W`` separates the two: it adds ``W`` × a
+scale-invariant log-depth loss of the decoded depths against the true depth, so the network
+is told the answer the oracle holds; if it still does not read the oracle, the network is at fault.
 
     python benchmarks/oracle_volume_run.py --config configs/tiny.yaml --run-dir DIR [--set k=v ...]
-        [--out record.json] [--device cpu]
+        [--supervised-weight W] [--out record.json] [--device cpu]
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -109,6 +112,41 @@ class OracleHooks:
         return image, (oracle * moving[:, None, None, None].to(oracle)).to(volume.dtype)
 
 
+def scale_invariant_log_loss(depths: list[torch.Tensor], depth_gt: torch.Tensor) -> torch.Tensor:
+    """Mean over scales and samples of the variance of ``log d − log d_gt`` over valid pixels.
+
+    Zero for any depth proportional to the truth, so it leaves the run's self-supervised scale free.
+
+    Args:
+        depths: per scale, (B, 1, h_i, w_i) predicted depths (> 0), upsampled bilinearly to the truth.
+        depth_gt: (B, 1, H, W) true depth in metres, 0 where unknown.
+    """
+    valid = (depth_gt > 0).float()
+    count = valid.sum(dim=(1, 2, 3)).clamp_min(1.0)
+    log_gt = depth_gt.clamp_min(1e-6).log()
+    losses = []
+    for depth in depths:
+        up = F.interpolate(depth, size=depth_gt.shape[-2:], mode="bilinear", align_corners=False)
+        g = (up.clamp_min(1e-6).log() - log_gt) * valid
+        mean = g.sum(dim=(1, 2, 3)) / count
+        losses.append((g.square().sum(dim=(1, 2, 3)) / count - mean.square()).mean())
+    return torch.stack(losses).mean()
+
+
+def supervised_objective(compute_objective, weight: float):
+    """``compute_objective`` with ``weight`` × :func:`scale_invariant_log_loss` of the decoded
+    depths added to the total (the logged ``total`` includes it)."""
+
+    def objective(output, batch, weights, *args, **kwargs):
+        terms = compute_objective(output, batch, weights, *args, **kwargs)
+        if batch.depth_gt is None:
+            raise RuntimeError("supervised oracle run: the batch carries no true depth (synthetic data only)")
+        extra = scale_invariant_log_loss(list(output.depths), batch.depth_gt.to(output.depths[0]))
+        return replace(terms, total=terms.total + weight * extra)
+
+    return objective
+
+
 def _evaluate(checkpoint: Path, device: torch.device) -> tuple[int, dict]:
     """The checkpoint's step, and every output's AbsRel / δ<1.25 with the depth network's volume
     swapped as each mode says (one load, the hooks' mode switched); for the oracle also where its
@@ -145,6 +183,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--out", type=Path, default=None, help="JSON record")
     parser.add_argument("--eval-only", action="store_true", help="evaluate RUN_DIR's last checkpoint only")
+    parser.add_argument("--supervised-weight", type=float, default=0.0,
+                        help="add this × a scale-invariant log-depth loss of the decoded depths against the truth")
     args = parser.parse_args(argv)
 
     cfg = load_config(args.config, args.overrides)
@@ -159,16 +199,19 @@ def main(argv: list[str] | None = None) -> dict:
             OracleHooks(model, "oracle")
             return model
 
+        objective = trainer_module.compute_objective
         trainer_module.build_model = build_with_oracle
+        if args.supervised_weight > 0:
+            trainer_module.compute_objective = supervised_objective(objective, args.supervised_weight)
         try:
             trainer_module.train(cfg, args.run_dir, device=str(device))
         finally:
-            trainer_module.build_model = build
+            trainer_module.build_model, trainer_module.compute_objective = build, objective
     checkpoint = args.run_dir / "checkpoints" / "last.pt"
     step, evaluation = _evaluate(checkpoint, device)
     record = {
         "benchmark": "oracle_volume_run", "command": ["python", "benchmarks/oracle_volume_run.py", *(argv or sys.argv[1:])],
-        "step": step,
+        "step": step, "supervised_weight": args.supervised_weight,
         "evaluation": evaluation,
         "config": config_to_dict(cfg),
     }  # fmt: skip

@@ -513,9 +513,18 @@ def test_oracle_volume_is_one_hot_at_the_scaled_true_depth() -> None:
     assert volume.sum(dim=1).tolist() == [[[1.0, 0.0], [1.0, 1.0]]]
 
 
+def test_scale_invariant_log_loss_is_blind_to_scale_only() -> None:
+    oracle = load_script("oracle_volume_run")
+    gt = torch.tensor([[[[2.0, 0.0], [4.0, 8.0]]]])  # one unknown pixel
+    proportional = [0.3 * gt.clamp_min(1.0), 0.3 * gt.clamp_min(1.0)]  # the unknown pixel's value is ignored
+    assert oracle.scale_invariant_log_loss(proportional, gt).abs() < 1e-6
+    wrong = torch.tensor([[[[2.0, 5.0], [8.0, 4.0]]]])
+    assert oracle.scale_invariant_log_loss([wrong], gt) > 0.1
+
+
 def test_oracle_volume_run_trains_and_evaluates_tiny_on_cpu(tmp_path: Path, capsys) -> None:
     argv = ["--config", str(BENCHMARKS.parent / "configs" / "tiny.yaml"), "--run-dir", str(tmp_path / "run"),
-            "--set", "train.max_steps=2", "--set", "data.synthetic.frames_per_sequence=5",
+            "--supervised-weight", "1.0", "--set", "train.max_steps=2", "--set", "data.synthetic.frames_per_sequence=5",
             "--set", "data.synthetic.num_boxes=2", "--set", "data.synthetic.val_seeds=[7]",
             "--out", str(tmp_path / "oracle.json")]  # fmt: skip
     oracle = load_script("oracle_volume_run")
@@ -529,6 +538,7 @@ def test_oracle_volume_run_trains_and_evaluates_tiny_on_cpu(tmp_path: Path, caps
     record = oracle.main(argv)
     assert swaps[:2] == ["oracle", "oracle"]  # the two training steps ran on the oracle volume
     assert record["step"] == 2 and set(record["evaluation"]) == {"oracle", "uniform", "matcher"}
+    assert record["supervised_weight"] == 1.0
     shares = record["evaluation"]["oracle"]
     assert 0.0 <= shares["oracle_first_bin_share"] + shares["oracle_last_bin_share"] <= 1.0
     assert json.loads((tmp_path / "oracle.json").read_text())["evaluation"]["oracle"]["decoded_s0"]["abs_rel"] > 0
