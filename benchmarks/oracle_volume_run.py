@@ -15,9 +15,13 @@ is not used (``probe_volume_use.py``) is not informative enough yet; if not, the
 the network or its objective. ``--supervised-weight W`` separates the two: it adds ``W`` × a
 scale-invariant log-depth loss of the decoded depths against the true depth, so the network
 is told the answer the oracle holds; if it still does not read the oracle, the network is at fault.
+In the pose's scale most near depths can fall below the first bin (the bins follow the teacher's
+depth range, whose scale the pose need not share), leaving the oracle little to tell:
+``--scale-from teacher`` converts the true depth with the teacher's scale instead (its median
+depth over the true median, per sample), the scale the bins are in.
 
     python benchmarks/oracle_volume_run.py --config configs/tiny.yaml --run-dir DIR [--set k=v ...]
-        [--supervised-weight W] [--out record.json] [--device cpu]
+        [--scale-from pose|teacher] [--supervised-weight W] [--out record.json] [--device cpu]
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ from depthformer.training import trainer as trainer_module  # noqa: E402
 from depthformer.viz.files import write_json  # noqa: E402
 
 MIN_TRANSLATION_M = 1e-3  # true translations below this are a pause of the synthetic camera
+SCALES_FROM = ("pose", "teacher")
 
 
 def oracle_volume(
@@ -75,8 +80,10 @@ class OracleHooks:
     """Installs the oracle on a model: remembers each forward's batch and predicted poses, and
     swaps the depth network's volume (``mode``: ``"oracle"``, ``"uniform"`` or ``"matcher"``, the volume as computed)."""
 
-    def __init__(self, model: DepthFormer, mode: str = "oracle") -> None:
-        self.model, self.mode = model, mode
+    def __init__(self, model: DepthFormer, mode: str = "oracle", scale_from: str = "pose") -> None:
+        if scale_from not in SCALES_FROM:
+            raise ValueError(f"scale_from: expected one of {SCALES_FROM}, got {scale_from!r}")
+        self.model, self.mode, self.scale_from = model, mode, scale_from
         self.batch: FrameBatch | None = None
         self.poses: torch.Tensor | None = None
         forward, predict_poses = model.forward, model.predict_poses
@@ -92,6 +99,22 @@ class OracleHooks:
         model.forward, model.predict_poses = remember_batch, remember_poses
         model.depth_net.register_forward_pre_hook(self._swap)
 
+    @torch.no_grad()
+    def _teacher_scale(self, image: torch.Tensor, depth_gt: torch.Tensor) -> torch.Tensor:
+        """(B,) median of the teacher's finest depth over the median true depth (valid pixels):
+        the scale of the run's depth network, which the adaptive bins follow."""
+        teacher = self.model.teacher
+        training = teacher.training
+        teacher.eval()  # no batch-norm statistics updated by this extra forward
+        depth = teacher(image)[0]
+        teacher.train(training)
+        depth = F.interpolate(depth, size=depth_gt.shape[-2:], mode="bilinear", align_corners=False)
+        scales = []
+        for pred, gt in zip(depth, depth_gt):
+            valid = gt > 0
+            scales.append(pred[valid].median() / gt[valid].median() if valid.any() else pred.new_ones(()))
+        return torch.stack(scales)
+
     def _swap(self, _module, args):
         image, volume = args
         if self.mode == "matcher":
@@ -100,14 +123,19 @@ class OracleHooks:
             return image, torch.full_like(volume, 1.0 / volume.shape[1])
         batch = self.batch
         if batch is None or batch.depth_gt is None or batch.T_ctx_tgt_gt is None:
-            raise RuntimeError("oracle volume: the batch carries no true depth and poses (synthetic data only)")
+            raise RuntimeError(
+                "oracle volume: the batch carries no true depth and poses (synthetic data only)"
+            )
         m = batch.context_index(self.model.matching_offset)
         t_pred = self.poses[:, m, :3, 3].detach().norm(dim=-1)
         t_true = batch.T_ctx_tgt_gt[:, m, :3, 3].to(t_pred).norm(dim=-1)
         # The synthetic sequences pause for a frame: without true motion there is no scale (and
         # no parallax for a matcher either), so such a sample gets zero columns.
         moving = t_true > MIN_TRANSLATION_M
-        scale = t_pred / t_true.clamp_min(MIN_TRANSLATION_M)
+        if self.scale_from == "teacher":
+            scale = self._teacher_scale(image, batch.depth_gt.to(image.device))
+        else:
+            scale = t_pred / t_true.clamp_min(MIN_TRANSLATION_M)
         oracle = oracle_volume(batch.depth_gt.to(volume.device), scale, self.model.bins, volume.shape[-2:])
         return image, (oracle * moving[:, None, None, None].to(oracle)).to(volume.dtype)
 
@@ -147,13 +175,13 @@ def supervised_objective(compute_objective, weight: float):
     return objective
 
 
-def _evaluate(checkpoint: Path, device: torch.device) -> tuple[int, dict]:
+def _evaluate(checkpoint: Path, device: torch.device, scale_from: str = "pose") -> tuple[int, dict]:
     """The checkpoint's step, and every output's AbsRel / δ<1.25 with the depth network's volume
     swapped as each mode says (one load, the hooks' mode switched); for the oracle also where its
     one-hots fell: the fraction of the test columns at the first and at the last bin (depths the
     bins do not reach)."""
     loaded = load_model(checkpoint, device)
-    hooks = OracleHooks(loaded.model)
+    hooks = OracleHooks(loaded.model, scale_from=scale_from)
     counts = torch.zeros(loaded.model.num_bins, dtype=torch.float64)
 
     def count(_module, args):
@@ -183,8 +211,19 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--out", type=Path, default=None, help="JSON record")
     parser.add_argument("--eval-only", action="store_true", help="evaluate RUN_DIR's last checkpoint only")
-    parser.add_argument("--supervised-weight", type=float, default=0.0,
-                        help="add this × a scale-invariant log-depth loss of the decoded depths against the truth")
+    parser.add_argument(
+        "--scale-from",
+        choices=SCALES_FROM,
+        default="pose",
+        help="the oracle's scale: the pose's (true depth × predicted / true translation) "
+        "or the teacher depth's (× its median over the true median, the bins' scale)",
+    )
+    parser.add_argument(
+        "--supervised-weight",
+        type=float,
+        default=0.0,
+        help="add this × a scale-invariant log-depth loss of the decoded depths against the truth",
+    )
     args = parser.parse_args(argv)
 
     cfg = load_config(args.config, args.overrides)
@@ -196,7 +235,7 @@ def main(argv: list[str] | None = None) -> dict:
 
         def build_with_oracle(model_cfg):
             model = build(model_cfg)
-            OracleHooks(model, "oracle")
+            OracleHooks(model, "oracle", args.scale_from)
             return model
 
         objective = trainer_module.compute_objective
@@ -208,19 +247,23 @@ def main(argv: list[str] | None = None) -> dict:
         finally:
             trainer_module.build_model, trainer_module.compute_objective = build, objective
     checkpoint = args.run_dir / "checkpoints" / "last.pt"
-    step, evaluation = _evaluate(checkpoint, device)
+    step, evaluation = _evaluate(checkpoint, device, args.scale_from)
     record = {
         "benchmark": "oracle_volume_run", "command": ["python", "benchmarks/oracle_volume_run.py", *(argv or sys.argv[1:])],
-        "step": step, "supervised_weight": args.supervised_weight,
+        "step": step, "supervised_weight": args.supervised_weight, "scale_from": args.scale_from,
         "evaluation": evaluation,
         "config": config_to_dict(cfg),
     }  # fmt: skip
     oracle = record["evaluation"]["oracle"]
-    print(f"oracle columns at the first bin {oracle['oracle_first_bin_share']:.1%}, "
-          f"at the last {oracle['oracle_last_bin_share']:.1%}")
+    print(
+        f"oracle columns at the first bin {oracle['oracle_first_bin_share']:.1%}, "
+        f"at the last {oracle['oracle_last_bin_share']:.1%}"
+    )
     for mode, metrics in record["evaluation"].items():
-        print(f"volume {mode:8s} decoded {metrics['decoded_s0']['abs_rel']:.3f} / {metrics['decoded_s0']['a1']:.3f}"
-              f"  teacher {metrics['teacher']['abs_rel']:.3f} / {metrics['teacher']['a1']:.3f}")
+        print(
+            f"volume {mode:8s} decoded {metrics['decoded_s0']['abs_rel']:.3f} / {metrics['decoded_s0']['a1']:.3f}"
+            f"  teacher {metrics['teacher']['abs_rel']:.3f} / {metrics['teacher']['a1']:.3f}"
+        )
     if args.out is not None:
         write_json(args.out, record)
     return record

@@ -524,7 +524,7 @@ def test_scale_invariant_log_loss_is_blind_to_scale_only() -> None:
 
 def test_oracle_volume_run_trains_and_evaluates_tiny_on_cpu(tmp_path: Path, capsys) -> None:
     argv = ["--config", str(BENCHMARKS.parent / "configs" / "tiny.yaml"), "--run-dir", str(tmp_path / "run"),
-            "--supervised-weight", "1.0", "--set", "train.max_steps=2", "--set", "data.synthetic.frames_per_sequence=5",
+            "--supervised-weight", "1.0", "--scale-from", "teacher", "--set", "train.max_steps=2", "--set", "data.synthetic.frames_per_sequence=5",
             "--set", "data.synthetic.num_boxes=2", "--set", "data.synthetic.val_seeds=[7]",
             "--out", str(tmp_path / "oracle.json")]  # fmt: skip
     oracle = load_script("oracle_volume_run")
@@ -538,7 +538,7 @@ def test_oracle_volume_run_trains_and_evaluates_tiny_on_cpu(tmp_path: Path, caps
     record = oracle.main(argv)
     assert swaps[:2] == ["oracle", "oracle"]  # the two training steps ran on the oracle volume
     assert record["step"] == 2 and set(record["evaluation"]) == {"oracle", "uniform", "matcher"}
-    assert record["supervised_weight"] == 1.0
+    assert record["supervised_weight"] == 1.0 and record["scale_from"] == "teacher"
     shares = record["evaluation"]["oracle"]
     assert 0.0 <= shares["oracle_first_bin_share"] + shares["oracle_last_bin_share"] <= 1.0
     assert json.loads((tmp_path / "oracle.json").read_text())["evaluation"]["oracle"]["decoded_s0"]["abs_rel"] > 0
