@@ -24,11 +24,13 @@ MAX_CHANNELS = 512  # register tiles (BLOCK_D, C) and (H, C) per program
 MAX_BINS = 512  # the forward kernel keeps the per-head logits of all bins in registers
 MIN_DOT = 16  # tl.dot needs every dimension ≥ 16
 MERGE_TAPS_DEFAULT = False
-# ``fuse_dots`` is on only where it was timed faster: the fp32 last-layer backward (H100, commit
-# b0781a4, ``kernel_sweep_nvidia_h100.json``: 4.96 against 6.33 ms per layer at its 16-bin tile).
-# In bf16 it was level or slower (1.88 vs 1.89 ms; with ``dattn`` 2.44 vs 2.27), and the fp32
-# backward without ``dattn`` was timed only at 32-bin tiles, where it spills (30.8 ms).
-FUSE_DOTS_DEFAULT = frozenset({("bwd_dattn", torch.float32)})
+# ``fuse_dots`` is on only where it was timed faster: the fp32 backward at its 16-bin tiles, with
+# ``dattn`` (H100, commit b0781a4, ``kernel_sweep_nvidia_h100.json``: 4.96 against 6.33 ms per
+# layer) and without (H200, commit 3caf09a, ``kernel_sweep_nvidia_h200.json``: 2.76 against
+# 3.93 ms; at the old 32-bin tiles it spilled and took 30.8 ms). In bf16 it was level or slower
+# (H200: 1.89 vs 1.76 ms; with ``dattn`` 2.45 vs 2.25).
+FUSE_DOTS_DEFAULT = frozenset({("bwd", torch.float32), ("bwd_dattn", torch.float32)})
+FUSE_DOTS_MAX_TILE = 2048  # BLOCK_D × BLOCK_C elements up to which the default fuses
 
 
 @dataclass(frozen=True)
@@ -102,7 +104,9 @@ def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = to
     num_stages = int(OVERRIDES.get("num_stages") or 1)
     precision = str(OVERRIDES.get("precision") or ("ieee" if storage == torch.float32 else "tf32"))
     merge_taps = bool(OVERRIDES.get("merge_taps", MERGE_TAPS_DEFAULT))
-    fuse_dots = bool(OVERRIDES.get("fuse_dots", (kernel, storage) in FUSE_DOTS_DEFAULT))
+    # A fused tile holds twice the products; beyond the timed 16 × 128 it spills (see above).
+    fuse_default = (kernel, storage) in FUSE_DOTS_DEFAULT and block_d * block_c <= FUSE_DOTS_MAX_TILE
+    fuse_dots = bool(OVERRIDES.get("fuse_dots", fuse_default))
     return LaunchConfig(
         block_d, block_c, block_h, num_dblk, num_warps, num_stages, precision, merge_taps, fuse_dots
     )

@@ -195,11 +195,13 @@ def test_merged_scatter_matches_reference(monkeypatch):
     assert_matches(got, want, TOL["fp32"], "merged scatter fp32")
 
 
+@pytest.mark.parametrize("fuse", [1, 0], ids=["fused", "unfused"])
 @pytest.mark.parametrize("kind", ["source", "volume"])
-def test_fused_dots_match_reference(kind, monkeypatch):
-    """The backward with its paired products fused (``fuse_dots``): odd sizes, C and H padded,
-    several bin tiles, gradients of all three outputs (so the ``dattn`` sweep runs too)."""
-    monkeypatch.setitem(launch.OVERRIDES, "fuse_dots", 1)
+def test_fused_dots_match_reference(kind, fuse, monkeypatch):
+    """The backward with its paired products fused (``fuse_dots``, the fp32 default) and not (the
+    bf16 default, run here in fp32): odd sizes, C and H padded, several bin tiles, gradients of
+    all three outputs (so the ``dattn`` sweep runs too)."""
+    monkeypatch.setitem(launch.OVERRIDES, "fuse_dots", fuse)
     monkeypatch.setitem(launch.OVERRIDES, "block_d_bwd", 16)
     g = torch.Generator().manual_seed(12)
     B, C, heads, D, h, w = 2, 24, 3, 37, 3, 5
@@ -213,16 +215,22 @@ def test_fused_dots_match_reference(kind, monkeypatch):
     weights = upstream(B, h * w, C, D, g)
     got = run_layer("triton", t, source, params, weights)
     want = run_layer("torch", t, source, params, weights)
-    assert_matches(got, want, TOL["fp32"], f"fused dots, {kind}, fp32")
+    assert_matches(got, want, TOL["fp32"], f"fuse_dots={fuse}, {kind}, fp32")
 
 
-def test_fused_dots_default_only_for_the_fp32_last_layer_backward(monkeypatch):
-    """``fuse_dots`` is a default only where it was timed faster (``launch.FUSE_DOTS_DEFAULT``);
-    an override still decides."""
+def test_fused_dots_default_only_for_the_fp32_backward_at_small_tiles(monkeypatch):
+    """``fuse_dots`` is a default only where it was timed faster (``launch.FUSE_DOTS_DEFAULT``:
+    the fp32 backward at 16 × 128 tiles), not at the larger tiles where it spills; an override
+    still decides."""
     on = {(k, dt) for k in ("fwd", "bwd", "bwd_dattn") for dt in (torch.float32, torch.bfloat16)
           if launch.launch_config(k, 128, 128, 8, dt).fuse_dots}  # fmt: skip
-    assert on == {("bwd_dattn", torch.float32)}
+    assert on == {("bwd", torch.float32), ("bwd_dattn", torch.float32)}
+    assert launch.launch_config("bwd", 128, 64, 8).fuse_dots  # 32 × 64: the same tile size
+    assert not launch.launch_config("bwd", 128, 512, 8).fuse_dots  # 16 × 512: four times larger
+    monkeypatch.setitem(launch.OVERRIDES, "block_d_bwd", 32)
+    assert not launch.launch_config("bwd", 128, 128, 8).fuse_dots
     monkeypatch.setitem(launch.OVERRIDES, "fuse_dots", 0)
+    monkeypatch.delitem(launch.OVERRIDES, "block_d_bwd")
     assert not launch.launch_config("bwd_dattn", 128, 128, 8, torch.float32).fuse_dots
 
 
