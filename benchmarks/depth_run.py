@@ -35,11 +35,13 @@ for _path in (str(REPO), str(BENCH)):
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from bench_reference import environment  # noqa: E402
+from probe_geometry import geometry_fit  # noqa: E402
 from probe_volume_use import volume_use  # noqa: E402
 from torch.utils.data import DataLoader, Subset  # noqa: E402
 from train_curve import summarise  # noqa: E402
 
 from depthformer.config import Config, EvalConfig, config_to_dict, load_config  # noqa: E402
+from depthformer.data.batch import collate_frames  # noqa: E402
 from depthformer.demo import write_depth_images  # noqa: E402
 from depthformer.errors import DepthFormerError  # noqa: E402
 from depthformer.evaluation.evaluate import (  # noqa: E402
@@ -155,6 +157,8 @@ class Evaluation:
         seconds: wall time of evaluation and panels, seconds.
         volume_use: the decoded depth with the cost volume as computed, zeroed, uniform and another
             frame's (``probe_volume_use.volume_use``): whether the multi-frame network uses it.
+        geometry: on synthetic data, how much of the true parallax the predicted depth and pose
+            explain (``probe_geometry.geometry_fit``); None without true depth and poses.
     """
 
     result: EvaluationResult
@@ -162,6 +166,7 @@ class Evaluation:
     images: list[Path]
     seconds: float
     volume_use: dict[str, Any]
+    geometry: dict[str, Any] | None = None
 
 
 def evaluate_run(
@@ -188,10 +193,14 @@ def evaluate_run(
     dataset = evaluation_dataset(loaded.config, split, data_root, gt_path, split_file)
     batches = DataLoader(dataset, batch_size=loaded.config.train.batch_size, collate_fn=collate_evaluation)
     volume = volume_use(loaded.model, batches, EvalConfig(**report["protocol"]), device)
+    geometry = None
+    if split == "synthetic":  # true depth and poses
+        frames = DataLoader(dataset, batch_size=loaded.config.train.batch_size, collate_fn=collate_frames)
+        geometry = geometry_fit(loaded.model, frames, device)
     picked = np.unique(np.linspace(0, len(dataset) - 1, num=min(images, len(dataset))).round().astype(int))
     loader = DataLoader(Subset(dataset, picked.tolist()), batch_size=1, collate_fn=collate_evaluation)
     paths = write_depth_images(loaded.model, loader, image_dir, device, images, PANEL_OUTPUTS) if images else []
-    return Evaluation(result, report, paths, time.perf_counter() - start, volume)
+    return Evaluation(result, report, paths, time.perf_counter() - start, volume, geometry)
 
 
 def model_sizes(cfg: Config) -> dict[str, Any]:
@@ -256,6 +265,7 @@ def build_record(
         "evaluation": report,
         "table": evaluation.result.table(),
         "volume_use": evaluation.volume_use,
+        "geometry": evaluation.geometry,
         "images": [os.path.relpath(p, args.out) for p in evaluation.images],  # relative to the record's folder
         "config": config_to_dict(cfg),
     }
@@ -303,6 +313,9 @@ def write_and_print(record: dict[str, Any], out: Path, headline: str) -> Path:
     use = record["volume_use"]["decoded"]
     print("decoded AbsRel with the cost volume " + ", ".join(f"{k} {v['abs_rel']:.3f}" for k, v in use.items())
           + " (equal values: the depth network does not use its volume)")
+    if record.get("geometry"):
+        print(f"parallax explained by the predicted depth and pose: {record['geometry']['parallax_explained']}"
+              " (1: as the true geometry; <= 0: no better than a camera that only turns)")
     print()
     print(record["table"])
     return path

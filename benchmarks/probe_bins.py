@@ -6,7 +6,11 @@ high-response depths, the confident fraction, and the histogram of the cost volu
 bin. Where the frames carry ground truth (synthetic data) it also prints the scale against
 the truth, per frame: predicted over true translation (the first context), and the teacher's
 median depth over the true median (pixels with 0 < depth < 80 m), and the quantiles of the
-true depth beside the teacher's. From scratch the
+true depth beside the teacher's. It also asks the photometric error itself which depth scale
+fits the predicted pose: the per-frame factor ``k`` (a log grid over ¼…4) that minimises the
+error of warping the contexts with the teacher depth × ``k`` (no auto-masking, over the pixels
+seen at every ``k``); ``k ≈ 1`` means the teacher and the pose agree in scale, whatever the truth's.
+From scratch the
 self-supervised scale is arbitrary: when the scene occupies only the first few fixed bins, no
 cost volume can resolve depth (``tiny_cpu_volume_mask_fast.json``).
 
@@ -21,6 +25,7 @@ import torch
 
 from depthformer.data.batch import collate_frames
 from depthformer.data.factory import build_dataset
+from depthformer.losses.photometric import reprojection_losses
 from depthformer.models.factory import build_model
 from depthformer.training.checkpoint import load_checkpoint
 
@@ -55,6 +60,32 @@ def _scale_against_truth(samples, out) -> dict:
     }
 
 
+SCALE_GRID = [2.0 ** (e / 4) for e in range(-8, 9)]  # ¼ … 4
+
+
+def _photometric_scale(batch, out) -> dict:
+    """Per frame, the factor ``k`` of :data:`SCALE_GRID` whose teacher depth × ``k`` warps the
+    contexts with the predicted pose at the lowest photometric error (pixels seen at every ``k``)."""
+    teacher = out.teacher_depths[0]
+    losses, seen = [], None
+    for k in SCALE_GRID:
+        result = reprojection_losses(
+            batch.target_photo, batch.contexts_photo, teacher * k, batch.K, out.T_ctx_tgt, automask=False
+        )
+        losses.append(result.loss)
+        seen = result.mask if seen is None else seen & result.mask
+    weight = seen.float()
+    per_frame = torch.stack([(loss * weight).sum(dim=(1, 2, 3)) for loss in losses])  # (K, B)
+    per_frame = per_frame / weight.sum(dim=(1, 2, 3)).clamp_min(1.0)
+    best = per_frame.argmin(dim=0)
+    return {
+        "photometric_best_teacher_scale": [round(SCALE_GRID[int(i)], 3) for i in best],
+        "photometric_error_by_scale": {
+            round(k, 3): round(float(e), 5) for k, e in zip(SCALE_GRID, per_frame.mean(dim=1))
+        },
+    }
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoint")
@@ -86,6 +117,8 @@ def main(argv: list[str] | None = None) -> dict:
         "argmax_bin_counts": torch.bincount(peak.flatten(), minlength=len(bins)).tolist(),
         **_scale_against_truth(samples, out),
     }
+    with torch.no_grad():
+        report.update(_photometric_scale(batch, out))
     for key, value in report.items():
         print(f"{key}: {value}")
     return report

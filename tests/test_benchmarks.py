@@ -230,6 +230,7 @@ def test_synthetic_depth_tiny_on_cpu_writes_the_record(tmp_path: Path, capsys) -
     assert record["data"]["train_samples"] == 1 and record["evaluation"]["num_images"] == 2
     assert record["evaluation"]["protocol"]["garg_crop"] is False  # the synthetic preset
     assert len([p for p in cache.iterdir() if p.is_dir()]) == 2  # one entry per seed, shared by later runs
+    assert set(record["geometry"]["parallax_explained"]) == {"teacher", "decoded"}
 
     summarise = load_script("summarise_depth")
     table = summarise.main([str(out), "--outputs", "decoded_s0", "teacher", "--markdown", str(tmp_path / "t.md")])
@@ -499,6 +500,42 @@ def test_probe_volume_use_tells_an_ignored_volume_from_a_used_one(tmp_path: Path
     assert used["decoded"]["zero"]["abs_rel"] != used["decoded"]["as_computed"]["abs_rel"]
     assert json.loads((tmp_path / "g0.0.json").read_text())["step"] == 3
     assert "volume zero" in capsys.readouterr().out
+
+
+def test_probe_geometry_scores_the_truth_one_and_a_turning_camera_zero() -> None:
+    from types import SimpleNamespace
+
+    from depthformer.config import load_config
+    from depthformer.data.batch import collate_frames
+    from depthformer.data.factory import build_dataset
+
+    probe = load_script("probe_geometry")
+    cfg = load_config(BENCHMARKS.parent / "configs" / "tiny.yaml",
+                      ["data.synthetic.frames_per_sequence=5", "data.synthetic.num_boxes=2"])  # fmt: skip
+    batch = collate_frames([build_dataset(cfg.data, "train")[i] for i in (1, 2)])
+
+    class Fake(torch.nn.Module):
+        """Returns the true geometry, or a camera that only turns (depth far, no translation)."""
+
+        def __init__(self, truth: bool) -> None:
+            super().__init__()
+            self.truth = truth
+
+        def forward(self, b):
+            gt = b.depth_gt
+            depth = torch.where(gt > 0, gt, torch.full_like(gt, probe.FAR_M)) if self.truth else gt * 0 + probe.FAR_M
+            T = b.T_ctx_tgt_gt.clone()
+            if not self.truth:
+                T[..., :3, 3] = T[..., :3, 3] * 1e-3  # same direction, a thousandth of the length
+            return SimpleNamespace(teacher_depths=[depth], depths=[depth], T_ctx_tgt=T)
+
+    good = probe.geometry_fit(Fake(True), [batch], torch.device("cpu"))
+    bad = probe.geometry_fit(Fake(False), [batch], torch.device("cpu"))
+    assert good["parallax_explained"]["teacher"] == pytest.approx(1.0, abs=1e-3)
+    assert abs(bad["parallax_explained"]["decoded"]) < 0.05
+    assert good["photometric_error"]["truth"] < good["photometric_error"]["rotation_only"]
+    assert good["translation_cosine_mean"] == pytest.approx(1.0) and good["translation_ratio_median"] == pytest.approx(1.0)
+    assert bad["translation_ratio_median"] == pytest.approx(1e-3, rel=1e-3)
 
 
 def test_oracle_volume_is_one_hot_at_the_scaled_true_depth() -> None:

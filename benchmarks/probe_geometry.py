@@ -1,0 +1,132 @@
+"""Did the self-supervised geometry learn? (issue 7 diagnosis; synthetic data, which has the truth)
+
+A cost volume can only find depth along epipolar lines drawn with the predicted pose, and the
+photometric objective only teaches depth where predicted depth and pose explain the motion
+between frames. This probe asks the objective itself how much of that motion a checkpoint
+explains: on the synthetic test frames it warps the context frames into the target with
+
+* ``truth``: the true depth and pose;
+* ``rotation_only``: the true rotation, no translation (depth at infinity) — what is left for
+  depth to explain is the parallax of the translation;
+* ``teacher`` / ``decoded``: the checkpoint's single-frame and multi-frame depth with its
+  predicted poses,
+
+and reports the mean photometric error of each (DESIGN §3's ``L_p``, minimum over the contexts,
+no auto-masking, over the pixels some context sees), the share of the parallax explained,
+``(rotation_only − teacher) / (rotation_only − truth)`` (1: as good as the truth; ≤ 0: no better
+than a camera that only turns), and the predicted translation against the true one (cosine of
+the directions, median ratio of the lengths) for samples whose camera moved.
+
+    python benchmarks/probe_geometry.py RUN_DIR/checkpoints/last.pt [--out probe.json] [--device cuda]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader
+
+BENCH = Path(__file__).resolve().parent
+if str(BENCH.parent) not in sys.path:
+    sys.path.insert(0, str(BENCH.parent))
+
+from depthformer.data.batch import FrameBatch, collate_frames  # noqa: E402
+from depthformer.evaluation.evaluate import evaluation_dataset  # noqa: E402
+from depthformer.evaluation.loading import load_model  # noqa: E402
+from depthformer.losses.photometric import reprojection_losses  # noqa: E402
+from depthformer.viz.files import write_json  # noqa: E402
+
+FAR_M = 1e4  # the rotation-only warp's depth
+MOVING_M = 1e-3  # true translations below this are a pause of the synthetic camera
+WARPS = ("truth", "rotation_only", "teacher", "decoded")
+
+
+def _warp_errors(batch: FrameBatch, teacher: torch.Tensor, decoded: torch.Tensor, T_pred: torch.Tensor):
+    """Per warp of :data:`WARPS`, the (sum, count) of the photometric error over seen pixels."""
+    gt = batch.depth_gt
+    truth = torch.where(gt > 0, gt, torch.full_like(gt, FAR_M))  # unknown (sky): far
+    warps = {
+        "truth": (truth, batch.T_ctx_tgt_gt),
+        "rotation_only": (torch.full_like(gt, FAR_M), batch.T_ctx_tgt_gt),
+        "teacher": (teacher, T_pred),
+        "decoded": (decoded, T_pred),
+    }
+    sums = {}
+    for name, (depth, T) in warps.items():
+        r = reprojection_losses(batch.target_photo, batch.contexts_photo, depth, batch.K, T, automask=False)
+        sums[name] = ((r.loss * r.mask).sum(), r.mask.sum())
+    return sums
+
+
+def geometry_fit(model, loader, device: torch.device) -> dict:
+    """The probe over ``loader``'s batches (:class:`FrameBatch` with ``depth_gt`` and
+    ``T_ctx_tgt_gt``); returns the JSON-ready report described in the module docstring."""
+    totals = {name: [0.0, 0.0] for name in WARPS}
+    cosines, ratios = [], []
+    model.eval()
+    with torch.no_grad():
+        for batch in loader:
+            if batch.depth_gt is None or batch.T_ctx_tgt_gt is None:
+                raise ValueError(
+                    "probe_geometry: the test frames carry no true depth and poses (synthetic data only)"
+                )
+            batch = batch.to(device)
+            out = model(batch)
+            T_pred = out.T_ctx_tgt.float()
+            for name, (s, n) in _warp_errors(
+                batch, out.teacher_depths[0].float(), out.depths[0].float(), T_pred
+            ).items():
+                totals[name][0] += float(s)
+                totals[name][1] += float(n)
+            t_pred, t_true = T_pred[..., :3, 3], batch.T_ctx_tgt_gt[..., :3, 3].float()
+            moving = t_true.norm(dim=-1) > MOVING_M
+            cosines.append(F.cosine_similarity(t_pred, t_true, dim=-1)[moving])
+            ratios.append((t_pred.norm(dim=-1) / t_true.norm(dim=-1).clamp_min(MOVING_M))[moving])
+    error = {name: s / max(n, 1.0) for name, (s, n) in totals.items()}
+    parallax = error["rotation_only"] - error["truth"]
+
+    def explained(name: str) -> float:
+        return (error["rotation_only"] - error[name]) / parallax if parallax > 0 else float("nan")
+
+    cosine, ratio = torch.cat(cosines), torch.cat(ratios)
+    return {
+        "photometric_error": {k: round(v, 5) for k, v in error.items()},
+        "parallax_explained": {
+            "teacher": round(explained("teacher"), 3),
+            "decoded": round(explained("decoded"), 3),
+        },
+        "translation_cosine_mean": round(float(cosine.mean()), 3) if cosine.numel() else None,
+        "translation_ratio_median": round(float(ratio.median()), 5) if ratio.numel() else None,
+        "moving_pairs": int(cosine.numel()),
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("checkpoint", type=Path)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--out", type=Path, default=None, help="JSON record")
+    args = parser.parse_args(argv)
+    device = torch.device(args.device)
+    loaded = load_model(args.checkpoint, device)
+    dataset = evaluation_dataset(loaded.config, "synthetic", None)
+    loader = DataLoader(dataset, batch_size=args.batch_size, collate_fn=collate_frames)  # keeps depth_gt
+    report = {"benchmark": "probe_geometry", "checkpoint": str(args.checkpoint), "step": loaded.step,
+              **geometry_fit(loaded.model, loader, device)}  # fmt: skip
+    e, x = report["photometric_error"], report["parallax_explained"]
+    print(f"step {loaded.step}: photometric error truth {e['truth']:.4f}, rotation only {e['rotation_only']:.4f}, "
+          f"teacher {e['teacher']:.4f}, decoded {e['decoded']:.4f}; parallax explained teacher {x['teacher']:.2f}, "
+          f"decoded {x['decoded']:.2f}; translation cos {report['translation_cosine_mean']}, "
+          f"length ratio {report['translation_ratio_median']}")  # fmt: skip
+    if args.out is not None:
+        write_json(args.out, report)
+    return report
+
+
+if __name__ == "__main__":
+    main()
