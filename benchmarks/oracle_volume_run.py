@@ -212,6 +212,12 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", type=Path, default=None, help="JSON record")
     parser.add_argument("--eval-only", action="store_true", help="evaluate RUN_DIR's last checkpoint only")
     parser.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        help="with --eval-only: evaluate this checkpoint instead of RUN_DIR's last",
+    )
+    parser.add_argument(
         "--scale-from",
         choices=SCALES_FROM,
         default="pose",
@@ -247,6 +253,10 @@ def main(argv: list[str] | None = None) -> dict:
         finally:
             trainer_module.build_model, trainer_module.compute_objective = build, objective
     checkpoint = args.run_dir / "checkpoints" / "last.pt"
+    if args.checkpoint is not None:
+        if not args.eval_only:
+            raise SystemExit("oracle_volume_run: --checkpoint goes with --eval-only")
+        checkpoint = args.checkpoint
     step, evaluation = _evaluate(checkpoint, device, args.scale_from)
     record = {
         "benchmark": "oracle_volume_run", "command": ["python", "benchmarks/oracle_volume_run.py", *(argv or sys.argv[1:])],
