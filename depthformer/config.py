@@ -121,6 +121,12 @@ class LossConfig:
     use_teacher_mask: bool = True
     # Apply the ratio test only where the matcher is confident (c ≥ λ_min); see LossWeights.
     teacher_mask_confident_only: bool = False
+    # Where each depth is warped: "full" (DESIGN §3, Monodepth2: upsampled to the image size) or
+    # "native" (each scale at its own size against area-downsampled images), whose coarse scales
+    # see a large motion as a few pixels. From scratch on the tiny fast-motion runs (flows of
+    # 13 px median, 46 px at the 90th percentile on a 192-px-wide image) the full-size loss left
+    # the pose at 0.2-1.6 % of the true translation (benchmarks/results/probe_geometry_tiny_cpu.json).
+    photometric_resolution: Literal["full", "native"] = "full"
 
 
 @dataclass(frozen=True)

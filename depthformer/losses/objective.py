@@ -37,10 +37,13 @@ import torch
 import torch.nn.functional as F
 
 from depthformer.data.batch import FrameBatch
+from depthformer.geometry.camera import resize_intrinsics
 from depthformer.losses.photometric import identity_reprojection_error, reprojection_losses, upsample_depth
 from depthformer.losses.smoothness import edge_aware_smoothness
 from depthformer.losses.teacher import l1_to_teacher, unreliable_matching_mask
 from depthformer.models.outputs import DepthFormerOutput
+
+PHOTOMETRIC_RESOLUTIONS = ("full", "native")
 
 
 @dataclass(frozen=True)
@@ -64,6 +67,10 @@ class LossWeights:
             (``c ≥ λ_min``), where a disagreement means matching is confidently wrong (moving
             objects, ManyDepth's intent); unconfident pixels stay photometric. From scratch the
             plain test sends most pixels to the teacher for a long time (issue 7).
+        photometric_resolution: ``"full"`` (DESIGN §3, Monodepth2): every depth is upsampled to
+            the image size H×W and warped there; ``"native"`` (Monodepth, SfMLearner): a depth
+            of h×w is warped at h×w against the images area-downsampled to it (intrinsics
+            scaled), so its coarse scales see motions of many full-resolution pixels as a few.
     """
 
     ssim_alpha: float = 0.85
@@ -76,8 +83,13 @@ class LossWeights:
     confidence_threshold: float = 0.1
     use_teacher_mask: bool = True
     teacher_mask_confident_only: bool = False
+    photometric_resolution: str = "full"
 
     def __post_init__(self) -> None:
+        if self.photometric_resolution not in PHOTOMETRIC_RESOLUTIONS:
+            raise ValueError(
+                f"photometric_resolution: expected one of {PHOTOMETRIC_RESOLUTIONS}, got {self.photometric_resolution!r}"
+            )
         if not 0.0 <= self.ssim_alpha <= 1.0:
             raise ValueError(f"ssim_alpha: expected a value in [0, 1], got {self.ssim_alpha}")
         if self.teacher_ratio <= 1.0:
@@ -150,6 +162,21 @@ class _Views:
     T_ctx_tgt: torch.Tensor  # (B, N, 4, 4)
     identity_error: torch.Tensor | None  # (B, N, H, W), or None without auto-masking
 
+    def resized(self, size: tuple[int, int], weights: LossWeights, generator: torch.Generator | None) -> _Views:
+        """The same views at ``size`` (h, w): images area-downsampled, intrinsics scaled, the
+        identity error of auto-masking recomputed there."""
+        B, N, C, H, W = self.contexts_photo.shape
+        if (H, W) == tuple(size):
+            return self
+        target = F.interpolate(self.target_photo, size=size, mode="area")
+        contexts = F.interpolate(self.contexts_photo.reshape(B * N, C, H, W), size=size, mode="area")
+        contexts = contexts.reshape(B, N, C, *size)
+        identity = None
+        if self.identity_error is not None:
+            identity = identity_reprojection_error(target, contexts, weights.ssim_alpha, generator=generator)
+        K = resize_intrinsics(self.K, (H, W), tuple(size))
+        return _Views(target, contexts, K, self.T_ctx_tgt, identity)
+
 
 @dataclass
 class _DepthTerm:
@@ -175,9 +202,10 @@ def _depth_term(
 
     Args:
         depth: (B, 1, h, w) z-depth in metres, target view.
-        views: images, intrinsics and poses at H×W.
+        views: images, intrinsics and poses at H×W, or at h×w (native photometric resolution).
         weights: loss weights.
-        photo_mask: (B, 1, H, W) bool, extra restriction of the photometric term.
+        photo_mask: (B, 1, H, W) bool, extra restriction of the photometric term (area-reduced
+            to the views' size when they are smaller).
         teacher_depth: (B, 1, H, W) detached teacher depth for the L1 term, or None.
         teacher_mask: (B, 1, H, W) bool, pixels that get the L1 term.
     """
@@ -185,6 +213,9 @@ def _depth_term(
         views.target_photo, views.contexts_photo, depth, views.K, views.T_ctx_tgt,
         automask=weights.automask, alpha=weights.ssim_alpha, identity_error=views.identity_error,
     )
+    if photo_mask is not None and photo_mask.shape[-2:] != result.mask.shape[-2:]:
+        # Native resolution: a pixel of the coarse grid counts where most of its block does.
+        photo_mask = F.interpolate(photo_mask.float(), size=result.mask.shape[-2:], mode="area") >= 0.5
     photometric = result.masked_mean(photo_mask)
     smoothness = edge_aware_smoothness(depth, views.target_photo)
     if teacher_depth is None or teacher_mask is None:
@@ -262,22 +293,32 @@ def compute_objective(
         identity = identity_reprojection_error(
             batch.target_photo, batch.contexts_photo, weights.ssim_alpha, generator=generator
         )
-    views = _Views(batch.target_photo, batch.contexts_photo, batch.K, output.T_ctx_tgt, identity)
+    full = _Views(batch.target_photo, batch.contexts_photo, batch.K, output.T_ctx_tgt, identity)
+    resized: dict[tuple[int, int], _Views] = {}
+
+    def views_for(depth: torch.Tensor) -> _Views:
+        if weights.photometric_resolution == "full":
+            return full
+        key = tuple(depth.shape[-2:])
+        if key not in resized:
+            resized[key] = full.resized(key, weights, generator)
+        return resized[key]
+
     unreliable, matchable, confident, confident_low = _matching_masks(output, batch, weights, size)
     reliable = ~unreliable
 
     def student(depth: torch.Tensor) -> _DepthTerm:
         teacher = _teacher_for(depth, output.teacher_depths, size)
-        return _depth_term(depth, views, weights, reliable, teacher, unreliable)
+        return _depth_term(depth, views_for(depth), weights, reliable, teacher, unreliable)
 
     # D̂_H and D̂_C are the matcher's own outputs: they learn from the photometric loss wherever
     # matching is confident (D̂_H) or possible at all (D̂_C: a valid candidate, and not a
     # matching-augmented sample, whose cost volume is meaningless by construction). Teacher-masking them would starve the
     # matcher, since at initialisation D̂_H disagrees with the teacher nearly everywhere.
-    high = _depth_term(output.high_response_depth, views, weights, confident)
-    ctx = _depth_term(output.context_depth, views, weights, matchable)
+    high = _depth_term(output.high_response_depth, views_for(output.high_response_depth), weights, confident)
+    ctx = _depth_term(output.context_depth, views_for(output.context_depth), weights, matchable)
     multi = [student(depth) for depth in output.depths]
-    teach = [_depth_term(depth, views, weights) for depth in output.teacher_depths]
+    teach = [_depth_term(depth, views_for(depth), weights) for depth in output.teacher_depths]
     return _combine(high, ctx, multi, teach, weights, unreliable.float().mean(), confident_low.float().mean())
 
 

@@ -179,3 +179,31 @@ def test_as_floats_and_shape_errors(batch: FrameBatch) -> None:
         compute_objective(replace(output, T_ctx_tgt=output.T_ctx_tgt[:, :1]), batch)
     with pytest.raises(ValueError, match="ssim_alpha"):
         LossWeights(ssim_alpha=1.5)
+
+
+def test_native_photometric_resolution_warps_each_scale_at_its_size(batch: FrameBatch) -> None:
+    """``photometric_resolution="native"``: the full-size scale is unchanged, a coarse scale is
+    warped against area-downsampled images with scaled intrinsics (so the true geometry fits
+    there far better than a camera that only turns), and gradients still reach every depth."""
+    output = _output(batch)
+    full = compute_objective(output, batch, LossWeights(automask=False))
+    native = compute_objective(output, batch, LossWeights(automask=False, photometric_resolution="native"))
+    assert torch.allclose(native.multi_scale[0], full.multi_scale[0])
+    assert not torch.allclose(native.multi_scale[3], full.multi_scale[3])
+    native.total.backward()
+    assert all(d.grad is not None for d in [*output.depths, *output.teacher_depths, output.context_depth])
+
+    seq = generate_sequence(1, SyntheticSceneSpec(height=H, width=W, num_frames=5, static_frames=0))
+    size = (H // 4, W // 4)  # at 1/8 the parallax is below a pixel: true and turning warps tie
+    true_depth = torch.nn.functional.interpolate(
+        torch.from_numpy(seq.depths[[2, 3]]).float()[:, None], size=size, mode="area"
+    )
+
+    def coarse_error(depth: torch.Tensor) -> float:
+        geometry = replace(output, teacher_depths=[depth] * 4, T_ctx_tgt=batch.T_ctx_tgt_gt)
+        terms = compute_objective(geometry, batch, LossWeights(automask=False, photometric_resolution="native"))
+        return float(terms.teacher.detach())
+
+    assert coarse_error(true_depth) < 0.5 * coarse_error(torch.full_like(true_depth, 1e4))
+    with pytest.raises(ValueError, match="photometric_resolution"):
+        LossWeights(photometric_resolution="half")
