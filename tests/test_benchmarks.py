@@ -327,6 +327,9 @@ def test_probe_bins_reports_where_a_checkpoint_puts_its_depths(tmp_path: Path, c
     assert all(r > 0 for r in report["translation_over_truth"] + report["teacher_median_over_truth"])
     g05, g50, g95 = report["gt_q05_q50_q95_m"]
     assert 0 < g05 <= g50 <= g95 < 80
+    assert len(report["photometric_best_teacher_scale"]) == 2  # one scale factor per frame
+    assert set(report["photometric_best_teacher_scale"]) <= {round(k, 3) for k in load_script("probe_bins").SCALE_GRID}
+    assert len(report["photometric_error_by_scale"]) == len(load_script("probe_bins").SCALE_GRID)
 
 
 def test_oracle_cost_volume_ranks_the_bin_floor_above_matching(tmp_path: Path, capsys) -> None:
