@@ -123,9 +123,10 @@ class LossConfig:
     teacher_mask_confident_only: bool = False
     # Where each depth is warped: "full" (DESIGN §3, Monodepth2: upsampled to the image size) or
     # "native" (each scale at its own size against area-downsampled images), whose coarse scales
-    # see a large motion as a few pixels. From scratch on the tiny fast-motion runs (flows of
-    # 13 px median, 46 px at the 90th percentile on a 192-px-wide image) the full-size loss left
-    # the pose at 0.2-1.6 % of the true translation (benchmarks/results/probe_geometry_tiny_cpu.json).
+    # see a large motion as a few pixels. From scratch on the tiny fast-motion runs (2.1 / 6.5
+    # matching-grid pixels median / 90th percentile, about 4x that on the 64x192 image:
+    # benchmarks/results/synthetic_parallax_fast.json) the full-size loss left the pose at
+    # 0.2-4 % of the true translation (benchmarks/results/probe_geometry_tiny_cpu.json).
     photometric_resolution: Literal["full", "native"] = "full"
 
 
