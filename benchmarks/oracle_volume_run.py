@@ -36,8 +36,11 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 BENCH = Path(__file__).resolve().parent
-if str(BENCH.parent) not in sys.path:
-    sys.path.insert(0, str(BENCH.parent))
+for _path in (str(BENCH.parent), str(BENCH)):
+    if _path not in sys.path:
+        sys.path.insert(0, _path)
+
+from probe_geometry import MOVING_M as MIN_TRANSLATION_M  # noqa: E402  (the synthetic camera's pauses)
 
 from depthformer.config import config_to_dict, load_config  # noqa: E402
 from depthformer.data.batch import FrameBatch, collate_frames  # noqa: E402
@@ -48,7 +51,6 @@ from depthformer.models.depthformer import DepthFormer  # noqa: E402
 from depthformer.training import trainer as trainer_module  # noqa: E402
 from depthformer.viz.files import write_json  # noqa: E402
 
-MIN_TRANSLATION_M = 1e-3  # true translations below this are a pause of the synthetic camera
 SCALES_FROM = ("pose", "teacher")
 
 
