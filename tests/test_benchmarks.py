@@ -562,6 +562,50 @@ def test_scale_invariant_log_loss_is_blind_to_scale_only() -> None:
     assert oracle.scale_invariant_log_loss([wrong], gt) > 0.1
 
 
+def test_supervised_objective_adds_the_weighted_depth_loss_to_the_total() -> None:
+    from dataclasses import dataclass
+    from types import SimpleNamespace
+
+    oracle = load_script("oracle_volume_run")
+
+    @dataclass
+    class Terms:
+        total: torch.Tensor
+
+    gt = torch.tensor([[[[2.0, 3.0], [4.0, 8.0]]]])
+    wrong = torch.tensor([[[[2.0, 5.0], [8.0, 4.0]]]])
+    output, batch = SimpleNamespace(depths=[wrong]), SimpleNamespace(depth_gt=gt)
+    wrapped = oracle.supervised_objective(lambda o, b, w: Terms(torch.tensor(0.5)), 3.0)
+    expected = 0.5 + 3.0 * oracle.scale_invariant_log_loss([wrong], gt)
+    assert torch.allclose(wrapped(output, batch, None).total, expected) and expected > 0.8
+    with pytest.raises(RuntimeError, match="no true depth"):
+        wrapped(output, SimpleNamespace(depth_gt=None), None)
+
+
+def test_oracle_teacher_scale_is_the_teachers_median_over_the_truths() -> None:
+    from depthformer.config import load_config
+    from depthformer.data.batch import collate_frames
+    from depthformer.data.factory import build_dataset
+    from depthformer.models.factory import build_model
+
+    cfg = load_config(BENCHMARKS.parent / "configs" / "tiny.yaml",
+                      ["data.synthetic.frames_per_sequence=5", "data.synthetic.num_boxes=2"])  # fmt: skip
+    torch.manual_seed(0)
+    model = build_model(cfg.model).train()
+    hooks = load_script("oracle_volume_run").OracleHooks(model, "oracle", "teacher")
+    batch = collate_frames([build_dataset(cfg.data, "train")[i] for i in (0, 1)])
+    scale = hooks._teacher_scale(batch.target, batch.depth_gt)
+    assert model.teacher.training  # the extra forward ran in eval mode and left the mode as it was
+    with torch.no_grad():
+        teacher = model.teacher.eval()(batch.target)[0]
+    for n in range(2):
+        gt = batch.depth_gt[n]
+        want = teacher[n][gt > 0].median() / gt[gt > 0].median()  # same size here: no resampling
+        assert scale[n] == pytest.approx(float(want), rel=1e-5)
+    with pytest.raises(ValueError, match="scale_from"):
+        load_script("oracle_volume_run").OracleHooks(model, "oracle", "truth")
+
+
 def test_oracle_volume_run_trains_and_evaluates_tiny_on_cpu(tmp_path: Path, capsys) -> None:
     argv = ["--config", str(BENCHMARKS.parent / "configs" / "tiny.yaml"), "--run-dir", str(tmp_path / "run"),
             "--supervised-weight", "1.0", "--scale-from", "teacher", "--set", "train.max_steps=2", "--set", "data.synthetic.frames_per_sequence=5",
