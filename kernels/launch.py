@@ -30,7 +30,9 @@ MERGE_TAPS_DEFAULT = False
 # 3.93 ms; at the old 32-bin tiles it spilled and took 30.8 ms). In bf16 it was level or slower
 # (H200: 1.89 vs 1.76 ms; with ``dattn`` 2.45 vs 2.25).
 FUSE_DOTS_DEFAULT = frozenset({("bwd", torch.float32), ("bwd_dattn", torch.float32)})
-FUSE_DOTS_MAX_TILE = 2048  # BLOCK_D × BLOCK_C elements up to which the default fuses
+# BLOCK_D × BLOCK_C elements up to which the default fuses: the timed 16 × 128. Other tiles of the
+# same size (32 × 64 at C = 64) fuse by the same register count but were not timed.
+FUSE_DOTS_MAX_TILE = 2048
 
 
 @dataclass(frozen=True)
