@@ -31,7 +31,7 @@ MERGE_TAPS_DEFAULT = False
 # (H200: 1.89 vs 1.76 ms; with ``dattn`` 2.45 vs 2.25).
 FUSE_DOTS_DEFAULT = frozenset({("bwd", torch.float32), ("bwd_dattn", torch.float32)})
 # BLOCK_D × BLOCK_C elements up to which the default fuses: the timed 16 × 128. Other tiles of the
-# same size (32 × 64 at C = 64) fuse by the same register count but were not timed.
+# element count (32 × 64 at C = 64) fuse too but were neither timed nor compiled for registers.
 FUSE_DOTS_MAX_TILE = 2048
 
 
