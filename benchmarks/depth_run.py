@@ -81,6 +81,9 @@ def add_run_arguments(parser: argparse.ArgumentParser, config: Path, out: Path) 
     parser.add_argument("--images", type=int, default=4, help="depth panels to write (default 4)")
     parser.add_argument("--threads", type=int, default=4,
                         help="torch CPU threads of this process (concurrent runs share the cores; default 4)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from the run dir's last checkpoint (a run stopped by --max-minutes, a signal "
+                             "or a crash after training); the budget counts the steps already done")
     parser.add_argument("--matmul-precision", choices=("highest", "high"), default="high",
                         help="torch.set_float32_matmul_precision: 'high' allows TF32 on the GPU (default)")
 
@@ -135,12 +138,13 @@ class Training:
     run_dir: Path
 
 
-def train_for_budget(cfg: Config, run_dir: Path, device: torch.device) -> Training:
-    """Train with ``cfg`` (``train.max_steps``, ``train.max_minutes``) into ``run_dir``."""
+def train_for_budget(cfg: Config, run_dir: Path, device: torch.device, resume: bool = False) -> Training:
+    """Train with ``cfg`` (``train.max_steps``, ``train.max_minutes``) into ``run_dir``, from its
+    last checkpoint with ``resume`` (the trainer runs at least one more step)."""
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     start = time.perf_counter()
-    result = train(cfg, run_dir, device=str(device))
+    result = train(cfg, run_dir, device=str(device), resume="last" if resume else None)
     seconds = time.perf_counter() - start
     peak = torch.cuda.max_memory_allocated(device) / 2**30 if device.type == "cuda" else None
     return Training(result, seconds, peak, run_dir)
@@ -213,11 +217,20 @@ def model_sizes(cfg: Config) -> dict[str, Any]:
     }
 
 
+def _matmul_precision() -> str:
+    """torch's float32 matmul precision; recent torch refuses the global getter once the trainer's
+    legacy ``allow_tf32`` flag has been set beside it, so then the CUDA flag is read instead."""
+    try:
+        return torch.get_float32_matmul_precision()
+    except RuntimeError:
+        return f"cuda.matmul.allow_tf32={torch.backends.cuda.matmul.allow_tf32}"
+
+
 def model_summary(cfg: Config) -> dict[str, Any]:
     """:func:`model_sizes` plus how the run computed (backend, batch, precision)."""
     return {
         **model_sizes(cfg), "attention_backend": cfg.model.attention_backend, "batch_size": cfg.train.batch_size,
-        "precision": cfg.train.precision, "float32_matmul_precision": torch.get_float32_matmul_precision(),
+        "precision": cfg.train.precision, "float32_matmul_precision": _matmul_precision(),
     }
 
 

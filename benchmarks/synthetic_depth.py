@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any] | None:
               f"{prepare_seconds:.0f} s (cache: {cache or 'none'})")
         return None
     device = setup_device(args)
-    training = train_for_budget(cfg, args.run_dir or run_folder(args) / "run", device)
+    training = train_for_budget(cfg, args.run_dir or run_folder(args) / "run", device, args.resume)
     evaluation = evaluate_run(training.result.checkpoint, "synthetic", device, run_folder(args) / "depth",
                               args.images, eval_overrides(overrides))
     command = ["python", os.path.relpath(__file__, REPO), *(sys.argv[1:] if argv is None else argv)]
