@@ -239,6 +239,37 @@ def test_synthetic_depth_tiny_on_cpu_writes_the_record(tmp_path: Path, capsys) -
     assert (tmp_path / "t.md").read_text() == table
 
 
+def test_synthetic_depth_resume_continues_the_checkpoint(tmp_path: Path) -> None:
+    script = load_script("synthetic_depth")
+    frames = ["--set", "data.synthetic.train_seeds=[0]", "--set", "data.synthetic.val_seeds=[7]",
+              "--set", "data.synthetic.frames_per_sequence=3", "--images", "0"]
+    common = [*TINY_RUN, *frames, "--out", str(tmp_path / "out"), "--name", "tiny", "--cache", str(tmp_path / "c")]
+    script.main(common)
+    resumed = script.main([*common, "--steps", "3", "--resume"])
+    assert resumed["steps_done"] == 3 and resumed["evaluation"]["step"] == 3
+    from depthformer.errors import InputError
+
+    with pytest.raises(InputError, match="checkpoint not found"):
+        script.main([*common, "--name", "fresh", "--resume"])
+
+
+def test_model_summary_survives_the_legacy_tf32_flag(monkeypatch) -> None:
+    """The trainer sets ``torch.backends.cuda.matmul.allow_tf32``; torch then refuses the global
+    precision getter, which once lost a GPU run's record after its evaluation."""
+    depth_run = load_script("depth_run")
+    from depthformer.config import Config
+
+    precision = torch.get_float32_matmul_precision()
+    legacy = torch.backends.cuda.matmul.allow_tf32
+    try:
+        torch.backends.cuda.matmul.allow_tf32 = False
+        summary = depth_run.model_summary(Config())
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = legacy
+        torch.set_float32_matmul_precision(precision)
+    assert summary["float32_matmul_precision"] in {"highest", "high", "medium", "cuda.matmul.allow_tf32=False"}
+
+
 def test_synthetic_depth_refuses_shared_train_and_test_seeds(tmp_path: Path) -> None:
     from depthformer.errors import InputError
 
