@@ -179,7 +179,8 @@ def evaluate_run(
     split_file: Path | None = None,
 ) -> Evaluation:
     """``depthformer evaluate`` on the checkpoint, the volume-use probe, then ``images`` panels of
-    evenly spaced test frames.
+    evenly spaced test frames. The numbers are written to ``image_dir``'s parent as
+    ``evaluation.json`` before the panels, so that nothing measured is lost to a later failure.
 
     Args:
         checkpoint: the trained checkpoint.
@@ -201,6 +202,7 @@ def evaluate_run(
     if split == "synthetic":  # true depth and poses
         frames = DataLoader(dataset, batch_size=loaded.config.train.batch_size, collate_fn=collate_frames)
         geometry = geometry_fit(loaded.model, frames, device)
+    write_json(image_dir.parent / "evaluation.json", {**report, "volume_use": volume, "geometry": geometry})
     picked = np.unique(np.linspace(0, len(dataset) - 1, num=min(images, len(dataset))).round().astype(int))
     loader = DataLoader(Subset(dataset, picked.tolist()), batch_size=1, collate_fn=collate_evaluation)
     paths = write_depth_images(loaded.model, loader, image_dir, device, images, PANEL_OUTPUTS) if images else []

@@ -231,6 +231,8 @@ def test_synthetic_depth_tiny_on_cpu_writes_the_record(tmp_path: Path, capsys) -
     assert record["evaluation"]["protocol"]["garg_crop"] is False  # the synthetic preset
     assert len([p for p in cache.iterdir() if p.is_dir()]) == 2  # one entry per seed, shared by later runs
     assert set(record["geometry"]["parallax_explained"]) == {"teacher", "decoded"}
+    saved = json.loads((out / "tiny" / "evaluation.json").read_text())  # kept before the record is built
+    assert saved["geometry"] == record["geometry"] and saved["metrics"] == record["evaluation"]["metrics"]
 
     summarise = load_script("summarise_depth")
     table = summarise.main([str(out), "--outputs", "decoded_s0", "teacher", "--markdown", str(tmp_path / "t.md")])
