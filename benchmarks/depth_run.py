@@ -99,12 +99,15 @@ def check_run_arguments(parser: argparse.ArgumentParser, args: argparse.Namespac
 
 
 def run_config(args: argparse.Namespace, script_overrides: Sequence[str]) -> tuple[Config, list[str]]:
-    """The config of the run: ``--config``, then the budget and the script's settings, then ``--set``.
+    """The config of the run: ``--config``, then the budget (with ``train.tf32`` as
+    ``--matmul-precision`` says) and the script's settings, then ``--set``.
 
     Returns:
         The resolved config and the overrides applied on top of the file, in order.
     """
-    budget = [f"train.max_steps={args.steps}", f"train.epochs={UNLIMITED_EPOCHS}", f"data.num_workers={args.workers}"]
+    budget = [f"train.max_steps={args.steps}", f"train.epochs={UNLIMITED_EPOCHS}", f"data.num_workers={args.workers}",
+              # the trainer sets cuBLAS's TF32 switch from train.tf32: keep it to --matmul-precision
+              f"train.tf32={str(args.matmul_precision == 'high').lower()}"]
     if args.max_minutes is not None:
         budget.append(f"train.max_minutes={args.max_minutes:f}")  # YAML reads '1e-06' as a string
     overrides = [*budget, *script_overrides, *args.overrides]

@@ -206,6 +206,7 @@ def check_depth_record(record: dict, returned: dict, out: Path, benchmark: str, 
     assert record["versions"]["torch"] == torch.__version__ and "triton" in record["versions"]
     assert record["steps_requested"] == record["steps_done"] == 2 and record["stopped_early"] is False
     assert "train.max_steps=2" in record["overrides"] and "train.batch_size=1" in record["overrides"]
+    assert record["config"]["train"]["tf32"] is True  # --matmul-precision high reaches the trainer's switch
     assert record["model"]["num_bins"] == 16 and record["model"]["height"] == 64  # the tiny config's sizes
     assert record["paper_model"]["num_bins"] == 128 and record["parameters"]["total"] > 0
     assert set(record["wall_seconds"]) == {"prepare", "train", "evaluate", "total"}
