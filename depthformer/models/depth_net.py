@@ -36,6 +36,8 @@ VOLUME_SCALES = ("probability", "bins")
 
 # Decoder channels at level i (resolution H / 2**i), i = 0 … 4.
 DECODER_CHANNELS = (32, 32, 64, 128, 256)
+# Smallest image side: the 1/32 features must be at least 2 pixels for the decoder's reflection padding.
+MIN_SIZE = 64
 
 
 def _conv_block(in_channels: int, out_channels: int) -> nn.Sequential:
@@ -170,9 +172,11 @@ class DepthNet(nn.Module):
         self.decoder = DepthDecoder(self.encoder.num_ch_enc, num_scales, min_depth, max_depth)
 
     def _check_inputs(self, image: torch.Tensor, cost_volume: torch.Tensor | None) -> None:
-        if image.dim() != 4 or image.shape[1] != 3 or image.shape[2] % 32 or image.shape[3] % 32:
+        if (image.dim() != 4 or image.shape[1] != 3 or image.shape[2] % 32 or image.shape[3] % 32
+                or min(image.shape[2:]) < MIN_SIZE):
             raise ValueError(
-                f"image: expected shape (B, 3, H, W) with H, W multiples of 32, got {tuple(image.shape)}"
+                f"image: expected shape (B, 3, H, W) with H, W multiples of 32 and at least {MIN_SIZE} "
+                f"(the decoder's reflection padding at 1/32), got {tuple(image.shape)}"
             )
         if self.num_bins == 0:
             if cost_volume is not None:

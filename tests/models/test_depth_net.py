@@ -157,3 +157,9 @@ def test_bins_volume_scale_feeds_the_volume_times_d(multi_frame: DepthNet) -> No
     for g, w in zip(got, want):
         torch.testing.assert_close(g, w)
     assert (got[2] - plain[2]).abs().max() > 1e-2 * plain[2].abs().max()
+
+
+@pytest.mark.parametrize("size", [(32, 96), (64, 200)])
+def test_image_too_small_or_not_a_multiple_of_32_raises(teacher: DepthNet, size: tuple[int, int]) -> None:
+    with pytest.raises(ValueError, match="multiples of 32 and at least 64"):
+        teacher(torch.rand(1, 3, *size))
