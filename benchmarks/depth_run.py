@@ -85,7 +85,7 @@ def add_run_arguments(parser: argparse.ArgumentParser, config: Path, out: Path) 
                         help="continue from the run dir's last checkpoint (a run stopped by --max-minutes, a signal "
                              "or a crash after training); the budget counts the steps already done")
     parser.add_argument("--matmul-precision", choices=("highest", "high"), default="high",
-                        help="torch.set_float32_matmul_precision: 'high' allows TF32 on the GPU (default)")
+                        help="torch.set_float32_matmul_precision and train.tf32: 'high' allows TF32 on the GPU (default)")
 
 
 def check_run_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
