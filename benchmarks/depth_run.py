@@ -85,7 +85,7 @@ def add_run_arguments(parser: argparse.ArgumentParser, config: Path, out: Path) 
                         help="continue from the run dir's last checkpoint (a run stopped by --max-minutes, a signal "
                              "or a crash after training); the budget counts the steps already done")
     parser.add_argument("--matmul-precision", choices=("highest", "high"), default="high",
-                        help="torch.set_float32_matmul_precision and train.tf32: 'high' allows TF32 on the GPU (default)")
+                        help="sets train.tf32, the trainer's cuBLAS TF32 switch: 'high' allows TF32 on the GPU (default)")
 
 
 def check_run_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
@@ -106,7 +106,7 @@ def run_config(args: argparse.Namespace, script_overrides: Sequence[str]) -> tup
         The resolved config and the overrides applied on top of the file, in order.
     """
     budget = [f"train.max_steps={args.steps}", f"train.epochs={UNLIMITED_EPOCHS}", f"data.num_workers={args.workers}",
-              # the trainer sets cuBLAS's TF32 switch from train.tf32: keep it to --matmul-precision
+              # the one switch: the trainer sets cuBLAS's TF32 flag from it, process-wide
               f"train.tf32={str(args.matmul_precision == 'high').lower()}"]
     if args.max_minutes is not None:
         budget.append(f"train.max_minutes={args.max_minutes:f}")  # YAML reads '1e-06' as a string
@@ -222,20 +222,11 @@ def model_sizes(cfg: Config) -> dict[str, Any]:
     }
 
 
-def _matmul_precision() -> str:
-    """torch's float32 matmul precision; recent torch refuses the global getter once the trainer's
-    legacy ``allow_tf32`` flag has been set beside it, so then the CUDA flag is read instead."""
-    try:
-        return torch.get_float32_matmul_precision()
-    except RuntimeError:
-        return f"cuda.matmul.allow_tf32={torch.backends.cuda.matmul.allow_tf32}"
-
-
 def model_summary(cfg: Config) -> dict[str, Any]:
     """:func:`model_sizes` plus how the run computed (backend, batch, precision)."""
     return {
         **model_sizes(cfg), "attention_backend": cfg.model.attention_backend, "batch_size": cfg.train.batch_size,
-        "precision": cfg.train.precision, "float32_matmul_precision": _matmul_precision(),
+        "precision": cfg.train.precision, "float32_matmul_precision": "high" if cfg.train.tf32 else "highest",
     }
 
 
@@ -290,9 +281,8 @@ def build_record(
 
 
 def setup_device(args: argparse.Namespace) -> torch.device:
-    """The run's device; sets ``--threads`` and the float32 matmul precision of ``--matmul-precision``."""
+    """The run's device; sets ``--threads`` (``--matmul-precision`` reaches the trainer as ``train.tf32``)."""
     torch.set_num_threads(args.threads)
-    torch.set_float32_matmul_precision(args.matmul_precision)
     device = resolve_device(args.device)
     if device.type == "cuda" and device.index is None:
         device = torch.device("cuda", torch.cuda.current_device())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import json
 import sys
@@ -256,21 +257,18 @@ def test_synthetic_depth_resume_continues_the_checkpoint(tmp_path: Path) -> None
         script.main([*common, "--name", "fresh", "--resume"])
 
 
-def test_model_summary_survives_the_legacy_tf32_flag(monkeypatch) -> None:
-    """The trainer sets ``torch.backends.cuda.matmul.allow_tf32``; torch then refuses the global
-    precision getter, which once lost a GPU run's record after its evaluation."""
+def test_model_summary_records_the_tf32_switch_the_trainer_applies() -> None:
+    """One switch: ``--matmul-precision`` becomes ``train.tf32`` and the record reads it from the
+    config (torch's global getter refused once the trainer set ``allow_tf32``, which lost a GPU
+    run's record after its evaluation)."""
     depth_run = load_script("depth_run")
-    from depthformer.config import Config
-
-    precision = torch.get_float32_matmul_precision()
-    legacy = torch.backends.cuda.matmul.allow_tf32
-    try:
-        torch.backends.cuda.matmul.allow_tf32 = False
-        summary = depth_run.model_summary(Config())
-    finally:
-        torch.backends.cuda.matmul.allow_tf32 = legacy
-        torch.set_float32_matmul_precision(precision)
-    assert summary["float32_matmul_precision"] in {"highest", "high", "medium", "cuda.matmul.allow_tf32=False"}
+    parser = argparse.ArgumentParser()
+    depth_run.add_run_arguments(parser, TINY_CONFIG, Path("out"))
+    for flag, tf32, recorded in (("high", True, "high"), ("highest", False, "highest")):
+        args = parser.parse_args(["--matmul-precision", flag])
+        cfg, overrides = depth_run.run_config(args, [])
+        assert cfg.train.tf32 is tf32 and f"train.tf32={str(tf32).lower()}" in overrides
+        assert depth_run.model_summary(cfg)["float32_matmul_precision"] == recorded
 
 
 def test_synthetic_depth_refuses_shared_train_and_test_seeds(tmp_path: Path) -> None:
