@@ -146,6 +146,14 @@ class TrainConfig:
     max_minutes: float | None = None
     freeze_last_epochs: int = 5
     matching_augmentation: float = 0.0
+    # "photometric": the self-supervised objective (DESIGN §3). "matching_supervised": the
+    # matching module alone, with the true pose, regressed onto the true depth (DESIGN §3 last
+    # bullet, paper §4.5; losses.supervised); needs data with true depth and poses.
+    objective: Literal["photometric", "matching_supervised"] = "photometric"
+    # A checkpoint whose matching module (features, transformer, context adjustment) initialises
+    # this run's; freeze_matcher keeps it fixed (training.matcher).
+    matcher_init: str | None = None
+    freeze_matcher: bool = False
     precision: Literal["fp32", "bf16"] = "fp32"
     # CUDA only: let cuBLAS run fp32 matrix products (linear layers, batched products) on TF32
     # tensor cores: 10-bit-mantissa inputs, fp32 accumulation. This covers the fp32 dense parts

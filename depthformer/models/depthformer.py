@@ -25,7 +25,7 @@ from depthformer.models.attention import EpipolarTransformer
 from depthformer.models.decoding import VOLUME_MASKS, ContextAdjustment, high_response_depth, mask_cost_volume
 from depthformer.models.depth_net import DepthNet
 from depthformer.models.matching import MatchingFeatureNet
-from depthformer.models.outputs import DepthFormerOutput
+from depthformer.models.outputs import CostVolumeOutput, DepthFormerOutput, MatchingOutput
 from depthformer.models.plane_sweep import sad_argmin_depth, ssim_argmin_depth
 from depthformer.models.pose_net import PoseNet
 from depthformer.ops import EpipolarSource
@@ -134,6 +134,50 @@ class DepthFormer(nn.Module):
         lo, hi = self.bin_range.double().reshape(2, 1)
         self.bins.copy_(spaced_bins(lo, hi, self.num_bins, self.bin_spacing))
 
+    def match(
+        self, batch: FrameBatch, T_match: torch.Tensor, backend: str | None = None
+    ) -> tuple[torch.Tensor, EpipolarSource, CostVolumeOutput]:
+        """Matching features and the epipolar cost volume of target and matching context (§2.1–2.2).
+
+        Args:
+            batch: as :meth:`forward`; its ``matching_offset`` context is matched (the target
+                itself with the identity pose for samples flagged ``matching_augmented``).
+            T_match: (B, 4, 4) ``T_ctx_tgt`` of the matching context: the detached predicted
+                pose in :meth:`forward`, the true one for depth-supervised matcher pre-training.
+            backend: epipolar attention backend (None: the transformer's default).
+
+        Returns:
+            ``f_tgt`` (B, C, h, w) target features, the :class:`EpipolarSource` (context
+            features, intrinsics at h×w, pose, bins (B, D) in metres) and the transformer's cost.
+        """
+        target, B = batch.target, batch.batch_size
+        H, W = target.shape[-2:]
+        augmented = batch.matching_augmented.to(target.device)
+        context = batch.contexts[:, batch.context_index(self.matching_offset)]
+        ctx_image = torch.where(augmented[:, None, None, None], target, context)
+        features = self.matching(torch.cat([target, ctx_image]))  # (2B, C, h, w)
+        f_tgt, f_ctx = features[:B], features[B:]
+        h, w = f_tgt.shape[-2:]
+        eye = torch.eye(4, dtype=T_match.dtype, device=target.device).expand(B, 4, 4)
+        T_match = torch.where(augmented[:, None, None], eye, T_match)
+        source = EpipolarSource(
+            context=f_ctx, K=scale_intrinsics(batch.K, w / W, h / H), T_ctx_tgt=T_match, depth_bins=self.depth_bins(B)
+        )
+        return f_tgt, source, self.transformer(f_tgt, source, backend=backend)
+
+    def matching_depths(
+        self, batch: FrameBatch, T_match: torch.Tensor, backend: str | None = None
+    ) -> tuple[MatchingOutput, torch.Tensor, EpipolarSource]:
+        """The matcher's depths from :meth:`match`: ``D̂_H`` and confidence (§2.3), ``D̂_C`` (§2.4).
+
+        Args and the source: as :meth:`match`. Returns the :class:`MatchingOutput`, the target
+        features (B, C, h, w) and the :class:`EpipolarSource`.
+        """
+        f_tgt, source, cost = self.match(batch, T_match, backend)
+        depth_hr, confidence = high_response_depth(cost.attention, source.depth_bins, self.high_response_radius)
+        depth_ctx = self.context_adjustment(depth_hr, batch.target)
+        return MatchingOutput(depth_hr, depth_ctx, confidence, cost, source.depth_bins), f_tgt, source
+
     # ------------------------------------------------------------------ forward
 
     def forward(
@@ -148,29 +192,15 @@ class DepthFormer(nn.Module):
             backend: epipolar attention backend (None: the transformer's default).
             compute_baselines: also compute the SAD and SSIM arg-min depths (no gradient).
         """
-        target, B = batch.target, batch.batch_size
-        H, W = target.shape[-2:]
+        target = batch.target
         T_ctx_tgt = self.predict_poses(target, batch.contexts, batch.context_offsets)  # (B, N, 4, 4)
 
-        m = batch.context_index(self.matching_offset)
-        augmented = batch.matching_augmented.to(target.device)
-        ctx_image = torch.where(augmented[:, None, None, None], target, batch.contexts[:, m])
-        features = self.matching(torch.cat([target, ctx_image]))  # (2B, C, h, w)
-        f_tgt, f_ctx = features[:B], features[B:]
-        h, w = f_tgt.shape[-2:]
-        eye = torch.eye(4, dtype=T_ctx_tgt.dtype, device=target.device).expand(B, 4, 4)
-        T_match = torch.where(augmented[:, None, None], eye, T_ctx_tgt[:, m].detach())
-        bins = self.depth_bins(B)
-        source = EpipolarSource(
-            context=f_ctx, K=scale_intrinsics(batch.K, w / W, h / H), T_ctx_tgt=T_match, depth_bins=bins
-        )
-        cost = self.transformer(f_tgt, source, backend=backend)
-
-        depth_hr, confidence = high_response_depth(cost.attention, bins, self.high_response_radius)
+        T_match = T_ctx_tgt[:, batch.context_index(self.matching_offset)].detach()
+        matched, f_tgt, source = self.matching_depths(batch, T_match, backend)
         masked_volume, _ = mask_cost_volume(
-            cost.attention, confidence, cost.valid, self.volume_mask, self.confidence_threshold
+            matched.cost_volume.attention, matched.confidence, matched.cost_volume.valid, self.volume_mask,
+            self.confidence_threshold,
         )
-        depth_ctx = self.context_adjustment(depth_hr, target)
         depths = self.depth_net(target, masked_volume)
         teacher_depths = self.teacher(target)
         if self.training:
@@ -184,11 +214,11 @@ class DepthFormer(nn.Module):
         return DepthFormerOutput(
             depths=depths,
             teacher_depths=teacher_depths,
-            high_response_depth=depth_hr,
-            context_depth=depth_ctx,
-            confidence=confidence,
-            cost_volume=cost,
-            depth_bins=bins,
+            high_response_depth=matched.high_response_depth,
+            context_depth=matched.context_depth,
+            confidence=matched.confidence,
+            cost_volume=matched.cost_volume,
+            depth_bins=matched.depth_bins,
             T_ctx_tgt=T_ctx_tgt,
             matching_offset=self.matching_offset,
             sad_depth=sad,

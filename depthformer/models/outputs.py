@@ -13,7 +13,7 @@ from depthformer.geometry.precision import promote_half
 def _as_float32(value):
     if isinstance(value, list):
         return [_as_float32(v) for v in value]
-    if isinstance(value, (CostVolumeOutput, DepthFormerOutput)):
+    if isinstance(value, (CostVolumeOutput, MatchingOutput, DepthFormerOutput)):
         return value.float32()
     return promote_half(value)
 
@@ -43,6 +43,25 @@ class CostVolumeOutput(_Float32):
     logits: torch.Tensor
     valid: torch.Tensor
     tokens: torch.Tensor
+
+
+@dataclass(frozen=True)
+class MatchingOutput(_Float32):
+    """The matching module's outputs for one batch (DESIGN §2.1–2.4), at h×w = H/4×W/4.
+
+    Attributes:
+        high_response_depth: (B, 1, h, w) ``D̂_H`` in metres.
+        context_depth: (B, 1, h, w) ``D̂_C`` in metres.
+        confidence: (B, 1, h, w) ``c_p = max_i A_p[i]`` in [0, 1].
+        cost_volume: the transformer's :class:`CostVolumeOutput`.
+        depth_bins: (B, D) depth candidates in metres.
+    """
+
+    high_response_depth: torch.Tensor
+    context_depth: torch.Tensor
+    confidence: torch.Tensor
+    cost_volume: CostVolumeOutput
+    depth_bins: torch.Tensor
 
 
 @dataclass(frozen=True)
@@ -83,5 +102,5 @@ class DepthFormerOutput(_Float32):
 
 # Pytree nodes, so that tools which walk a module's outputs (DistributedDataParallel's gradient
 # synchronisation, torch.compile, torch.export) find the tensors inside these records.
-for _cls in (CostVolumeOutput, DepthFormerOutput):
+for _cls in (CostVolumeOutput, MatchingOutput, DepthFormerOutput):
     torch.export.register_dataclass(_cls, serialized_type_name=f"depthformer.{_cls.__name__}")

@@ -28,14 +28,19 @@ from depthformer.config import Config, dump_config
 from depthformer.data.batch import FrameBatch, collate_frames
 from depthformer.data.factory import build_dataset
 from depthformer.errors import InputError
-from depthformer.losses.objective import LossWeights, compute_objective
+from depthformer.losses.objective import LossTerms, LossWeights, compute_objective
+from depthformer.losses.supervised import SupervisedMatchingTerms, supervised_matching_loss
 from depthformer.models.depthformer import DepthFormer
 from depthformer.models.factory import build_model
 from depthformer.training.checkpoint import Checkpoint, git_commit, load_checkpoint, save_checkpoint
 from depthformer.training.distributed import DistInfo, barrier, init_distributed, shutdown
 from depthformer.training.logging import RunLogger
+from depthformer.training.matcher import load_matcher, matcher_parameters
 
 logger = logging.getLogger(__name__)
+
+# Below this true translation (metres) a sample carries no matching supervision.
+STILL_TRANSLATION = 1e-3
 
 
 @dataclass(frozen=True)
@@ -163,7 +168,14 @@ class Trainer:
                 f"dataset has {len(self.dataset)} samples: fewer than train.batch_size={t.batch_size} per process "
                 f"(x {self.dist.world_size} processes)"
             )
+        if t.objective == "matching_supervised" and (self.dist.enabled or t.val_every):
+            raise InputError(
+                "train.objective=matching_supervised runs in one process without train.val_every "
+                "(evaluate the matcher with benchmarks/matcher_pretraining.py)"
+            )
         self.model: DepthFormer = build_model(cfg.model).to(device)
+        if t.matcher_init:
+            load_matcher(self.model, t.matcher_init)
         self.net: torch.nn.Module = self.model
         if self.dist.enabled:
             ids = [device.index] if device.type == "cuda" else None
@@ -233,26 +245,19 @@ class Trainer:
             flags = torch.rand(batch.batch_size) < t.matching_augmentation
             batch = replace(batch, matching_augmented=flags)
         batch = batch.to(self.device, non_blocking=True)
-        autocast = (
-            torch.autocast(self.device.type, dtype=torch.bfloat16) if t.precision == "bf16" else nullcontext()
-        )
-        weights = self.weights
-        if self.step < self.cfg.loss.automask_warmup_steps:
-            weights = replace(weights, automask=False)
-        threshold = self.confidence_threshold(self.step)
-        self.model.confidence_threshold = threshold
-        weights = replace(weights, confidence_threshold=threshold)
-        with autocast:
-            output = self.net(batch)
-        # The loss runs in float32 outside autocast (its warps and SSIM statistics need it).
-        terms = compute_objective(output.float32(), batch, weights)
+        if t.objective == "matching_supervised":
+            terms = self._supervised_matching_terms(batch)
+        else:
+            terms = self._photometric_terms(batch)
         self.optimizer.zero_grad(set_to_none=True)
         terms.total.backward()
-        if self._frozen():
-            # Freezing drops the gradients (Adam skips parameters without one) rather than
-            # toggling requires_grad, which DistributedDataParallel does not allow mid-run.
-            for p in [*self.model.pose_net.parameters(), *self.model.teacher.parameters()]:
-                p.grad = None
+        # Freezing drops the gradients (Adam skips parameters without one) rather than toggling
+        # requires_grad, which DistributedDataParallel does not allow mid-run.
+        frozen = [*self.model.pose_net.parameters(), *self.model.teacher.parameters()] if self._frozen() else []
+        if t.freeze_matcher:
+            frozen += matcher_parameters(self.model)
+        for p in frozen:
+            p.grad = None
         if t.grad_clip is not None:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
         self.optimizer.step()
@@ -260,6 +265,41 @@ class Trainer:
         if not math.isfinite(logs["total"]):
             raise FloatingPointError(f"non-finite loss at step {self.step}: {logs}")
         return logs
+
+    def _autocast(self):
+        """bf16 autocast under ``train.precision=bf16``, else nothing."""
+        if self.cfg.train.precision == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return nullcontext()
+
+    def _photometric_terms(self, batch: FrameBatch) -> LossTerms:
+        """The self-supervised objective of one batch (DESIGN §3), warm-ups applied."""
+        weights = self.weights
+        if self.step < self.cfg.loss.automask_warmup_steps:
+            weights = replace(weights, automask=False)
+        threshold = self.confidence_threshold(self.step)
+        self.model.confidence_threshold = threshold
+        weights = replace(weights, confidence_threshold=threshold)
+        with self._autocast():
+            output = self.net(batch)
+        # The loss runs in float32 outside autocast (its warps and SSIM statistics need it).
+        return compute_objective(output.float32(), batch, weights)
+
+    def _supervised_matching_terms(self, batch: FrameBatch) -> SupervisedMatchingTerms:
+        """The matcher's depth-supervised loss with the true pose (``losses.supervised``)."""
+        if batch.depth_gt is None or batch.T_ctx_tgt_gt is None:
+            raise InputError(
+                "train.objective=matching_supervised: the data carries no true depth and poses "
+                f"(data.dataset={self.cfg.data.dataset}; synthetic data has both)"
+            )
+        T_true = batch.T_ctx_tgt_gt[:, batch.context_index(self.model.matching_offset)].to(batch.K.dtype)
+        with self._autocast():
+            matched, _, _ = self.model.matching_depths(batch, T_true)
+        # A camera that did not move (the synthetic static stretches) gives a volume without depth.
+        still = T_true[:, :3, 3].norm(dim=-1) < STILL_TRANSLATION
+        excluded = batch.matching_augmented.to(still.device) | still
+        loss = self.cfg.loss
+        return supervised_matching_loss(matched.float32(), batch.depth_gt, excluded, loss.high_response, loss.context)
 
     def confidence_threshold(self, step: int) -> float:
         """``λ_min`` at ``step``: ``loss.confidence_warmup_steps`` ramp from 0, then the model's."""
