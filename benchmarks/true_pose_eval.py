@@ -33,6 +33,7 @@ from torch.utils.data import DataLoader
 from depthformer.evaluation.evaluate import collate_evaluation, evaluate_model, evaluation_dataset
 from depthformer.evaluation.loading import load_model
 from depthformer.evaluation.protocol import eval_preset
+from depthformer.training.trainer import STILL_TRANSLATION
 from depthformer.viz.files import write_json
 
 SCALES = ("predicted", "metric")
@@ -42,7 +43,8 @@ class TruePose:
     """Makes ``model.predict_poses`` return the batch's true poses (``T_ctx_tgt_gt``) while on.
 
     With ``scale="predicted"`` each true translation is rescaled to the length of the
-    network's own prediction for that pair; a pair whose camera did not move stays still.
+    network's own prediction for that pair; a pair whose camera did not move (true translation
+    under ``STILL_TRANSLATION`` metres) stays still.
     """
 
     def __init__(self, model, scale: str = "predicted") -> None:
@@ -65,7 +67,8 @@ class TruePose:
             predicted = self._own(target, contexts, offsets)
             length = predicted[..., :3, 3].norm(dim=-1, keepdim=True)
             true_length = T_true[..., :3, 3].norm(dim=-1, keepdim=True)
-            T_true[..., :3, 3] *= length / true_length.clamp_min(1e-9) * (true_length > 0)
+            moved = true_length > STILL_TRANSLATION
+            T_true[..., :3, 3] *= length / true_length.clamp_min(STILL_TRANSLATION) * moved
         return T_true
 
     def __enter__(self) -> Self:

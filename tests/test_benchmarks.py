@@ -681,3 +681,40 @@ def test_oracle_hooks_give_a_sample_without_true_motion_zero_columns() -> None:
     assert hooks.batch is batch and hooks.poses is not None
     columns = seen["volume"].sum(dim=1)  # (B, h, w)
     assert columns[1].abs().max() == 0 and columns[0].max() == 1
+
+
+def test_true_pose_eval_swaps_in_the_true_pose_at_the_runs_scale(tmp_path: Path, capsys) -> None:
+    from depthformer.config import load_config
+    from depthformer.data.batch import collate_frames
+    from depthformer.data.factory import build_dataset
+    from depthformer.models.factory import build_model
+    from depthformer.training.checkpoint import Checkpoint, save_checkpoint
+
+    script = load_script("true_pose_eval")
+    cfg = load_config(BENCHMARKS.parent / "configs" / "tiny.yaml",
+                      ["data.synthetic.frames_per_sequence=5", "data.synthetic.num_boxes=2",
+                       "data.synthetic.val_seeds=[7]"])  # fmt: skip
+    torch.manual_seed(0)
+    model = build_model(cfg.model).eval()
+    batch = collate_frames([build_dataset(cfg.data, "val")[i] for i in (0, 1)])
+    own = model.predict_poses(batch.target, batch.contexts, batch.context_offsets)
+    T_true = batch.T_ctx_tgt_gt
+    for scale in ("predicted", "metric"):
+        with script.TruePose(model, scale) as swap:
+            model(batch)  # the hook remembers the batch
+            got = swap.predict_poses(batch.target, batch.contexts, batch.context_offsets)
+            assert model.predict_poses == swap.predict_poses
+        assert torch.allclose(got[..., :3, :3], T_true[..., :3, :3])
+        lengths, true_lengths = got[..., :3, 3].norm(dim=-1), T_true[..., :3, 3].norm(dim=-1)
+        moved = true_lengths > script.STILL_TRANSLATION  # a still camera stays still
+        expected = own[..., :3, 3].norm(dim=-1) * moved if scale == "predicted" else true_lengths
+        assert torch.allclose(lengths, expected, rtol=1e-5) and moved.any()
+        cosine = torch.nn.functional.cosine_similarity(got[..., :3, 3], T_true[..., :3, 3], dim=-1)
+        assert torch.allclose(cosine[moved], torch.ones_like(cosine[moved]), atol=1e-5)
+    assert model.predict_poses.__func__ is type(model).predict_poses  # restored
+    assert not model._forward_pre_hooks
+    path = save_checkpoint(tmp_path / "c.pt", Checkpoint(model.state_dict(), cfg, 2, 0, 0))
+    report = script.main([str(path), "--batch-size", "2", "--out", str(tmp_path / "r.json")])
+    assert set(report["own_pose"]) == set(report["true_pose"]) and "high_response" in report["true_pose"]
+    assert report["own_pose"]["teacher"] == report["true_pose"]["teacher"]  # the teacher sees no pose
+    assert "true pose" in capsys.readouterr().out
