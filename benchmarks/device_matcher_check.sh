@@ -40,14 +40,14 @@ train() {  # name minutes [--set ...]
   cp "$RUNS/$name/metrics.jsonl" "$R/${name}_metrics.jsonl"
 }
 train matcher "$PRE_MINUTES" --set train.objective=matching_supervised
-python benchmarks/true_pose_eval.py "$RUNS/matcher/checkpoints/last.pt" --scale metric "${evalset[@]}" \
+python benchmarks/true_pose_eval.py "$RUNS/matcher/checkpoints/last.pt" --scale metric --by-parallax "${evalset[@]}" \
   --out "$R/matcher_true_pose.json" > "$R/matcher_eval.log" 2>&1
 if [ "$MINUTES" != 0 ]; then
   train scratch "$MINUTES" &
   train frozen "$MINUTES" --set train.matcher_init="$RUNS/matcher/checkpoints/last.pt" --set train.freeze_matcher=true &
   wait
   for name in scratch frozen; do
-    ( python benchmarks/true_pose_eval.py "$RUNS/$name/checkpoints/last.pt" "${evalset[@]}" \
+    ( python benchmarks/true_pose_eval.py "$RUNS/$name/checkpoints/last.pt" --by-parallax "${evalset[@]}" \
         --out "$R/${name}_true_pose.json" > "$R/${name}_eval.log" 2>&1
       python benchmarks/probe_volume_use.py "$RUNS/$name/checkpoints/last.pt" "${evalset[@]}" \
         --out "$R/${name}_volume_use.json" > "$R/${name}_volume.log" 2>&1 ) &

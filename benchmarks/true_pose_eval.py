@@ -11,13 +11,21 @@ multiplied by ``|t̂| / |t|`` of the run's own prediction for that frame pair (`
 predicted``, default), or left metric (``--scale metric``, for a matcher trained with
 ``train.objective=matching_supervised``, which saw metric poses).
 
+With ``--by-parallax`` it also splits the true-pose row by how far each pixel moves between the
+frames, which is what matching can see: the true parallax on the matching grid (quarter
+resolution), i.e. the distance between where the pixel lands with its true depth and where a
+point at infinite depth would land (the part of the motion that depends on depth). Per band of
+that parallax it reports the mean absolute relative error of every output over the band's
+pixels (each image median-scaled over all its pixels, as the protocol does).
+
     python benchmarks/true_pose_eval.py RUN_DIR/checkpoints/last.pt [--scale predicted|metric]
-        [--set key=value ...] [--out record.json] [--device cuda]
+        [--by-parallax] [--set key=value ...] [--out record.json] [--device cuda]
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 from pathlib import Path
 from typing import Self
@@ -27,16 +35,28 @@ REPO = BENCH.parent
 if str(REPO) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(REPO))
 
+import numpy as np
 import torch
+import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-from depthformer.evaluation.evaluate import collate_evaluation, evaluate_model, evaluation_dataset
+from depthformer.evaluation.evaluate import (
+    collate_evaluation,
+    evaluate_model,
+    evaluation_dataset,
+    predict_all_outputs,
+)
 from depthformer.evaluation.loading import load_model
+from depthformer.evaluation.metrics import evaluation_mask
 from depthformer.evaluation.protocol import eval_preset
+from depthformer.geometry.camera import resize_intrinsics
 from depthformer.training.trainer import STILL_TRANSLATION
 from depthformer.viz.files import write_json
 
 SCALES = ("predicted", "metric")
+# Bands of true parallax on the matching grid, in grid pixels (lower edges; the last is open).
+PARALLAX_BANDS = (0.0, 0.5, 1.0, 2.0, 4.0)
+GRID = 4  # the matching grid is a quarter of the input
 
 
 class TruePose:
@@ -80,6 +100,67 @@ class TruePose:
         self._hook.remove()
 
 
+def grid_parallax(depth: torch.Tensor, K: torch.Tensor, T_ctx_tgt: torch.Tensor) -> torch.Tensor:
+    """Depth-dependent image motion of every pixel, in matching-grid pixels.
+
+    Args:
+        depth: (H, W) true z-depth in metres (any value where invalid).
+        K: (3, 3) intrinsics at H×W.
+        T_ctx_tgt: (4, 4) true target → context transform.
+
+    Returns:
+        (H, W) distance between the pixel's projection into the context with its depth and with
+        infinite depth, divided by :data:`GRID`; inf where the point falls behind the context camera.
+    """
+    H, W = depth.shape
+    v, u = torch.meshgrid(torch.arange(H, dtype=K.dtype), torch.arange(W, dtype=K.dtype), indexing="ij")
+    rays = torch.linalg.inv(K) @ torch.stack([u, v, torch.ones_like(u)]).reshape(3, -1)  # (3, HW)
+    R, t = T_ctx_tgt[:3, :3], T_ctx_tgt[:3, 3:]
+    near = K @ (R @ (rays * depth.reshape(1, -1).to(K.dtype)) + t)
+    far = K @ (R @ rays)
+    moved = (near[:2] / near[2:]) - (far[:2] / far[2:])
+    parallax = moved.norm(dim=0) / GRID
+    return torch.where(near[2] > 0, parallax, torch.full_like(parallax, float("inf"))).reshape(H, W)
+
+
+@torch.no_grad()
+def by_parallax(model, loader, protocol, device: torch.device) -> dict:
+    """Mean AbsRel of every output per band of true grid parallax (module docstring).
+
+    Returns:
+        ``{"bands": [[lo, hi], ...], "pixels": [...], "abs_rel": {output: [...]}}`` (grid px;
+        the last band's ``hi`` is None: open).
+    """
+    edges = [*PARALLAX_BANDS, float("inf")]
+    sums: dict[str, np.ndarray] = {}
+    counts = np.zeros(len(PARALLAX_BANDS))
+    model.eval()
+    for batch, maps in loader:
+        depths = predict_all_outputs(model, batch.to(device))
+        m = batch.context_index(model.matching_offset)
+        for i, gt in enumerate(maps):
+            gt_t = torch.as_tensor(gt, dtype=torch.float64)
+            mask = evaluation_mask(gt, protocol.min_depth, protocol.max_depth, protocol.garg_crop)
+            K = resize_intrinsics(batch.K[i : i + 1].double(), tuple(batch.target.shape[-2:]), gt.shape)[0]
+            parallax = grid_parallax(gt_t, K, batch.T_ctx_tgt_gt[i, m].double()).numpy()
+            band = np.digitize(parallax[mask], edges[1:-1])
+            counts += np.bincount(band, minlength=len(PARALLAX_BANDS))
+            g = gt[mask]
+            for name, depth in depths.items():
+                pred = F.interpolate(depth[i : i + 1].float().cpu(), size=gt.shape, mode="bilinear", align_corners=False)
+                pred = pred[0, 0].numpy()[mask]
+                if protocol.median_scaling:
+                    pred = pred * np.median(g) / np.median(pred)
+                err = np.abs(np.clip(pred, protocol.min_depth, protocol.max_depth) - g) / g
+                sums.setdefault(name, np.zeros(len(PARALLAX_BANDS)))
+                sums[name] += np.bincount(band, weights=err, minlength=len(PARALLAX_BANDS))
+    return {
+        "bands": [[lo, hi if hi < float("inf") else None] for lo, hi in itertools.pairwise(edges)],
+        "pixels": counts.astype(int).tolist(),
+        "abs_rel": {name: (total / np.maximum(counts, 1)).tolist() for name, total in sums.items()},
+    }
+
+
 def _summary(result) -> dict:
     return {name: {"abs_rel": m.abs_rel, "a1": m.a1} for name, m in result.metrics.items()}
 
@@ -90,6 +171,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--scale", choices=SCALES, default="predicted",
                         help="the true translation's length: the pose network's own (default) or metric")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--by-parallax", action="store_true",
+                        help="also split the true-pose row by bands of true parallax on the grid")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--out", default=None, help="write the report as JSON here")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
@@ -104,13 +187,22 @@ def main(argv: list[str] | None = None) -> dict:
     own = _summary(evaluate_model(model, loader, protocol, device))
     with TruePose(model, args.scale):
         true = _summary(evaluate_model(model, loader, protocol, device))
+        bands = by_parallax(model, loader, protocol, device) if args.by_parallax else None
     report = {"benchmark": "true_pose_eval", "checkpoint": str(args.checkpoint), "step": loaded.step,
               "frames": len(dataset), "true_pose_scale": args.scale, "own_pose": own, "true_pose": true}
+    if bands is not None:
+        report["true_pose_by_parallax"] = bands
 
     print(f"step {loaded.step}, {len(dataset)} frames, true pose scaled: {args.scale}")
     print(f"{'output':16s}{'own pose':>12s}{'true pose':>12s}   (AbsRel)")
     for name in own:
         print(f"{name:16s}{own[name]['abs_rel']:12.3f}{true[name]['abs_rel']:12.3f}")
+    if bands is not None:
+        heads = "".join(f"{f'{lo:g}-{hi:g} px' if hi else f'>={lo:g} px':>12s}" for lo, hi in bands["bands"])
+        print(f"true pose, AbsRel by grid parallax\n{'output':16s}{heads}\n{'pixels':16s}"
+              + "".join(f"{n:12d}" for n in bands["pixels"]))
+        for name, values in bands["abs_rel"].items():
+            print(f"{name:16s}" + "".join(f"{x:12.3f}" for x in values))
     if args.out:
         write_json(args.out, report)
     return report

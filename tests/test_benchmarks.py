@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import math
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -714,7 +715,28 @@ def test_true_pose_eval_swaps_in_the_true_pose_at_the_runs_scale(tmp_path: Path,
     assert model.predict_poses.__func__ is type(model).predict_poses  # restored
     assert not model._forward_pre_hooks
     path = save_checkpoint(tmp_path / "c.pt", Checkpoint(model.state_dict(), cfg, 2, 0, 0))
-    report = script.main([str(path), "--batch-size", "2", "--out", str(tmp_path / "r.json")])
+    report = script.main([str(path), "--batch-size", "2", "--by-parallax", "--out", str(tmp_path / "r.json")])
     assert set(report["own_pose"]) == set(report["true_pose"]) and "high_response" in report["true_pose"]
+    bands = report["true_pose_by_parallax"]
+    assert len(bands["pixels"]) == len(bands["bands"]) == len(bands["abs_rel"]["teacher"]) and sum(bands["pixels"]) > 0
+    assert bands["bands"][-1][1] is None  # open last band (JSON has no infinity)
     assert report["own_pose"]["teacher"] == report["true_pose"]["teacher"]  # the teacher sees no pose
     assert "true pose" in capsys.readouterr().out
+
+
+def test_grid_parallax_is_the_depth_dependent_motion_in_grid_pixels() -> None:
+    script = load_script("true_pose_eval")
+    K = torch.tensor([[100.0, 0.0, 10.0], [0.0, 100.0, 5.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    depth = torch.full((10, 20), 5.0, dtype=torch.float64)
+    depth[0, 0] = 50.0
+    T = torch.eye(4, dtype=torch.float64)
+    T[0, 3] = 0.2  # sideways: every pixel moves f·t/z image pixels, a quarter of that on the grid
+    parallax = script.grid_parallax(depth, K, T)
+    assert torch.allclose(parallax[1:], torch.full_like(parallax[1:], 100 * 0.2 / 5.0 / 4))
+    assert parallax[0, 0].item() == pytest.approx(100 * 0.2 / 50.0 / 4)
+    R = torch.eye(4, dtype=torch.float64)
+    c, s = math.cos(0.1), math.sin(0.1)  # a turn of 0.1 rad about the vertical axis
+    R[:3, :3] = torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=torch.float64)
+    assert torch.allclose(script.grid_parallax(depth, K, R), torch.zeros_like(depth))  # rotation: no depth cue
+    T[2, 3] = -10.0  # backwards past every point: behind the context camera
+    assert torch.isinf(script.grid_parallax(depth, K, T)[1:]).all()
