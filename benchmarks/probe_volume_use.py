@@ -16,16 +16,22 @@ reaches ``layer2``.
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-from depthformer.evaluation.evaluate import collate_evaluation, evaluate_model, evaluation_dataset
-from depthformer.evaluation.loading import load_model
-from depthformer.evaluation.protocol import eval_preset
-from depthformer.viz.files import write_json
+BENCH = Path(__file__).resolve().parent
+if str(BENCH) not in sys.path:  # the shared probe code sits beside this file
+    sys.path.insert(0, str(BENCH))
+
+from probe_common import add_probe_arguments, probe_inputs  # noqa: E402
+
+from depthformer.evaluation.evaluate import evaluate_model  # noqa: E402
+from depthformer.viz.files import write_json  # noqa: E402
 
 VolumeEdit = Callable[[torch.Tensor], torch.Tensor]
 
@@ -96,23 +102,14 @@ def volume_use(model, loader: DataLoader, protocol, device: torch.device) -> dic
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("checkpoint")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--batch-size", type=int, default=4, help="frames per batch (other_frame rolls within it)")
-    parser.add_argument("--out", default=None, help="write the report as JSON here")
-    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    add_probe_arguments(parser, "frames per batch (other_frame rolls within it)")
     args = parser.parse_args(argv)
-
-    device = torch.device(args.device)
-    loaded = load_model(args.checkpoint, device, None, args.overrides)
-    model = loaded.model.eval()
+    inputs = probe_inputs(args)
+    loaded, model, loader, protocol, device = inputs.loaded, inputs.model, inputs.loader, inputs.protocol, inputs.device
     if model.depth_net.fusion is None:
         raise SystemExit("probe_volume_use: the checkpoint's depth network takes no cost volume")
-    dataset = evaluation_dataset(loaded.config, "synthetic", None)
-    loader = DataLoader(dataset, batch_size=args.batch_size, collate_fn=collate_evaluation)
-    protocol = eval_preset("synthetic")
 
-    report = {"checkpoint": str(args.checkpoint), "step": loaded.step, "frames": len(dataset),
+    report = {"checkpoint": str(args.checkpoint), "step": loaded.step, "frames": inputs.frames,
               **volume_use(model, loader, protocol, device)}  # fmt: skip
 
     print(f"step {report['step']}, {report['frames']} frames; teacher AbsRel {report['teacher']['abs_rel']:.3f}")

@@ -32,23 +32,17 @@ from typing import Self
 
 BENCH = Path(__file__).resolve().parent
 REPO = BENCH.parent
-if str(REPO) not in sys.path:  # run as a script from a checkout
-    sys.path.insert(0, str(REPO))
+for path in (REPO, BENCH):  # run as a script from a checkout; the shared probe code sits beside it
+    if str(path) not in sys.path:
+        sys.path.insert(0, str(path))
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch.utils.data import DataLoader
+from probe_common import add_probe_arguments, probe_inputs
 
-from depthformer.evaluation.evaluate import (
-    collate_evaluation,
-    evaluate_model,
-    evaluation_dataset,
-    predict_all_outputs,
-)
-from depthformer.evaluation.loading import load_model
+from depthformer.evaluation.evaluate import evaluate_model, predict_all_outputs
 from depthformer.evaluation.metrics import evaluation_mask
-from depthformer.evaluation.protocol import eval_preset
 from depthformer.geometry.camera import resize_intrinsics
 from depthformer.training.trainer import STILL_TRANSLATION
 from depthformer.viz.files import write_json
@@ -167,33 +161,24 @@ def _summary(result) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("checkpoint")
+    add_probe_arguments(parser)
     parser.add_argument("--scale", choices=SCALES, default="predicted",
                         help="the true translation's length: the pose network's own (default) or metric")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--by-parallax", action="store_true",
                         help="also split the true-pose row by bands of true parallax on the grid")
-    parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--out", default=None, help="write the report as JSON here")
-    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     args = parser.parse_args(argv)
-
-    device = torch.device(args.device)
-    loaded = load_model(args.checkpoint, device, None, args.overrides)
-    model = loaded.model.eval()
-    dataset = evaluation_dataset(loaded.config, "synthetic", None)
-    loader = DataLoader(dataset, batch_size=args.batch_size, collate_fn=collate_evaluation)
-    protocol = eval_preset("synthetic")
+    inputs = probe_inputs(args)
+    loaded, model, loader, protocol, device = inputs.loaded, inputs.model, inputs.loader, inputs.protocol, inputs.device
     own = _summary(evaluate_model(model, loader, protocol, device))
     with TruePose(model, args.scale):
         true = _summary(evaluate_model(model, loader, protocol, device))
         bands = by_parallax(model, loader, protocol, device) if args.by_parallax else None
     report = {"benchmark": "true_pose_eval", "checkpoint": str(args.checkpoint), "step": loaded.step,
-              "frames": len(dataset), "true_pose_scale": args.scale, "own_pose": own, "true_pose": true}
+              "frames": inputs.frames, "true_pose_scale": args.scale, "own_pose": own, "true_pose": true}
     if bands is not None:
         report["true_pose_by_parallax"] = bands
 
-    print(f"step {loaded.step}, {len(dataset)} frames, true pose scaled: {args.scale}")
+    print(f"step {loaded.step}, {inputs.frames} frames, true pose scaled: {args.scale}")
     print(f"{'output':16s}{'own pose':>12s}{'true pose':>12s}   (AbsRel)")
     for name in own:
         print(f"{name:16s}{own[name]['abs_rel']:12.3f}{true[name]['abs_rel']:12.3f}")
