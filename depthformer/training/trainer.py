@@ -215,6 +215,13 @@ class Trainer:
         ckpt = load_checkpoint(path, map_location=self.device)
         if ckpt.config.model != self.cfg.model:
             raise InputError(f"{path}: checkpoint was trained with a different model config")
+        if self.cfg.train.matcher_init and ckpt.config.train.matcher_init != self.cfg.train.matcher_init:
+            # The checkpoint's weights replace the copied matcher: refuse rather than drop it silently.
+            raise InputError(
+                f"{path}: train.matcher_init={self.cfg.train.matcher_init} but the checkpoint's run started from "
+                f"{ckpt.config.train.matcher_init or 'its own matcher'}; a resumed run keeps the checkpoint's matcher "
+                "(start a new run to copy another one in)"
+            )
         self.model.load_state_dict(ckpt.model)
         if ckpt.optimizer is not None:
             self.optimizer.load_state_dict(ckpt.optimizer)

@@ -94,3 +94,15 @@ def test_supervised_objective_needs_true_depth_and_one_process(tmp_path):
     batch = next(iter(trainer._loader(0)))
     with pytest.raises(InputError, match="no true depth"):
         trainer._supervised_matching_terms(batch.__class__(**{**batch.__dict__, "depth_gt": None}))
+
+
+def test_resume_refuses_a_matcher_init_its_checkpoint_did_not_start_from(pretrained, tmp_path):
+    _, result, _ = pretrained
+    trainer = Trainer(_config(4, f"train.matcher_init={result.checkpoint}"), tmp_path, torch.device("cpu"))
+    with pytest.raises(InputError, match="keeps the checkpoint's matcher"):
+        trainer.resume(result.checkpoint)  # the pre-training run itself started from no matcher_init
+    first = Trainer(_config(1, f"train.matcher_init={result.checkpoint}"), tmp_path, torch.device("cpu"))
+    first.run()
+    again = Trainer(_config(2, f"train.matcher_init={result.checkpoint}"), tmp_path, torch.device("cpu"))
+    again.resume(first.checkpoint_path())  # the same run, resumed: fine
+    assert again.step == 1
