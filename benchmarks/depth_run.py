@@ -177,13 +177,13 @@ class Evaluation:
 
 
 def evaluate_run(
-    checkpoint: Path, split: str, device: torch.device, image_dir: Path, images: int,
+    checkpoint: Path, split: str, device: torch.device, image_dir: Path, images: int, numbers: Path,
     overrides: Sequence[str] = (), data_root: str | Path | None = None, gt_path: Path | None = None,
     split_file: Path | None = None,
 ) -> Evaluation:
     """``depthformer evaluate`` on the checkpoint, the volume-use probe, then ``images`` panels of
-    evenly spaced test frames. The numbers are written to ``image_dir``'s parent as
-    ``evaluation.json`` before the panels, so that nothing measured is lost to a later failure.
+    evenly spaced test frames. The numbers are written to ``numbers`` (JSON) before the panels, so
+    that nothing measured is lost to a later failure.
 
     Args:
         checkpoint: the trained checkpoint.
@@ -191,6 +191,7 @@ def evaluate_run(
         device: where the model runs.
         image_dir: folder of the panels.
         images: number of panels.
+        numbers: where the evaluation, volume-use and geometry numbers are written first.
         overrides: ``eval.*`` overrides of the preset.
         data_root, gt_path, split_file: as for ``run_evaluation``.
     """
@@ -205,7 +206,7 @@ def evaluate_run(
     if split == "synthetic":  # true depth and poses
         frames = DataLoader(dataset, batch_size=loaded.config.train.batch_size, collate_fn=collate_frames)
         geometry = geometry_fit(loaded.model, frames, device)
-    write_json(image_dir.parent / "evaluation.json", {**report, "volume_use": volume, "geometry": geometry})
+    write_json(numbers, {**report, "volume_use": volume, "geometry": geometry})
     picked = np.unique(np.linspace(0, len(dataset) - 1, num=min(images, len(dataset))).round().astype(int))
     loader = DataLoader(Subset(dataset, picked.tolist()), batch_size=1, collate_fn=collate_evaluation)
     paths = write_depth_images(loaded.model, loader, image_dir, device, images, PANEL_OUTPUTS) if images else []

@@ -159,8 +159,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     cfg, overrides = run_config(args, ["data.dataset=kitti", f"data.root={root}", f"data.split={train_list}"])
     device = setup_device(args)
     training = train_for_budget(cfg, args.run_dir or run_folder(args) / "run", device, args.resume)
-    evaluation = evaluate_run(training.result.checkpoint, "eigen", device, run_folder(args) / "depth", args.images,
-                              eval_overrides(overrides), data_root=root, gt_path=gt_path, split_file=test_list)
+    folder = run_folder(args)
+    evaluation = evaluate_run(training.result.checkpoint, "eigen", device, folder / "depth", args.images,
+                              folder / "evaluation.json", eval_overrides(overrides), data_root=root, gt_path=gt_path,
+                              split_file=test_list)
     command = ["python", os.path.relpath(__file__, REPO), *(sys.argv[1:] if argv is None else argv)]
     record = build_record("kitti_mini", setting(data), args, command, cfg, overrides, data, training, evaluation,
                           device, prepare_seconds, time.perf_counter() - start)

@@ -144,8 +144,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any] | None:
         return None
     device = setup_device(args)
     training = train_for_budget(cfg, args.run_dir or run_folder(args) / "run", device, args.resume)
-    evaluation = evaluate_run(training.result.checkpoint, "synthetic", device, run_folder(args) / "depth",
-                              args.images, eval_overrides(overrides))
+    folder = run_folder(args)
+    evaluation = evaluate_run(training.result.checkpoint, "synthetic", device, folder / "depth", args.images,
+                              folder / "evaluation.json", eval_overrides(overrides))
     command = ["python", os.path.relpath(__file__, REPO), *(sys.argv[1:] if argv is None else argv)]
     record = build_record("synthetic_depth", SETTING, args, command, cfg, overrides, data, training, evaluation,
                           device, prepare_seconds, time.perf_counter() - start)
