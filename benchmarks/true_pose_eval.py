@@ -44,7 +44,7 @@ from probe_common import add_probe_arguments, probe_inputs
 from depthformer.evaluation.evaluate import evaluate_model, predict_all_outputs
 from depthformer.evaluation.metrics import evaluation_mask
 from depthformer.geometry.camera import resize_intrinsics
-from depthformer.training.trainer import STILL_TRANSLATION
+from depthformer.losses.supervised import STILL_TRANSLATION, still_camera
 from depthformer.viz.files import write_json
 
 SCALES = ("predicted", "metric")
@@ -81,7 +81,7 @@ class TruePose:
             predicted = self._own(target, contexts, offsets)
             length = predicted[..., :3, 3].norm(dim=-1, keepdim=True)
             true_length = T_true[..., :3, 3].norm(dim=-1, keepdim=True)
-            moved = true_length > STILL_TRANSLATION
+            moved = ~still_camera(T_true)[..., None]
             T_true[..., :3, 3] *= length / true_length.clamp_min(STILL_TRANSLATION) * moved
         return T_true
 

@@ -28,6 +28,14 @@ import torch.nn.functional as F
 
 from depthformer.models.outputs import MatchingOutput
 
+# Below this true translation (metres) a camera counts as still: its cost volume holds no depth.
+STILL_TRANSLATION = 1e-3
+
+
+def still_camera(T_ctx_tgt: torch.Tensor) -> torch.Tensor:
+    """(..., 4, 4) true transforms → (...) bool, the translation shorter than :data:`STILL_TRANSLATION`."""
+    return T_ctx_tgt[..., :3, 3].norm(dim=-1) < STILL_TRANSLATION
+
 
 @dataclass
 class SupervisedMatchingTerms:
@@ -99,10 +107,10 @@ def supervised_matching_loss(
     if depth_gt.dim() != 4 or depth_gt.shape[:2] != (depth_hr.shape[0], 1):
         raise ValueError(f"depth_gt: expected shape (B={depth_hr.shape[0]}, 1, H, W), got {tuple(depth_gt.shape)}")
     log_bins = bins.log()  # (B, D)
+    if bins.shape[1] < 2:
+        raise ValueError(f"depth_bins: expected at least two bins, got shape {tuple(bins.shape)}")
     lo, hi = log_bins[:, :1, None, None], log_bins[:, -1:, None, None]  # (B, 1, 1, 1)
-    step = (hi - lo) / max(bins.shape[1] - 1, 1)
-    if not bool((step > 0).all()):
-        raise ValueError("depth_bins: expected increasing bins with at least two values")
+    step = (hi - lo) / (bins.shape[1] - 1)  # increasing bins (geometry.bins) make it positive
     target, valid = log_depth_on_grid(depth_gt.to(depth_hr.dtype), (h, w))
     target = torch.maximum(torch.minimum(target, hi), lo)
     keep = valid & matched.cost_volume.valid.any(dim=1, keepdim=True)
@@ -126,4 +134,4 @@ def supervised_matching_loss(
     )
 
 
-__all__ = ["SupervisedMatchingTerms", "log_depth_on_grid", "supervised_matching_loss"]
+__all__ = ["STILL_TRANSLATION", "SupervisedMatchingTerms", "log_depth_on_grid", "still_camera", "supervised_matching_loss"]

@@ -29,7 +29,7 @@ from depthformer.data.batch import FrameBatch, collate_frames
 from depthformer.data.factory import build_dataset
 from depthformer.errors import InputError
 from depthformer.losses.objective import LossTerms, LossWeights, compute_objective
-from depthformer.losses.supervised import SupervisedMatchingTerms, supervised_matching_loss
+from depthformer.losses.supervised import SupervisedMatchingTerms, still_camera, supervised_matching_loss
 from depthformer.models.depthformer import DepthFormer
 from depthformer.models.factory import build_model
 from depthformer.training.checkpoint import Checkpoint, git_commit, load_checkpoint, save_checkpoint
@@ -38,9 +38,6 @@ from depthformer.training.logging import RunLogger
 from depthformer.training.matcher import load_matcher, matcher_parameters
 
 logger = logging.getLogger(__name__)
-
-# Below this true translation (metres) a sample carries no matching supervision.
-STILL_TRANSLATION = 1e-3
 
 
 @dataclass(frozen=True)
@@ -168,10 +165,10 @@ class Trainer:
                 f"dataset has {len(self.dataset)} samples: fewer than train.batch_size={t.batch_size} per process "
                 f"(x {self.dist.world_size} processes)"
             )
-        if t.objective == "matching_supervised" and (self.dist.enabled or t.val_every):
+        if t.objective == "matching_supervised" and (self.dist.enabled or t.val_every or t.freeze_matcher):
             raise InputError(
-                "train.objective=matching_supervised runs in one process without train.val_every "
-                "(evaluate the matcher with benchmarks/matcher_pretraining.py)"
+                "train.objective=matching_supervised trains the matcher, in one process, without "
+                "train.val_every or train.freeze_matcher (evaluate it with benchmarks/true_pose_eval.py --scale metric)"
             )
         self.model: DepthFormer = build_model(cfg.model).to(device)
         if t.matcher_init:
@@ -303,8 +300,7 @@ class Trainer:
         with self._autocast():
             matched, _, _ = self.model.matching_depths(batch, T_true)
         # A camera that did not move (the synthetic static stretches) gives a volume without depth.
-        still = T_true[:, :3, 3].norm(dim=-1) < STILL_TRANSLATION
-        excluded = batch.matching_augmented.to(still.device) | still
+        excluded = batch.matching_augmented.to(T_true.device) | still_camera(T_true)
         loss = self.cfg.loss
         return supervised_matching_loss(matched.float32(), batch.depth_gt, excluded, loss.high_response, loss.context)
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from depthformer.geometry import depth_bins
-from depthformer.losses.supervised import log_depth_on_grid, supervised_matching_loss
+from depthformer.losses.supervised import log_depth_on_grid, still_camera, supervised_matching_loss
 from depthformer.models.outputs import CostVolumeOutput, MatchingOutput
 
 D, h, w = 8, 3, 5
@@ -86,3 +86,13 @@ def test_a_bad_ground_truth_shape_says_so():
     with pytest.raises(ValueError, match="depth_gt"):
         supervised_matching_loss(_matched(depth), torch.ones(1, h, w), torch.zeros(1, dtype=torch.bool))
 
+
+
+def test_a_still_camera_is_told_from_a_moving_one():
+    T = torch.eye(4).repeat(3, 1, 1)
+    T[1, 2, 3] = 1e-4  # a tenth of a millimetre: still
+    T[2, 0, 3] = 0.5
+    assert still_camera(T).tolist() == [True, True, False]
+    with pytest.raises(ValueError, match="two bins"):
+        depth = torch.ones(1, 1, h, w)
+        supervised_matching_loss(_matched(depth, bins=torch.ones(1, 1)), depth, torch.zeros(1, dtype=torch.bool))

@@ -88,8 +88,9 @@ def test_matcher_init_refuses_a_missing_file_or_another_matcher(pretrained, tmp_
 
 
 def test_supervised_objective_needs_true_depth_and_one_process(tmp_path):
-    with pytest.raises(InputError, match="val_every"):
-        Trainer(_config(1, "train.objective=matching_supervised", "train.val_every=1"), tmp_path, torch.device("cpu"))
+    for bad in ("train.val_every=1", "train.freeze_matcher=true"):
+        with pytest.raises(InputError, match="without"):
+            Trainer(_config(1, "train.objective=matching_supervised", bad), tmp_path, torch.device("cpu"))
     trainer = Trainer(_config(1, "train.objective=matching_supervised"), tmp_path, torch.device("cpu"))
     batch = next(iter(trainer._loader(0)))
     with pytest.raises(InputError, match="no true depth"):
