@@ -79,8 +79,9 @@ class ModelConfig:
     high_response_radius: int = 1
     confidence_threshold: float = 0.1
     # The decoder's cost-volume mask (models.decoding.mask_cost_volume): "confidence" zeroes
-    # columns below λ_min (DESIGN §2.3), "valid" those with an invalid candidate (released code).
-    volume_mask: Literal["confidence", "valid", "none"] = "confidence"
+    # columns below λ_min (DESIGN §2.3), "valid" those with an invalid candidate (released code),
+    # "all" every column (an ablation: the depth network sees the image alone).
+    volume_mask: Literal["confidence", "valid", "none", "all"] = "confidence"
     # The volume fed to the depth network: "probability" (attention as is, 1/D per bin when
     # uniform) or "bins" (× D, on the scale of the layer1 features it is concatenated with).
     volume_scale: Literal["probability", "bins"] = "probability"

@@ -87,7 +87,7 @@ def mask_low_confidence(
     return attention * mask, mask
 
 
-VOLUME_MASKS = ("confidence", "valid", "none")
+VOLUME_MASKS = ("confidence", "valid", "none", "all")
 
 
 def mask_cost_volume(
@@ -106,6 +106,9 @@ def mask_cost_volume(
             D candidates is invalid (out of view or behind the camera); the mask does not depend
             on the attention, so the decoder's loss reaches the matcher from the first step.
         ``"none"``: the volume as it is (invalid candidates already carry zero weight).
+        ``"all"``: every column zeroed, an ablation: the multi-frame depth network then sees the
+            image alone, with its architecture and objective unchanged (what a depth network
+            gains from a volume it has learnt to ignore).
 
     Args:
         attention: (B, D, h, w) cost volume.
@@ -127,6 +130,8 @@ def mask_cost_volume(
         return attention * mask, mask
     if mode == "none":
         return attention, torch.ones_like(confidence, dtype=torch.bool)
+    if mode == "all":
+        return torch.zeros_like(attention), torch.zeros_like(confidence, dtype=torch.bool)
     raise ValueError(f"volume mask: expected one of {VOLUME_MASKS}, got {mode!r}")
 
 

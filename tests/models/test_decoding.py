@@ -101,6 +101,8 @@ def test_mask_cost_volume_modes():
     assert int((attention.grad == 0).sum()) == 5
     masked, mask = mask_cost_volume(attention, confidence, valid, "none")
     assert bool(mask.all()) and torch.equal(masked, attention)
+    masked, mask = mask_cost_volume(attention, confidence, valid, "all")
+    assert not bool(mask.any()) and bool((masked == 0).all()) and masked.shape == attention.shape
     with pytest.raises(ValueError, match="volume mask"):
         mask_cost_volume(attention, confidence, valid, "soft")
     with pytest.raises(ValueError, match="valid"):

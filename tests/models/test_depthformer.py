@@ -227,17 +227,18 @@ def test_every_parameter_gets_a_gradient_from_the_objective(samples, mode: str) 
     assert not zero, f"zero gradient: {zero}"
 
 
-@pytest.mark.parametrize("volume_mask", ["confidence", "valid", "none"])
+@pytest.mark.parametrize("volume_mask", ["confidence", "valid", "none", "all"])
 def test_volume_mask_decides_whether_the_decoder_trains_the_matcher(samples, volume_mask: str) -> None:
     """From scratch no pixel reaches λ_min: the decoded depth then reaches the transformer only
-    when the decoder's volume is not confidence-masked (``model.volume_mask``)."""
+    when the decoder's volume is not confidence-masked (``model.volume_mask``), never when it
+    is all masked."""
     model = tiny_model(0, f"model.volume_mask={volume_mask}").train()
     model.confidence_threshold = 1.5  # no pixel confident (the tiny grid has single-candidate pixels)
     batch = collate_frames(samples[:2])
     out = model(batch)
     sum(d.mean() for d in out.depths).backward()
     reached = any(p.grad is not None and p.grad.any() for p in model.transformer.parameters())
-    assert reached == (volume_mask != "confidence")
+    assert reached == (volume_mask not in ("confidence", "all"))
 
 
 def test_matching_pose_is_detached_and_the_objective_trains_the_pose(samples) -> None:
