@@ -14,6 +14,9 @@ and seeds, differing only by its ``--set`` items (:data:`RUNS`):
 ``volume_valid``            ``model.volume_mask=valid`` (the released code: columns with an invalid candidate)
 ``volume_probability``      ``model.volume_scale=probability`` (the attention fed as it is, ``1/D`` per bin when uniform)
 ``volume_bins``             ``model.volume_scale=bins`` (× ``D``, on the scale of the features beside it)
+``no_volume``               ``model.volume_mask=all`` and ``loss.use_teacher_mask=false``: the same network
+                            with the image alone and the teacher's objective (the control of
+                            ``benchmarks/results/student_vs_teacher_tiny_cpu.json``)
 ==========================  ====================================================================
 
 The driver first renders the sequences once into ``--cache`` (``synthetic_depth.py
@@ -54,6 +57,7 @@ RUNS: dict[str, tuple[str, ...]] = {
     "volume_valid": ("model.volume_mask=valid",),
     "volume_probability": ("model.volume_scale=probability",),
     "volume_bins": ("model.volume_scale=bins",),
+    "no_volume": ("model.volume_mask=all", "loss.use_teacher_mask=false"),
 }
 
 

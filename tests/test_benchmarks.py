@@ -309,6 +309,8 @@ def test_synthetic_ablation_lists_equal_budget_runs(tmp_path: Path, capsys) -> N
         assert f"--name {name} " in command and "--steps 7 " in command and "--max-minutes 3.0" in command
         assert f"--run-dir {tmp_path / 'runs' / name}" in command
     assert "model.self_attention=target" in commands[2] and "model.num_bins=128" in commands[5]
+    no_volume = commands[1 + list(driver.RUNS).index("no_volume")]
+    assert "--set model.volume_mask=all" in no_volume and "--set loss.use_teacher_mask=false" in no_volume
 
 
 def test_summary_marks_runs_stopped_early() -> None:
