@@ -83,6 +83,7 @@ GRAPH_POOL_NOTE = (
 )
 SWEEP_FWD = [(16, 4), (32, 4), (64, 4), (32, 8), (64, 8), (128, 8)]  # (block_d, num_warps)
 SWEEP_BWD = [(16, 4), (32, 4), (16, 8), (32, 8)]
+SWEEP_PIXELS = (2, 4)  # consecutive target pixels per program (L1 reuse of neighbouring epipolar lines)
 
 
 def _cast_inputs(target, source, cotangent, dtype):
@@ -494,7 +495,9 @@ def kernels(device, reps: int, warmup: int, launch_sweep: bool, on_progress=None
             )
 
         configs = [({}, {})]
-        if launch_sweep:  # the defaults first, then the backward's options, then the tile sweeps
+        if launch_sweep:  # the defaults, pixels per program, the backward's options, the tile sweeps
+            configs += [({"pixels_fwd": n}, {}) for n in SWEEP_PIXELS]
+            configs += [({}, {"pixels_bwd": n}) for n in SWEEP_PIXELS]
             configs += [({}, {"fuse_dots": 1}), ({}, {"merge_taps": 1})]
             configs += [({}, {"fuse_dots": 1, "merge_taps": 1})]
             configs += [({"block_d_fwd": bd, "num_warps_fwd": nw}, {}) for bd, nw in SWEEP_FWD]

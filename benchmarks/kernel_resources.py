@@ -101,7 +101,7 @@ def _source(variant: Variant, cfg: launch.LaunchConfig, shape: dict[str, int]) -
     storage = {"float32": "fp32", "bfloat16": "bf16"}[variant.dtype]
     constexprs: dict[str, Any] = {
         "SOURCE": True, "HEADS": shape["heads"], "BLOCK_D": cfg.block_d, "BLOCK_C": cfg.block_c,
-        "BLOCK_H": cfg.block_h, "PRECISION": cfg.precision,
+        "BLOCK_H": cfg.block_h, "PRECISION": cfg.precision, "PIXELS": cfg.pixels,
     }  # fmt: skip
     if variant.kernel == "fwd":
         constexprs["NUM_DBLK"] = cfg.num_dblk
@@ -110,7 +110,7 @@ def _source(variant: Variant, cfg: launch.LaunchConfig, shape: dict[str, int]) -
             HAS_DATTN=variant.kernel == "bwd_dattn", HAS_DLOGITS=False, NEED_DX=True,
             MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots,
         )  # fmt: skip
-    values = {"P": shape["P"], "D": shape["D"], "C": shape["C"], "H_img": shape["h"], "W_img": shape["w"]}
+    values = {"BP": shape["P"], "P": shape["P"], "D": shape["D"], "C": shape["C"], "H_img": shape["h"], "W_img": shape["w"]}
     signature: dict[str, str] = {}
     attrs: dict[tuple[int, ...], list[list[Any]]] = {}
     for index, name in enumerate(fn.arg_names):
@@ -200,6 +200,7 @@ def variants(sweep: bool) -> list[Variant]:
     for dt in ("bfloat16", "float32"):
         out += [Variant("fwd", dt, (("block_d_fwd", bd),)) for bd in (16, 32, 64, 128)]
         out += [Variant("fwd", dt, (("num_warps_fwd", 8),))]
+        out += [Variant("fwd", dt, (("pixels_fwd", 2),)), Variant("bwd", dt, (("pixels_bwd", 2),))]
         out += [Variant("bwd", dt, (("block_d_bwd", bd),)) for bd in (16, 32, 64)]
         out += [Variant("bwd", dt, (("num_warps_bwd", 8),))]
         out += [Variant("bwd", dt, (("block_d_bwd", 64), ("num_warps_bwd", 8)))]

@@ -25,10 +25,10 @@ def epipolar_attention_bwd_kernel(
     qt_ptr, c_ptr, s_ptr, lse_ptr,  # saved: (B, P, H, C) fp32, (B, P, H) fp32, (B, P, H, C), (B, P, H) fp32
     ds_ptr, dattn_ptr, dlogits_ptr,  # incoming: (B, P, H, C), (B, P, D), (B, P, D)
     dctx_ptr, dx_ptr, dqt_ptr, dc_ptr,  # outgoing: (B, h, w, C) fp32 | (B, P, D, C); (B, P, H, C); (B, P, H)
-    P, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
+    BP, P, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, HAS_DATTN: tl.constexpr, HAS_DLOGITS: tl.constexpr,
     NEED_DX: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_H: tl.constexpr,
-    PRECISION: tl.constexpr, MERGE_TAPS: tl.constexpr, FUSE_DOTS: tl.constexpr,
+    PRECISION: tl.constexpr, MERGE_TAPS: tl.constexpr, FUSE_DOTS: tl.constexpr, PIXELS: tl.constexpr,
 ):  # fmt: skip
     """Gradients of one target pixel's attention: ``dq̃``, ``dc`` and the candidates' ``dX``.
 
@@ -46,8 +46,9 @@ def epipolar_attention_bwd_kernel(
       corner are summed in registers first and issue one set of atomics), or is stored into
       ``dx`` (B, P, D, C) (volume).
 
-    Programs: one per (sample, pixel), ``grid = (B·P,)``. The pixel's ``q̃``, ``ds`` (H, C)
-    are loaded once; with ``HAS_DATTN`` a first sweep over the D bins recomputes the gather and
+    Programs: one per ``PIXELS`` consecutive (sample, pixel) rows, ``grid = (⌈B·P / PIXELS⌉,)``,
+    done one after the other (as in the forward kernel). The pixel's ``q̃``, ``ds`` (H, C) are
+    loaded once; with ``HAS_DATTN`` a first sweep over the D bins recomputes the gather and
     ``α`` to finish ``δ``; the second sweep recomputes them again and produces every gradient.
     Per tile the products are five ``tl.dot`` (``PRECISION`` as in the forward): ``ℓ = x̂ q̃ᵀ``,
     ``ds·x̂ = x̂ dsᵀ``, ``dq̃ += dℓᵀ x̂``, ``dx̂ = α ds + dℓ q̃`` (heads padded to
@@ -60,9 +61,29 @@ def epipolar_attention_bwd_kernel(
     Per-pixel state: ``q̃``, ``ds``, ``dq̃`` (H, C), a tile ``X`` (BLOCK_D, C) and its ``dX``.
     """
     pid = tl.program_id(0)
-    b = pid // P
-    p = pid % P
-    row = pid.to(tl.int64)
+    for j in range(PIXELS):
+        r = pid * PIXELS + j
+        if r < BP:
+            _pixel_gradients(
+                ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
+                qt_ptr, c_ptr, s_ptr, lse_ptr, ds_ptr, dattn_ptr, dlogits_ptr, dctx_ptr, dx_ptr, dqt_ptr, dc_ptr,
+                r // P, r % P, r.to(tl.int64), D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
+                SOURCE, HEADS, HAS_DATTN, HAS_DLOGITS, NEED_DX, BLOCK_D, BLOCK_C, BLOCK_H, PRECISION, MERGE_TAPS,
+                FUSE_DOTS,
+            )  # fmt: skip
+
+
+@triton.jit
+def _pixel_gradients(
+    ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
+    qt_ptr, c_ptr, s_ptr, lse_ptr, ds_ptr, dattn_ptr, dlogits_ptr, dctx_ptr, dx_ptr, dqt_ptr, dc_ptr,
+    b, p, row, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
+    SOURCE: tl.constexpr, HEADS: tl.constexpr, HAS_DATTN: tl.constexpr, HAS_DLOGITS: tl.constexpr,
+    NEED_DX: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_H: tl.constexpr,
+    PRECISION: tl.constexpr, MERGE_TAPS: tl.constexpr, FUSE_DOTS: tl.constexpr,
+):  # fmt: skip
+    """The gradients of one (sample ``b``, pixel ``p``) row (``row = b·P + p``, int64); see
+    :func:`epipolar_attention_bwd_kernel`."""
     c_offs = tl.arange(0, BLOCK_C)
     c_mask = c_offs < C
     h_offs = tl.arange(0, BLOCK_H)

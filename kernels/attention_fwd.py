@@ -18,9 +18,9 @@ def epipolar_attention_fwd_kernel(
     x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,  # CandidateVolume
     qt_ptr, c_ptr,  # (B, P, H, C) fp32 effective queries, (B, P, H) fp32 logit offsets
     s_ptr, attn_ptr, logits_ptr, lse_ptr,  # outputs
-    P, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
+    BP, P, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr,
-    BLOCK_H: tl.constexpr, NUM_DBLK: tl.constexpr, PRECISION: tl.constexpr,
+    BLOCK_H: tl.constexpr, NUM_DBLK: tl.constexpr, PRECISION: tl.constexpr, PIXELS: tl.constexpr,
 ):  # fmt: skip
     """Attention of one target pixel over its D candidates, online softmax per head.
 
@@ -39,8 +39,11 @@ def epipolar_attention_fwd_kernel(
     Memory layout: ``q̃``, ``s`` contiguous (B, P, H, C); ``attn``, ``logits`` (B, P, D);
     candidates from the channels-last context (``SOURCE``) or a strided (B, P, D, C) volume.
 
-    Programs: one per (sample, pixel), ``grid = (B·P,)``. A program loads its ``q̃`` once as a
-    (C, H) matrix and walks its D bins in tiles of ``BLOCK_D``: gather (or read) the tile
+    Programs: one per ``PIXELS`` consecutive (sample, pixel) rows, ``grid = (⌈B·P / PIXELS⌉,)``;
+    the rows are done one after the other, so a row's gathers can hit the L1 lines its
+    neighbour's epipolar line left (neighbouring pixels' lines lie about a pixel apart). Per
+    row, the program loads its ``q̃`` once as a (C, H) matrix and walks its D bins in tiles of
+    ``BLOCK_D``: gather (or read) the tile
     ``X`` (BLOCK_D, C), LayerNorm statistics in fp32, the logits of every head as one matrix
     product ``ℓ = x̂ q̃ᵀ`` (BLOCK_D, H), and ``s += αᵀ x̂`` (H, C) with flash-style rescaling.
     Both products are ``tl.dot`` with ``PRECISION`` (``"ieee"``: exact fp32 FMAs; ``"tf32"``:
@@ -50,9 +53,27 @@ def epipolar_attention_fwd_kernel(
     ``O(H·C + H·D)``.
     """
     pid = tl.program_id(0)
-    b = pid // P
-    p = pid % P
-    row = pid.to(tl.int64)
+    for j in range(PIXELS):
+        r = pid * PIXELS + j
+        if r < BP:
+            _attend_pixel(
+                ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
+                qt_ptr, c_ptr, s_ptr, attn_ptr, logits_ptr, lse_ptr,
+                r // P, r % P, r.to(tl.int64), D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
+                SOURCE, HEADS, BLOCK_D, BLOCK_C, BLOCK_H, NUM_DBLK, PRECISION,
+            )  # fmt: skip
+
+
+@triton.jit
+def _attend_pixel(
+    ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
+    qt_ptr, c_ptr, s_ptr, attn_ptr, logits_ptr, lse_ptr,
+    b, p, row, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
+    SOURCE: tl.constexpr, HEADS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr,
+    BLOCK_H: tl.constexpr, NUM_DBLK: tl.constexpr, PRECISION: tl.constexpr,
+):  # fmt: skip
+    """The forward of one (sample ``b``, pixel ``p``) row (``row = b·P + p``, int64); see
+    :func:`epipolar_attention_fwd_kernel`."""
     c_offs = tl.arange(0, BLOCK_C)
     c_mask = c_offs < C
     h_offs = tl.arange(0, BLOCK_H)

@@ -55,6 +55,8 @@ class LaunchConfig:
             per tile).
         fuse_dots: backward only: the two pairs of products that share an operand run as one
             ``tl.dot`` of twice the width each (three per tile instead of five).
+        pixels: consecutive target pixels per program, done one after the other (1: one
+            program per pixel; more: a pixel's gathers may hit the L1 lines of its neighbour's).
     """
 
     block_d: int
@@ -66,16 +68,19 @@ class LaunchConfig:
     precision: str
     merge_taps: bool
     fuse_dots: bool
+    pixels: int
 
 
 # Benchmarks may set entries to sweep launch configurations; empty by default. Keys:
 # "block_d_fwd", "block_d_bwd", "num_warps_fwd", "num_warps_bwd", "num_stages", and
-# "precision" (a string, overriding the storage-dtype choice), "merge_taps", "fuse_dots" (0 or 1).
+# "precision" (a string, overriding the storage-dtype choice), "merge_taps", "fuse_dots" (0 or 1),
+# "pixels_fwd", "pixels_bwd" (target pixels per program).
 OVERRIDES: dict[str, int | str] = {}
 OVERRIDE_KEYS = (
     "block_d_fwd", "block_d_bwd", "num_warps_fwd", "num_warps_bwd", "num_stages", "precision", "merge_taps",
-    "fuse_dots",
+    "fuse_dots", "pixels_fwd", "pixels_bwd",
 )  # fmt: skip
+PIXELS_DEFAULT = 1  # not yet timed otherwise
 
 
 def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = torch.float32) -> LaunchConfig:
@@ -109,8 +114,11 @@ def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = to
     # A fused tile holds twice the products; beyond the timed 16 × 128 it spills (see above).
     fuse_default = (kernel, storage) in FUSE_DOTS_DEFAULT and block_d * block_c <= FUSE_DOTS_MAX_TILE
     fuse_dots = bool(OVERRIDES.get("fuse_dots", fuse_default))
+    pixels = int(OVERRIDES.get(f"pixels_{key}") or PIXELS_DEFAULT)
+    if pixels < 1:
+        raise ValueError(f"pixels_{key} must be >= 1, got {pixels}")
     return LaunchConfig(
-        block_d, block_c, block_h, num_dblk, num_warps, num_stages, precision, merge_taps, fuse_dots
+        block_d, block_c, block_h, num_dblk, num_warps, num_stages, precision, merge_taps, fuse_dots, pixels
     )
 
 
@@ -200,11 +208,12 @@ def attention_forward(
     lse = torch.empty(B, P, H, dtype=torch.float32, device=qt.device)
     if B * P == 0:
         return s, attn, logits, lse
-    epipolar_attention_fwd_kernel[(B * P,)](
+    epipolar_attention_fwd_kernel[(triton.cdiv(B * P, cfg.pixels),)](
         *args, qt, c, s, attn, logits, lse,
-        P, D, C, dims["h"], dims["w"], *_bounds(ops, dims["h"], dims["w"]), eps,
+        B * P, P, D, C, dims["h"], dims["w"], *_bounds(ops, dims["h"], dims["w"]), eps,
         SOURCE=dims["source"], HEADS=H, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
-        NUM_DBLK=cfg.num_dblk, PRECISION=cfg.precision, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+        NUM_DBLK=cfg.num_dblk, PRECISION=cfg.precision, PIXELS=cfg.pixels, num_warps=cfg.num_warps,
+        num_stages=cfg.num_stages,
     )  # fmt: skip
     return s, attn, logits, lse
 
@@ -249,14 +258,14 @@ def attention_backward(
     dc = torch.empty(B, P, H, dtype=torch.float32, device=device)
     if B * P == 0:
         return (dctx if dims["source"] else dx), dqt.zero_(), dc.zero_()
-    epipolar_attention_bwd_kernel[(B * P,)](
+    epipolar_attention_bwd_kernel[(triton.cdiv(B * P, cfg.pixels),)](
         *args, qt, c, s, lse, ds.contiguous(),
         qt if dattn is None else dattn.contiguous(), qt if dlogits is None else dlogits.contiguous(),
         qt if dctx is None else dctx, qt if dx is None else dx, dqt, dc,
-        P, D, C, dims["h"], dims["w"], *_bounds(ops, dims["h"], dims["w"]), eps,
+        B * P, P, D, C, dims["h"], dims["w"], *_bounds(ops, dims["h"], dims["w"]), eps,
         SOURCE=dims["source"], HEADS=H, HAS_DATTN=dattn is not None, HAS_DLOGITS=dlogits is not None,
         NEED_DX=need_dx, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
-        PRECISION=cfg.precision, MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots,
+        PRECISION=cfg.precision, MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots, PIXELS=cfg.pixels,
         num_warps=cfg.num_warps, num_stages=cfg.num_stages,
     )  # fmt: skip
     return (dctx if dims["source"] else dx), dqt, dc

@@ -218,6 +218,39 @@ def test_fused_dots_match_reference(kind, fuse, monkeypatch):
     assert_matches(got, want, TOL["fp32"], f"fuse_dots={fuse}, {kind}, fp32")
 
 
+@pytest.mark.parametrize("pixels", [4, 7])
+@pytest.mark.parametrize("kind", ["source", "volume"])
+def test_pixels_per_program_match_reference(kind, pixels, monkeypatch):
+    """Several target pixels per program (``pixels_fwd``, ``pixels_bwd``), forward and backward:
+    B·P = 30 is no multiple of either count, so the last program has a partial tail, and one
+    program's rows cross from sample 0 into sample 1 (P = 15)."""
+    monkeypatch.setitem(launch.OVERRIDES, "pixels_fwd", pixels)
+    monkeypatch.setitem(launch.OVERRIDES, "pixels_bwd", pixels)
+    g = torch.Generator().manual_seed(13)
+    B, C, heads, D, h, w = 2, 16, 2, 19, 3, 5
+    if kind == "source":
+        source = make_source(B, C, h, w, D, g)
+    else:
+        x = torch.randn(B, h * w, D, C, generator=g).to(DEVICE)
+        source = CandidateVolume(x, (torch.rand(B, h * w, D, generator=g) > 0.4).to(DEVICE))
+    t = torch.randn(B, h * w, C, generator=g).to(DEVICE)
+    params = random_params(C, heads, g)
+    weights = upstream(B, h * w, C, D, g)
+    got = run_layer("triton", t, source, params, weights)
+    want = run_layer("torch", t, source, params, weights)
+    assert_matches(got, want, TOL["fp32"], f"pixels={pixels}, {kind}, fp32")
+
+
+def test_pixels_per_program_default_and_bad_value(monkeypatch):
+    assert launch.launch_config("fwd", 128, 128, 8).pixels == launch.PIXELS_DEFAULT == 1
+    monkeypatch.setitem(launch.OVERRIDES, "pixels_bwd", 2)
+    assert launch.launch_config("bwd_dattn", 128, 128, 8).pixels == 2
+    assert launch.launch_config("fwd", 128, 128, 8).pixels == 1
+    monkeypatch.setitem(launch.OVERRIDES, "pixels_fwd", -1)
+    with pytest.raises(ValueError, match="pixels_fwd"):
+        launch.launch_config("fwd", 128, 128, 8)
+
+
 def test_fused_dots_default_only_for_the_fp32_backward_at_small_tiles(monkeypatch):
     """``fuse_dots`` is a default only where it was timed faster (``launch.FUSE_DOTS_DEFAULT``:
     the fp32 backward at 16 × 128 tiles), not at the larger tiles where it spills; an override
