@@ -36,6 +36,8 @@ Usage::
     python benchmarks/bench_attention.py --sweep none        # no scaling sweep
     python benchmarks/bench_attention.py --sweep full        # also the 6-layer stack sweep (minutes more)
     python benchmarks/bench_attention.py --launch-sweep      # also time a few launch configurations
+    python benchmarks/bench_attention.py --skip headline profile --sweep none --launch-sweep pixels
+    python benchmarks/bench_attention.py --launch pixels_fwd=2 pixels_bwd=2  # the headline with overrides
 
 Writes ``benchmarks/results/attention_<card>.json`` (or ``$OUT/attention_<card>.json`` when the
 environment variable ``OUT`` is set, or ``--out``), ``attention_<card>.png`` (the layer sweep)
@@ -53,6 +55,7 @@ import os
 import sys
 import time
 import traceback
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -83,6 +86,7 @@ GRAPH_POOL_NOTE = (
 )
 SWEEP_FWD = [(16, 4), (32, 4), (64, 4), (32, 8), (64, 8), (128, 8)]  # (block_d, num_warps)
 SWEEP_BWD = [(16, 4), (32, 4), (16, 8), (32, 8)]
+SWEEP_GROUPS = ("pixels", "backward", "tiles")  # --launch-sweep groups
 SWEEP_PIXELS = (2, 4)  # consecutive target pixels per program (L1 reuse of neighbouring epipolar lines)
 
 
@@ -461,8 +465,11 @@ def _compiled_stats() -> list[dict]:
     return stats
 
 
-def kernels(device, reps: int, warmup: int, launch_sweep: bool, on_progress=None) -> dict:
+def kernels(device, reps: int, warmup: int, launch_sweep: Sequence[str] = (), on_progress=None) -> dict:
     """One cross layer's custom ops alone (forward, backward) at the headline shape, per dtype.
+
+    ``launch_sweep``: groups of :data:`SWEEP_GROUPS` whose launch configurations are timed after
+    the defaults (none: the defaults only).
 
     bf16 first (the training mode); ``on_progress(partial)`` is called after every row and every
     dtype, so a run cut short keeps what it measured.
@@ -494,12 +501,14 @@ def kernels(device, reps: int, warmup: int, launch_sweep: bool, on_progress=None
                 *args[:7], s, lse, ds, dattn if with_dattn else None, None, H, 1e-5, need_dx
             )
 
-        configs = [({}, {})]
-        if launch_sweep:  # the defaults, pixels per program, the backward's options, the tile sweeps
+        configs = [({}, {})]  # the defaults, then the groups of ``launch_sweep`` in SWEEP_GROUPS' order
+        if "pixels" in launch_sweep:
             configs += [({"pixels_fwd": n}, {}) for n in SWEEP_PIXELS]
             configs += [({}, {"pixels_bwd": n}) for n in SWEEP_PIXELS]
+        if "backward" in launch_sweep:
             configs += [({}, {"fuse_dots": 1}), ({}, {"merge_taps": 1})]
             configs += [({}, {"fuse_dots": 1, "merge_taps": 1})]
+        if "tiles" in launch_sweep:
             configs += [({"block_d_fwd": bd, "num_warps_fwd": nw}, {}) for bd, nw in SWEEP_FWD]
             configs += [({}, {"block_d_bwd": bd, "num_warps_bwd": nw}) for bd, nw in SWEEP_BWD]
         rows = []
@@ -719,8 +728,13 @@ def parse_args(argv):
     parser.add_argument("--skip", nargs="+", default=[], choices=("headline", "profile", "kernels"),
                         help="sections to leave out")  # fmt: skip
     parser.add_argument(
-        "--launch-sweep", action="store_true", help="time a few launch configurations of the kernels"
-    )
+        "--launch-sweep", nargs="*", default=None, choices=SWEEP_GROUPS, metavar="GROUP",
+        help=f"time a few launch configurations of the kernels: groups {', '.join(SWEEP_GROUPS)} (none named: all)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--launch", nargs="+", default=[], metavar="KEY=VALUE",
+        help="launch overrides (kernels.launch.OVERRIDE_KEYS) for the headline's fused runs, e.g. pixels_fwd=2",
+    )  # fmt: skip
     parser.add_argument(
         "--out", type=Path, default=None, help="JSON path (default: see the module docstring)"
     )
@@ -736,7 +750,23 @@ def parse_args(argv):
     args = parser.parse_args(argv)
     if args.no_scaling:
         args.sweep = "none"
+    if args.launch_sweep is not None and not args.launch_sweep:
+        args.launch_sweep = list(SWEEP_GROUPS)
+    args.launch = _launch_overrides(args.launch, parser)
     return args
+
+
+def _launch_overrides(items: list[str], parser: argparse.ArgumentParser) -> dict[str, int | str]:
+    """``["pixels_fwd=2", "precision=tf32"]`` → ``{"pixels_fwd": 2, "precision": "tf32"}`` (checked keys)."""
+    from depthformer.kernels.launch import OVERRIDE_KEYS
+
+    out: dict[str, int | str] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in OVERRIDE_KEYS:
+            parser.error(f"--launch {item!r}: expected KEY=VALUE with KEY one of {', '.join(OVERRIDE_KEYS)}")
+        out[key] = value if key == "precision" else int(value)
+    return out
 
 
 def _section(record: dict, name: str, path: Path, fn) -> None:
@@ -771,17 +801,23 @@ def main(argv=None) -> dict:
         "tf32": "off, except the headline runs named *_tf32 (--tf32)" if args.tf32 else False,
         "timing": "triton.testing.do_bench median; memory: max_memory_allocated above the inputs",
         "options": {"reps": args.reps, "warmup": args.warmup, "sweep": args.sweep, "sweep_reps": args.sweep_reps,
-                    "launch_sweep": args.launch_sweep, "skip": args.skip, "compile": args.compile,
+                    "launch_sweep": args.launch_sweep, "launch": args.launch, "skip": args.skip, "compile": args.compile,
                     "tf32_runs": args.tf32},
         "complete": False,
         "seconds": {},
     }  # fmt: skip
     start = time.perf_counter()
     if "headline" not in args.skip:
-        _section(
-            record, "headline", path,
-            lambda: headline(device, args.reps, args.warmup, tuple(args.compile), args.tf32),
-        )
+        from depthformer.kernels import launch
+
+        launch.OVERRIDES.update(args.launch)
+        try:
+            _section(
+                record, "headline", path,
+                lambda: headline(device, args.reps, args.warmup, tuple(args.compile), args.tf32),
+            )
+        finally:
+            launch.OVERRIDES.clear()
     if "profile" not in args.skip:
         _section(record, "profile", path, lambda: profile_stack(device))
     if "kernels" not in args.skip:
@@ -792,7 +828,7 @@ def main(argv=None) -> dict:
 
         _section(
             record, "kernels", path,
-            lambda: kernels(device, args.reps, args.warmup, args.launch_sweep, save_partial),
+            lambda: kernels(device, args.reps, args.warmup, args.launch_sweep or (), save_partial),
         )
     if args.sweep != "none":
         record["scaling"] = {}

@@ -142,6 +142,18 @@ def test_bench_attention_compiled_runs_are_named_apart() -> None:
         bench.parse_args(["--compile", "max-autotune"])
 
 
+def test_bench_attention_launch_options() -> None:
+    bench = load_script("bench_attention")
+    assert bench.parse_args([]).launch_sweep is None
+    assert bench.parse_args(["--launch-sweep"]).launch_sweep == list(bench.SWEEP_GROUPS)
+    assert bench.parse_args(["--launch-sweep", "pixels"]).launch_sweep == ["pixels"]
+    args = bench.parse_args(["--launch", "pixels_fwd=2", "precision=tf32"])
+    assert args.launch == {"pixels_fwd": 2, "precision": "tf32"}
+    for bad in (["--launch", "pixels=2"], ["--launch", "pixels_fwd"], ["--launch-sweep", "everything"]):
+        with pytest.raises(SystemExit):
+            bench.parse_args(bad)
+
+
 def test_bench_attention_memory_fit_tells_the_models_apart() -> None:
     bench = load_script("bench_attention")
     fit = bench.memory_fit(_fake_layer_sweep(bench))
