@@ -465,6 +465,36 @@ def _compiled_stats() -> list[dict]:
     return stats
 
 
+def kernel_calls(dtype: torch.dtype, device, shape: Shape = HEADLINE):
+    """The custom ops of one cross layer at ``shape`` on fixed random operands, as two callables.
+
+    Returns:
+        fwd(): the forward op; bwd(with_dattn, need_dx=True): the backward op, with the
+        attention's own cotangent (the last layer's case) or without, with or without the
+        context gradient. Both run with the launch configuration current at the call.
+    """
+    from depthformer.ops import triton_backend as tb
+
+    B, C, H, P = shape.batch, shape.channels, shape.heads, shape.h * shape.w
+    _, source, _ = _cast_inputs(*transformer_inputs(shape, device, seed=1), dtype)
+    g = torch.Generator(device=device).manual_seed(2)
+    q = torch.randn(B, P, C, device=device, generator=g).to(dtype)
+    w_key = (torch.randn(C, C, device=device, generator=g) * C**-0.5).to(dtype)
+    c = torch.randn(B, P, H, device=device, generator=g)
+    args = (source.context, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, 1e-5)
+    s, attn, _, lse = tb.source_attention_fwd(*args)
+    ds = torch.randn_like(s)
+    dattn = torch.randn_like(attn)
+
+    def fwd():
+        return tb.source_attention_fwd(*args)
+
+    def bwd(with_dattn: bool, need_dx: bool = True):
+        return tb.source_attention_bwd(*args[:7], s, lse, ds, dattn if with_dattn else None, None, H, 1e-5, need_dx)
+
+    return fwd, bwd
+
+
 def kernels(device, reps: int, warmup: int, launch_sweep: Sequence[str] = (), on_progress=None) -> dict:
     """One cross layer's custom ops alone (forward, backward) at the headline shape, per dtype.
 
@@ -476,30 +506,12 @@ def kernels(device, reps: int, warmup: int, launch_sweep: Sequence[str] = (), on
     """
     from depthformer.kernels import launch
 
-    from depthformer.ops import triton_backend as tb
-
     shape = HEADLINE
     B, C, H, D, P = shape.batch, shape.channels, shape.heads, shape.bins, shape.h * shape.w
     out = {}
     for dname in ("bf16", "fp32"):
         dtype = DTYPES[dname]
-        _, source, _ = _cast_inputs(*transformer_inputs(shape, device, seed=1), dtype)
-        g = torch.Generator(device=device).manual_seed(2)
-        q = torch.randn(B, P, C, device=device, generator=g).to(dtype)
-        w_key = (torch.randn(C, C, device=device, generator=g) * C**-0.5).to(dtype)
-        c = torch.randn(B, P, H, device=device, generator=g)
-        args = (source.context, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, 1e-5)
-        s, attn, _, lse = tb.source_attention_fwd(*args)
-        ds = torch.randn_like(s)
-        dattn = torch.randn_like(attn)
-
-        def fwd(args=args):
-            return tb.source_attention_fwd(*args)
-
-        def bwd(with_dattn: bool, need_dx: bool = True, args=args, s=s, lse=lse, ds=ds, dattn=dattn):
-            return tb.source_attention_bwd(
-                *args[:7], s, lse, ds, dattn if with_dattn else None, None, H, 1e-5, need_dx
-            )
+        fwd, bwd = kernel_calls(dtype, device)
 
         configs = [({}, {})]  # the defaults, then the groups of ``launch_sweep`` in SWEEP_GROUPS' order
         if "pixels" in launch_sweep:
@@ -521,10 +533,10 @@ def kernels(device, reps: int, warmup: int, launch_sweep: Sequence[str] = (), on
             if fwd_cfg or not bwd_cfg:
                 row["forward"] = measure(fwd, device, reps, warmup)
             if bwd_cfg or not fwd_cfg:
-                row["backward"] = measure(lambda: bwd(False), device, reps, warmup)
-                row["backward_with_dattn"] = measure(lambda: bwd(True), device, reps, warmup)
+                row["backward"] = measure(lambda bwd=bwd: bwd(False), device, reps, warmup)
+                row["backward_with_dattn"] = measure(lambda bwd=bwd: bwd(True), device, reps, warmup)
                 # Without the context gradient: no dX, no scatter; the difference is their cost.
-                row["backward_no_dx"] = measure(lambda: bwd(False, False), device, reps, warmup)
+                row["backward_no_dx"] = measure(lambda bwd=bwd: bwd(False, False), device, reps, warmup)
             rows.append(row)
             if on_progress is not None:
                 on_progress({**out, dname: {"runs": rows, "complete": False}})
@@ -548,7 +560,7 @@ def kernels(device, reps: int, warmup: int, launch_sweep: Sequence[str] = (), on
                     if name not in ("forward", "backward_no_dx"):
                         row[name]["Gatomics_per_s"] = round(traffic["atomics_per_backward"] / ms / 1e6, 2)
         out[dname] = {"traffic": traffic, "runs": rows}
-        del source, q, w_key, c, args, s, attn, lse, ds, dattn
+        del fwd, bwd
         _free(device)
         if on_progress is not None:
             on_progress(out)

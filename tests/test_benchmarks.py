@@ -754,3 +754,29 @@ def test_grid_parallax_is_the_depth_dependent_motion_in_grid_pixels() -> None:
     assert torch.allclose(script.grid_parallax(depth, K, R), torch.zeros_like(depth))  # rotation: no depth cue
     T[2, 3] = -10.0  # backwards past every point: behind the context camera
     assert torch.isinf(script.grid_parallax(depth, K, T)[1:]).all()
+
+
+def test_ncu_attention_variants_and_raw_page() -> None:
+    ncu = load_script("ncu_attention")
+    v = ncu.Variant.parse("bwd:bf16:pixels_bwd=2:precision=ieee")
+    assert (v.kernel, v.dtype, v.overrides) == ("bwd", "bf16", (("pixels_bwd", 2), ("precision", "ieee")))
+    assert ncu.Variant.parse(v.name) == v
+    for bad in ("fwd", "fwd:fp16", "attn:bf16", "fwd:bf16:pixels=2", "fwd:bf16:pixels_fwd"):
+        with pytest.raises(ValueError):
+            ncu.Variant.parse(bad)
+    assert all(ncu.Variant.parse(text) for text in ncu.DEFAULT_VARIANTS)
+    stalled = "smsp__average_warps_issue_stalled_{}_per_issue_active.ratio"
+    header = ["ID", "Kernel Name", "gpu__time_duration.sum", "sm__throughput.avg.pct_of_peak_sustained_elapsed",
+              *(stalled.format(r) for r in ("long_scoreboard", "barrier", "not_selected"))]  # fmt: skip
+    rows = [header, ["", "", "usecond", "%", "ratio", "ratio", "ratio"],
+            ["0", "k", "700.5", "40.0", "1.0", "0.5", "0.1"], ["1", "k", "1,234.5", "41.5", "3.25", "0.75", "0.2"]]  # fmt: skip
+    raw = "==PROF== Connected to process 1\n" + "\n".join(",".join(f'"{c}"' for c in row) for row in rows)
+    launches = ncu.parse_raw_csv(raw)
+    assert len(launches) == 2 and launches[1]["gpu__time_duration.sum"] == "1,234.5 usecond"
+    summary = ncu.summarise(launches[-1])
+    assert summary["duration_us"] == 1234.5 and summary["sm_pct"] == 41.5
+    assert list(summary["stalls_per_issue"]) == ["long_scoreboard", "barrier", "not_selected"]
+    assert ncu.summarise({"gpu__time_duration.sum": "2.5 msecond"})["duration_us"] == 2500.0
+    assert "long_scoreboard=3.25" in ncu.format_table({v.name: {"summary": summary}})
+    with pytest.raises(SystemExit):
+        ncu.parse_args(["--variants", "fwd:bf16:nope=1"])
