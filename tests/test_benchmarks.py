@@ -780,3 +780,18 @@ def test_ncu_attention_variants_and_raw_page() -> None:
     assert "long_scoreboard=3.25" in ncu.format_table({v.name: {"summary": summary}})
     with pytest.raises(SystemExit):
         ncu.parse_args(["--variants", "fwd:bf16:nope=1"])
+
+
+def test_gather_reuse_counts_distinct_taps_per_program() -> None:
+    gr = load_script("gather_reuse")
+    taps = torch.tensor([[[0, 1, 1, -1], [1, 2, 3, 3]]])  # (B=1, P=2, 4 taps)
+    one, two = gr.reuse(taps, 1), gr.reuse(taps, 2)
+    assert (one["tap_loads"], one["distinct"], two["distinct"]) == (7, 5, 4)
+    assert two["distinct_per_target_pixel"] == 2.0
+    both = gr.reuse(torch.tensor([[[0, 1, 2, 3]], [[0, 1, 2, 3]]]), 2)  # one program over two samples
+    assert both["distinct"] == 8  # the same pixel index of two samples' maps is two rows
+    record = gr.run(gr.FULL.__class__(64, 160, 1, 9, 1, 1, 1), (1, 3))
+    assert record["shape"] == {"h": 16, "w": 40, "bins": 9, "batch": 1}
+    small, grouped = record["rows"]
+    assert small["tap_loads"] == grouped["tap_loads"] <= 16 * 40 * 9 * 4
+    assert grouped["distinct"] < small["distinct"]  # neighbouring pixels share taps
