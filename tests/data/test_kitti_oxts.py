@@ -1,0 +1,92 @@
+"""Tests of the OXTS camera motion (depthformer/data/kitti_oxts.py) on the real drive of kitti_raw_mini."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from depthformer.data.kitti_oxts import OxtsPacket, camera_from_imu, camera_motion, oxts_poses, read_oxts
+from depthformer.errors import InputError
+
+DAY = "2011_09_26"
+DRIVE = f"{DAY}/{DAY}_drive_0013_sync"
+
+
+@pytest.fixture(scope="module")
+def root(shared_data: Path) -> Path:
+    return shared_data / "kitti_raw_mini"
+
+
+def _seconds(stamp: str) -> float:
+    hours, minutes, seconds = stamp.split(" ")[1].split(":")
+    return int(hours) * 3600 + int(minutes) * 60 + float(seconds)
+
+
+@pytest.mark.parametrize("target", [97, 100, 120, 143])
+def test_camera_motion_matches_the_measured_speed(root: Path, target: int) -> None:
+    """Between t−1 and t the car drives forward: in the context camera the target camera sits
+    ahead (+z) by the mean forward velocity × the time between the two packets, and turns little."""
+    drive = root / DRIVE
+    T = camera_motion(drive, root / DAY, target, target - 1)
+    assert T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1])
+    assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+    stamps = (drive / "oxts" / "timestamps.txt").read_text().splitlines()
+    dt = _seconds(stamps[target - 96]) - _seconds(stamps[target - 97])  # the folder starts at frame 96
+    speed = 0.5 * sum(read_oxts(drive / "oxts" / "data" / f"{f:010d}.txt").vf for f in (target - 1, target))
+    t = T[:3, 3]
+    assert abs(np.linalg.norm(t) - speed * dt) < 0.02 * speed * dt
+    assert t[2] > 0.99 * np.linalg.norm(t)  # forward is +z of the camera
+    angle = math.degrees(math.acos(min(1.0, (np.trace(T[:3, :3]) - 1) / 2)))
+    assert angle < 2.0
+
+
+def test_motion_composes_and_inverts(root: Path) -> None:
+    drive, calib = root / DRIVE, root / DAY
+    T_a = camera_motion(drive, calib, 110, 108)
+    T_b = camera_motion(drive, calib, 108, 110)
+    assert np.allclose(T_a @ T_b, np.eye(4), atol=1e-9)
+    chained = camera_motion(drive, calib, 109, 108) @ camera_motion(drive, calib, 110, 109)
+    assert np.allclose(chained, T_a, atol=1e-6)
+    right = camera_motion(drive, calib, 110, 108, camera=3)  # same rigid body, another camera: same length
+    assert abs(np.linalg.norm(right[:3, 3]) - np.linalg.norm(T_a[:3, 3])) < 0.05
+
+
+def test_camera_from_imu_places_the_cameras(root: Path) -> None:
+    """Camera 2 sits left of camera 3 by the stereo baseline (~0.54 m), both about a metre in front
+    of and above the IMU's origin frame by the devkit's calibration."""
+    left, right = camera_from_imu(root / DAY, 2), camera_from_imu(root / DAY, 3)
+    between = right @ np.linalg.inv(left)  # left camera coordinates → right camera coordinates
+    assert np.allclose(between[:3, :3], np.eye(3), atol=1e-6)
+    assert 0.50 < -between[0, 3] < 0.58 and abs(between[1, 3]) < 0.01 and abs(between[2, 3]) < 0.01
+
+
+def test_oxts_pose_convention() -> None:
+    """Zero angles: identity rotation; one degree of longitude at the reference latitude is
+    cos(lat)·π·R/180 metres east (x), and the yaw turns x towards y."""
+    a = OxtsPacket(lat=49.0, lon=8.0, alt=100.0, roll=0.0, pitch=0.0, yaw=0.0, vf=0.0)
+    b = OxtsPacket(lat=49.0, lon=9.0, alt=101.0, roll=0.0, pitch=0.0, yaw=math.pi / 2, vf=0.0)
+    poses = oxts_poses([a, b])
+    assert np.allclose(poses[0, :3, :3], np.eye(3))
+    east = poses[1, 0, 3] - poses[0, 0, 3]
+    assert east == pytest.approx(math.cos(math.radians(49.0)) * math.pi * 6378137.0 / 180.0)
+    assert poses[1, 2, 3] - poses[0, 2, 3] == pytest.approx(1.0)
+    assert np.allclose(poses[1, :3, :3] @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    assert oxts_poses([]).shape == (0, 4, 4)
+
+
+def test_bad_packets_are_named(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="not found"):
+        read_oxts(tmp_path / "missing.txt")
+    short = tmp_path / "short.txt"
+    short.write_text("1 2 3")
+    with pytest.raises(InputError, match="expected 30 numbers"):
+        read_oxts(short)
+    text = tmp_path / "text.txt"
+    text.write_text("a " * 30)
+    with pytest.raises(InputError, match="not an OXTS packet"):
+        read_oxts(text)
+    with pytest.raises(InputError, match="calib_imu_to_velo"):
+        camera_from_imu(tmp_path)
