@@ -14,6 +14,14 @@ self-supervised model whose scale is that fraction of the truth sees against fix
 
     python benchmarks/oracle_cost_volume.py --seeds 1000 1001 --frames 6 --out oracle.json
 
+On real frames, ``--kitti ROOT`` takes the test lines of ``--kitti-lines`` (default
+``ROOT/test_files.txt``: the 9 Eigen test frames of ``kitti_raw_mini``), each with its previous
+frame, the motion of the rectified camera from the drive's OXTS packets
+(:mod:`depthformer.data.kitti_oxts`) and the projected Velodyne scan as ground truth, evaluated
+with the Eigen protocol (Garg crop, median scaling, 0.001–80 m):
+
+    python benchmarks/oracle_cost_volume.py --kitti ../shared/data/kitti_raw_mini --out oracle_kitti.json
+
 Writes JSON with the per-setting means and prints a table. CPU is enough (seconds per frame).
 """
 
@@ -30,19 +38,25 @@ REPO = BENCH.parent
 if str(REPO) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(REPO))
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from depthformer.data.kitti import calibrated_intrinsics, read_split
+from depthformer.data.kitti_oxts import camera_motion
 from depthformer.data.synthetic import SyntheticSceneSpec, generate_sequence
+from depthformer.errors import InputError
+from depthformer.evaluation.export_gt import velodyne_depth
 from depthformer.evaluation.metrics import DepthMetrics, evaluate_image
-from depthformer.geometry import scale_intrinsics
+from depthformer.geometry import resize_intrinsics, scale_intrinsics
 from depthformer.geometry.bins import depth_bins
 from depthformer.models.plane_sweep import sad_argmin_depth, ssim_argmin_depth
 from depthformer.ops import EpipolarSource
 from depthformer.training.checkpoint import git_commit
 
 PROTOCOL = {"min_depth": 1e-3, "max_depth": 80.0, "garg_crop": False, "median_scaling": True}
+KITTI_PROTOCOL = {**PROTOCOL, "garg_crop": True}  # Eigen
 
 
 def _grid(image: np.ndarray, factor: int = 4) -> torch.Tensor:
@@ -54,7 +68,8 @@ def _grid(image: np.ndarray, factor: int = 4) -> torch.Tensor:
 def _bins(setting: dict, depth: np.ndarray) -> torch.Tensor:
     """(1, D) SID bins: the fixed range of ``setting``, or that of ``depth`` (metres) for ``"gt"``."""
     if setting["range"] == "gt":
-        lo, hi = float(depth.min()), float(min(depth.max(), 100.0 * setting["scale"]))
+        known = depth[depth > 0]  # sparse ground truth (Velodyne) has holes at 0
+        lo, hi = float(known.min()), float(min(known.max(), 100.0 * setting["scale"]))
     else:
         lo, hi = setting["range"]
     return depth_bins(setting["bins"], lo, hi, dtype=torch.float64)[None]
@@ -63,8 +78,8 @@ def _bins(setting: dict, depth: np.ndarray) -> torch.Tensor:
 def _bin_floor(depth: np.ndarray, bins: torch.Tensor) -> np.ndarray:
     """``depth`` snapped to its nearest bin in log depth."""
     b = bins[0].numpy()
-    idx = np.abs(np.log(depth[..., None]) - np.log(b)).argmin(-1)
-    return b[idx]
+    idx = np.abs(np.log(np.where(depth > 0, depth, 1.0)[..., None]) - np.log(b)).argmin(-1)
+    return np.where(depth > 0, b[idx], 0.0)
 
 
 def _frame_pairs(seeds: list[int], frames: int, spec: SyntheticSceneSpec) -> list[dict]:
@@ -82,8 +97,30 @@ def _frame_pairs(seeds: list[int], frames: int, spec: SyntheticSceneSpec) -> lis
     return pairs
 
 
-def probe(seeds: list[int], frames: int, settings: list[dict], spec: SyntheticSceneSpec) -> list[dict]:
-    pairs = _frame_pairs(seeds, frames, spec)
+def _kitti_pairs(root: Path, lines: Path, height: int, width: int) -> list[dict]:
+    """Per split line: the grid images of (t−1, t) resized to ``height × width`` first, K at the
+    grid, the OXTS camera motion ``T_ctx_tgt`` and the projected Velodyne depth (raw size)."""
+    pairs = []
+    for info in read_split(lines):
+        drive = root / info.folder
+        images = []
+        for frame in (info.frame - 1, info.frame):
+            found = sorted((drive / info.camera / "data").glob(f"{frame:010d}.*"))
+            if not found:
+                raise InputError(f"{drive / info.camera / 'data'}: no image of frame {frame}")
+            images.append(cv2.cvtColor(cv2.imread(str(found[0])), cv2.COLOR_BGR2RGB))
+        K, _ = calibrated_intrinsics(drive.parent / "calib_cam_to_cam.txt", info.side)
+        K = resize_intrinsics(torch.from_numpy(K), images[1].shape[:2], (height, width))
+        resized = [cv2.resize(im, (width, height), interpolation=cv2.INTER_AREA) for im in images]
+        T = camera_motion(drive, drive.parent, info.frame, info.frame - 1, int(info.camera[-1]))
+        pairs.append({"context": _grid(resized[0]), "target": _grid(resized[1]),
+                      "K": scale_intrinsics(K, 0.25, 0.25)[None], "T": torch.from_numpy(T)[None],
+                      "depth": velodyne_depth(root, info)})  # fmt: skip
+    return pairs
+
+
+def probe(pairs: list[dict], settings: list[dict], protocol: dict = PROTOCOL) -> list[dict]:
+    """The arg-min depths of both plane sweeps and the bin floor, per setting, over ``pairs``."""
     results = []
     for setting in settings:
         scale = setting["scale"]
@@ -100,7 +137,7 @@ def probe(seeds: list[int], frames: int, settings: list[dict], spec: SyntheticSc
                 "bin_floor": torch.from_numpy(_bin_floor(gt * scale, bins)),
             }
             for name, pred in preds.items():
-                out = evaluate_image(gt, pred.float(), **PROTOCOL)  # median scaling undoes × scale
+                out = evaluate_image(gt, pred.float(), **protocol)  # median scaling undoes × scale
                 if out is not None:
                     scores[name].append(out[0])
         row = {"setting": setting, "frames": len(scores["sad"])}
@@ -141,6 +178,8 @@ def parse_args(argv):
         default=[1.0, 0.1, 0.01],
         help="translation scales to probe against fixed 0.1-100 m bins",
     )
+    p.add_argument("--kitti", type=Path, default=None, help="KITTI raw root: real frames instead of synthetic")
+    p.add_argument("--kitti-lines", type=Path, default=None, help="split lines (default ROOT/test_files.txt)")
     p.add_argument("--out", type=Path, default=None, help="JSON path")
     return p.parse_args(argv)
 
@@ -159,12 +198,20 @@ def main(argv=None) -> dict:
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "commit": git_commit(),
         "torch": torch.__version__,
-        "spec": {"height": spec.height, "width": spec.width, "speed_range": list(spec.speed_range)},
-        "seeds": args.seeds,
-        "protocol": PROTOCOL,
         "grid": "input / 4, area average; intrinsics rescaled to the pooled pixel centres",
-        "results": probe(args.seeds, args.frames, settings, spec),
     }
+    if args.kitti is not None:
+        lines = args.kitti_lines or args.kitti / "test_files.txt"
+        pairs = _kitti_pairs(args.kitti, lines, args.height, args.width)
+        record.update(data={"kitti_root": str(args.kitti), "lines": str(lines), "height": args.height,
+                            "width": args.width, "pose": "OXTS (depthformer.data.kitti_oxts)",
+                            "ground_truth": "projected Velodyne scan, raw size"},
+                      protocol=KITTI_PROTOCOL)  # fmt: skip
+        record["results"] = probe(pairs, settings, KITTI_PROTOCOL)
+    else:
+        record.update(spec={"height": spec.height, "width": spec.width, "speed_range": list(spec.speed_range)},
+                      seeds=args.seeds, protocol=PROTOCOL)  # fmt: skip
+        record["results"] = probe(_frame_pairs(args.seeds, args.frames, spec), settings)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(record, indent=1) + "\n")

@@ -795,3 +795,17 @@ def test_gather_reuse_counts_distinct_taps_per_program() -> None:
     small, grouped = record["rows"]
     assert small["tap_loads"] == grouped["tap_loads"] <= 16 * 40 * 9 * 4
     assert grouped["distinct"] < small["distinct"]  # neighbouring pixels share taps
+
+
+def test_oracle_cost_volume_on_real_kitti_frames(tmp_path: Path, shared_data: Path) -> None:
+    """``--kitti``: real frames, OXTS motion, Velodyne truth, Eigen protocol; one test line."""
+    root = shared_data / "kitti_raw_mini"
+    lines = tmp_path / "one.txt"
+    lines.write_text((root / "test_files.txt").read_text().splitlines()[0] + "\n")
+    argv = ["--kitti", str(root), "--kitti-lines", str(lines), "--height", "96", "--width", "320", "--bins", "16",
+            "--scales", "1", "--out", str(tmp_path / "oracle.json")]  # fmt: skip
+    record = load_script("oracle_cost_volume").main(argv)
+    assert record["protocol"]["garg_crop"] and "OXTS" in record["data"]["pose"]
+    for row in record["results"]:
+        assert row["frames"] == 1
+        assert row["bin_floor"]["abs_rel"] < min(row["sad"]["abs_rel"], row["ssim"]["abs_rel"])

@@ -90,3 +90,38 @@ def test_bad_packets_are_named(tmp_path: Path) -> None:
         read_oxts(text)
     with pytest.raises(InputError, match="calib_imu_to_velo"):
         camera_from_imu(tmp_path)
+
+
+def test_motion_warps_the_context_onto_the_target(root: Path) -> None:
+    """With the Velodyne depth of frame 100 and the OXTS motion, the context frame 99 sampled at
+    the projected points matches the target's colours far better than with no motion or the
+    reversed one (the sign and frame convention of ``T_ctx_tgt``)."""
+    import cv2
+
+    from depthformer.data.kitti import calibrated_intrinsics, read_split
+    from depthformer.evaluation.export_gt import velodyne_depth
+
+    info = read_split(root / "test_files.txt")[0]
+    drive = root / info.folder
+
+    def image(frame: int) -> np.ndarray:
+        path = min((drive / info.camera / "data").glob(f"{frame:010d}.*"))
+        return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
+
+    target, context = image(info.frame), image(info.frame - 1)
+    K, _ = calibrated_intrinsics(drive.parent / "calib_cam_to_cam.txt", info.side)
+    depth = velodyne_depth(root, info)
+    v, u = np.nonzero(depth)
+    points = np.linalg.inv(K) @ np.stack([u, v, np.ones_like(u)]).astype(np.float64) * depth[v, u]
+    T = camera_motion(drive, drive.parent, info.frame, info.frame - 1)
+
+    def error(motion: np.ndarray) -> float:
+        p = K @ (motion[:3, :3] @ points + motion[:3, 3:])
+        x, y = p[0] / p[2], p[1] / p[2]
+        seen = (p[2] > 0.1) & (x >= 0) & (x < target.shape[1] - 1) & (y >= 0) & (y < target.shape[0] - 1)
+        sampled = cv2.remap(context, x[seen].astype(np.float32)[None], y[seen].astype(np.float32)[None],
+                            cv2.INTER_LINEAR)[0]  # fmt: skip
+        return float(np.abs(sampled - target[v[seen], u[seen]]).mean())
+
+    moved = error(T)
+    assert moved < 0.6 * error(np.eye(4)) and moved < 0.6 * error(np.linalg.inv(T))
