@@ -203,8 +203,14 @@ def test_fused_dots_match_reference(kind, fuse, monkeypatch):
     all three outputs (so the ``dattn`` sweep runs too)."""
     monkeypatch.setitem(launch.OVERRIDES, "fuse_dots", fuse)
     monkeypatch.setitem(launch.OVERRIDES, "block_d_bwd", 16)
-    g = torch.Generator().manual_seed(12)
-    B, C, heads, D, h, w = 2, 24, 3, 37, 3, 5
+    _layer_matches_reference(kind, 12, (2, 24, 3, 37, 3, 5), f"fuse_dots={fuse}, {kind}, fp32")
+
+
+def _layer_matches_reference(kind: str, seed: int, sizes: tuple[int, ...], what: str) -> None:
+    """One fp32 layer, triton vs torch, outputs and every gradient: a sampled source or a given
+    volume (40 % invalid) of ``sizes = (B, C, heads, D, h, w)``."""
+    g = torch.Generator().manual_seed(seed)
+    B, C, heads, D, h, w = sizes
     if kind == "source":
         source = make_source(B, C, h, w, D, g)
     else:
@@ -215,7 +221,7 @@ def test_fused_dots_match_reference(kind, fuse, monkeypatch):
     weights = upstream(B, h * w, C, D, g)
     got = run_layer("triton", t, source, params, weights)
     want = run_layer("torch", t, source, params, weights)
-    assert_matches(got, want, TOL["fp32"], f"fuse_dots={fuse}, {kind}, fp32")
+    assert_matches(got, want, TOL["fp32"], what)
 
 
 @pytest.mark.parametrize("pixels", [4, 7])
@@ -226,19 +232,7 @@ def test_pixels_per_program_match_reference(kind, pixels, monkeypatch):
     program's rows cross from sample 0 into sample 1 (P = 15)."""
     monkeypatch.setitem(launch.OVERRIDES, "pixels_fwd", pixels)
     monkeypatch.setitem(launch.OVERRIDES, "pixels_bwd", pixels)
-    g = torch.Generator().manual_seed(13)
-    B, C, heads, D, h, w = 2, 16, 2, 19, 3, 5
-    if kind == "source":
-        source = make_source(B, C, h, w, D, g)
-    else:
-        x = torch.randn(B, h * w, D, C, generator=g).to(DEVICE)
-        source = CandidateVolume(x, (torch.rand(B, h * w, D, generator=g) > 0.4).to(DEVICE))
-    t = torch.randn(B, h * w, C, generator=g).to(DEVICE)
-    params = random_params(C, heads, g)
-    weights = upstream(B, h * w, C, D, g)
-    got = run_layer("triton", t, source, params, weights)
-    want = run_layer("torch", t, source, params, weights)
-    assert_matches(got, want, TOL["fp32"], f"pixels={pixels}, {kind}, fp32")
+    _layer_matches_reference(kind, 13, (2, 16, 2, 19, 3, 5), f"pixels={pixels}, {kind}, fp32")
 
 
 def test_pixels_per_program_default_and_bad_value(monkeypatch):
