@@ -60,8 +60,14 @@ SUMMARY = {
     "l1_hit_pct": "l1tex__t_sector_hit_rate.pct",
     "l2_hit_pct": "lts__t_sector_hit_rate.pct",
 }
-STALL_PREFIX = "smsp__average_warps_issue_stalled_"
-STALL_SUFFIX = "_per_issue_active.ratio"
+# Stall-reason metric families, the first one present wins: warps stalled per issued
+# instruction, the same as a latency ratio, or PC-sampling counts (what WarpStateStats collects
+# depends on the ncu version). (prefix, suffix) of the raw names around the reason.
+STALL_FAMILIES = (
+    ("smsp__average_warps_issue_stalled_", "_per_issue_active.ratio"),
+    ("smsp__average_warp_latency_issue_stalled_", ".ratio"),
+    ("smsp__pcsamp_warps_issue_stalled_", ""),
+)
 
 
 @dataclass(frozen=True)
@@ -146,13 +152,17 @@ def summarise(metrics: dict[str, str]) -> dict:
         out["duration_us"] /= 1000.0
     elif out["duration_us"] is not None and duration.endswith("msecond"):
         out["duration_us"] *= 1000.0
-    stalls = {
-        name[len(STALL_PREFIX) : -len(STALL_SUFFIX)]: _number(value)
-        for name, value in metrics.items()
-        if name.startswith(STALL_PREFIX) and name.endswith(STALL_SUFFIX) and "not_issued" not in name
-    }
-    stalls = {k: v for k, v in stalls.items() if v is not None}
-    out["stalls_per_issue"] = dict(sorted(stalls.items(), key=lambda kv: -kv[1])[:6])
+    for prefix, suffix in STALL_FAMILIES:
+        stalls = {
+            name[len(prefix) : len(name) - len(suffix)]: _number(value)
+            for name, value in metrics.items()
+            if name.startswith(prefix) and name.endswith(suffix) and "not_issued" not in name
+        }
+        stalls = {k: v for k, v in stalls.items() if v is not None and "." not in k}
+        if stalls:
+            out["stall_metric"] = prefix + "<reason>" + suffix
+            out["stalls_per_issue"] = dict(sorted(stalls.items(), key=lambda kv: -kv[1])[:6])
+            break
     return {k: v for k, v in out.items() if v is not None}
 
 

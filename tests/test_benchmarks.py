@@ -776,6 +776,11 @@ def test_ncu_attention_variants_and_raw_page() -> None:
     summary = ncu.summarise(launches[-1])
     assert summary["duration_us"] == 1234.5 and summary["sm_pct"] == 41.5
     assert list(summary["stalls_per_issue"]) == ["long_scoreboard", "barrier", "not_selected"]
+    sampled = ncu.summarise({"smsp__pcsamp_warps_issue_stalled_math_pipe_throttle": "40",
+                             "smsp__pcsamp_warps_issue_stalled_wait": "90",
+                             "smsp__pcsamp_warps_issue_stalled_wait_not_issued": "7"})  # fmt: skip
+    assert sampled["stalls_per_issue"] == {"wait": 90.0, "math_pipe_throttle": 40.0}
+    assert sampled["stall_metric"].startswith("smsp__pcsamp")
     assert ncu.summarise({"gpu__time_duration.sum": "2.5 msecond"})["duration_us"] == 2500.0
     assert "long_scoreboard=3.25" in ncu.format_table({v.name: {"summary": summary}})
     with pytest.raises(SystemExit):
@@ -809,3 +814,25 @@ def test_oracle_cost_volume_on_real_kitti_frames(tmp_path: Path, shared_data: Pa
     for row in record["results"]:
         assert row["frames"] == 1
         assert row["bin_floor"]["abs_rel"] < min(row["sad"]["abs_rel"], row["ssim"]["abs_rel"])
+
+
+def test_ncu_attention_profile_runs_the_child_under_ncu(tmp_path: Path) -> None:
+    """``profile`` with a stand-in for ncu that checks its command line and prints a raw page."""
+    ncu = load_script("ncu_attention")
+    fake = tmp_path / "ncu"
+    fake.write_text(
+        "#!/bin/bash\n"
+        'case "$*" in *"--clock-control none"*"--kernel-name regex:epipolar_attention_bwd_kernel"*'
+        '"--child bwd_dattn:bf16:pixels_bwd=2"*) ;; *) echo "bad command: $*" >&2; exit 3;; esac\n'
+        "echo '==PROF== Connected'\n"
+        """echo '"ID","gpu__time_duration.sum","smsp__average_warps_issue_stalled_wait_per_issue_active.ratio"'\n"""
+        """echo '"","usecond","ratio"'\n"""
+        """echo '"0","2000.5","0.8"'\n"""
+    )
+    fake.chmod(0o755)
+    variant = ncu.Variant.parse("bwd_dattn:bf16:pixels_bwd=2")
+    record = ncu.profile(variant, str(fake), timeout=30)
+    assert record["launches_profiled"] == 1
+    assert record["summary"]["duration_us"] == 2000.5 and record["summary"]["stalls_per_issue"] == {"wait": 0.8}
+    failed = ncu.profile(ncu.Variant.parse("fwd:fp32"), str(fake), timeout=30)
+    assert "error" in failed and "bad command" in " ".join(failed["output_tail"])
