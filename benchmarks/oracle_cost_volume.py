@@ -1,4 +1,4 @@
-"""How well can plain matching resolve depth on the synthetic benchmark? (issue 7)
+"""How well can plain matching resolve depth with the true pose? (issue 7; synthetic or real KITTI frames)
 
 The learned cost volume can only beat the single-frame teacher where matching itself carries
 depth. This probe removes learning: on test sequences of the synthetic generator it builds the

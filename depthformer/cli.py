@@ -11,14 +11,13 @@ import argparse
 import logging
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 from depthformer.errors import DepthFormerError
 
 logger = logging.getLogger("depthformer")
 
 EXIT_INPUT_ERROR = 2
-EXIT_NOT_IMPLEMENTED = 3
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
@@ -101,12 +100,14 @@ def _cmd_export_gt(args: argparse.Namespace) -> int:
     return 0
 
 
-def _not_implemented(name: str, issue: str) -> Callable[[argparse.Namespace], int]:
-    def run(args: argparse.Namespace) -> int:
-        print(f"depthformer {name}: not implemented yet ({issue})", file=sys.stderr)
-        return EXIT_NOT_IMPLEMENTED
+def _cmd_benchmark(args: argparse.Namespace) -> int:
+    from depthformer import benchmark_scripts
 
-    return run
+    if args.name is None or args.list:
+        for name, summary in benchmark_scripts.available().items():
+            print(f"{name:26s} {summary}")
+        return 0
+    return benchmark_scripts.run(args.name, args.args)
 
 
 def _add_evaluation_commands(sub: argparse._SubParsersAction, skip_help: str) -> None:
@@ -167,9 +168,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_evaluation_commands(sub, skip_help)
 
-    p = sub.add_parser("benchmark", help="microbenchmarks and end-to-end runs")
-    p.add_argument("name", nargs="?", default="attention")
-    p.set_defaults(func=_not_implemented("benchmark", "kernel and results issues"))
+    p = sub.add_parser(
+        "benchmark", help="run a script of the checkout's benchmarks/ (no name: list them)",
+        description="Run benchmarks/NAME.py with the arguments that follow (each script's --help lists them).",
+    )  # fmt: skip
+    p.add_argument("--list", action="store_true", help="list the scripts with their first docstring line")
+    p.add_argument("name", nargs="?", default=None, help="script name, e.g. synthetic_depth or bench-attention")
+    p.add_argument("args", nargs=argparse.REMAINDER, help="arguments passed to the script")
+    p.set_defaults(func=_cmd_benchmark)
 
     p = sub.add_parser("demo", help="train the tiny model on synthetic scenes, evaluate, write depth PNGs")
     p.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")

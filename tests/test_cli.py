@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
 import pytest
 
-from depthformer.cli import EXIT_INPUT_ERROR, EXIT_NOT_IMPLEMENTED, main
+from depthformer.cli import EXIT_INPUT_ERROR, main
 
 
 def test_info_lists_versions_and_backends(capsys):
@@ -28,9 +29,23 @@ def test_bad_override_names_the_key(capsys):
     assert "model.num_bins: expected an integer" in capsys.readouterr().err
 
 
-def test_unimplemented_subcommand_says_so(capsys):
-    assert main(["benchmark"]) == EXIT_NOT_IMPLEMENTED
-    assert "not implemented yet" in capsys.readouterr().err
+def test_benchmark_lists_and_runs_the_scripts(capsys, tmp_path):
+    assert main(["benchmark"]) == 0
+    listed = capsys.readouterr().out
+    assert "synthetic_depth" in listed and "Show that it learns" in listed
+    assert "probe_common" not in listed  # a helper module, no entry point
+    out = tmp_path / "reuse.json"
+    assert main(["benchmark", "gather-reuse", "--pixels", "1", "2", "--bins", "8", "--out", str(out)]) == 0
+    assert [r["pixels_per_program"] for r in json.loads(out.read_text())["rows"]] == [1, 2]
+    assert main(["benchmark", "gather_reuse", "--pixels", "zero"]) == 2  # the script's own argparse error
+    assert main(["benchmark", "no_such_script"]) == EXIT_INPUT_ERROR
+    assert "available: " in capsys.readouterr().err
+
+
+def test_benchmark_without_a_checkout_says_where_to_look(capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("DEPTHFORMER_BENCHMARKS", str(tmp_path / "missing"))
+    assert main(["benchmark", "--list"]) == EXIT_INPUT_ERROR
+    assert "DEPTHFORMER_BENCHMARKS" in capsys.readouterr().err
 
 
 def test_python_dash_m_entry_point():
