@@ -520,6 +520,7 @@ def kernels(device, reps: int, warmup: int, launch_sweep: Sequence[str] = (), on
         if "backward" in launch_sweep:
             configs += [({}, {"fuse_dots": 1}), ({}, {"merge_taps": 1})]
             configs += [({}, {"fuse_dots": 1, "merge_taps": 1})]
+            configs += [({}, {"deterministic": 1})]  # the fixed-point context gradient (two passes)
         if "tiles" in launch_sweep:
             configs += [({"block_d_fwd": bd, "num_warps_fwd": nw}, {}) for bd, nw in SWEEP_FWD]
             configs += [({}, {"block_d_bwd": bd, "num_warps_bwd": nw}) for bd, nw in SWEEP_BWD]

@@ -67,7 +67,7 @@ _POINTERS = {
     "ctx_ptr": "s", "geo_ptr": "fp32", "bins_ptr": "fp32", "x_ptr": "s", "valid_ptr": "u8",
     "qt_ptr": "fp32", "c_ptr": "fp32", "s_ptr": "fp32", "lse_ptr": "fp32", "attn_ptr": "s", "logits_ptr": "s",
     "ds_ptr": "fp32", "dattn_ptr": "s", "dlogits_ptr": "s", "dctx_ptr": "fp32", "dx_ptr": "s",
-    "dqt_ptr": "fp32", "dc_ptr": "fp32",
+    "dqt_ptr": "fp32", "dc_ptr": "fp32", "dmax_ptr": "fp32", "scale_ptr": "fp32",
 }  # fmt: skip
 _FLOATS = {"min_depth", "lo", "u_hi", "v_hi", "eps"}
 _SASS = re.compile(r"\b(HGMMA|HMMA|LDGSTS|LDG|REDG|RED|ATOMG|ATOM|LDL|STL|LDS|STS)(\.[A-Z0-9_x.]+)?")
@@ -108,7 +108,7 @@ def _source(variant: Variant, cfg: launch.LaunchConfig, shape: dict[str, int]) -
     else:
         constexprs.update(
             HAS_DATTN=variant.kernel == "bwd_dattn", HAS_DLOGITS=False, NEED_DX=True,
-            MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots,
+            MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots, SCATTER=0,
         )  # fmt: skip
     values = {"BP": shape["P"], "P": shape["P"], "D": shape["D"], "C": shape["C"], "H_img": shape["h"], "W_img": shape["w"]}
     signature: dict[str, str] = {}

@@ -163,6 +163,8 @@ class TrainConfig:
     tf32: bool = False
     grad_clip: float | None = None
     seed: int = 0
+    # torch.use_deterministic_algorithms(True, warn_only=True); the triton backend then sums the
+    # context gradient in int64 fixed point (bitwise reproducible; a second backward pass).
     deterministic: bool = False
     checkpoint_every: int = 1000
     log_every: int = 50

@@ -14,8 +14,13 @@ from depthformer.kernels.candidates import (
     layer_norm_rows,
     load_candidates,
     scatter_bilinear,
+    scatter_bilinear_fixed,
     scatter_bilinear_merged,
 )
+
+SCATTER_FLOAT = 0  # fp32 atomics into dctx (default; the sum's rounding depends on their order)
+SCATTER_MAX = 1  # no scatter: max |dX| over the program's candidates into dmax (first pass)
+SCATTER_FIXED = 2  # int64 fixed-point atomics at the scale in scale_ptr (bitwise reproducible)
 
 
 @triton.jit
@@ -24,11 +29,13 @@ def epipolar_attention_bwd_kernel(
     x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,  # CandidateVolume
     qt_ptr, c_ptr, s_ptr, lse_ptr,  # saved: (B, P, H, C) fp32, (B, P, H) fp32, (B, P, H, C), (B, P, H) fp32
     ds_ptr, dattn_ptr, dlogits_ptr,  # incoming: (B, P, H, C), (B, P, D), (B, P, D)
-    dctx_ptr, dx_ptr, dqt_ptr, dc_ptr,  # outgoing: (B, h, w, C) fp32 | (B, P, D, C); (B, P, H, C); (B, P, H)
+    dctx_ptr, dx_ptr, dqt_ptr, dc_ptr,  # outgoing: (B, h, w, C) fp32 / int64 | (B, P, D, C); (B, P, H, C); (B, P, H)
+    dmax_ptr, scale_ptr,  # SCATTER_MAX: (1,) fp32 max |dX|; SCATTER_FIXED: (1,) fp32 power-of-two scale
     BP, P, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, HAS_DATTN: tl.constexpr, HAS_DLOGITS: tl.constexpr,
     NEED_DX: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_H: tl.constexpr,
     PRECISION: tl.constexpr, MERGE_TAPS: tl.constexpr, FUSE_DOTS: tl.constexpr, PIXELS: tl.constexpr,
+    SCATTER: tl.constexpr,
 ):  # fmt: skip
     """Gradients of one target pixel's attention: ``dq̃``, ``dc`` and the candidates' ``dX``.
 
@@ -44,7 +51,10 @@ def epipolar_attention_bwd_kernel(
     * ``dX_i`` goes to the four bilinear taps of the fp32 channels-last buffer with relaxed
       ``tl.atomic_add`` (``SOURCE``; with ``MERGE_TAPS`` consecutive bins on one bilinear
       corner are summed in registers first and issue one set of atomics), or is stored into
-      ``dx`` (B, P, D, C) (volume).
+      ``dx`` (B, P, D, C) (volume). ``SCATTER`` picks the context gradient's accumulation:
+      fp32 atomics (``SCATTER_FLOAT``), or the two passes of the deterministic mode, first the
+      largest ``|dX|`` (``SCATTER_MAX``, one ``atomic_max`` per program, no scatter), then
+      int64 fixed-point atomics at the host's scale (``SCATTER_FIXED``).
 
     Programs: one per ``PIXELS`` consecutive (sample, pixel) rows, ``grid = (⌈B·P / PIXELS⌉,)``,
     done one after the other (as in the forward kernel). The pixel's ``q̃``, ``ds`` (H, C) are
@@ -67,9 +77,9 @@ def epipolar_attention_bwd_kernel(
             _pixel_gradients(
                 ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
                 qt_ptr, c_ptr, s_ptr, lse_ptr, ds_ptr, dattn_ptr, dlogits_ptr, dctx_ptr, dx_ptr, dqt_ptr, dc_ptr,
-                r // P, r % P, r.to(tl.int64), D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
-                SOURCE, HEADS, HAS_DATTN, HAS_DLOGITS, NEED_DX, BLOCK_D, BLOCK_C, BLOCK_H, PRECISION, MERGE_TAPS,
-                FUSE_DOTS,
+                dmax_ptr, scale_ptr, r // P, r % P, r.to(tl.int64), D, C, H_img, W_img, min_depth, lo, u_hi, v_hi,
+                eps, SOURCE, HEADS, HAS_DATTN, HAS_DLOGITS, NEED_DX, BLOCK_D, BLOCK_C, BLOCK_H, PRECISION,
+                MERGE_TAPS, FUSE_DOTS, SCATTER,
             )  # fmt: skip
 
 
@@ -77,10 +87,10 @@ def epipolar_attention_bwd_kernel(
 def _pixel_gradients(
     ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
     qt_ptr, c_ptr, s_ptr, lse_ptr, ds_ptr, dattn_ptr, dlogits_ptr, dctx_ptr, dx_ptr, dqt_ptr, dc_ptr,
-    b, p, row, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
+    dmax_ptr, scale_ptr, b, p, row, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, HAS_DATTN: tl.constexpr, HAS_DLOGITS: tl.constexpr,
     NEED_DX: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_H: tl.constexpr,
-    PRECISION: tl.constexpr, MERGE_TAPS: tl.constexpr, FUSE_DOTS: tl.constexpr,
+    PRECISION: tl.constexpr, MERGE_TAPS: tl.constexpr, FUSE_DOTS: tl.constexpr, SCATTER: tl.constexpr,
 ):  # fmt: skip
     """The gradients of one (sample ``b``, pixel ``p``) row (``row = b·P + p``, int64); see
     :func:`epipolar_attention_bwd_kernel`."""
@@ -121,6 +131,9 @@ def _pixel_gradients(
 
     dqt = tl.zeros([BLOCK_H, BLOCK_C], tl.float32)
     dc = tl.zeros([BLOCK_H], tl.float32)
+    dmax = tl.zeros([1], tl.float32)  # SCATTER_MAX: the largest |dX| so far
+    if SCATTER == 2:
+        scale = tl.load(scale_ptr)
     for k in range(tl.cdiv(D, BLOCK_D)):
         d_offs = k * BLOCK_D + tl.arange(0, BLOCK_D)
         x, valid, u_ctx, v_ctx = load_candidates(
@@ -158,7 +171,11 @@ def _pixel_gradients(
             mean_gx = tl.sum(d_xhat * x_hat, axis=1) / C
             dx = rstd[:, None] * (d_xhat - mean_g[:, None] - x_hat * mean_gx[:, None])
             dx = tl.where(valid[:, None] & c_mask[None, :], dx, 0.0)
-            if SOURCE and MERGE_TAPS:
+            if SOURCE and SCATTER == 1:
+                dmax = tl.maximum(dmax, tl.max(tl.max(tl.abs(dx), axis=1), axis=0))
+            elif SOURCE and SCATTER == 2:
+                scatter_bilinear_fixed(dctx_ptr, b, u_ctx, v_ctx, valid, dx, scale, c_offs, c_mask, C, H_img, W_img)
+            elif SOURCE and MERGE_TAPS:
                 scatter_bilinear_merged(
                     dctx_ptr, geo_ptr, bins_ptr, b, p, d_offs, D, u_ctx, v_ctx, valid, dx, c_offs, c_mask, C,
                     H_img, W_img, min_depth, lo, u_hi, v_hi,
@@ -171,3 +188,5 @@ def _pixel_gradients(
                 tl.store(dx_ptr + dx_offs, dx.to(dx_ptr.dtype.element_ty), mask=dx_mask)
     tl.store(dqt_ptr + hc_offs, dqt, mask=hc_mask)
     tl.store(dc_ptr + row * HEADS + h_offs, dc, mask=h_mask)
+    if SCATTER == 1:
+        tl.atomic_max(dmax_ptr + tl.arange(0, 1), dmax, sem="relaxed")

@@ -126,8 +126,9 @@ def gather_bilinear(ctx_ptr, b, u_ctx, v_ctx, valid, c_offs, c_mask, C, H_img, W
 def _scatter_taps(
     dctx_ptr, b, row00, g00, g01, g10, g11, m00, m01, m10, m11, c_offs, c_mask, C, H_img, W_img
 ):
-    """``dctx[tap] += g_tap`` for the four taps, relaxed fp32 atomics (nothing reads the buffer
-    before the kernel ends, so no ordering is needed; the default ``acq_rel`` fences each one)."""
+    """``dctx[tap] += g_tap`` for the four taps, relaxed atomics (fp32, or int64 for the fixed-point
+    buffer; nothing reads the buffer before the kernel ends, so no ordering is needed; the
+    default ``acq_rel`` fences each one)."""
     base = dctx_ptr + b.to(tl.int64) * H_img * W_img * C + c_offs[None, :] + row00
     cm = c_mask[None, :]
     down = W_img * C
@@ -148,6 +149,26 @@ def scatter_bilinear(dctx_ptr, b, u_ctx, v_ctx, valid, grad, c_offs, c_mask, C, 
     row00, w00, w01, w10, w11, m00, m01, m10, m11 = bilinear_taps(u_ctx, v_ctx, valid, H_img, W_img, C)
     _scatter_taps(
         dctx_ptr, b, row00, w00[:, None] * grad, w01[:, None] * grad, w10[:, None] * grad, w11[:, None] * grad,
+        m00, m01, m10, m11, c_offs, c_mask, C, H_img, W_img,
+    )  # fmt: skip
+
+
+@triton.jit
+def scatter_bilinear_fixed(dctx_ptr, b, u_ctx, v_ctx, valid, grad, scale, c_offs, c_mask, C, H_img, W_img):
+    """:func:`scatter_bilinear` into an int64 fixed-point buffer: ``dctx[tap] += round(weight ·
+    grad · scale)`` with integer atomics, whose sum does not depend on their order (bitwise
+    reproducible). ``scale`` is a power of two (fp32), chosen by the host so no sum overflows;
+    each term keeps fp32's relative precision, the sum is exact.
+
+    Args:
+        dctx_ptr: (B, h, w, C) contiguous int64 accumulation buffer.
+        grad: (BLOCK_D, BLOCK_C) fp32 gradient of the samples (0 at invalid rows).
+    """
+    row00, w00, w01, w10, w11, m00, m01, m10, m11 = bilinear_taps(u_ctx, v_ctx, valid, H_img, W_img, C)
+    g = grad * scale
+    _scatter_taps(
+        dctx_ptr, b, row00, tl.floor(w00[:, None] * g + 0.5).to(tl.int64), tl.floor(w01[:, None] * g + 0.5).to(tl.int64),
+        tl.floor(w10[:, None] * g + 0.5).to(tl.int64), tl.floor(w11[:, None] * g + 0.5).to(tl.int64),
         m00, m01, m10, m11, c_offs, c_mask, C, H_img, W_img,
     )  # fmt: skip
 

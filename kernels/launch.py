@@ -17,7 +17,12 @@ from dataclasses import dataclass
 
 import torch
 import triton
-from depthformer.kernels.attention_bwd import epipolar_attention_bwd_kernel
+from depthformer.kernels.attention_bwd import (
+    SCATTER_FIXED,
+    SCATTER_FLOAT,
+    SCATTER_MAX,
+    epipolar_attention_bwd_kernel,
+)
 from depthformer.kernels.attention_fwd import epipolar_attention_fwd_kernel
 
 MAX_CHANNELS = 512  # register tiles (BLOCK_D, C) and (H, C) per program
@@ -74,11 +79,12 @@ class LaunchConfig:
 # Benchmarks may set entries to sweep launch configurations; empty by default. Keys:
 # "block_d_fwd", "block_d_bwd", "num_warps_fwd", "num_warps_bwd", "num_stages", and
 # "precision" (a string, overriding the storage-dtype choice), "merge_taps", "fuse_dots" (0 or 1),
-# "pixels_fwd", "pixels_bwd" (target pixels per program).
+# "pixels_fwd", "pixels_bwd" (target pixels per program), "deterministic" (0 or 1: the backward's
+# fixed-point context gradient, else as torch.are_deterministic_algorithms_enabled()).
 OVERRIDES: dict[str, int | str] = {}
 OVERRIDE_KEYS = (
     "block_d_fwd", "block_d_bwd", "num_warps_fwd", "num_warps_bwd", "num_stages", "precision", "merge_taps",
-    "fuse_dots", "pixels_fwd", "pixels_bwd",
+    "fuse_dots", "pixels_fwd", "pixels_bwd", "deterministic",
 )  # fmt: skip
 PIXELS_DEFAULT = 1  # not yet timed otherwise
 
@@ -218,6 +224,19 @@ def attention_forward(
     return s, attn, logits, lse
 
 
+def fixed_point_scale(dmax: torch.Tensor, terms: int) -> torch.Tensor:
+    """(1,) fp32 power of two ``S`` for the int64 context-gradient buffer, on ``dmax``'s device.
+
+    Every element of the buffer sums at most ``terms`` contributions of magnitude ``≤ dmax``
+    (bilinear weights are ≤ 1), so ``S = 2^⌊log2(2^62 / (terms · dmax))⌋`` keeps every sum
+    below ``2^62`` while a contribution of size ``dmax`` keeps 62 − log2(terms) bits, more than
+    fp32's 24. No gradient (``dmax = 0``) gives ``S = 1``. Computed on the device: no sync.
+    """
+    bound = dmax.double() * max(terms, 1)
+    exponent = torch.floor(62.0 - torch.log2(bound.clamp_min(1e-300)))
+    return torch.where(bound > 0, torch.exp2(exponent.clamp(max=126.0)), torch.ones_like(bound)).float()
+
+
 def attention_backward(
     ops: Operands,
     qt: torch.Tensor,
@@ -229,6 +248,7 @@ def attention_backward(
     dlogits: torch.Tensor | None,
     eps: float,
     need_dx: bool,
+    deterministic: bool | None = None,
 ) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor]:
     """Run the backward kernel (recomputes candidates and ``α``; see its docstring).
 
@@ -237,6 +257,11 @@ def attention_backward(
         s, lse: (B, P, H, C), (B, P, H) outputs of the forward.
         ds: (B, P, H, C) gradient of ``s``; dattn, dlogits: (B, P, D) gradients or ``None``.
         need_dx: compute the candidates' gradient.
+        deterministic: accumulate a source's context gradient in int64 fixed point, which is
+            bitwise reproducible (two backward passes: the largest ``|dX|`` first, for the
+            scale); ``None``: ``OVERRIDES["deterministic"]`` if set, else
+            ``torch.are_deterministic_algorithms_enabled()``. A volume's
+            gradient is stored per candidate and is reproducible either way.
 
     Returns:
         dx: ``None`` without ``need_dx``; else (B, h, w, C) fp32 channels-last gradient of the
@@ -249,23 +274,39 @@ def attention_backward(
     storage = ops.context.dtype if isinstance(ops, SourceOperands) else ops.x.dtype
     cfg = launch_config("bwd" if dattn is None else "bwd_dattn", D, C, H, storage)
     device = qt.device
+    if deterministic is None:
+        deterministic = bool(OVERRIDES.get("deterministic", torch.are_deterministic_algorithms_enabled()))
+    fixed = deterministic and need_dx and dims["source"]
     dctx = dx = None
     if need_dx and dims["source"]:
-        dctx = torch.zeros(B, dims["h"], dims["w"], C, dtype=torch.float32, device=device)
+        dctx = torch.zeros(B, dims["h"], dims["w"], C, dtype=torch.int64 if fixed else torch.float32, device=device)
     elif need_dx:
         dx = torch.empty(B, P, D, C, dtype=storage, device=device)
     dqt = torch.empty(B, P, H, C, dtype=torch.float32, device=device)
     dc = torch.empty(B, P, H, dtype=torch.float32, device=device)
     if B * P == 0:
+        dctx = None if dctx is None else dctx.float()
         return (dctx if dims["source"] else dx), dqt.zero_(), dc.zero_()
-    epipolar_attention_bwd_kernel[(triton.cdiv(B * P, cfg.pixels),)](
-        *args, qt, c, s, lse, ds.contiguous(),
-        qt if dattn is None else dattn.contiguous(), qt if dlogits is None else dlogits.contiguous(),
-        qt if dctx is None else dctx, qt if dx is None else dx, dqt, dc,
-        B * P, P, D, C, dims["h"], dims["w"], *_bounds(ops, dims["h"], dims["w"]), eps,
-        SOURCE=dims["source"], HEADS=H, HAS_DATTN=dattn is not None, HAS_DLOGITS=dlogits is not None,
-        NEED_DX=need_dx, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
-        PRECISION=cfg.precision, MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots, PIXELS=cfg.pixels,
-        num_warps=cfg.num_warps, num_stages=cfg.num_stages,
-    )  # fmt: skip
-    return (dctx if dims["source"] else dx), dqt, dc
+    ds = ds.contiguous()
+    dattn_arg = qt if dattn is None else dattn.contiguous()
+    dlogits_arg = qt if dlogits is None else dlogits.contiguous()
+
+    def launch(scatter: int, dmax: torch.Tensor, scale: torch.Tensor) -> None:
+        epipolar_attention_bwd_kernel[(triton.cdiv(B * P, cfg.pixels),)](
+            *args, qt, c, s, lse, ds, dattn_arg, dlogits_arg,
+            qt if dctx is None else dctx, qt if dx is None else dx, dqt, dc, dmax, scale,
+            B * P, P, D, C, dims["h"], dims["w"], *_bounds(ops, dims["h"], dims["w"]), eps,
+            SOURCE=dims["source"], HEADS=H, HAS_DATTN=dattn is not None, HAS_DLOGITS=dlogits is not None,
+            NEED_DX=need_dx, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
+            PRECISION=cfg.precision, MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots, PIXELS=cfg.pixels,
+            SCATTER=scatter, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+        )  # fmt: skip
+
+    if not fixed:
+        launch(SCATTER_FLOAT, qt, qt)
+        return (dctx if dims["source"] else dx), dqt, dc
+    dmax = torch.zeros(1, dtype=torch.float32, device=device)
+    launch(SCATTER_MAX, dmax, qt)
+    scale = fixed_point_scale(dmax, P * D)  # a context pixel gets at most one term per candidate of its sample
+    launch(SCATTER_FIXED, dmax, scale)
+    return (dctx.double() / scale.double()).float(), dqt, dc

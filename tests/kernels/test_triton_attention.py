@@ -235,6 +235,36 @@ def test_pixels_per_program_match_reference(kind, pixels, monkeypatch):
     _layer_matches_reference(kind, 13, (2, 16, 2, 19, 3, 5), f"pixels={pixels}, {kind}, fp32")
 
 
+@pytest.mark.parametrize("pixels", [1, 3])
+def test_deterministic_context_gradient_matches_reference(pixels, monkeypatch):
+    """Under ``torch.use_deterministic_algorithms`` the context gradient is summed in int64 fixed
+    point (two backward passes): still the reference's gradients, through the fixed-point path."""
+    calls = []
+    real_scale = launch.fixed_point_scale
+
+    def spy(dmax, terms):
+        calls.append((float(dmax), terms))
+        return real_scale(dmax, terms)
+
+    monkeypatch.setattr(launch, "fixed_point_scale", spy)
+    monkeypatch.setitem(launch.OVERRIDES, "pixels_bwd", pixels)
+    before = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        _layer_matches_reference("source", 14, (2, 24, 3, 37, 3, 5), f"deterministic, pixels={pixels}, fp32")
+    finally:
+        torch.use_deterministic_algorithms(before[0], warn_only=before[1])
+    assert calls and all(dmax > 0 and terms == 15 * 37 for dmax, terms in calls)
+
+
+def test_fixed_point_scale_keeps_sums_in_range():
+    for dmax, terms in ((1.0, 983040), (3.7e-9, 1000), (2.5e4, 7)):
+        scale = float(launch.fixed_point_scale(torch.tensor([dmax]), terms))
+        assert math.log2(scale).is_integer()  # a power of two: scaling is exact
+        assert terms * dmax * scale <= 2.0**62 < 2 * terms * dmax * scale
+    assert float(launch.fixed_point_scale(torch.zeros(1), 10)) == 1.0
+
+
 def test_pixels_per_program_default_and_bad_value(monkeypatch):
     assert launch.launch_config("fwd", 128, 128, 8).pixels == launch.PIXELS_DEFAULT == 1
     monkeypatch.setitem(launch.OVERRIDES, "pixels_bwd", 2)
