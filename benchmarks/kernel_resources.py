@@ -108,7 +108,8 @@ def _source(variant: Variant, cfg: launch.LaunchConfig, shape: dict[str, int]) -
     else:
         constexprs.update(
             HAS_DATTN=variant.kernel == "bwd_dattn", HAS_DLOGITS=False, NEED_DX=True,
-            MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots, SCATTER=0,
+            MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots,
+            SCATTER=2 if dict(variant.overrides).get("deterministic") else 0,  # the fixed-point pass
         )  # fmt: skip
     values = {"BP": shape["P"], "P": shape["P"], "D": shape["D"], "C": shape["C"], "H_img": shape["h"], "W_img": shape["w"]}
     signature: dict[str, str] = {}
@@ -118,6 +119,8 @@ def _source(variant: Variant, cfg: launch.LaunchConfig, shape: dict[str, int]) -
             signature[name] = "constexpr"
         elif name in _POINTERS:
             kind = _POINTERS[name]
+            if name == "dctx_ptr" and constexprs.get("SCATTER") == 2:
+                kind = "i64"  # the deterministic mode's fixed-point buffer
             signature[name] = "*" + (storage if kind == "s" else kind)
             attrs[(index,)] = [["tt.divisibility", 16]]  # torch allocations are 16-byte aligned
         elif name in _FLOATS:
@@ -201,6 +204,7 @@ def variants(sweep: bool) -> list[Variant]:
         out += [Variant("fwd", dt, (("block_d_fwd", bd),)) for bd in (16, 32, 64, 128)]
         out += [Variant("fwd", dt, (("num_warps_fwd", 8),))]
         out += [Variant("fwd", dt, (("pixels_fwd", 2),)), Variant("bwd", dt, (("pixels_bwd", 2),))]
+        out += [Variant("bwd", dt, (("deterministic", 1),))]
         out += [Variant("bwd", dt, (("block_d_bwd", bd),)) for bd in (16, 32, 64)]
         out += [Variant("bwd", dt, (("num_warps_bwd", 8),))]
         out += [Variant("bwd", dt, (("block_d_bwd", 64), ("num_warps_bwd", 8)))]
@@ -269,16 +273,17 @@ def main(argv: list[str] | None = None) -> int:
     workdir = Path(os.environ.get("TMPDIR", "/tmp")) / f"kernel_resources_{os.getpid()}"
     workdir.mkdir(parents=True, exist_ok=True)
     rows = []
-    seen: set[tuple[str, str, launch.LaunchConfig]] = set()
+    seen: set[tuple[str, str, launch.LaunchConfig, int]] = set()
     for variant in variants(args.sweep):
         if (args.only and variant.kernel not in args.only) or (
             args.dtypes and variant.dtype not in args.dtypes
         ):
             continue
         cfg = _config(variant, shape["D"], shape["C"], shape["heads"])
-        if (variant.kernel, variant.dtype, cfg) in seen:
+        key = (variant.kernel, variant.dtype, cfg, int(dict(variant.overrides).get("deterministic", 0)))
+        if key in seen:  # the deterministic mode is no launch config, so it is part of the key
             continue
-        seen.add((variant.kernel, variant.dtype, cfg))
+        seen.add(key)
         try:
             rows.append(inspect_variant(variant, cfg, shape, args.arch, workdir))
         except (CompilationError, TritonError, subprocess.CalledProcessError) as error:  # a result too

@@ -468,6 +468,17 @@ def test_kernel_resources_occupancy_arithmetic() -> None:
     assert resources.programs_per_sm(32, 200 * 1024, 4)["resident"] == 1  # shared-memory bound
 
 
+def test_kernel_resources_deterministic_variant_is_the_fixed_point_pass() -> None:
+    resources = load_script("kernel_resources")
+    shape = {"heads": 8, "P": 7680, "D": 128, "C": 128, "h": 48, "w": 160}
+    assert any(v.overrides == (("deterministic", 1),) for v in resources.variants(sweep=True))
+    for overrides, scatter, buffer in (((("deterministic", 1),), 2, "*i64"), ((), 0, "*fp32")):
+        variant = resources.Variant("bwd", "float32", overrides)
+        source = resources._source(variant, resources._config(variant, 128, 128, 8), shape)
+        assert source.signature["dctx_ptr"] == buffer
+        assert source.constants[(source.fn.arg_names.index("SCATTER"),)] == scatter
+
+
 def test_kernel_resources_compiles_the_backward_for_hopper(tmp_path: Path) -> None:
     """Ahead-of-time compile for sm_90a on the CPU (a subprocess: the tests run under the
     interpreter, which compiles nothing)."""
