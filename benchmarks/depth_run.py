@@ -35,13 +35,14 @@ for _path in (str(REPO), str(BENCH)):
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from bench_reference import environment  # noqa: E402
-from probe_geometry import geometry_fit  # noqa: E402
+from probe_geometry import geometry_fit, pose_agreement  # noqa: E402
 from probe_volume_use import volume_use  # noqa: E402
 from torch.utils.data import DataLoader, Subset  # noqa: E402
 from train_curve import summarise  # noqa: E402
 
 from depthformer.config import Config, EvalConfig, config_to_dict, load_config  # noqa: E402
 from depthformer.data.batch import collate_frames  # noqa: E402
+from depthformer.data.kitti import KittiRawDataset  # noqa: E402
 from depthformer.demo import write_depth_images  # noqa: E402
 from depthformer.errors import DepthFormerError  # noqa: E402
 from depthformer.evaluation.evaluate import (  # noqa: E402
@@ -165,7 +166,8 @@ class Evaluation:
         volume_use: the decoded depth with the cost volume as computed, zeroed, uniform and another
             frame's (``probe_volume_use.volume_use``): whether the multi-frame network uses it.
         geometry: on synthetic data, how much of the true parallax the predicted depth and pose
-            explain (``probe_geometry.geometry_fit``); None without true depth and poses.
+            explain (``probe_geometry.geometry_fit``); on KITTI raw, the predicted camera motion
+            against the OXTS one (``probe_geometry.pose_agreement``); None otherwise.
     """
 
     result: EvaluationResult
@@ -206,6 +208,12 @@ def evaluate_run(
     if split == "synthetic":  # true depth and poses
         frames = DataLoader(dataset, batch_size=loaded.config.train.batch_size, collate_fn=collate_frames)
         geometry = geometry_fit(loaded.model, frames, device)
+    elif split in ("eigen", "eigen_benchmark") and split_file is not None and data_root is not None:
+        cfg = loaded.config
+        posed = KittiRawDataset(data_root, split_file, cfg.data.height, cfg.data.width, cfg.data.context_offsets,
+                                load_poses=True)  # fmt: skip
+        frames = DataLoader(posed, batch_size=cfg.train.batch_size, collate_fn=collate_frames)
+        geometry = pose_agreement(loaded.model, frames, device, "OXTS (depthformer.data.kitti_oxts)")
     write_json(numbers, {**report, "volume_use": volume, "geometry": geometry})
     picked = np.unique(np.linspace(0, len(dataset) - 1, num=min(images, len(dataset))).round().astype(int))
     loader = DataLoader(Subset(dataset, picked.tolist()), batch_size=1, collate_fn=collate_evaluation)
@@ -322,9 +330,14 @@ def write_and_print(record: dict[str, Any], out: Path, headline: str) -> Path:
     use = record["volume_use"]["decoded"]
     print("decoded AbsRel with the cost volume " + ", ".join(f"{k} {v['abs_rel']:.3f}" for k, v in use.items())
           + " (equal values: the depth network does not use its volume)")
-    if record.get("geometry"):
-        print(f"parallax explained by the predicted depth and pose: {record['geometry']['parallax_explained']}"
+    geometry = record.get("geometry") or {}
+    if "parallax_explained" in geometry:
+        print(f"parallax explained by the predicted depth and pose: {geometry['parallax_explained']}"
               " (1: as the true geometry; <= 0: no better than a camera that only turns)")
+    if "pose_source" in geometry:
+        print(f"predicted motion against {geometry['pose_source']}: direction cosine "
+              f"{geometry['translation_cosine_mean']}, length ratio {geometry['translation_ratio_median']}, "
+              f"rotation error {geometry['rotation_error_deg_median']} deg ({geometry['moving_pairs']} pairs)")
     print()
     print(record["table"])
     return path

@@ -62,6 +62,44 @@ def _warp_errors(batch: FrameBatch, teacher: torch.Tensor, decoded: torch.Tensor
     return sums
 
 
+def _motion_agreement(T_pred: torch.Tensor, T_true: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Of the (…, 4, 4) motions whose true translation exceeds :data:`MOVING_M`: the cosine of the
+    translation directions, the ratio of their lengths (predicted / true) and the angle of the
+    relative rotation ``R_predᵀ R_true`` in degrees (1-D tensors)."""
+    t_pred, t_true = T_pred[..., :3, 3], T_true[..., :3, 3]
+    moving = t_true.norm(dim=-1) > MOVING_M
+    cosine = F.cosine_similarity(t_pred, t_true, dim=-1)[moving]
+    ratio = (t_pred.norm(dim=-1) / t_true.norm(dim=-1).clamp_min(MOVING_M))[moving]
+    relative = T_pred[..., :3, :3].transpose(-1, -2) @ T_true[..., :3, :3]
+    trace = relative.diagonal(dim1=-2, dim2=-1).sum(-1)
+    angle = torch.rad2deg(torch.acos(((trace - 1) / 2).clamp(-1.0, 1.0)))[moving]
+    return cosine, ratio, angle
+
+
+def pose_agreement(model, loader, device: torch.device, source: str) -> dict:
+    """The predicted camera motion against a true one (``T_ctx_tgt_gt``, e.g. KITTI's OXTS)
+    over ``loader``'s batches, for data without dense true depth: direction cosine (mean),
+    length ratio and rotation error (medians) over the moving pairs."""
+    parts: list[list[torch.Tensor]] = [[], [], []]
+    model.eval()
+    with torch.no_grad():
+        for batch in loader:
+            if batch.T_ctx_tgt_gt is None:
+                raise ValueError("pose_agreement: the frames carry no true camera motion (T_ctx_tgt_gt)")
+            batch = batch.to(device)
+            for part, values in zip(parts, _motion_agreement(model(batch).T_ctx_tgt.float(), batch.T_ctx_tgt_gt.float())):
+                part.append(values.cpu())
+    cosine, ratio, angle = (torch.cat(p) for p in parts)
+    n = int(cosine.numel())
+    return {
+        "pose_source": source,
+        "translation_cosine_mean": round(float(cosine.mean()), 3) if n else None,
+        "translation_ratio_median": round(float(ratio.median()), 5) if n else None,
+        "rotation_error_deg_median": round(float(angle.median()), 3) if n else None,
+        "moving_pairs": n,
+    }
+
+
 def geometry_fit(model, loader, device: torch.device) -> dict:
     """The probe over ``loader``'s batches (:class:`FrameBatch` with ``depth_gt`` and
     ``T_ctx_tgt_gt``); returns the JSON-ready report described in the module docstring."""
@@ -82,10 +120,9 @@ def geometry_fit(model, loader, device: torch.device) -> dict:
             ).items():
                 totals[name][0] += float(s)
                 totals[name][1] += float(n)
-            t_pred, t_true = T_pred[..., :3, 3], batch.T_ctx_tgt_gt[..., :3, 3].float()
-            moving = t_true.norm(dim=-1) > MOVING_M
-            cosines.append(F.cosine_similarity(t_pred, t_true, dim=-1)[moving])
-            ratios.append((t_pred.norm(dim=-1) / t_true.norm(dim=-1).clamp_min(MOVING_M))[moving])
+            cosine, ratio, _ = _motion_agreement(T_pred, batch.T_ctx_tgt_gt.float())
+            cosines.append(cosine)
+            ratios.append(ratio)
     error = {name: s / max(n, 1.0) for name, (s, n) in totals.items()}
     parallax = error["rotation_only"] - error["truth"]
 

@@ -309,6 +309,11 @@ def test_kitti_mini_tiny_on_cpu_writes_the_record(tmp_path: Path, capsys, shared
     assert len(train_lines) == record["data"]["train_samples"] == 2 * 46 - 2
     assert not any(" 0000000100 " in line for line in train_lines)
     assert (out / "tiny" / "gt_depths.npz").is_file()
+    pose = record["geometry"]  # the predicted motion against the OXTS one, both contexts of frame 100
+    assert pose["pose_source"].startswith("OXTS") and pose["moving_pairs"] == 2
+    assert -1 <= pose["translation_cosine_mean"] <= 1 and pose["translation_ratio_median"] >= 0
+    assert 0 <= pose["rotation_error_deg_median"] <= 180
+    assert any(line.startswith("predicted motion against OXTS") for line in printed)
 
 
 def test_synthetic_ablation_lists_equal_budget_runs(tmp_path: Path, capsys) -> None:

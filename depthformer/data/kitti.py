@@ -257,6 +257,7 @@ class _Entry:
     K: np.ndarray  # (3, 3) at the network size
     raw_hw: tuple[int, int] | None  # rectified size from the calibration (checked on load)
     depth_path: str | None  # annotated ground truth
+    poses: np.ndarray | None = None  # (N, 4, 4) OXTS T_ctx_tgt per context (load_poses)
 
 
 def read_depth_png(path: str | Path) -> np.ndarray:
@@ -309,6 +310,9 @@ class KittiRawDataset(FileFrameDataset):
         image_ext: extension tried first (``.jpg`` or ``.png``); the other is tried next.
         load_depth: None, ``"velodyne"`` (needs ``depth_fn``) or ``"annotated"``.
         depth_fn: ``KittiSampleInfo → (H, W)`` float metres, 0 = invalid.
+        load_poses: give every sample ``T_ctx_tgt_gt``, the camera motion to each context from
+            the drive's OXTS packets (:func:`depthformer.data.kitti_oxts.camera_motion`); a
+            missing packet is a bad entry.
         skip_bad_samples: skip and count bad entries instead of raising.
         seed: base seed of the augmentation draws.
 
@@ -331,6 +335,7 @@ class KittiRawDataset(FileFrameDataset):
         image_ext: str = ".jpg",
         load_depth: Literal["velodyne", "annotated"] | None = None,
         depth_fn: DepthFn | None = None,
+        load_poses: bool = False,
         skip_bad_samples: bool = False,
         seed: int = 0,
     ) -> None:
@@ -350,6 +355,7 @@ class KittiRawDataset(FileFrameDataset):
         self.exts = (ext, *(e for e in IMAGE_EXTS if e != ext))
         self.size = (height, width)
         self.intrinsics, self.load_depth, self.depth_fn = intrinsics, load_depth, depth_fn
+        self.load_poses = load_poses
         infos = read_split(split_file_or_lines, side_default)
         if isinstance(depth_fn, PrecomputedDepths) and len(depth_fn) != len(infos):
             raise InputError(
@@ -422,7 +428,14 @@ class KittiRawDataset(FileFrameDataset):
             depth_path = str(folder / f"{info.frame:010d}.png")
             if f"{info.frame:010d}.png" not in self._listing(folder):
                 raise InputError(f"annotated ground-truth depth not found: {depth_path}")
-        return _Entry(info, (target, *contexts), K, raw_hw, depth_path)
+        poses = None
+        if self.load_poses:
+            from depthformer.data.kitti_oxts import camera_motion  # kitti_oxts reads calibration here
+
+            camera = int(info.camera[-1])
+            poses = np.stack([camera_motion(drive, drive.parent, info.frame, info.frame + o, camera)
+                              for o in self.context_offsets])  # fmt: skip
+        return _Entry(info, (target, *contexts), K, raw_hw, depth_path, poses)
 
     def _intrinsics(self, drive: Path, side: str) -> tuple[np.ndarray, tuple[int, int] | None]:
         """(3, 3) float64 K at the network size, and the raw size to check images against."""
@@ -461,5 +474,6 @@ class KittiRawDataset(FileFrameDataset):
             K=torch.from_numpy(entry.K).float(),
             context_offsets=self.context_offsets,
             depth_gt=self._depth(entry),
+            T_ctx_tgt_gt=None if entry.poses is None else torch.from_numpy(entry.poses).float(),
             name=entry.info.name,
         )

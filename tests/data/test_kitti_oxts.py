@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from depthformer.data.kitti_oxts import OxtsPacket, camera_from_imu, camera_motion, oxts_poses, read_oxts
 from depthformer.errors import InputError
@@ -125,3 +126,20 @@ def test_motion_warps_the_context_onto_the_target(root: Path) -> None:
 
     moved = error(T)
     assert moved < 0.6 * error(np.eye(4)) and moved < 0.6 * error(np.linalg.inv(T))
+
+
+def test_kitti_dataset_loads_the_oxts_motion(root: Path) -> None:
+    from depthformer.data.batch import collate_frames
+    from depthformer.data.kitti import KittiRawDataset
+    from depthformer.data.transforms import flip_frames
+
+    lines = [f"{DRIVE} 100 l", f"{DRIVE} 105 r"]
+    posed = KittiRawDataset(root, lines, 96, 320, context_offsets=(-1, 1), load_poses=True)
+    for sample, (frame, camera) in zip((posed[0], posed[1]), ((100, 2), (105, 3))):
+        want = np.stack([camera_motion(root / DRIVE, root / DAY, frame, frame + o, camera) for o in (-1, 1)])
+        assert sample.T_ctx_tgt_gt.shape == (2, 4, 4)
+        assert np.allclose(sample.T_ctx_tgt_gt.numpy(), want, atol=1e-5)
+    assert collate_frames([posed[0], posed[1]]).T_ctx_tgt_gt.shape == (2, 2, 4, 4)
+    assert KittiRawDataset(root, lines, 96, 320)[0].T_ctx_tgt_gt is None  # opt-in
+    flipped = flip_frames(posed[0]).T_ctx_tgt_gt  # mirrored: x of the translation changes sign
+    assert torch.allclose(flipped[0, :3, 3], posed[0].T_ctx_tgt_gt[0, :3, 3] * torch.tensor([-1.0, 1.0, 1.0]))
