@@ -771,15 +771,12 @@ def parse_args(argv):
 
 def _launch_overrides(items: list[str], parser: argparse.ArgumentParser) -> dict[str, int | str]:
     """``["pixels_fwd=2", "precision=tf32"]`` → ``{"pixels_fwd": 2, "precision": "tf32"}`` (checked keys)."""
-    from depthformer.kernels.launch import OVERRIDE_KEYS
+    from depthformer.kernels.launch import parse_override
 
-    out: dict[str, int | str] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or key not in OVERRIDE_KEYS:
-            parser.error(f"--launch {item!r}: expected KEY=VALUE with KEY one of {', '.join(OVERRIDE_KEYS)}")
-        out[key] = value if key == "precision" else int(value)
-    return out
+    try:
+        return dict(parse_override(item) for item in items)
+    except ValueError as error:
+        parser.error(f"--launch {error}")
 
 
 def _section(record: dict, name: str, path: Path, fn) -> None:

@@ -220,11 +220,13 @@ def apply_launch_options(args):
     if args.dot_precision is not None:
         launch.OVERRIDES["precision"] = args.dot_precision
     for entry in args.override:
-        key, _, value = entry.partition("=")
-        allowed = [k for k in launch.OVERRIDE_KEYS if k != "precision"]  # precision: --dot-precision
-        if key not in allowed or not value.isdigit():
-            raise SystemExit(f"--override {entry!r}: expected KEY=INT with KEY one of {allowed}")
-        launch.OVERRIDES[key] = int(value)
+        try:
+            key, value = launch.parse_override(entry)
+        except ValueError as error:
+            raise SystemExit(f"--override {error}") from None
+        if key == "precision":
+            raise SystemExit(f"--override {entry!r}: set the precision with --dot-precision")
+        launch.OVERRIDES[key] = value
     return launch
 
 

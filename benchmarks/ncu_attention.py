@@ -82,20 +82,18 @@ class Variant:
     @classmethod
     def parse(cls, text: str) -> Variant:
         """``"bwd:bf16:pixels_bwd=2:fuse_dots=1"`` → Variant (checked)."""
-        from depthformer.kernels.launch import OVERRIDE_KEYS
+        from depthformer.kernels.launch import parse_override
 
         kernel, _, rest = text.partition(":")
         dtype, _, extra = rest.partition(":")
         if kernel not in ("fwd", "bwd", "bwd_dattn", "bwd_nodx") or dtype not in ("bf16", "fp32"):
             raise ValueError(f"variant {text!r}: expected KERNEL:DTYPE[:KEY=VALUE...], "
                              "KERNEL in fwd bwd bwd_dattn bwd_nodx, DTYPE in bf16 fp32")  # fmt: skip
-        overrides = []
-        for item in filter(None, extra.split(":")):
-            key, sep, value = item.partition("=")
-            if not sep or key not in OVERRIDE_KEYS:
-                raise ValueError(f"variant {text!r}: {item!r} is not KEY=VALUE with KEY in {OVERRIDE_KEYS}")
-            overrides.append((key, value if key == "precision" else int(value)))
-        return cls(kernel, dtype, tuple(overrides))
+        try:
+            overrides = tuple(parse_override(item) for item in filter(None, extra.split(":")))
+        except ValueError as error:
+            raise ValueError(f"variant {text!r}: {error}") from None
+        return cls(kernel, dtype, overrides)
 
     @property
     def name(self) -> str:

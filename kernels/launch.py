@@ -89,6 +89,24 @@ OVERRIDE_KEYS = (
 PIXELS_DEFAULT = 1  # not yet timed otherwise
 
 
+def parse_override(item: str) -> tuple[str, int | str]:
+    """``"pixels_fwd=2"`` → ``("pixels_fwd", 2)``: a launch override as benchmarks take it on
+    their command line (``precision`` keeps its string value, every other key is an integer).
+
+    Raises:
+        ValueError: not ``KEY=VALUE``, an unknown key, or a non-integer value (names the item).
+    """
+    key, sep, value = item.partition("=")
+    if not sep or key not in OVERRIDE_KEYS:
+        raise ValueError(f"{item!r}: expected KEY=VALUE with KEY one of {', '.join(OVERRIDE_KEYS)}")
+    if key == "precision":
+        return key, value
+    try:
+        return key, int(value)
+    except ValueError:
+        raise ValueError(f"{item!r}: {key} takes an integer") from None
+
+
 def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = torch.float32) -> LaunchConfig:
     """Tile sizes of ``kernel`` for D bins, C channels, H heads.
 

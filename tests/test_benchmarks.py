@@ -149,7 +149,8 @@ def test_bench_attention_launch_options() -> None:
     assert bench.parse_args(["--launch-sweep", "pixels"]).launch_sweep == ["pixels"]
     args = bench.parse_args(["--launch", "pixels_fwd=2", "precision=tf32"])
     assert args.launch == {"pixels_fwd": 2, "precision": "tf32"}
-    for bad in (["--launch", "pixels=2"], ["--launch", "pixels_fwd"], ["--launch-sweep", "everything"]):
+    for bad in (["--launch", "pixels=2"], ["--launch", "pixels_fwd"], ["--launch", "pixels_fwd=two"],
+                ["--launch-sweep", "everything"]):
         with pytest.raises(SystemExit):
             bench.parse_args(bad)
 
@@ -462,6 +463,8 @@ def test_gpu_check_launch_options_reach_the_ops_launch_module(monkeypatch) -> No
     assert config.precision == "ieee" and config.fuse_dots
     with pytest.raises(SystemExit):
         check.apply_launch_options(check.parse_args(["--override", "precision=1"]))
+    with pytest.raises(SystemExit, match="integer"):
+        check.apply_launch_options(check.parse_args(["--override", "fuse_dots=yes"]))
 
 
 def test_kernel_resources_occupancy_arithmetic() -> None:
@@ -777,7 +780,7 @@ def test_ncu_attention_variants_and_raw_page() -> None:
     v = ncu.Variant.parse("bwd:bf16:pixels_bwd=2:precision=ieee")
     assert (v.kernel, v.dtype, v.overrides) == ("bwd", "bf16", (("pixels_bwd", 2), ("precision", "ieee")))
     assert ncu.Variant.parse(v.name) == v
-    for bad in ("fwd", "fwd:fp16", "attn:bf16", "fwd:bf16:pixels=2", "fwd:bf16:pixels_fwd"):
+    for bad in ("fwd", "fwd:fp16", "attn:bf16", "fwd:bf16:pixels=2", "fwd:bf16:pixels_fwd", "fwd:bf16:pixels_fwd=x"):
         with pytest.raises(ValueError):
             ncu.Variant.parse(bad)
     assert all(ncu.Variant.parse(text) for text in ncu.DEFAULT_VARIANTS)

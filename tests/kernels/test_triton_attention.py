@@ -265,6 +265,14 @@ def test_fixed_point_scale_keeps_sums_in_range():
     assert float(launch.fixed_point_scale(torch.zeros(1), 10)) == 1.0
 
 
+def test_parse_override_checks_key_and_value():
+    assert launch.parse_override("pixels_bwd=3") == ("pixels_bwd", 3)
+    assert launch.parse_override("precision=ieee") == ("precision", "ieee")
+    for bad, message in (("pixels=2", "KEY=VALUE"), ("fuse_dots", "KEY=VALUE"), ("fuse_dots=on", "integer")):
+        with pytest.raises(ValueError, match=message):
+            launch.parse_override(bad)
+
+
 def test_pixels_per_program_default_and_bad_value(monkeypatch):
     assert launch.launch_config("fwd", 128, 128, 8).pixels == launch.PIXELS_DEFAULT == 1
     monkeypatch.setitem(launch.OVERRIDES, "pixels_bwd", 2)
