@@ -38,18 +38,15 @@ REPO = BENCH.parent
 if str(REPO) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(REPO))
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from depthformer.data.kitti import calibrated_intrinsics, read_split
-from depthformer.data.kitti_oxts import camera_motion
+from depthformer.data.kitti import KittiRawDataset
 from depthformer.data.synthetic import SyntheticSceneSpec, generate_sequence
-from depthformer.errors import InputError
 from depthformer.evaluation.export_gt import velodyne_depth
 from depthformer.evaluation.metrics import DepthMetrics, evaluate_image
-from depthformer.geometry import resize_intrinsics, scale_intrinsics
+from depthformer.geometry import scale_intrinsics
 from depthformer.geometry.bins import depth_bins
 from depthformer.models.plane_sweep import sad_argmin_depth, ssim_argmin_depth
 from depthformer.ops import EpipolarSource
@@ -59,10 +56,13 @@ PROTOCOL = {"min_depth": 1e-3, "max_depth": 80.0, "garg_crop": False, "median_sc
 KITTI_PROTOCOL = {**PROTOCOL, "garg_crop": True}  # Eigen
 
 
-def _grid(image: np.ndarray, factor: int = 4) -> torch.Tensor:
-    """(H, W, 3) uint8 → (1, 3, H/4, W/4) float64 in [0, 1], area average."""
-    x = torch.from_numpy(image).permute(2, 0, 1)[None].double() / 255.0
-    return F.avg_pool2d(x, factor)
+def _grid(image: np.ndarray | torch.Tensor, factor: int = 4) -> torch.Tensor:
+    """(H, W, 3) uint8 or (3, H, W) float in [0, 1] → (1, 3, H/4, W/4) float64, area average."""
+    if isinstance(image, np.ndarray):
+        x = torch.from_numpy(image).permute(2, 0, 1).double() / 255.0
+    else:
+        x = image.double()
+    return F.avg_pool2d(x[None], factor)
 
 
 def _bins(setting: dict, depth: np.ndarray) -> torch.Tensor:
@@ -98,24 +98,16 @@ def _frame_pairs(seeds: list[int], frames: int, spec: SyntheticSceneSpec) -> lis
 
 
 def _kitti_pairs(root: Path, lines: Path, height: int, width: int) -> list[dict]:
-    """Per split line: the grid images of (t−1, t) resized to ``height × width`` first, K at the
-    grid, the OXTS camera motion ``T_ctx_tgt`` and the projected Velodyne depth (raw size)."""
+    """Per split line: the grid images of (t−1, t), K at the grid, the OXTS camera motion
+    ``T_ctx_tgt`` and the projected Velodyne depth (raw size), through :class:`KittiRawDataset`."""
+    dataset = KittiRawDataset(root, lines, height, width, context_offsets=(-1,), load_depth="velodyne",
+                              depth_fn=lambda info: velodyne_depth(root, info), load_poses=True)  # fmt: skip
     pairs = []
-    for info in read_split(lines):
-        drive = root / info.folder
-        images = []
-        for frame in (info.frame - 1, info.frame):
-            found = sorted((drive / info.camera / "data").glob(f"{frame:010d}.*"))
-            if not found:
-                raise InputError(f"{drive / info.camera / 'data'}: no image of frame {frame}")
-            images.append(cv2.cvtColor(cv2.imread(str(found[0])), cv2.COLOR_BGR2RGB))
-        K, _ = calibrated_intrinsics(drive.parent / "calib_cam_to_cam.txt", info.side)
-        K = resize_intrinsics(torch.from_numpy(K), images[1].shape[:2], (height, width))
-        resized = [cv2.resize(im, (width, height), interpolation=cv2.INTER_AREA) for im in images]
-        T = camera_motion(drive, drive.parent, info.frame, info.frame - 1, int(info.camera[-1]))
-        pairs.append({"context": _grid(resized[0]), "target": _grid(resized[1]),
-                      "K": scale_intrinsics(K, 0.25, 0.25)[None], "T": torch.from_numpy(T)[None],
-                      "depth": velodyne_depth(root, info)})  # fmt: skip
+    for index in range(len(dataset)):
+        sample = dataset[index]
+        pairs.append({"context": _grid(sample.contexts[0]), "target": _grid(sample.target),
+                      "K": scale_intrinsics(sample.K.double(), 0.25, 0.25)[None],
+                      "T": sample.T_ctx_tgt_gt[:1].double(), "depth": sample.depth_gt[0].numpy()})  # fmt: skip
     return pairs
 
 
