@@ -99,6 +99,7 @@ def test_motion_warps_the_context_onto_the_target(root: Path) -> None:
     reversed one (the sign and frame convention of ``T_ctx_tgt``)."""
     import cv2
 
+    from depthformer.data._frames import read_rgb
     from depthformer.data.kitti import calibrated_intrinsics, read_split
     from depthformer.evaluation.export_gt import velodyne_depth
 
@@ -106,8 +107,7 @@ def test_motion_warps_the_context_onto_the_target(root: Path) -> None:
     drive = root / info.folder
 
     def image(frame: int) -> np.ndarray:
-        path = min((drive / info.camera / "data").glob(f"{frame:010d}.*"))
-        return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
+        return read_rgb(min((drive / info.camera / "data").glob(f"{frame:010d}.*"))).astype(np.float32) / 255
 
     target, context = image(info.frame), image(info.frame - 1)
     K, _ = calibrated_intrinsics(drive.parent / "calib_cam_to_cam.txt", info.side)
