@@ -53,7 +53,8 @@ def epipolar_attention_bwd_kernel(
       corner are summed in registers first and issue one set of atomics), or is stored into
       ``dx`` (B, P, D, C) (volume). ``SCATTER`` picks the context gradient's accumulation:
       fp32 atomics (``SCATTER_FLOAT``), or the two passes of the deterministic mode, first the
-      largest ``|dX|`` (``SCATTER_MAX``, one ``atomic_max`` per program, no scatter), then
+      largest ``|dX|`` (``SCATTER_MAX``, one ``atomic_max`` per program; no scatter, no ``dq̃``,
+      ``dc``), then
       int64 fixed-point atomics at the host's scale (``SCATTER_FIXED``).
 
     Programs: one per ``PIXELS`` consecutive (sample, pixel) rows, ``grid = (⌈B·P / PIXELS⌉,)``,
@@ -158,8 +159,9 @@ def _pixel_gradients(
             g_logit = tl.load(dlogits_ptr + row * D + d_offs, mask=valid, other=0.0).to(tl.float32)
             d_ell += g_logit[:, None]
         d_ell = tl.where(keep, d_ell, 0.0)
-        dc += tl.sum(d_ell, axis=0)
-        dqt += tl.dot(tl.trans(d_ell), x_hat, input_precision=PRECISION)
+        if SCATTER != 1:  # the max pass leaves dq̃ and dc to the fixed-point pass
+            dc += tl.sum(d_ell, axis=0)
+            dqt += tl.dot(tl.trans(d_ell), x_hat, input_precision=PRECISION)
         if NEED_DX:
             if FUSE_DOTS:
                 weights = tl.reshape(tl.join(alpha, d_ell), (BLOCK_D, 2 * BLOCK_H))
@@ -186,7 +188,8 @@ def _pixel_gradients(
                 dx_offs = (row * D + d_offs[:, None].to(tl.int64)) * C + c_offs[None, :]
                 dx_mask = (d_offs < D)[:, None] & c_mask[None, :]
                 tl.store(dx_ptr + dx_offs, dx.to(dx_ptr.dtype.element_ty), mask=dx_mask)
-    tl.store(dqt_ptr + hc_offs, dqt, mask=hc_mask)
-    tl.store(dc_ptr + row * HEADS + h_offs, dc, mask=h_mask)
     if SCATTER == 1:
         tl.atomic_max(dmax_ptr + tl.arange(0, 1), dmax, sem="relaxed")
+    else:
+        tl.store(dqt_ptr + hc_offs, dqt, mask=hc_mask)
+        tl.store(dc_ptr + row * HEADS + h_offs, dc, mask=h_mask)
