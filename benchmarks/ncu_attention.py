@@ -132,6 +132,11 @@ def parse_raw_csv(text: str) -> list[dict[str, str]]:
     ]
 
 
+# Microseconds per unit of ncu's durations: older releases spell the unit out, 2025.3 abbreviates it.
+TIME_UNITS_US = {"nsecond": 1e-3, "ns": 1e-3, "usecond": 1.0, "us": 1.0, "msecond": 1e3, "ms": 1e3,
+                 "second": 1e6, "s": 1e6}
+
+
 def _number(text: str | None) -> float | None:
     if text is None:
         return None
@@ -145,11 +150,11 @@ def _number(text: str | None) -> float | None:
 def summarise(metrics: dict[str, str]) -> dict:
     """The summary metrics and the six largest stall reasons of one launch."""
     out = {key: _number(metrics.get(name)) for key, name in SUMMARY.items()}
-    duration = metrics.get(SUMMARY["duration_us"], "")
-    if out["duration_us"] is not None and duration.endswith("nsecond"):
-        out["duration_us"] /= 1000.0
-    elif out["duration_us"] is not None and duration.endswith("msecond"):
-        out["duration_us"] *= 1000.0
+    if out["duration_us"] is not None:
+        unit = metrics[SUMMARY["duration_us"]].rpartition(" ")[2]
+        if unit not in TIME_UNITS_US:
+            raise ValueError(f"{SUMMARY['duration_us']}: unknown time unit {unit!r}")
+        out["duration_us"] *= TIME_UNITS_US[unit]
     for prefix, suffix in STALL_FAMILIES:
         stalls = {
             name[len(prefix) : len(name) - len(suffix)]: _number(value)
@@ -211,6 +216,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--timeout", type=float, default=180.0, help="seconds per variant")
     parser.add_argument("--out", type=Path, default=None, help="JSON record (default $OUT/ncu_attention.json)")
     parser.add_argument("--commit", default=None, help="commit SHA to record when the checkout has no .git")
+    parser.add_argument("--resummarise", type=Path, default=None, metavar="RECORD",
+                        help="recompute the summaries of a stored record from its raw metrics (no GPU); "
+                             "written to --out, else in place")  # fmt: skip
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     try:
@@ -220,11 +228,29 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def resummarise(path: Path, out: Path, commit: str | None) -> dict:
+    """Recompute each variant's summary of the record at ``path`` from its stored raw metrics."""
+    record = json.loads(path.read_text())
+    for result in record["variants"].values():
+        if "metrics" in result:
+            result["summary"] = summarise(result["metrics"])
+    record["resummarised"] = {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "commit": commit,
+    }
+    out.write_text(json.dumps(record, indent=1) + "\n")
+    return record
+
+
 def main(argv: list[str] | None = None) -> dict | None:
     args = parse_args(argv)
     if args.child is not None:
         child(Variant.parse(args.child))
         return None
+    if args.resummarise is not None:
+        record = resummarise(args.resummarise, args.out or args.resummarise, args.commit)
+        print(format_table(record["variants"]))
+        return record
     import torch
 
     ncu = args.ncu or shutil.which("ncu")

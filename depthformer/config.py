@@ -105,6 +105,9 @@ class LossConfig:
     high_response: float = 0.5
     context: float = 0.5
     teacher: float = 1.0
+    # train.objective=matching_supervised only: weight of the cost volume's cross-entropy at the
+    # true depth's bins (losses.supervised; 0 = DESIGN's smooth L1 of D̂_H and D̂_C alone).
+    matching_volume: float = 0.0
     automask: bool = True
     # Steps at the start of training without auto-masking (0 = the paper). From scratch (no
     # ImageNet weights) auto-masking rewards the first, sideways pose guesses: pixels a wrong

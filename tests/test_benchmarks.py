@@ -801,6 +801,10 @@ def test_ncu_attention_variants_and_raw_page() -> None:
     assert sampled["stalls_per_issue"] == {"wait": 90.0, "math_pipe_throttle": 40.0}
     assert sampled["stall_metric"].startswith("smsp__pcsamp")
     assert ncu.summarise({"gpu__time_duration.sum": "2.5 msecond"})["duration_us"] == 2500.0
+    # Nsight Compute 2025.3 (the GPU image's) abbreviates the unit: "482,464 ns".
+    assert ncu.summarise({"gpu__time_duration.sum": "482,464 ns"})["duration_us"] == pytest.approx(482.464)
+    with pytest.raises(ValueError, match="unknown time unit"):
+        ncu.summarise({"gpu__time_duration.sum": "3 fortnight"})
     assert "long_scoreboard=3.25" in ncu.format_table({v.name: {"summary": summary}})
     with pytest.raises(SystemExit):
         ncu.parse_args(["--variants", "fwd:bf16:nope=1"])

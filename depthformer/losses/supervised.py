@@ -14,6 +14,14 @@ without any valid candidate are left out, and so are samples whose cost volume s
 about depth: matching-augmented ones and those whose camera did not move (the generator's static
 stretches, where every bin matches equally).
 
+``D̂_H`` passes a gradient only through the ``2s + 1`` bins around the volume's arg-max, so
+while the peak is far from the truth the smooth L1 can only reshape a window that holds no
+right answer. An optional cross-entropy of the volume itself (``volume_weight > 0``,
+``loss.matching_volume``) reaches every bin: ``−[(1 − f) ln A[k] + f ln A[k + 1]]``, the truth
+lying a fraction ``f`` of the way from bin ``k`` to bin ``k + 1`` in ``ln d`` (any increasing
+bins), on the pixels whose two bins are both valid candidates. The paper names no such term; it
+is ours, off by default.
+
 Used by the trainer with ``train.objective=matching_supervised``; the pre-trained matcher
 initialises self-supervised runs with ``train.matcher_init`` (frozen with
 ``train.freeze_matcher``).
@@ -42,9 +50,11 @@ class SupervisedMatchingTerms:
     """The pre-training loss and its parts, scalars.
 
     Attributes:
-        total: ``λ_H · high_response + λ_C · context``.
+        total: ``λ_H · high_response + λ_C · context + λ_V · volume``.
         high_response: mean smooth L1 of ``D̂_H`` in bins.
         context: mean smooth L1 of ``D̂_C`` in bins.
+        volume: mean cross-entropy of the volume at the truth's two bins (nats; 0 when its
+            weight is 0).
         supervised_fraction: fraction of h×w pixels that carry the loss.
         within_one_bin: fraction of those where ``D̂_H`` is within one bin of the truth.
     """
@@ -52,12 +62,13 @@ class SupervisedMatchingTerms:
     total: torch.Tensor
     high_response: torch.Tensor
     context: torch.Tensor
+    volume: torch.Tensor
     supervised_fraction: torch.Tensor
     within_one_bin: torch.Tensor
 
     def as_floats(self) -> dict[str, float]:
         """Every term as a Python float, keyed by its attribute name."""
-        names = ("total", "high_response", "context", "supervised_fraction", "within_one_bin")
+        names = ("total", "high_response", "context", "volume", "supervised_fraction", "within_one_bin")
         return {name: float(getattr(self, name).detach()) for name in names}
 
 
@@ -90,14 +101,17 @@ def supervised_matching_loss(
     excluded: torch.Tensor,
     high_response_weight: float = 0.5,
     context_weight: float = 0.5,
+    volume_weight: float = 0.0,
 ) -> SupervisedMatchingTerms:
-    """Smooth L1 in bins of ``D̂_H`` and ``D̂_C`` against the true depth (module docstring).
+    """Smooth L1 in bins of ``D̂_H`` and ``D̂_C`` against the true depth, and optionally the
+    volume's cross-entropy at the truth (module docstring).
 
     Args:
         matched: the matcher's outputs with the true pose; ``depth_bins`` (B, D) in metres.
         depth_gt: (B, 1, H, W) true z-depth in metres (0 = invalid), H×W a multiple of h×w.
         excluded: (B,) bool, samples left out (matching-augmented, or without camera motion).
         high_response_weight, context_weight: ``λ_H``, ``λ_C`` (the objective's, 0.5 each).
+        volume_weight: ``λ_V`` of the cross-entropy (0: not computed).
 
     Returns:
         :class:`SupervisedMatchingTerms`; ``total`` is 0 (with gradients) when no pixel carries the loss.
@@ -125,13 +139,48 @@ def supervised_matching_loss(
     high, error = term(depth_hr)
     ctx, _ = term(depth_ctx)
     within = ((error.detach().abs() <= 1.0) & keep).sum() / count
+    total = high_response_weight * high + context_weight * ctx
+    volume = torch.zeros_like(total)
+    if volume_weight:
+        volume = volume_cross_entropy(matched.cost_volume.attention, matched.cost_volume.valid, log_bins, target, keep)
+        total = total + volume_weight * volume
     return SupervisedMatchingTerms(
-        total=high_response_weight * high + context_weight * ctx,
+        total=total,
         high_response=high,
         context=ctx,
+        volume=volume,
         supervised_fraction=keep.float().mean(),
         within_one_bin=within,
     )
 
 
-__all__ = ["STILL_TRANSLATION", "SupervisedMatchingTerms", "log_depth_on_grid", "still_camera", "supervised_matching_loss"]
+def volume_cross_entropy(
+    attention: torch.Tensor, valid: torch.Tensor, log_bins: torch.Tensor, target: torch.Tensor, keep: torch.Tensor
+) -> torch.Tensor:
+    """Mean cross-entropy of the cost volume at the truth's two neighbouring bins.
+
+    Args:
+        attention: (B, D, h, w) head-averaged attention over the bins (sums to 1 over the valid ones).
+        valid: (B, D, h, w) bool candidate validity.
+        log_bins: (B, D) ``ln`` of increasing bin depths.
+        target: (B, 1, h, w) true ``ln d``, already clipped to the bin range.
+        keep: (B, 1, h, w) bool pixels that carry the loss.
+
+    Returns:
+        () ``−[(1 − f) ln A[k] + f ln A[k + 1]]`` averaged over the kept pixels whose two bins
+        are valid, where ``ln d = (1 − f) ln d_k + f ln d_{k+1}``; 0 (with a gradient) when none.
+    """
+    B, D, h, w = attention.shape
+    flat = target.reshape(B, -1).contiguous()  # (B, h·w)
+    k = (torch.searchsorted(log_bins.contiguous(), flat, right=True) - 1).clamp(0, D - 2)
+    lo, hi = log_bins.gather(1, k), log_bins.gather(1, k + 1)
+    f = ((flat - lo) / (hi - lo)).clamp(0.0, 1.0).reshape(B, 1, h, w)
+    k = k.reshape(B, 1, h, w)
+    both = valid.gather(1, k) & valid.gather(1, k + 1) & keep
+    tiny = torch.finfo(attention.dtype).tiny
+    log_a = attention.clamp_min(tiny).log()
+    nll = -((1 - f) * log_a.gather(1, k) + f * log_a.gather(1, k + 1))  # (B, 1, h, w)
+    return (nll * both).sum() / both.sum().clamp_min(1)
+
+
+__all__ = ["STILL_TRANSLATION", "SupervisedMatchingTerms", "log_depth_on_grid", "still_camera", "supervised_matching_loss", "volume_cross_entropy"]

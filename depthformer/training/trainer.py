@@ -302,7 +302,9 @@ class Trainer:
         # A camera that did not move (the synthetic static stretches) gives a volume without depth.
         excluded = batch.matching_augmented.to(T_true.device) | still_camera(T_true)
         loss = self.cfg.loss
-        return supervised_matching_loss(matched.float32(), batch.depth_gt, excluded, loss.high_response, loss.context)
+        return supervised_matching_loss(
+            matched.float32(), batch.depth_gt, excluded, loss.high_response, loss.context, loss.matching_volume
+        )
 
     def confidence_threshold(self, step: int) -> float:
         """``λ_min`` at ``step``: ``loss.confidence_warmup_steps`` ramp from 0, then the model's."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -96,3 +97,48 @@ def test_a_still_camera_is_told_from_a_moving_one():
     with pytest.raises(ValueError, match="two bins"):
         depth = torch.ones(1, 1, h, w)
         supervised_matching_loss(_matched(depth, bins=torch.ones(1, 1)), depth, torch.zeros(1, dtype=torch.bool))
+
+
+def _volume(gt: torch.Tensor, attention: torch.Tensor, valid: torch.Tensor | None = None):
+    """A MatchingOutput whose volume is ``attention`` (B, D, h, w) and whose depths equal ``gt``."""
+    matched = _matched(gt.clone(), valid=valid)
+    return replace(matched, cost_volume=replace(matched.cost_volume, attention=attention))
+
+
+def test_volume_cross_entropy_splits_the_truth_between_its_two_bins():
+    bins = depth_bins(D, 0.5, 50.0)
+    k, f = 3, 0.25  # the truth a quarter of the way (in ln d) from bin 3 to bin 4
+    truth = math.exp((1 - f) * math.log(bins[k]) + f * math.log(bins[k + 1]))
+    gt = torch.full((1, 1, h, w), truth)
+    attention = torch.softmax(torch.randn(1, D, h, w, generator=torch.Generator().manual_seed(0)), dim=1)
+    attention.requires_grad_(True)
+    matched = _volume(gt, attention)
+    terms = supervised_matching_loss(matched, gt, torch.zeros(1, dtype=torch.bool), 0.5, 0.5, volume_weight=2.0)
+    expected = -((1 - f) * attention[:, k].log() + f * attention[:, k + 1].log()).mean()
+    assert terms.volume.item() == pytest.approx(expected.item(), rel=1e-5)
+    assert terms.high_response.item() == pytest.approx(0.0, abs=1e-6)  # the depths are exact
+    assert terms.total.item() == pytest.approx(2.0 * expected.item(), rel=1e-4)
+    terms.total.backward()
+    # A is a leaf here: only the truth's two bins get a gradient, both pulling up (negative).
+    grad = attention.grad[0, :, 0, 0]
+    assert (grad[[k, k + 1]] < 0).all() and (grad[[i for i in range(D) if i not in (k, k + 1)]] == 0).all()
+    a = attention.detach()[0, :, 0, 0]
+    assert (grad[k] * a[k] / (grad[k + 1] * a[k + 1])).item() == pytest.approx((1 - f) / f, rel=1e-4)  # the nearer bin weighs more
+    off = supervised_matching_loss(matched, gt, torch.zeros(1, dtype=torch.bool))
+    assert off.volume.item() == 0.0 and off.total.item() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_volume_cross_entropy_is_low_at_the_truth_and_skips_invalid_bins():
+    bins = depth_bins(D, 0.5, 50.0)
+    gt = torch.full((1, 1, h, w), float(bins[5]))
+    peaked = torch.full((1, D, h, w), 1e-3)
+    peaked[:, 5] = 1.0 - 1e-3 * (D - 1)
+    wrong = peaked.roll(3, dims=1)
+    none = torch.zeros(1, dtype=torch.bool)
+    right_ce = supervised_matching_loss(_volume(gt, peaked), gt, none, volume_weight=1.0).volume.item()
+    wrong_ce = supervised_matching_loss(_volume(gt, wrong), gt, none, volume_weight=1.0).volume.item()
+    assert right_ce < 0.01 and wrong_ce > 5.0  # the term can fail
+    valid = torch.ones(1, D, h, w, dtype=torch.bool)
+    valid[:, 5:7] = False  # the truth's bins are not candidates anywhere: nothing to score
+    skipped = supervised_matching_loss(_volume(gt, wrong, valid), gt, none, volume_weight=1.0)
+    assert skipped.volume.item() == 0.0
