@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import math
 import signal
+import sys
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass, replace
@@ -38,6 +39,8 @@ from depthformer.training.logging import RunLogger
 from depthformer.training.matcher import load_matcher, matcher_parameters
 
 logger = logging.getLogger(__name__)
+# Seconds between progress-bar refreshes when stderr is not a terminal (a log file).
+PROGRESS_INTERVAL_FILE_S = 60.0
 
 
 @dataclass(frozen=True)
@@ -333,7 +336,11 @@ class Trainer:
         run_log = RunLogger(self.run_dir) if main else None
         self.net.train()
         logs: dict[str, float] = {}
-        bar = tqdm(total=self.total_steps, initial=self.step, desc="train", dynamic_ncols=True, disable=not main)
+        # Into a file (a redirected log) one progress line a minute, not one per step.
+        bar = tqdm(
+            total=self.total_steps, initial=self.step, desc="train", dynamic_ncols=True, disable=not main,
+            mininterval=0.1 if sys.stderr.isatty() else PROGRESS_INTERVAL_FILE_S,
+        )
         start, start_step = time.perf_counter(), self.step
         deadline = _Deadline(self.cfg.train.max_minutes)
         stopped = signalled = out_of_time = False
