@@ -108,6 +108,10 @@ class LossConfig:
     # train.objective=matching_supervised only: weight of the cost volume's cross-entropy at the
     # true depth's bins (losses.supervised; 0 = DESIGN's smooth L1 of D̂_H and D̂_C alone).
     matching_volume: float = 0.0
+    # Self-supervised: weight of the cost volume's cross-entropy at the detached teacher depth's
+    # bins (losses.objective; ours, 0 = the paper). D̂_H's photometric loss reaches only the
+    # arg-max window; taught with the truth, the matcher learnt to match only with such a term.
+    volume_teacher: float = 0.0
     automask: bool = True
     # Steps at the start of training without auto-masking (0 = the paper). From scratch (no
     # ImageNet weights) auto-masking rewards the first, sideways pose guesses: pixels a wrong

@@ -26,12 +26,18 @@ matcher's own supervision, and masking them where ``D̂_H`` disagrees with the t
 remove the matcher's training signal exactly where it is still wrong; an L1 term in metres on
 them would also dwarf the photometric terms (``D̂_H`` spans 0.1–100 m). Unlike ManyDepth, which drops auto-masking for its multi-frame network, we
 keep auto-masking on every output (DESIGN §3 lists it as standard practice for ``L_p``).
+
+Optional, ours (``volume_teacher > 0``; not the paper's): ``λ_V`` times the cross-entropy of the
+cost volume at the bins of the detached teacher depth
+(:func:`~depthformer.losses.supervised.volume_cross_entropy`) on the matchable h×w pixels. The
+photometric ``L_H`` reaches the volume only through the ``2s + 1`` bins around its arg-max; the
+cross-entropy reaches every bin, as it did for the depth-supervised matcher (issue 7).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -40,6 +46,7 @@ from depthformer.data.batch import FrameBatch
 from depthformer.geometry.camera import resize_intrinsics
 from depthformer.losses.photometric import identity_reprojection_error, reprojection_losses, upsample_depth
 from depthformer.losses.smoothness import edge_aware_smoothness
+from depthformer.losses.supervised import log_depth_on_grid, volume_cross_entropy
 from depthformer.losses.teacher import l1_to_teacher, unreliable_matching_mask
 from depthformer.models.outputs import DepthFormerOutput
 
@@ -71,6 +78,8 @@ class LossWeights:
             the image size H×W and warped there; ``"native"`` (Monodepth, SfMLearner): a depth
             of h×w is warped at h×w against the images area-downsampled to it (intrinsics
             scaled), so its coarse scales see motions of many full-resolution pixels as a few.
+        volume_teacher: ``λ_V`` of the volume's cross-entropy at the detached teacher depth
+            (module docstring; 0: off, the paper).
     """
 
     ssim_alpha: float = 0.85
@@ -84,6 +93,7 @@ class LossWeights:
     use_teacher_mask: bool = True
     teacher_mask_confident_only: bool = False
     photometric_resolution: str = "full"
+    volume_teacher: float = 0.0
 
     def __post_init__(self) -> None:
         if self.photometric_resolution not in PHOTOMETRIC_RESOLUTIONS:
@@ -92,6 +102,8 @@ class LossWeights:
             )
         if not 0.0 <= self.ssim_alpha <= 1.0:
             raise ValueError(f"ssim_alpha: expected a value in [0, 1], got {self.ssim_alpha}")
+        if self.volume_teacher < 0.0:
+            raise ValueError(f"volume_teacher: expected a weight >= 0, got {self.volume_teacher}")
         if self.teacher_ratio <= 1.0:
             raise ValueError(f"teacher_ratio: expected a factor > 1, got {self.teacher_ratio}")
 
@@ -117,6 +129,8 @@ class LossTerms:
         automasked_fraction: fraction of pixels auto-masked for the finest multi-frame depth.
         unreliable_fraction: fraction of pixels where matching is unreliable.
         confident_fraction: fraction of h×w pixels with confidence ≥ ``λ_min``.
+        volume_teacher: the volume's cross-entropy at the teacher's bins (nats, unweighted; 0
+            when its weight is 0).
     """
 
     total: torch.Tensor
@@ -129,6 +143,7 @@ class LossTerms:
     automasked_fraction: torch.Tensor
     unreliable_fraction: torch.Tensor
     confident_fraction: torch.Tensor
+    volume_teacher: torch.Tensor
 
     def as_floats(self) -> dict[str, float]:
         """Every term as a Python float, keyed ``"total"``, ``"multi_scale/0"`` (finest), …"""
@@ -142,6 +157,7 @@ class LossTerms:
             "automasked_fraction": self.automasked_fraction,
             "unreliable_fraction": self.unreliable_fraction,
             "confident_fraction": self.confident_fraction,
+            "volume_teacher": self.volume_teacher,
         }
         values.update({f"multi_scale/{i}": term for i, term in enumerate(self.multi_scale)})
         return {name: float(value.detach()) for name, value in values.items()}
@@ -319,7 +335,23 @@ def compute_objective(
     ctx = _depth_term(output.context_depth, views_for(output.context_depth), weights, matchable)
     multi = [student(depth) for depth in output.depths]
     teach = [_depth_term(depth, views_for(depth), weights) for depth in output.teacher_depths]
-    return _combine(high, ctx, multi, teach, weights, unreliable.float().mean(), confident_low.float().mean())
+    terms = _combine(high, ctx, multi, teach, weights, unreliable.float().mean(), confident_low.float().mean())
+    if weights.volume_teacher > 0:
+        volume = _volume_teacher_term(output, batch)
+        terms = replace(terms, total=terms.total + weights.volume_teacher * volume, volume_teacher=volume)
+    return terms
+
+
+def _volume_teacher_term(output: DepthFormerOutput, batch: FrameBatch) -> torch.Tensor:
+    """Cross-entropy of the cost volume at the detached finest teacher depth's bins, on the
+    matchable h×w pixels (a valid candidate, not a matching-augmented sample)."""
+    attention, valid = output.cost_volume.attention, output.cost_volume.valid  # (B, D, h, w)
+    log_bins = output.depth_bins.log()  # (B, D)
+    target, _ = log_depth_on_grid(output.teacher_depths[0].detach(), tuple(attention.shape[-2:]))
+    target = torch.maximum(torch.minimum(target, log_bins[:, -1:, None, None]), log_bins[:, :1, None, None])
+    augmented = batch.matching_augmented.to(valid.device)[:, None, None, None]
+    keep = valid.any(dim=1, keepdim=True) & ~augmented
+    return volume_cross_entropy(attention, valid, log_bins, target, keep)
 
 
 def _combine(
@@ -364,4 +396,5 @@ def _combine(
         automasked_fraction=multi[0].automasked_fraction,
         unreliable_fraction=unreliable_fraction,
         confident_fraction=confident_fraction,
+        volume_teacher=torch.zeros_like(total),
     )
