@@ -12,6 +12,7 @@
 #   vt_bins   loss.volume_teacher=1, model.volume_scale=bins (the volume x D before the depth net)
 #   vt_init   loss.volume_teacher=1, the matcher initialised from PRE_MINUTES of depth-supervised
 #             pre-training with the volume cross-entropy (trained first, alone; not frozen)
+#   frozen    that pre-trained matcher frozen (train.freeze_matcher), loss.volume_teacher=0
 # Results: $OUT/json.tgz (records, metrics, logs) and a short table per run on stdout.
 #
 #   SHA=$(git rev-parse --short HEAD) MINUTES=6 VARIANTS="paper vt" bash benchmarks/device_volume_teacher_check.sh
@@ -36,7 +37,7 @@ train() {  # name minutes [--set ...]
     > "$R/$name.log" 2>&1
   cp "$RUNS/$name/metrics.jsonl" "$R/${name}_metrics.jsonl"
 }
-case " $VARIANTS " in *" vt_init "*)
+case " $VARIANTS " in *" vt_init "*|*" frozen "*)
   train matcher "$PRE_MINUTES" --set train.objective=matching_supervised --set loss.matching_volume=1 ;;
 esac
 for v in $VARIANTS; do
@@ -45,6 +46,8 @@ for v in $VARIANTS; do
     vt) train "$v" "$MINUTES" --set loss.volume_teacher=1 & ;;
     vt_bins) train "$v" "$MINUTES" --set loss.volume_teacher=1 --set model.volume_scale=bins & ;;
     vt_init) train "$v" "$MINUTES" --set loss.volume_teacher=1 --set train.matcher_init="$RUNS/matcher/checkpoints/last.pt" & ;;
+    frozen) train "$v" "$MINUTES" --set train.matcher_init="$RUNS/matcher/checkpoints/last.pt" \
+              --set train.freeze_matcher=true & ;;
     *) echo "unknown variant $v"; exit 2 ;;
   esac
 done
