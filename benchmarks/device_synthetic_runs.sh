@@ -1,0 +1,42 @@
+# Sourced (not run) by the device scripts that train on the 640x192 synthetic benchmark
+# (device_matcher_check.sh, device_volume_teacher_check.sh): their shared settings and steps.
+# Reads SHA, DEVICE, R, OUT, RUNS, CACHE, CONFIG, EXTRA, EVAL_SEEDS, WORKERS from the
+# environment (defaults below); records the card and the commit in $R; defines
+#   common      the train options of every run (triton backend, target self-attention, fp32)
+#   evalset     the evaluation options (test seeds EVAL_SEEDS, the device)
+#   prepare     render the benchmark's sequences into CACHE
+#   train NAME MINUTES [--set ...]   one run into RUNS/NAME, its log and metrics into R
+#   evaluate NAME [--scale S]        true_pose_eval.py --by-parallax of RUNS/NAME into R
+#   probe NAME                       probe_volume_use.py of RUNS/NAME into R
+export PYTHONPATH=$PWD PYTHONUNBUFFERED=1
+SHA=${SHA:-unknown}; DEVICE=${DEVICE:-cuda}; R=${R:-/tmp/R}; OUT=${OUT:-out}; RUNS=${RUNS:-/tmp/runs}
+CACHE=${CACHE:-/tmp/cache}; CONFIG=${CONFIG:-configs/synthetic_benchmark.yaml}; WORKERS=${WORKERS:-4}
+EXTRA=${EXTRA:-}  # more --set options for every run, e.g. "--set model.num_bins=32"
+EVAL_SEEDS=${EVAL_SEEDS:-[1000,1001]}  # test sequences of the evaluations (the config's four take 2x as long)
+mkdir -p "$R" "$OUT"
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/gpu.txt" 2>&1; cat "$R/gpu.txt"
+echo "$SHA" > "$R/commit.txt"
+# shellcheck disable=SC2206
+common=(--config "$CONFIG" --set data.synthetic.cache_dir="$CACHE" --set model.attention_backend=triton
+        --set model.self_attention=target --set train.precision=fp32 --set train.max_steps=1000000
+        --set train.log_every=25 --set data.num_workers="$WORKERS" --device "$DEVICE" $EXTRA)
+evalset=(--set data.synthetic.val_seeds="$EVAL_SEEDS" --device "$DEVICE")
+prepare() {
+  python benchmarks/synthetic_depth.py --prepare-only --config "$CONFIG" --cache "$CACHE" --render-processes 8 \
+    > "$R/prep.log" 2>&1
+}
+train() {  # name minutes [--set ...]
+  local name=$1 minutes=$2; shift 2
+  python -m depthformer train "${common[@]}" --set train.max_minutes="$minutes" "$@" --run-dir "$RUNS/$name" \
+    > "$R/$name.log" 2>&1
+  cp "$RUNS/$name/metrics.jsonl" "$R/${name}_metrics.jsonl"
+}
+evaluate() {  # name [true_pose_eval options]
+  local name=$1; shift
+  python benchmarks/true_pose_eval.py "$RUNS/$name/checkpoints/last.pt" "$@" --by-parallax "${evalset[@]}" \
+    --out "$R/${name}_true_pose.json" > "$R/${name}_eval.log" 2>&1
+}
+probe() {  # name
+  python benchmarks/probe_volume_use.py "$RUNS/$1/checkpoints/last.pt" "${evalset[@]}" \
+    --out "$R/$1_volume_use.json" > "$R/$1_volume.log" 2>&1
+}
