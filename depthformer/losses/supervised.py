@@ -116,6 +116,8 @@ def supervised_matching_loss(
     Returns:
         :class:`SupervisedMatchingTerms`; ``total`` is 0 (with gradients) when no pixel carries the loss.
     """
+    if volume_weight < 0:
+        raise ValueError(f"volume_weight (loss.matching_volume): expected a weight >= 0, got {volume_weight}")
     depth_hr, depth_ctx, bins = matched.high_response_depth, matched.context_depth, matched.depth_bins
     h, w = depth_hr.shape[-2:]
     if depth_gt.dim() != 4 or depth_gt.shape[:2] != (depth_hr.shape[0], 1):

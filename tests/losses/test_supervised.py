@@ -142,3 +142,5 @@ def test_volume_cross_entropy_is_low_at_the_truth_and_skips_invalid_bins():
     valid[:, 5:7] = False  # the truth's bins are not candidates anywhere: nothing to score
     skipped = supervised_matching_loss(_volume(gt, wrong, valid), gt, none, volume_weight=1.0)
     assert skipped.volume.item() == 0.0
+    with pytest.raises(ValueError, match="matching_volume"):
+        supervised_matching_loss(_volume(gt, wrong), gt, none, volume_weight=-1.0)
