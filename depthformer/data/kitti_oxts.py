@@ -15,6 +15,7 @@ reference motion of the real frames (the pose network is trained without them).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -148,7 +149,21 @@ def camera_motion(
     """
     data = Path(drive_dir) / "oxts" / "data"
     packets = [read_oxts(data / f"{frame:010d}.txt") for frame in (target, context)]
-    first = min(data.glob("*.txt"))  # the drive's first packet fixes the Mercator scale, as in the devkit
-    T_w_tgt, T_w_ctx = oxts_poses(packets, reference_lat=read_oxts(first).lat)
-    T_cam_imu = camera_from_imu(calib_dir, camera)
+    T_w_tgt, T_w_ctx = oxts_poses(packets, reference_lat=_reference_lat(str(data)))
+    T_cam_imu = _camera_from_imu_cached(str(calib_dir), camera)
     return T_cam_imu @ np.linalg.inv(T_w_ctx) @ T_w_tgt @ np.linalg.inv(T_cam_imu)
+
+
+# A dataset asks for the motion of every sample: the drive's directory listing and the day's
+# three calibration files are read once per process, not once per call.
+@functools.lru_cache(maxsize=64)
+def _reference_lat(data_dir: str) -> float:
+    """Latitude of the drive's first packet, which fixes the Mercator scale (as in the devkit)."""
+    return read_oxts(min(Path(data_dir).glob("*.txt"))).lat
+
+
+@functools.lru_cache(maxsize=64)
+def _camera_from_imu_cached(calib_dir: str, camera: int) -> np.ndarray:
+    T = camera_from_imu(calib_dir, camera)
+    T.setflags(write=False)  # shared between calls
+    return T
