@@ -348,7 +348,6 @@ def _volume_teacher_term(output: DepthFormerOutput, batch: FrameBatch) -> torch.
     attention, valid = output.cost_volume.attention, output.cost_volume.valid  # (B, D, h, w)
     log_bins = output.depth_bins.log()  # (B, D)
     target, _ = log_depth_on_grid(output.teacher_depths[0].detach(), tuple(attention.shape[-2:]))
-    target = torch.maximum(torch.minimum(target, log_bins[:, -1:, None, None]), log_bins[:, :1, None, None])
     augmented = batch.matching_augmented.to(valid.device)[:, None, None, None]
     keep = valid.any(dim=1, keepdim=True) & ~augmented
     return volume_cross_entropy(attention, valid, log_bins, target, keep)

@@ -165,7 +165,7 @@ def volume_cross_entropy(
         attention: (B, D, h, w) head-averaged attention over the bins (sums to 1 over the valid ones).
         valid: (B, D, h, w) bool candidate validity.
         log_bins: (B, D) ``ln`` of increasing bin depths.
-        target: (B, 1, h, w) true ``ln d``, already clipped to the bin range.
+        target: (B, 1, h, w) true ``ln d``; outside the bin range it counts at the end bin.
         keep: (B, 1, h, w) bool pixels that carry the loss.
 
     Returns:

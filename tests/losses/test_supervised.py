@@ -9,7 +9,12 @@ import pytest
 import torch
 
 from depthformer.geometry import depth_bins
-from depthformer.losses.supervised import log_depth_on_grid, still_camera, supervised_matching_loss
+from depthformer.losses.supervised import (
+    log_depth_on_grid,
+    still_camera,
+    supervised_matching_loss,
+    volume_cross_entropy,
+)
 from depthformer.models.outputs import CostVolumeOutput, MatchingOutput
 
 D, h, w = 8, 3, 5
@@ -144,3 +149,15 @@ def test_volume_cross_entropy_is_low_at_the_truth_and_skips_invalid_bins():
     assert skipped.volume.item() == 0.0
     with pytest.raises(ValueError, match="matching_volume"):
         supervised_matching_loss(_volume(gt, wrong), gt, none, volume_weight=-1.0)
+
+
+def test_volume_cross_entropy_counts_a_truth_beyond_the_bins_at_the_end_bin():
+    bins = depth_bins(D, 0.5, 50.0)
+    log_bins = bins.log().expand(1, D)
+    attention = torch.softmax(torch.randn(1, D, h, w, generator=torch.Generator().manual_seed(2)), dim=1)
+    valid = torch.ones(1, D, h, w, dtype=torch.bool)
+    keep = torch.ones(1, 1, h, w, dtype=torch.bool)
+    for beyond, end in ((500.0, D - 1), (0.01, 0)):
+        target = torch.full((1, 1, h, w), math.log(beyond))
+        got = volume_cross_entropy(attention, valid, log_bins, target, keep)
+        assert got.item() == pytest.approx(-attention[:, end].log().mean().item(), rel=1e-5)

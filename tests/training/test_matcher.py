@@ -3,6 +3,7 @@ train.freeze_matcher): what each trains, what it copies, and what it refuses."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -107,3 +108,15 @@ def test_resume_refuses_a_matcher_init_its_checkpoint_did_not_start_from(pretrai
     again = Trainer(_config(2, f"train.matcher_init={result.checkpoint}"), tmp_path, torch.device("cpu"))
     again.resume(first.checkpoint_path())  # the same run, resumed: fine
     assert again.step == 1
+
+
+def test_the_volume_cross_entropies_reach_the_trainers_logs(tmp_path):
+    """loss.matching_volume (pre-training) and loss.volume_teacher (self-supervised) are
+    computed and logged by the trainer when set, and are zero when not."""
+    def last_log(name: str, *extra: str) -> dict:
+        Trainer(_config(1, *extra), tmp_path / name, torch.device("cpu")).run()
+        return json.loads((tmp_path / name / "metrics.jsonl").read_text().splitlines()[-1])
+
+    assert last_log("pre", "train.objective=matching_supervised", "loss.matching_volume=1")["volume"] > 0
+    assert last_log("self", "loss.volume_teacher=1")["volume_teacher"] > 0
+    assert last_log("paper")["volume_teacher"] == 0.0
