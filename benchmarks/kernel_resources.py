@@ -47,7 +47,7 @@ if str(BENCH.parent) not in sys.path:
 
 import triton
 from depthformer.kernels import launch
-from depthformer.kernels.attention_bwd import epipolar_attention_bwd_kernel
+from depthformer.kernels.attention_bwd import SCATTER_FIXED, SCATTER_FLOAT, epipolar_attention_bwd_kernel
 from depthformer.kernels.attention_fwd import epipolar_attention_fwd_kernel
 from triton.backends.compiler import GPUTarget
 from triton.compiler import ASTSource
@@ -109,7 +109,7 @@ def _source(variant: Variant, cfg: launch.LaunchConfig, shape: dict[str, int]) -
         constexprs.update(
             HAS_DATTN=variant.kernel == "bwd_dattn", HAS_DLOGITS=False, NEED_DX=True,
             MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots,
-            SCATTER=2 if dict(variant.overrides).get("deterministic") else 0,  # the fixed-point pass
+            SCATTER=SCATTER_FIXED if dict(variant.overrides).get("deterministic") else SCATTER_FLOAT,
         )  # fmt: skip
     values = {"BP": shape["P"], "P": shape["P"], "D": shape["D"], "C": shape["C"], "H_img": shape["h"], "W_img": shape["w"]}
     signature: dict[str, str] = {}
@@ -119,7 +119,7 @@ def _source(variant: Variant, cfg: launch.LaunchConfig, shape: dict[str, int]) -
             signature[name] = "constexpr"
         elif name in _POINTERS:
             kind = _POINTERS[name]
-            if name == "dctx_ptr" and constexprs.get("SCATTER") == 2:
+            if name == "dctx_ptr" and constexprs.get("SCATTER") == SCATTER_FIXED:
                 kind = "i64"  # the deterministic mode's fixed-point buffer
             signature[name] = "*" + (storage if kind == "s" else kind)
             attrs[(index,)] = [["tt.divisibility", 16]]  # torch allocations are 16-byte aligned
