@@ -58,6 +58,9 @@ class DataConfig:
     image_ext: str = ".jpg"
     num_workers: int = 4
     skip_bad_samples: bool = False
+    # KITTI: give every sample its camera motion from the drive's OXTS packets (T_ctx_tgt_gt;
+    # data.kitti_oxts), for model.pose_source=dataset. Synthetic and DDAD samples always carry it.
+    load_poses: bool = False
     synthetic: SyntheticDataConfig = field(default_factory=SyntheticDataConfig)
 
 
@@ -93,6 +96,11 @@ class ModelConfig:
     # Scale of the pose network's translation outputs (DESIGN §2.7: ×0.01, like the rotation).
     # 1 helped at fast motion and made the pose overshoot at normal speed (README, Results).
     pose_translation_scale: float = 0.01
+    # Where the camera motion of every warp and of the cost volume comes from: "network" (the
+    # pose network, DESIGN §2.7) or "dataset" (the batch's T_ctx_tgt_gt: synthetic and DDAD
+    # frames carry it, KITTI with data.load_poses from its OXTS packets; ours). With a known
+    # metric motion the depths are metric and the pose network is not used.
+    pose_source: Literal["network", "dataset"] = "network"
     pretrained: str | None = None
 
 

@@ -78,6 +78,7 @@ def _kitti(cfg: DataConfig, split_file: Path, **kwargs) -> KittiRawDataset:
         intrinsics=cfg.intrinsics,
         image_ext=cfg.image_ext,
         skip_bad_samples=cfg.skip_bad_samples,
+        load_poses=cfg.load_poses,
         **kwargs,
     )
 
@@ -128,6 +129,8 @@ def build_dataset(cfg: DataConfig, split: str, seed: int = 0) -> Dataset:
             **common,
         )
     if cfg.dataset == "folder":
+        if cfg.load_poses:
+            raise InputError("data.load_poses: a frame folder carries no camera motion (kitti, ddad or synthetic)")
         root = _root(cfg)
         return FolderDataset(
             root,

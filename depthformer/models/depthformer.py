@@ -2,7 +2,8 @@
 
 Read top to bottom, one forward pass is:
 
-1. poses ``T_ctx_tgt`` for every context frame from the pose network (§2.7);
+1. poses ``T_ctx_tgt`` for every context frame from the pose network (§2.7), or the batch's
+   known camera motion with ``pose_source="dataset"``;
 2. matching features of the target and of the matching context ``t−1`` (§2.1), at H/4×W/4;
 3. the epipolar transformer's cross-attention cost volume over the depth bins, with the
    detached predicted pose (§2.2);
@@ -30,6 +31,8 @@ from depthformer.models.plane_sweep import sad_argmin_depth, ssim_argmin_depth
 from depthformer.models.pose_net import PoseNet
 from depthformer.ops import EpipolarSource
 
+POSE_SOURCES = ("network", "dataset")
+
 
 class DepthFormer(nn.Module):
     """The whole model; ``model(batch) -> DepthFormerOutput``.
@@ -50,6 +53,8 @@ class DepthFormer(nn.Module):
         matching_offset: the context frame used for the cost volume (``-1``).
         adaptive_bins: track the teacher's depth range with an EMA (ManyDepth), else fixed.
         adaptive_momentum: EMA momentum of the adaptive range.
+        pose_source: ``"network"`` (the pose network) or ``"dataset"`` (every batch's
+            ``T_ctx_tgt_gt``; the pose network is then not run).
     """
 
     def __init__(
@@ -71,12 +76,15 @@ class DepthFormer(nn.Module):
         matching_offset: int = -1,
         adaptive_bins: bool = False,
         adaptive_momentum: float = 0.99,
+        pose_source: str = "network",
     ) -> None:
         super().__init__()
         if depth_net.num_bins != num_bins or teacher.num_bins != 0:
             raise ValueError(f"depth_net must take {num_bins} bins and the teacher none")
         if volume_mask not in VOLUME_MASKS:
             raise ValueError(f"volume_mask: expected one of {VOLUME_MASKS}, got {volume_mask!r}")
+        if pose_source not in POSE_SOURCES:
+            raise ValueError(f"pose_source: expected one of {POSE_SOURCES}, got {pose_source!r}")
         self.matching, self.transformer = matching, transformer
         self.context_adjustment, self.depth_net, self.teacher, self.pose_net = (
             context_adjustment, depth_net, teacher, pose_net
@@ -84,7 +92,7 @@ class DepthFormer(nn.Module):
         self.num_bins, self.bin_spacing = num_bins, bin_spacing
         self.high_response_radius, self.confidence_threshold = high_response_radius, confidence_threshold
         self.volume_mask = volume_mask
-        self.pose_rotation, self.matching_offset = pose_rotation, matching_offset
+        self.pose_rotation, self.matching_offset, self.pose_source = pose_rotation, matching_offset, pose_source
         self.adaptive_bins, self.adaptive_momentum = adaptive_bins, adaptive_momentum
         # The bin range lives in buffers so an adaptive range is saved with the weights.
         self.register_buffer("bin_range", torch.tensor([min_depth, max_depth], dtype=torch.float32))
@@ -115,6 +123,21 @@ class DepthFormer(nn.Module):
                 T = pose_vector_to_matrix(self.pose_net(target, contexts[:, n]), self.pose_rotation)
             poses.append(T)
         return torch.stack(poses, dim=1)
+
+    def poses(self, batch: FrameBatch) -> torch.Tensor:
+        """(B, N, 4, 4) ``T_ctx_tgt`` of every context: :meth:`predict_poses`, or the batch's own.
+
+        Raises:
+            ValueError: ``pose_source="dataset"`` and the batch carries no ``T_ctx_tgt_gt``.
+        """
+        if self.pose_source == "network":
+            return self.predict_poses(batch.target, batch.contexts, batch.context_offsets)
+        if batch.T_ctx_tgt_gt is None:
+            raise ValueError(
+                "model.pose_source=dataset: the batch carries no camera motion (T_ctx_tgt_gt); synthetic "
+                "and DDAD frames have it, KITTI needs data.load_poses=true, a frame folder has none"
+            )
+        return batch.T_ctx_tgt_gt.to(batch.target.device, batch.K.dtype)
 
     def depth_bins(self, batch_size: int) -> torch.Tensor:
         """(B, D) depth candidates in metres from the current range."""
@@ -193,7 +216,7 @@ class DepthFormer(nn.Module):
             compute_baselines: also compute the SAD and SSIM arg-min depths (no gradient).
         """
         target = batch.target
-        T_ctx_tgt = self.predict_poses(target, batch.contexts, batch.context_offsets)  # (B, N, 4, 4)
+        T_ctx_tgt = self.poses(batch)  # (B, N, 4, 4)
 
         T_match = T_ctx_tgt[:, batch.context_index(self.matching_offset)].detach()
         matched, f_tgt, source = self.matching_depths(batch, T_match, backend)

@@ -55,6 +55,7 @@ def build_model(cfg: ModelConfig, pretrained: str | Path | None = None) -> Depth
         pose_rotation=cfg.pose_rotation,
         adaptive_bins=cfg.adaptive_bins,
         adaptive_momentum=cfg.adaptive_bins_momentum,
+        pose_source=cfg.pose_source,
     )
     path = pretrained if pretrained is not None else cfg.pretrained
     if path:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -143,3 +144,16 @@ def test_kitti_dataset_loads_the_oxts_motion(root: Path) -> None:
     assert KittiRawDataset(root, lines, 96, 320)[0].T_ctx_tgt_gt is None  # opt-in
     flipped = flip_frames(posed[0]).T_ctx_tgt_gt  # mirrored: x of the translation changes sign
     assert torch.allclose(flipped[0, :3, 3], posed[0].T_ctx_tgt_gt[0, :3, 3] * torch.tensor([-1.0, 1.0, 1.0]))
+
+
+def test_factory_passes_load_poses_to_kitti_and_refuses_it_for_a_folder(root: Path, tmp_path: Path) -> None:
+    from depthformer.config import DataConfig
+    from depthformer.data.factory import build_dataset
+
+    split = tmp_path / "files.txt"
+    split.write_text(f"{DRIVE} 100 l\n")
+    cfg = DataConfig(dataset="kitti", root=str(root), split=str(split), height=96, width=320, load_poses=True)
+    assert build_dataset(cfg, "train")[0].T_ctx_tgt_gt.shape == (2, 4, 4)
+    assert build_dataset(replace(cfg, load_poses=False), "train")[0].T_ctx_tgt_gt is None
+    with pytest.raises(InputError, match="carries no camera motion"):
+        build_dataset(DataConfig(dataset="folder", root=str(tmp_path), load_poses=True), "train")

@@ -444,6 +444,28 @@ def test_predict_poses_inverts_previous_frames_only(batch3: FrameBatch) -> None:
         torch.testing.assert_close(model(batch3).T_ctx_tgt, poses, rtol=0, atol=0)
 
 
+def test_dataset_pose_source_warps_and_matches_with_the_batch_motion(batch3: FrameBatch) -> None:
+    """``pose_source="dataset"``: the batch's own motion everywhere, the pose network never run."""
+    assert batch3.T_ctx_tgt_gt is not None  # synthetic frames carry their camera motion
+    model = tiny_model(0, "model.pose_source=dataset").eval()
+    model.pose_net.forward = None  # would raise if called
+    seen = []
+    hook = model.transformer.register_forward_pre_hook(lambda _m, args: seen.append(args[1].T_ctx_tgt))
+    with torch.no_grad():
+        out = model(batch3)
+    hook.remove()
+    torch.testing.assert_close(out.T_ctx_tgt, batch3.T_ctx_tgt_gt, rtol=0, atol=0)
+    torch.testing.assert_close(seen[0], batch3.T_ctx_tgt_gt[:, batch3.context_index(-1)], rtol=0, atol=0)
+    # The same weights with the pose network give other poses, so the check above can fail.
+    network = tiny_model(0).eval()
+    with torch.no_grad():
+        assert not torch.allclose(network(batch3).T_ctx_tgt, batch3.T_ctx_tgt_gt, atol=1e-3)
+    with pytest.raises(ValueError, match="data.load_poses"):
+        model(replace(batch3, T_ctx_tgt_gt=None))
+    with pytest.raises(ValueError, match="pose_source"):
+        tiny_model(0, "model.pose_source=odometry")
+
+
 def test_axis_angle_option_reads_the_pose_vector_as_axis_angle(batch3: FrameBatch) -> None:
     model = tiny_model(0, "model.pose_rotation=axis_angle")
     randomise_batch_norm_stats(model, seed=5)

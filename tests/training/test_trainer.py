@@ -213,3 +213,19 @@ def test_bf16_step_matches_fp32_step(tmp_path):
     assert math.isfinite(losses["bf16"]["total"])
     assert losses["bf16"]["teacher"] == pytest.approx(losses["fp32"]["teacher"], rel=0.03)
     assert losses["bf16"]["multi_scale/0"] == pytest.approx(losses["fp32"]["multi_scale/0"], rel=0.1)
+
+
+def test_dataset_pose_source_trains_without_the_pose_network(tmp_path):
+    """``model.pose_source=dataset``: the known motion drives every warp, so two steps change
+    the depth networks and leave the pose network exactly as initialised."""
+    from depthformer.models.factory import build_model
+
+    cfg = small_config(2, "model.pose_source=dataset")
+    torch.manual_seed(cfg.train.seed)
+    initial = build_model(cfg.model).state_dict()
+    result = train(cfg, tmp_path, device="cpu")
+    trained = load_checkpoint(result.checkpoint).model
+    pose = [k for k in trained if k.startswith("pose_net.") and trained[k].is_floating_point()]
+    assert pose and all(torch.equal(trained[k], initial[k]) for k in pose)
+    teacher = [k for k in trained if k.startswith("teacher.") and k.endswith(".weight")]
+    assert any(not torch.equal(trained[k], initial[k]) for k in teacher)
