@@ -64,12 +64,12 @@ MAX_WARPS_PER_SM = 64
 
 # Kernel arguments that are pointers: element type by storage dtype ("s" = storage, else fixed).
 _POINTERS = {
-    "ctx_ptr": "s", "geo_ptr": "fp32", "bins_ptr": "fp32", "x_ptr": "s", "valid_ptr": "u8",
+    "ctx_ptr": "s", "corner_ptr": "i32", "weights_ptr": "fp32", "x_ptr": "s", "valid_ptr": "u8",
     "qt_ptr": "fp32", "c_ptr": "fp32", "s_ptr": "fp32", "lse_ptr": "fp32", "attn_ptr": "s", "logits_ptr": "s",
     "ds_ptr": "fp32", "dattn_ptr": "s", "dlogits_ptr": "s", "dctx_ptr": "fp32", "dx_ptr": "s",
     "dqt_ptr": "fp32", "dc_ptr": "fp32", "dmax_ptr": "fp32", "scale_ptr": "fp32",
 }  # fmt: skip
-_FLOATS = {"min_depth", "lo", "u_hi", "v_hi", "eps"}
+_FLOATS = {"eps"}
 _SASS = re.compile(r"\b(HGMMA|HMMA|LDGSTS|LDG|REDG|RED|ATOMG|ATOM|LDL|STL|LDS|STS)(\.[A-Z0-9_x.]+)?")
 
 

@@ -25,13 +25,13 @@ SCATTER_FIXED = 2  # int64 fixed-point atomics at the scale in scale_ptr (bitwis
 
 @triton.jit
 def epipolar_attention_bwd_kernel(
-    ctx_ptr, geo_ptr, bins_ptr,  # EpipolarSource: (B, h, w, C), (B, 30), (B, D)
+    ctx_ptr, corner_ptr, weights_ptr,  # EpipolarSource: (B, h, w, C), its tap table (B, P, D), (B, P, 4, D)
     x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,  # CandidateVolume
     qt_ptr, c_ptr, s_ptr, lse_ptr,  # saved: (B, P, H, C) fp32, (B, P, H) fp32, (B, P, H, C), (B, P, H) fp32
     ds_ptr, dattn_ptr, dlogits_ptr,  # incoming: (B, P, H, C), (B, P, D), (B, P, D)
     dctx_ptr, dx_ptr, dqt_ptr, dc_ptr,  # outgoing: (B, h, w, C) fp32 / int64 | (B, P, D, C); (B, P, H, C); (B, P, H)
     dmax_ptr, scale_ptr,  # SCATTER_MAX: (1,) fp32 max |dX|; SCATTER_FIXED: (1,) fp32 power-of-two scale
-    BP, P, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
+    BP, P, D, C, H_img, W_img, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, HAS_DATTN: tl.constexpr, HAS_DLOGITS: tl.constexpr,
     NEED_DX: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_H: tl.constexpr,
     PRECISION: tl.constexpr, MERGE_TAPS: tl.constexpr, FUSE_DOTS: tl.constexpr, PIXELS: tl.constexpr,
@@ -48,7 +48,7 @@ def epipolar_attention_bwd_kernel(
     * ``dq̃_h = Σ_i dℓ_{h,i} x̂_i``, ``dc_h = Σ_i dℓ_{h,i}``;
     * ``dx̂_i = Σ_h α_{h,i} ds_h + Σ_h dℓ_{h,i} q̃_h``; LayerNorm backward analytically,
       ``dX_i = (dx̂_i − mean(dx̂_i) − x̂_i mean(dx̂_i ⊙ x̂_i)) / σ_i``;
-    * ``dX_i`` goes to the four bilinear taps of the fp32 channels-last buffer with relaxed
+    * ``dX_i`` goes to the four bilinear taps (the tap table's) of the fp32 channels-last buffer with relaxed
       ``tl.atomic_add`` (``SOURCE``; with ``MERGE_TAPS`` consecutive bins on one bilinear
       corner are summed in registers first and issue one set of atomics), or is stored into
       ``dx`` (B, P, D, C) (volume). ``SCATTER`` picks the context gradient's accumulation:
@@ -76,9 +76,9 @@ def epipolar_attention_bwd_kernel(
         r = pid * PIXELS + j
         if r < BP:
             _pixel_gradients(
-                ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
+                ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
                 qt_ptr, c_ptr, s_ptr, lse_ptr, ds_ptr, dattn_ptr, dlogits_ptr, dctx_ptr, dx_ptr, dqt_ptr, dc_ptr,
-                dmax_ptr, scale_ptr, r // P, r % P, r.to(tl.int64), D, C, H_img, W_img, min_depth, lo, u_hi, v_hi,
+                dmax_ptr, scale_ptr, r // P, r % P, r.to(tl.int64), D, C, H_img, W_img,
                 eps, SOURCE, HEADS, HAS_DATTN, HAS_DLOGITS, NEED_DX, BLOCK_D, BLOCK_C, BLOCK_H, PRECISION,
                 MERGE_TAPS, FUSE_DOTS, SCATTER,
             )  # fmt: skip
@@ -86,9 +86,9 @@ def epipolar_attention_bwd_kernel(
 
 @triton.jit
 def _pixel_gradients(
-    ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
+    ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
     qt_ptr, c_ptr, s_ptr, lse_ptr, ds_ptr, dattn_ptr, dlogits_ptr, dctx_ptr, dx_ptr, dqt_ptr, dc_ptr,
-    dmax_ptr, scale_ptr, b, p, row, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
+    dmax_ptr, scale_ptr, b, p, row, D, C, H_img, W_img, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, HAS_DATTN: tl.constexpr, HAS_DLOGITS: tl.constexpr,
     NEED_DX: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_H: tl.constexpr,
     PRECISION: tl.constexpr, MERGE_TAPS: tl.constexpr, FUSE_DOTS: tl.constexpr, SCATTER: tl.constexpr,
@@ -119,9 +119,9 @@ def _pixel_gradients(
         attn_part = tl.zeros([BLOCK_H], tl.float32)  # Σ_j α_{h,j} dattn_j
         for k in range(tl.cdiv(D, BLOCK_D)):
             d_offs = k * BLOCK_D + tl.arange(0, BLOCK_D)
-            x, valid, _, _ = load_candidates(
-                ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
-                b, p, d_offs, D, c_offs, c_mask, C, H_img, W_img, min_depth, lo, u_hi, v_hi, SOURCE,
+            x, valid, _, _, _, _, _ = load_candidates(
+                ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
+                b, p, row, d_offs, D, c_offs, c_mask, C, H_img, W_img, SOURCE,
             )  # fmt: skip
             x_hat, _ = layer_norm_rows(x, c_mask, C, eps)
             ell = tl.dot(x_hat, q_t, input_precision=PRECISION) + c_h[None, :]
@@ -137,9 +137,9 @@ def _pixel_gradients(
         scale = tl.load(scale_ptr)
     for k in range(tl.cdiv(D, BLOCK_D)):
         d_offs = k * BLOCK_D + tl.arange(0, BLOCK_D)
-        x, valid, u_ctx, v_ctx = load_candidates(
-            ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
-            b, p, d_offs, D, c_offs, c_mask, C, H_img, W_img, min_depth, lo, u_hi, v_hi, SOURCE,
+        x, valid, corner, w00, w01, w10, w11 = load_candidates(
+            ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
+            b, p, row, d_offs, D, c_offs, c_mask, C, H_img, W_img, SOURCE,
         )  # fmt: skip
         x_hat, rstd = layer_norm_rows(x, c_mask, C, eps)
         keep = valid[:, None] & h_mask[None, :]
@@ -176,14 +176,16 @@ def _pixel_gradients(
             if SOURCE and SCATTER == 1:
                 dmax = tl.maximum(dmax, tl.max(tl.max(tl.abs(dx), axis=1), axis=0))
             elif SOURCE and SCATTER == 2:
-                scatter_bilinear_fixed(dctx_ptr, b, u_ctx, v_ctx, valid, dx, scale, c_offs, c_mask, C, H_img, W_img)
+                scatter_bilinear_fixed(
+                    dctx_ptr, b, corner, w00, w01, w10, w11, dx, scale, c_offs, c_mask, C, H_img, W_img
+                )
             elif SOURCE and MERGE_TAPS:
                 scatter_bilinear_merged(
-                    dctx_ptr, geo_ptr, bins_ptr, b, p, d_offs, D, u_ctx, v_ctx, valid, dx, c_offs, c_mask, C,
-                    H_img, W_img, min_depth, lo, u_hi, v_hi,
+                    dctx_ptr, corner_ptr, b, row, d_offs, D, corner, w00, w01, w10, w11, dx, c_offs, c_mask, C,
+                    H_img, W_img,
                 )  # fmt: skip
             elif SOURCE:
-                scatter_bilinear(dctx_ptr, b, u_ctx, v_ctx, valid, dx, c_offs, c_mask, C, H_img, W_img)
+                scatter_bilinear(dctx_ptr, b, corner, w00, w01, w10, w11, dx, c_offs, c_mask, C, H_img, W_img)
             else:
                 dx_offs = (row * D + d_offs[:, None].to(tl.int64)) * C + c_offs[None, :]
                 dx_mask = (d_offs < D)[:, None] & c_mask[None, :]

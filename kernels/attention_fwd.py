@@ -14,11 +14,11 @@ from depthformer.kernels.candidates import layer_norm_rows, load_candidates
 
 @triton.jit
 def epipolar_attention_fwd_kernel(
-    ctx_ptr, geo_ptr, bins_ptr,  # EpipolarSource: (B, h, w, C), (B, 30), (B, D)
+    ctx_ptr, corner_ptr, weights_ptr,  # EpipolarSource: (B, h, w, C), its tap table (B, P, D), (B, P, 4, D)
     x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,  # CandidateVolume
     qt_ptr, c_ptr,  # (B, P, H, C) fp32 effective queries, (B, P, H) fp32 logit offsets
     s_ptr, attn_ptr, logits_ptr, lse_ptr,  # outputs
-    BP, P, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
+    BP, P, D, C, H_img, W_img, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr,
     BLOCK_H: tl.constexpr, NUM_DBLK: tl.constexpr, PRECISION: tl.constexpr, PIXELS: tl.constexpr,
 ):  # fmt: skip
@@ -37,7 +37,9 @@ def epipolar_attention_fwd_kernel(
       (then ``α = 0``, ``s = 0``); the backward kernel recomputes ``α`` from it.
 
     Memory layout: ``q̃``, ``s`` contiguous (B, P, H, C); ``attn``, ``logits`` (B, P, D);
-    candidates from the channels-last context (``SOURCE``) or a strided (B, P, D, C) volume.
+    candidates from the channels-last context at the taps of the tap table
+    (``SOURCE``; :func:`~depthformer.kernels.candidates.epipolar_taps_kernel`) or a strided
+    (B, P, D, C) volume.
 
     Programs: one per ``PIXELS`` consecutive (sample, pixel) rows, ``grid = (⌈B·P / PIXELS⌉,)``;
     the rows are done one after the other, so a row's gathers can hit the L1 lines its
@@ -57,18 +59,18 @@ def epipolar_attention_fwd_kernel(
         r = pid * PIXELS + j
         if r < BP:
             _attend_pixel(
-                ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
+                ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
                 qt_ptr, c_ptr, s_ptr, attn_ptr, logits_ptr, lse_ptr,
-                r // P, r % P, r.to(tl.int64), D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
+                r // P, r % P, r.to(tl.int64), D, C, H_img, W_img, eps,
                 SOURCE, HEADS, BLOCK_D, BLOCK_C, BLOCK_H, NUM_DBLK, PRECISION,
             )  # fmt: skip
 
 
 @triton.jit
 def _attend_pixel(
-    ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
+    ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
     qt_ptr, c_ptr, s_ptr, attn_ptr, logits_ptr, lse_ptr,
-    b, p, row, D, C, H_img, W_img, min_depth, lo, u_hi, v_hi, eps,
+    b, p, row, D, C, H_img, W_img, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr,
     BLOCK_H: tl.constexpr, NUM_DBLK: tl.constexpr, PRECISION: tl.constexpr,
 ):  # fmt: skip
@@ -89,9 +91,9 @@ def _attend_pixel(
     blk = tl.arange(0, NUM_DBLK)
     for k in range(tl.cdiv(D, BLOCK_D)):
         d_offs = k * BLOCK_D + tl.arange(0, BLOCK_D)
-        x, valid, _, _ = load_candidates(
-            ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
-            b, p, d_offs, D, c_offs, c_mask, C, H_img, W_img, min_depth, lo, u_hi, v_hi, SOURCE,
+        x, valid, _, _, _, _, _ = load_candidates(
+            ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
+            b, p, row, d_offs, D, c_offs, c_mask, C, H_img, W_img, SOURCE,
         )  # fmt: skip
         x_hat, _ = layer_norm_rows(x, c_mask, C, eps)
         keep = valid[:, None] & h_mask[None, :]

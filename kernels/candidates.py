@@ -4,6 +4,13 @@ Shared by the forward and the backward kernel of :mod:`depthformer.kernels.atten
 :mod:`depthformer.kernels.attention_bwd`. A *tile* is ``BLOCK_D`` depth bins ``d_offs`` of one
 target pixel ``p`` of batch ``b``, over all ``BLOCK_C`` (padded) channels.
 
+A source's geometry is done once per launch, by :func:`epipolar_taps_kernel`: every
+candidate's projection and bilinear taps go into a *tap table* (a clamped corner and
+four weights, 20 bytes per candidate). The attention kernels read a tile's rows of it. Inside
+them a (BLOCK_D,) row value lives in every thread that holds a channel of the tile, so the
+projection computed there was repeated by each of those threads, and a second time in the
+layout of the products (the bf16 forward's loop body: about 3100 SASS instructions per tile).
+
 References (the PyTorch specification these helpers reproduce, fp32):
 
 * :func:`project_bins` ↔ :func:`depthformer.ops.epipolar_attention.epipolar_coordinates`
@@ -12,8 +19,9 @@ References (the PyTorch specification these helpers reproduce, fp32):
   ``(u', v') = x'[:2] / max(x'[2], 1e-3)`` with a correctly rounded division; validity
   ``lo ≤ u' ≤ u_hi``, ``lo ≤ v' ≤ v_hi``, ``x'[2] > 1e-3`` with the bounds widened by
   ``VALIDITY_TOLERANCE_PX`` on the host.
-* :func:`gather_bilinear` ↔ ``F.grid_sample(..., mode="bilinear", padding_mode="zeros",
-  align_corners=False)`` at those coordinates (four integer neighbours, zero outside).
+* :func:`corner_taps` and :func:`gather_bilinear` ↔ ``F.grid_sample(..., mode="bilinear",
+  padding_mode="zeros", align_corners=False)`` at those coordinates (four integer
+  neighbours, zero outside).
 * :func:`layer_norm_rows` ↔ the statistics of ``F.layer_norm`` (biased variance); the gain and
   bias are folded into the projections by the host, so only ``x̂ = (X − μ) / σ`` is formed.
 
@@ -66,44 +74,97 @@ def project_bins(geo_ptr, bins_ptr, b, p, d_offs, D, W_img, min_depth, lo, u_hi,
 
 
 @triton.jit
-def bilinear_taps(u_ctx, v_ctx, valid, H_img, W_img, C):
-    """The four bilinear taps of each candidate: offsets, weights and in-image masks.
+def corner_taps(u_ctx, v_ctx, valid, H_img, W_img):
+    """The bilinear taps of each candidate as one clamped corner and four weights.
 
-    Corner ``(x0, y0) = ⌊(u', v')⌋`` and grid_sample's weights ``(x0 + 1 − u', u' − x0)``
-    (``align_corners=False``, zero padding). Invalid candidates are moved to ``(0, 0)`` (their
-    taps are masked by ``valid``), which keeps the float → int conversion in range for far-away
-    projections.
+    grid_sample's corner is ``(x0, y0) = ⌊(u', v')⌋`` with weights ``(x0 + 1 − u', u' − x0)``
+    per axis (``align_corners=False``, zero padding: a tap outside the map weighs 0). Here the
+    corner is clamped into ``[0, w − 2] × [0, h − 2]`` (maps of at least 2×2), so all four taps
+    of every candidate lie inside the map and need no per-tap mask; a tap the clamp moved off
+    its pixel takes its weight along (it is the other tap of that axis), one outside the map
+    weighs 0. Invalid candidates get the offset ``−1`` and zero weights.
 
     Returns:
-        row00: (BLOCK_D, 1) int64 element offset of tap ``(x0, y0)`` in a (h, w, C) map; the
-            other taps are ``+ C`` (x0 + 1), ``+ w·C`` (y0 + 1), ``+ (w + 1)·C``;
+        corner: (BLOCK_D,) int32 pixel index ``y0·w + x0`` of tap ``(x0, y0)``, ``−1`` where
+            invalid; the other taps are ``+ 1`` (x0 + 1), ``+ w`` (y0 + 1), ``+ w + 1``. The
+            kernels multiply it by ``C`` themselves: a ``C`` divisible by 16 then tells the
+            compiler that a tap's channels are aligned, so it vectorises their loads and atomics;
         w00, w01, w10, w11: (BLOCK_D,) fp32 weights of taps (x0, y0), (x0+1, y0), (x0, y0+1),
-            (x0+1, y0+1); m00 … m11: (BLOCK_D,) bool, the tap is inside the map and valid.
+            (x0+1, y0+1).
     """
-    u_ctx = tl.where(valid, u_ctx, 0.0)
+    u_ctx = tl.where(valid, u_ctx, 0.0)  # keeps the float → int conversion in range
     v_ctx = tl.where(valid, v_ctx, 0.0)
     x0f = tl.floor(u_ctx)
     y0f = tl.floor(v_ctx)
-    wx0 = (x0f + 1.0) - u_ctx
-    wx1 = u_ctx - x0f
-    wy0 = (y0f + 1.0) - v_ctx
-    wy1 = v_ctx - y0f
     x0 = x0f.to(tl.int32)
     y0 = y0f.to(tl.int32)
-    in_x0 = (x0 >= 0) & (x0 < W_img)
-    in_x1 = (x0 + 1 >= 0) & (x0 + 1 < W_img)
-    in_y0 = valid & (y0 >= 0) & (y0 < H_img)
-    in_y1 = valid & (y0 + 1 >= 0) & (y0 + 1 < H_img)
-    row00 = (y0 * W_img + x0).to(tl.int64)[:, None] * C
-    return (
-        row00, wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1,
-        in_y0 & in_x0, in_y0 & in_x1, in_y1 & in_x0, in_y1 & in_x1,
-    )  # fmt: skip
+    # grid_sample's weights, 0 for a tap outside the map (a0: column x0, a1: column x0 + 1).
+    a0 = tl.where((x0 >= 0) & (x0 < W_img), (x0f + 1.0) - u_ctx, 0.0)
+    a1 = tl.where((x0 + 1 >= 0) & (x0 + 1 < W_img), u_ctx - x0f, 0.0)
+    b0 = tl.where(valid & (y0 >= 0) & (y0 < H_img), (y0f + 1.0) - v_ctx, 0.0)
+    b1 = tl.where(valid & (y0 + 1 >= 0) & (y0 + 1 < H_img), v_ctx - y0f, 0.0)
+    xc = tl.minimum(tl.maximum(x0, 0), W_img - 2)  # x0 − 1, x0 or x0 + 1
+    yc = tl.minimum(tl.maximum(y0, 0), H_img - 2)
+    e0 = tl.where(xc == x0, a0, tl.where(xc == x0 + 1, a1, 0.0))  # column xc
+    e1 = tl.where(xc == x0, a1, tl.where(xc + 1 == x0, a0, 0.0))  # column xc + 1
+    f0 = tl.where(yc == y0, b0, tl.where(yc == y0 + 1, b1, 0.0))
+    f1 = tl.where(yc == y0, b1, tl.where(yc + 1 == y0, b0, 0.0))
+    corner = tl.where(valid, yc * W_img + xc, -1)
+    return corner, f0 * e0, f0 * e1, f1 * e0, f1 * e1
 
 
 @triton.jit
-def gather_bilinear(ctx_ptr, b, u_ctx, v_ctx, valid, c_offs, c_mask, C, H_img, W_img):
-    """Bilinear samples of the channels-last context map at ``(u', v')`` (:func:`bilinear_taps`).
+def epipolar_taps_kernel(
+    geo_ptr, bins_ptr, corner_ptr, weights_ptr, P, D, H_img, W_img, min_depth, lo, u_hi, v_hi,
+    BLOCK: tl.constexpr,
+):  # fmt: skip
+    """The tap table of a source: every candidate's projection (:func:`project_bins`) and
+    bilinear taps (:func:`corner_taps`), computed once per launch of the attention kernels.
+
+    Outputs: ``corner`` (B, P, D) int32 pixel indices and ``weights`` (B, P, 4, D) fp32 (the four tap
+    weights of a pixel, each a contiguous run of D). That is 20 bytes per candidate, no
+    ``P·D·C`` tensor; the attention kernels read a pixel's row of it instead of recomputing
+    the projection in every thread that holds a channel of the tile.
+
+    Programs: ``grid = (⌈P·D / BLOCK⌉, B)``, ``BLOCK`` consecutive (pixel, bin) pairs each.
+    """
+    b = tl.program_id(1)
+    idx = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
+    inside = idx < P * D
+    p = idx // D
+    d = tl.where(inside, idx % D, -1)  # project_bins marks d < 0 invalid
+    u_ctx, v_ctx, valid = project_bins(geo_ptr, bins_ptr, b, p, d, D, W_img, min_depth, lo, u_hi, v_hi)
+    corner, w00, w01, w10, w11 = corner_taps(u_ctx, v_ctx, valid, H_img, W_img)
+    b64 = b.to(tl.int64)
+    tl.store(corner_ptr + b64 * P * D + idx, corner, mask=inside)
+    w_offs = b64 * P * 4 * D + p.to(tl.int64) * 4 * D + d
+    tl.store(weights_ptr + w_offs, w00, mask=inside)
+    tl.store(weights_ptr + w_offs + D, w01, mask=inside)
+    tl.store(weights_ptr + w_offs + 2 * D, w10, mask=inside)
+    tl.store(weights_ptr + w_offs + 3 * D, w11, mask=inside)
+
+
+@triton.jit
+def load_taps(corner_ptr, weights_ptr, row, d_offs, D):
+    """A tile's rows of the tap table (:func:`epipolar_taps_kernel`) of pixel ``row = b·P + p``.
+
+    Returns:
+        corner: (BLOCK_D,) int32 offset, ``−1`` where invalid or ``d ∉ [0, D)``; w00 … w11:
+        (BLOCK_D,) fp32 weights, 0 there.
+    """
+    d_mask = (d_offs >= 0) & (d_offs < D)
+    corner = tl.load(corner_ptr + row * D + d_offs, mask=d_mask, other=-1)
+    w = weights_ptr + row * 4 * D + d_offs
+    w00 = tl.load(w, mask=d_mask, other=0.0)
+    w01 = tl.load(w + D, mask=d_mask, other=0.0)
+    w10 = tl.load(w + 2 * D, mask=d_mask, other=0.0)
+    w11 = tl.load(w + 3 * D, mask=d_mask, other=0.0)
+    return corner, w00, w01, w10, w11
+
+
+@triton.jit
+def gather_bilinear(ctx_ptr, b, corner, w00, w01, w10, w11, c_offs, c_mask, C, H_img, W_img):
+    """Bilinear samples of the channels-last context map at the taps of :func:`load_taps`.
 
     Args:
         ctx_ptr: (B, h, w, C) contiguous context map (fp32 or bf16).
@@ -111,50 +172,46 @@ def gather_bilinear(ctx_ptr, b, u_ctx, v_ctx, valid, c_offs, c_mask, C, H_img, W
     Returns:
         X: (BLOCK_D, BLOCK_C) fp32 samples, 0 at invalid rows and padded channels.
     """
-    row00, w00, w01, w10, w11, m00, m01, m10, m11 = bilinear_taps(u_ctx, v_ctx, valid, H_img, W_img, C)
-    base = ctx_ptr + b.to(tl.int64) * H_img * W_img * C + c_offs[None, :] + row00
-    cm = c_mask[None, :]
+    base = ctx_ptr + b.to(tl.int64) * H_img * W_img * C + (tl.maximum(corner, 0) * C)[:, None] + c_offs[None, :]
+    m = (corner >= 0)[:, None] & c_mask[None, :]
     down = W_img * C
-    x = w00[:, None] * tl.load(base, mask=m00[:, None] & cm, other=0.0).to(tl.float32)
-    x += w01[:, None] * tl.load(base + C, mask=m01[:, None] & cm, other=0.0).to(tl.float32)
-    x += w10[:, None] * tl.load(base + down, mask=m10[:, None] & cm, other=0.0).to(tl.float32)
-    x += w11[:, None] * tl.load(base + down + C, mask=m11[:, None] & cm, other=0.0).to(tl.float32)
+    x = w00[:, None] * tl.load(base, mask=m, other=0.0).to(tl.float32)
+    x += w01[:, None] * tl.load(base + C, mask=m, other=0.0).to(tl.float32)
+    x += w10[:, None] * tl.load(base + down, mask=m, other=0.0).to(tl.float32)
+    x += w11[:, None] * tl.load(base + down + C, mask=m, other=0.0).to(tl.float32)
     return x
 
 
 @triton.jit
-def _scatter_taps(
-    dctx_ptr, b, row00, g00, g01, g10, g11, m00, m01, m10, m11, c_offs, c_mask, C, H_img, W_img
-):
-    """``dctx[tap] += g_tap`` for the four taps, relaxed atomics (fp32, or int64 for the fixed-point
-    buffer; nothing reads the buffer before the kernel ends, so no ordering is needed; the
-    default ``acq_rel`` fences each one)."""
-    base = dctx_ptr + b.to(tl.int64) * H_img * W_img * C + c_offs[None, :] + row00
-    cm = c_mask[None, :]
+def _scatter_taps(dctx_ptr, b, corner, g00, g01, g10, g11, keep, c_offs, c_mask, C, H_img, W_img):
+    """``dctx[tap] += g_tap`` for the four taps of the rows ``keep``, relaxed atomics (fp32, or
+    int64 for the fixed-point buffer; nothing reads the buffer before the kernel ends, so no
+    ordering is needed; the default ``acq_rel`` fences each one)."""
+    base = dctx_ptr + b.to(tl.int64) * H_img * W_img * C + (tl.maximum(corner, 0) * C)[:, None] + c_offs[None, :]
+    m = (keep & (corner >= 0))[:, None] & c_mask[None, :]
     down = W_img * C
-    tl.atomic_add(base, g00, mask=m00[:, None] & cm, sem="relaxed")
-    tl.atomic_add(base + C, g01, mask=m01[:, None] & cm, sem="relaxed")
-    tl.atomic_add(base + down, g10, mask=m10[:, None] & cm, sem="relaxed")
-    tl.atomic_add(base + down + C, g11, mask=m11[:, None] & cm, sem="relaxed")
+    tl.atomic_add(base, g00, mask=m, sem="relaxed")
+    tl.atomic_add(base + C, g01, mask=m, sem="relaxed")
+    tl.atomic_add(base + down, g10, mask=m, sem="relaxed")
+    tl.atomic_add(base + down + C, g11, mask=m, sem="relaxed")
 
 
 @triton.jit
-def scatter_bilinear(dctx_ptr, b, u_ctx, v_ctx, valid, grad, c_offs, c_mask, C, H_img, W_img):
+def scatter_bilinear(dctx_ptr, b, corner, w00, w01, w10, w11, grad, c_offs, c_mask, C, H_img, W_img):
     """Adjoint of :func:`gather_bilinear`: ``dctx[tap] += weight · grad`` with fp32 atomics.
 
     Args:
         dctx_ptr: (B, h, w, C) contiguous fp32 accumulation buffer.
         grad: (BLOCK_D, BLOCK_C) fp32 gradient of the samples (0 at invalid rows).
     """
-    row00, w00, w01, w10, w11, m00, m01, m10, m11 = bilinear_taps(u_ctx, v_ctx, valid, H_img, W_img, C)
     _scatter_taps(
-        dctx_ptr, b, row00, w00[:, None] * grad, w01[:, None] * grad, w10[:, None] * grad, w11[:, None] * grad,
-        m00, m01, m10, m11, c_offs, c_mask, C, H_img, W_img,
+        dctx_ptr, b, corner, w00[:, None] * grad, w01[:, None] * grad, w10[:, None] * grad, w11[:, None] * grad,
+        corner >= 0, c_offs, c_mask, C, H_img, W_img,
     )  # fmt: skip
 
 
 @triton.jit
-def scatter_bilinear_fixed(dctx_ptr, b, u_ctx, v_ctx, valid, grad, scale, c_offs, c_mask, C, H_img, W_img):
+def scatter_bilinear_fixed(dctx_ptr, b, corner, w00, w01, w10, w11, grad, scale, c_offs, c_mask, C, H_img, W_img):
     """:func:`scatter_bilinear` into an int64 fixed-point buffer: ``dctx[tap] += round(weight ·
     grad · scale)`` with integer atomics, whose sum does not depend on their order (bitwise
     reproducible). ``scale`` is a power of two (fp32), chosen by the host so no sum overflows;
@@ -164,12 +221,11 @@ def scatter_bilinear_fixed(dctx_ptr, b, u_ctx, v_ctx, valid, grad, scale, c_offs
         dctx_ptr: (B, h, w, C) contiguous int64 accumulation buffer.
         grad: (BLOCK_D, BLOCK_C) fp32 gradient of the samples (0 at invalid rows).
     """
-    row00, w00, w01, w10, w11, m00, m01, m10, m11 = bilinear_taps(u_ctx, v_ctx, valid, H_img, W_img, C)
     g = grad * scale
     _scatter_taps(
-        dctx_ptr, b, row00, tl.floor(w00[:, None] * g + 0.5).to(tl.int64), tl.floor(w01[:, None] * g + 0.5).to(tl.int64),
+        dctx_ptr, b, corner, tl.floor(w00[:, None] * g + 0.5).to(tl.int64), tl.floor(w01[:, None] * g + 0.5).to(tl.int64),
         tl.floor(w10[:, None] * g + 0.5).to(tl.int64), tl.floor(w11[:, None] * g + 0.5).to(tl.int64),
-        m00, m01, m10, m11, c_offs, c_mask, C, H_img, W_img,
+        corner >= 0, c_offs, c_mask, C, H_img, W_img,
     )  # fmt: skip
 
 
@@ -211,27 +267,28 @@ def layer_norm_rows(x, c_mask, C, eps):
 
 @triton.jit
 def load_candidates(
-    ctx_ptr, geo_ptr, bins_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
-    b, p, d_offs, D, c_offs, c_mask, C, H_img, W_img, min_depth, lo, u_hi, v_hi, SOURCE: tl.constexpr,
+    ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
+    b, p, row, d_offs, D, c_offs, c_mask, C, H_img, W_img, SOURCE: tl.constexpr,
 ):  # fmt: skip
-    """One candidate tile from either source (``SOURCE``: sampled; else: a given volume).
+    """One candidate tile from either source (``SOURCE``: sampled at the taps of the tap
+    table, :func:`load_taps`; else: a given volume).
 
     Returns:
-        X: (BLOCK_D, BLOCK_C) fp32, 0 at invalid rows; valid: (BLOCK_D,) bool;
-        u', v': (BLOCK_D,) fp32 context coordinates for the backward scatter (0 for a volume).
+        X: (BLOCK_D, BLOCK_C) fp32, 0 at invalid rows; valid: (BLOCK_D,) bool; the taps
+        ``corner, w00, w01, w10, w11`` for the backward scatter (``−1`` and 0 for a volume).
     """
     if SOURCE:
-        u_ctx, v_ctx, valid = project_bins(
-            geo_ptr, bins_ptr, b, p, d_offs, D, W_img, min_depth, lo, u_hi, v_hi
-        )
-        x = gather_bilinear(ctx_ptr, b, u_ctx, v_ctx, valid, c_offs, c_mask, C, H_img, W_img)
+        corner, w00, w01, w10, w11 = load_taps(corner_ptr, weights_ptr, row, d_offs, D)
+        x = gather_bilinear(ctx_ptr, b, corner, w00, w01, w10, w11, c_offs, c_mask, C, H_img, W_img)
+        valid = corner >= 0
     else:
         x, valid = load_volume(
             x_ptr, valid_ptr, b, p, d_offs, D, c_offs, c_mask, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d
         )
-        u_ctx = tl.zeros([d_offs.shape[0]], tl.float32)
-        v_ctx = u_ctx
-    return x, valid, u_ctx, v_ctx
+        w00 = tl.zeros([d_offs.shape[0]], tl.float32)
+        w01, w10, w11 = w00, w00, w00
+        corner = tl.full([d_offs.shape[0]], -1, tl.int32)
+    return x, valid, corner, w00, w01, w10, w11
 
 
 @triton.jit
@@ -248,46 +305,34 @@ def _segmented_add(f1, a1, b1, c1, d1, f2, a2, b2, c2, d2):
 
 @triton.jit
 def scatter_bilinear_merged(
-    dctx_ptr, geo_ptr, bins_ptr, b, p, d_offs, D, u_ctx, v_ctx, valid, grad, c_offs, c_mask, C, H_img, W_img,
-    min_depth, lo, u_hi, v_hi,
+    dctx_ptr, corner_ptr, b, row, d_offs, D, corner, w00, w01, w10, w11, grad, c_offs, c_mask, C, H_img, W_img,
 ):  # fmt: skip
     """:func:`scatter_bilinear` with the atomics of consecutive bins on one corner merged.
 
     Consecutive bins of a pixel walk along its epipolar line, and far bins (SID spacing) often
-    share the bilinear corner ``(x0, y0)``: their four tap contributions go to the same four
-    addresses. A segmented inclusive sum over the tile's rows (a segment = a run of valid rows
-    with one corner) adds them in registers; only the last row of a run issues the atomics.
-    The corners of the neighbouring bins ``d ± 1`` are recomputed by :func:`project_bins`
-    (cheap next to the gathers), so runs are found without moving data between rows; a row
-    whose corner equals its neighbour's but is invalid, or sits at a tile edge, starts or ends
-    a run by itself. Summation order differs from :func:`scatter_bilinear` (fp32 rounding only).
+    share the bilinear corner: their four tap contributions go to the same four addresses. A
+    segmented inclusive sum over the tile's rows (a segment = a run of valid rows with one
+    corner) adds them in registers; only the last row of a run issues the atomics. The corners
+    of the neighbouring bins ``d ± 1`` are read from the tap table, so runs are found without
+    moving data between rows; a row at a tile edge starts or ends a run by itself (an invalid
+    row's corner is ``−1`` and matches no valid one). Summation order differs from
+    :func:`scatter_bilinear` (fp32 rounding only).
 
     Args:
-        as :func:`scatter_bilinear`, plus the projection arguments of :func:`project_bins`
-        for the tile's bins ``d_offs`` of pixel ``p``.
+        as :func:`scatter_bilinear`, plus the tap table's ``corner_ptr`` and the tile's pixel
+        ``row`` and bins ``d_offs``.
     """
     BLOCK_D: tl.constexpr = d_offs.shape[0]
-    u_prev, v_prev, valid_prev = project_bins(
-        geo_ptr, bins_ptr, b, p, d_offs - 1, D, W_img, min_depth, lo, u_hi, v_hi
-    )
-    u_next, v_next, valid_next = project_bins(
-        geo_ptr, bins_ptr, b, p, d_offs + 1, D, W_img, min_depth, lo, u_hi, v_hi
-    )
-    corner = tl.floor(tl.where(valid, v_ctx, 0.0)) * W_img + tl.floor(tl.where(valid, u_ctx, 0.0))
-    prev = tl.floor(tl.where(valid_prev, v_prev, 0.0)) * W_img + tl.floor(tl.where(valid_prev, u_prev, 0.0))
-    nxt = tl.floor(tl.where(valid_next, v_next, 0.0)) * W_img + tl.floor(tl.where(valid_next, u_next, 0.0))
-    row = tl.arange(0, BLOCK_D)
-    start = ~(valid & valid_prev & (corner == prev)) | (row == 0)
-    end = ~(valid & valid_next & (corner == nxt)) | (row == BLOCK_D - 1)
-
-    row00, w00, w01, w10, w11, m00, m01, m10, m11 = bilinear_taps(u_ctx, v_ctx, valid, H_img, W_img, C)
+    prev = tl.load(corner_ptr + row * D + d_offs - 1, mask=(d_offs >= 1) & (d_offs <= D), other=-1)
+    nxt = tl.load(corner_ptr + row * D + d_offs + 1, mask=d_offs + 1 < D, other=-1)
+    valid = corner >= 0
+    r = tl.arange(0, BLOCK_D)
+    start = ~(valid & (corner == prev)) | (r == 0)
+    end = ~(valid & (corner == nxt)) | (r == BLOCK_D - 1)
     flags = tl.broadcast_to(start[:, None], grad.shape)
     _, g00, g01, g10, g11 = tl.associative_scan(
         (flags, w00[:, None] * grad, w01[:, None] * grad, w10[:, None] * grad, w11[:, None] * grad),
         0, _segmented_add,
     )  # fmt: skip
-    last = end  # only the last row of a run writes; its masks are the run's (one corner)
-    _scatter_taps(
-        dctx_ptr, b, row00, g00, g01, g10, g11, m00 & last, m01 & last, m10 & last, m11 & last,
-        c_offs, c_mask, C, H_img, W_img,
-    )  # fmt: skip
+    # Only the last row of a run writes; its corner is the run's.
+    _scatter_taps(dctx_ptr, b, corner, g00, g01, g10, g11, end, c_offs, c_mask, C, H_img, W_img)

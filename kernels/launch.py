@@ -24,10 +24,13 @@ from depthformer.kernels.attention_bwd import (
     epipolar_attention_bwd_kernel,
 )
 from depthformer.kernels.attention_fwd import epipolar_attention_fwd_kernel
+from depthformer.kernels.candidates import epipolar_taps_kernel
 
 MAX_CHANNELS = 512  # register tiles (BLOCK_D, C) and (H, C) per program
 MAX_BINS = 512  # the forward kernel keeps the per-head logits of all bins in registers
 MIN_DOT = 16  # tl.dot needs every dimension ≥ 16
+MIN_MAP_SIZE = 2  # the tap table clamps a bilinear corner into [0, w − 2] × [0, h − 2]
+TAPS_BLOCK = 1024  # (pixel, bin) pairs per program of the tap-table kernel
 MERGE_TAPS_DEFAULT = False
 # ``fuse_dots`` is on only where it was timed faster: the fp32 backward at its 16-bin tiles, with
 # ``dattn`` (H100, commit b0781a4, ``kernel_sweep_nvidia_h100.json``: 4.96 against 6.33 ms per
@@ -146,10 +149,8 @@ def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = to
     )
 
 
-def _bounds(ops: Operands, h: int, w: int) -> tuple[float, float, float, float]:
+def _bounds(ops: SourceOperands, h: int, w: int) -> tuple[float, float, float, float]:
     """``min_depth, lo, u_hi, v_hi`` as the reference's ``in_view_mask`` compares them."""
-    if not isinstance(ops, SourceOperands):
-        return 0.0, 0.0, 0.0, 0.0
     tol = ops.tolerance_px
     return ops.min_depth, -tol, w - 1 + tol, h - 1 + tol
 
@@ -189,12 +190,42 @@ class VolumeOperands:
 Operands = SourceOperands | VolumeOperands
 
 
+def tap_table(ops: SourceOperands) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every candidate's bilinear taps, by :func:`~depthformer.kernels.candidates.epipolar_taps_kernel`.
+
+    Returns:
+        corner: (B, P, D) int32 pixel index ``y0·w + x0`` of the clamped corner tap in its
+            sample's (h, w) map, ``−1`` for an invalid candidate; weights: (B, P, 4, D) fp32 weights
+            of the taps (x0, y0), (x0+1, y0), (x0, y0+1), (x0+1, y0+1). 20 bytes per
+            candidate: the forward and the backward each build it and drop it after their launch.
+
+    Raises:
+        ValueError: a map smaller than 2×2, or one whose offsets overflow int32.
+    """
+    B, h, w, C = ops.context.shape
+    D = ops.depth_bins.shape[1]
+    if h * w and (h < MIN_MAP_SIZE or w < MIN_MAP_SIZE):
+        raise ValueError(f"context map {h}x{w}: the triton kernels' bilinear taps need at least 2x2")
+    if h * w * C >= 2**31:
+        raise ValueError(f"context map {h}x{w}x{C}: tap offsets overflow int32")
+    device = ops.context.device
+    corner = torch.empty(B, h * w, D, dtype=torch.int32, device=device)
+    weights = torch.empty(B, h * w, 4, D, dtype=torch.float32, device=device)
+    if B * h * w * D:
+        epipolar_taps_kernel[(triton.cdiv(h * w * D, TAPS_BLOCK), B)](
+            ops.geometry, ops.depth_bins, corner, weights, h * w, D, h, w, *_bounds(ops, h, w),
+            BLOCK=TAPS_BLOCK,
+        )  # fmt: skip
+    return corner, weights
+
+
 def _candidate_args(ops: Operands, dummy: torch.Tensor) -> tuple[list, dict]:
-    """Kernel arguments for both candidate modes (the unused mode gets dummies)."""
+    """Kernel arguments for both candidate modes (the unused mode gets dummies); a source's
+    tap table is built here."""
     if isinstance(ops, SourceOperands):
         B, h, w, C = ops.context.shape
         D = ops.depth_bins.shape[1]
-        args = [ops.context, ops.geometry, ops.depth_bins, dummy, dummy, 0, 0, 0, 0, 0, 0, 0]
+        args = [ops.context, *tap_table(ops), dummy, dummy, 0, 0, 0, 0, 0, 0, 0]
         return args, {"B": B, "P": h * w, "D": D, "C": C, "h": h, "w": w, "source": True}
     B, P, D, C = ops.x.shape
     args = [dummy, dummy, dummy, ops.x, ops.valid, *ops.x.stride(), *ops.valid.stride()]
@@ -234,7 +265,7 @@ def attention_forward(
         return s, attn, logits, lse
     epipolar_attention_fwd_kernel[(triton.cdiv(B * P, cfg.pixels),)](
         *args, qt, c, s, attn, logits, lse,
-        B * P, P, D, C, dims["h"], dims["w"], *_bounds(ops, dims["h"], dims["w"]), eps,
+        B * P, P, D, C, dims["h"], dims["w"], eps,
         SOURCE=dims["source"], HEADS=H, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
         NUM_DBLK=cfg.num_dblk, PRECISION=cfg.precision, PIXELS=cfg.pixels, num_warps=cfg.num_warps,
         num_stages=cfg.num_stages,
@@ -313,7 +344,7 @@ def attention_backward(
         epipolar_attention_bwd_kernel[(triton.cdiv(B * P, cfg.pixels),)](
             *args, qt, c, s, lse, ds, dattn_arg, dlogits_arg,
             qt if dctx is None else dctx, qt if dx is None else dx, dqt, dc, dmax, scale,
-            B * P, P, D, C, dims["h"], dims["w"], *_bounds(ops, dims["h"], dims["w"]), eps,
+            B * P, P, D, C, dims["h"], dims["w"], eps,
             SOURCE=dims["source"], HEADS=H, HAS_DATTN=dattn is not None, HAS_DLOGITS=dlogits is not None,
             NEED_DX=need_dx, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
             PRECISION=cfg.precision, MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots, PIXELS=cfg.pixels,

@@ -190,6 +190,7 @@ def _torch_load() -> Implementation:
 TRITON_DTYPES = (torch.float32, torch.bfloat16)
 TRITON_MAX_CHANNELS = 512  # mirrors depthformer.kernels.launch.MAX_CHANNELS (register tiles)
 TRITON_MAX_BINS = 512  # mirrors depthformer.kernels.launch.MAX_BINS
+TRITON_MIN_MAP_SIZE = 2  # mirrors depthformer.kernels.launch.MIN_MAP_SIZE
 
 
 @functools.lru_cache(maxsize=1)
@@ -223,6 +224,9 @@ def _triton_check(t: torch.Tensor, source: Source, params: AttentionParams) -> l
         reasons.append(f"inputs are on {t.device}; Triton needs a CUDA device (or TRITON_INTERPRET=1)")
     if isinstance(source, EpipolarSource):
         features, D = source.context, source.depth_bins.shape[1]
+        h, w = features.shape[-2:]
+        if h * w and min(h, w) < TRITON_MIN_MAP_SIZE:
+            reasons.append(f"context map {h}x{w}: the kernels' bilinear taps need at least 2x2")
     else:
         features, D = source.x, source.x.shape[2]
     if t.dtype not in TRITON_DTYPES:

@@ -299,6 +299,41 @@ def test_fused_dots_default_only_for_the_fp32_backward_at_small_tiles(monkeypatc
     assert not launch.launch_config("bwd_dattn", 128, 128, 8, torch.float32).fuse_dots
 
 
+def test_tap_table_reproduces_the_bilinear_samples_at_the_map_edges():
+    """The tap table (clamped corner + four weights) gives ``epipolar_sample``'s candidates,
+    also where a candidate lies within the validity tolerance outside the map, so its corner
+    (x0 = −1 or x0 = w − 1, likewise in y) is clamped; invalid candidates get corner −1."""
+    from depthformer.ops.triton_backend import _source_operands
+
+    B, C, h, w = 2, 3, 3, 4
+    shifts = torch.tensor([0.0005, 0.3, 1.0, 1.7, 2.5, 4.0])  # pixels moved along x and y
+    # K = I and T = translation (±1, ±1, 0): u' = u ± 1 / d, so d = 1 / shift.
+    K = torch.eye(3).expand(B, 3, 3)
+    T = torch.eye(4).repeat(B, 1, 1)
+    T[0, :2, 3], T[1, :2, 3] = 1.0, -1.0
+    g = torch.Generator().manual_seed(5)
+    source = EpipolarSource(
+        torch.randn(B, C, h, w, generator=g).to(DEVICE), K.to(DEVICE), T.to(DEVICE), (1.0 / shifts).expand(B, -1).to(DEVICE)
+    )
+    uv, valid = epipolar_coordinates(source)
+    corner_x = uv[..., 0].floor()
+    assert ((corner_x == -1) & valid).any() and ((corner_x == w - 1) & valid).any()  # both clamps happen
+    want, _ = epipolar_sample(source)  # (B, P, D, C)
+    ops = _source_operands(source.context, source.K, source.T_ctx_tgt, source.depth_bins)
+    corner, weights = launch.tap_table(ops)  # (B, P, D), (B, P, 4, D)
+    assert torch.equal(corner >= 0, valid)
+    flat = ops.context.reshape(B, -1)  # (B, h·w·C)
+    start = corner.clamp_min(0).long()[..., None] * C + torch.arange(C, device=corner.device)  # (B, P, D, C)
+    got = sum(
+        weights[:, :, k, :, None] * torch.gather(flat, 1, (start + offset).reshape(B, -1)).reshape(start.shape)
+        for k, offset in enumerate((0, C, w * C, (w + 1) * C))
+    )
+    torch.testing.assert_close(got[valid], want[valid], rtol=1e-6, atol=1e-6)
+    assert not weights.permute(0, 1, 3, 2)[~valid].any()
+    with pytest.raises(ValueError, match="at least 2x2"):
+        launch.tap_table(_source_operands(source.context[:, :, :1], source.K, source.T_ctx_tgt, source.depth_bins))
+
+
 def test_all_invalid_sample_keeps_tokens():
     g = torch.Generator().manual_seed(3)
     B, C, H, D, h, w = 2, 16, 2, 5, 3, 4
@@ -471,7 +506,8 @@ def test_no_candidate_volume_is_allocated(backend):
     } <= set(recorder.ops_seen)
     assert any(name == "aten::empty" for name, _ in recorder.records)  # internals seen
     assert largest[1] < volume, f"{largest[0]} allocated {largest[1]} >= B·P·D·C = {volume} elements"
-    assert largest[1] <= B * h * w * H * C  # the largest tensors are per-head (B, P, H, C)
+    # The largest tensors are per head (B, P, H, C) or the tap table's weights (B, P, 4, D).
+    assert largest[1] <= max(B * h * w * H * C, B * h * w * 4 * D)
 
 
 # --- registration and dispatch --------------------------------------------------------------
