@@ -12,6 +12,7 @@
 #   vt_bins   loss.volume_teacher=1, model.volume_scale=bins (the volume x D before the depth net)
 #   vt_init   loss.volume_teacher=1, the matcher initialised from PRE_MINUTES of depth-supervised
 #             pre-training with the volume cross-entropy (trained first, alone; not frozen)
+#   vt_init_bins  vt_init with model.volume_scale=bins
 #   frozen    that pre-trained matcher frozen (train.freeze_matcher), loss.volume_teacher=0
 #   given     the paper's configuration with the scenes' true camera motion in place of the pose
 #             network (model.pose_source=dataset): the geometry the photometric loss has not
@@ -20,17 +21,19 @@
 # Results: $OUT/json.tgz (records, metrics, logs) and a short table per run on stdout.
 #
 #   SHA=$(git rev-parse --short HEAD) MINUTES=6 VARIANTS="paper vt" bash benchmarks/device_volume_teacher_check.sh
+# EXTRA (device_synthetic_runs.sh) adds options to every run, e.g. EXTRA="--set model.pose_source=dataset"
+# for the variants with the true camera motion.
 set -u
 MINUTES=${MINUTES:-6}; PRE_MINUTES=${PRE_MINUTES:-3}; VARIANTS=${VARIANTS:-paper vt}
 EVAL_SEEDS=${EVAL_SEEDS:-[1000]}; WORKERS=${WORKERS:-3}
 for v in $VARIANTS; do
-  case $v in paper|vt|vt_bins|vt_init|frozen|given|vt_given) ;;
-    *) echo "unknown variant $v (paper vt vt_bins vt_init frozen given vt_given)"; exit 2 ;; esac
+  case $v in paper|vt|vt_bins|vt_init|vt_init_bins|frozen|given|vt_given) ;;
+    *) echo "unknown variant $v (paper vt vt_bins vt_init vt_init_bins frozen given vt_given)"; exit 2 ;; esac
 done
 # shellcheck source=benchmarks/device_synthetic_runs.sh
 source benchmarks/device_synthetic_runs.sh
 prepare
-case " $VARIANTS " in *" vt_init "*|*" frozen "*)
+case " $VARIANTS " in *" vt_init "*|*" vt_init_bins "*|*" frozen "*)
   train matcher "$PRE_MINUTES" --set train.objective=matching_supervised --set loss.matching_volume=1 ;;
 esac
 for v in $VARIANTS; do
@@ -39,6 +42,8 @@ for v in $VARIANTS; do
     vt) train "$v" "$MINUTES" --set loss.volume_teacher=1 & ;;
     vt_bins) train "$v" "$MINUTES" --set loss.volume_teacher=1 --set model.volume_scale=bins & ;;
     vt_init) train "$v" "$MINUTES" --set loss.volume_teacher=1 --set train.matcher_init="$RUNS/matcher/checkpoints/last.pt" & ;;
+    vt_init_bins) train "$v" "$MINUTES" --set loss.volume_teacher=1 --set model.volume_scale=bins \
+                    --set train.matcher_init="$RUNS/matcher/checkpoints/last.pt" & ;;
     given) train "$v" "$MINUTES" --set model.pose_source=dataset & ;;
     vt_given) train "$v" "$MINUTES" --set model.pose_source=dataset --set loss.volume_teacher=1 & ;;
     frozen) train "$v" "$MINUTES" --set train.matcher_init="$RUNS/matcher/checkpoints/last.pt" \
