@@ -12,6 +12,9 @@ chosen NVIDIA architecture (``sm_90a``: H100 / H200) with the installed Triton a
 * the SASS counts of tensor-core products (``HMMA`` / ``HGMMA``), global loads (``LDG``, with
   their widths), global reductions / atomics (``RED`` / ``ATOM``, with their widths: ``F32x4`` is
   the 16-byte vector reduction);
+* ``loop_instructions``: the SASS instructions inside each loop (the span of every backward
+  branch, in address order): the bin loops, whose body is one tile's work, so the count per
+  tile that the instruction-issue limit sees;
 * ``programs_per_sm``: how many programs an SM holds at once, the minimum of the register
   file (64 K 32-bit registers, allocated per warp in units of 256), shared memory (228 KiB, 1 KiB
   reserved per program), 32 programs and 64 warps; ``occupancy`` = resident warps / 64.
@@ -63,14 +66,34 @@ MAX_PROGRAMS_PER_SM = 32
 MAX_WARPS_PER_SM = 64
 
 # Kernel arguments that are pointers: element type by storage dtype ("s" = storage, else fixed).
+# geo_ptr, bins_ptr and the floats min_depth … v_hi are the arguments of the kernels before the
+# tap table (commit 71f10b2 and earlier), so this script can compile those from an old checkout
+# put first on PYTHONPATH (with this checkout's absolute path after it).
 _POINTERS = {
-    "ctx_ptr": "s", "corner_ptr": "i32", "weights_ptr": "fp32", "x_ptr": "s", "valid_ptr": "u8",
+    "ctx_ptr": "s", "corner_ptr": "i32", "weights_ptr": "fp32", "geo_ptr": "fp32", "bins_ptr": "fp32",
+    "x_ptr": "s", "valid_ptr": "u8",
     "qt_ptr": "fp32", "c_ptr": "fp32", "s_ptr": "fp32", "lse_ptr": "fp32", "attn_ptr": "s", "logits_ptr": "s",
     "ds_ptr": "fp32", "dattn_ptr": "s", "dlogits_ptr": "s", "dctx_ptr": "fp32", "dx_ptr": "s",
     "dqt_ptr": "fp32", "dc_ptr": "fp32", "dmax_ptr": "fp32", "scale_ptr": "fp32",
 }  # fmt: skip
-_FLOATS = {"eps"}
+_FLOATS = {"eps", "min_depth", "lo", "u_hi", "v_hi"}
 _SASS = re.compile(r"\b(HGMMA|HMMA|LDGSTS|LDG|REDG|RED|ATOMG|ATOM|LDL|STL|LDS|STS)(\.[A-Z0-9_x.]+)?")
+# One SASS instruction line of cuobjdump: /*address*/ [predicate] OPCODE ...
+_SASS_LINE = re.compile(r"^\s*/\*([0-9a-f]{4,})\*/\s+(?:@!?U?P[T0-9]+\s+)?([A-Z][A-Z0-9_.]*)(.*)$")
+_TARGET = re.compile(r"0x([0-9a-f]+)")
+
+
+def loop_instructions(sass: str) -> list[int]:
+    """Instruction count of every loop of a SASS listing: for each backward branch ``BRA`` to
+    an earlier address, the instructions from its target to itself, in address order."""
+    listing = [(int(m.group(1), 16), m.group(2), m.group(3)) for m in map(_SASS_LINE.match, sass.splitlines()) if m]
+    addresses = [a for a, _, _ in listing]
+    spans = []
+    for address, opcode, rest in listing:
+        target = _TARGET.search(rest) if opcode.startswith("BRA") else None
+        if target and int(target.group(1), 16) < address:
+            spans.append((int(target.group(1), 16), address))
+    return [sum(lo <= a <= hi for a in addresses) for lo, hi in sorted(spans)]
 
 
 @dataclass(frozen=True)
@@ -159,6 +182,7 @@ def cubin_facts(cubin: bytes, workdir: Path) -> dict[str, Any]:
     return {
         "regs": int(regs.group(1)) if regs else None,
         "stack": int(stack.group(1)) if stack else None,
+        "loop_instructions": loop_instructions(sass),
         "sass": dict(sorted(counts.items())),
     }
 
@@ -216,7 +240,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     """One line per variant: regs, spill stack, shared, resident programs and the SASS counts that matter."""
     header = (
         f"{'kernel':9} {'dtype':8} {'overrides':34} {'tile':>4} {'warps':>5} {'regs':>4} {'stack':>5} "
-        f"{'shared':>6} {'prog/SM':>7} {'occ':>5}  sass"
+        f"{'shared':>6} {'prog/SM':>7} {'occ':>5} {'loops':>11}  sass"
     )
     lines = [header]
     for r in rows:
@@ -234,7 +258,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         lines.append(
             f"{r['kernel']:9} {r['dtype']:8} {json.dumps(r['overrides']):34} {cfg['block_d']:>4} {cfg['num_warps']:>5} "
             f"{r['regs']:>4} {r['stack']:>5} {r['shared']:>6} {r['programs_per_sm']['resident']:>7} "
-            f"{r['occupancy']:>5.3f}  " + " ".join(f"{k}={v}" for k, v in keep.items())
+            f"{r['occupancy']:>5.3f} {'+'.join(map(str, r['loop_instructions'])):>11}  " + " ".join(f"{k}={v}" for k, v in keep.items())
         )  # fmt: skip
     return "\n".join(lines)
 

@@ -487,6 +487,22 @@ def test_kernel_resources_deterministic_variant_is_the_fixed_point_pass() -> Non
         assert source.constants[(source.fn.arg_names.index("SCATTER"),)] == scatter
 
 
+def test_kernel_resources_counts_the_instructions_of_each_loop() -> None:
+    resources = load_script("kernel_resources")
+    sass = """
+        /*0000*/                   MOV R1, c[0x0][0x28] ;
+        /*0010*/                   IMAD R2, R3, R4, RZ ;
+        /*0020*/              @P0  FFMA R5, R6, R7, R5 ;
+        /*0030*/                   ISETP.GE.AND P0, PT, R2, 0x4, PT ;
+        /*0040*/              @!P0 BRA 0x10 ;
+        /*0050*/                   BRA 0x60 ;
+        /*0060*/                   LDG.E R8, desc[UR4][R2.64] ;
+        /*0070*/                   BRA 0x60 ;
+        /*0080*/                   EXIT ;
+    """
+    assert resources.loop_instructions(sass) == [4, 2]  # 0x10–0x40, then the self-loop 0x60–0x70
+
+
 def test_kernel_resources_compiles_the_backward_for_hopper(tmp_path: Path) -> None:
     """Ahead-of-time compile for sm_90a on the CPU (a subprocess: the tests run under the
     interpreter, which compiles nothing)."""
@@ -511,6 +527,7 @@ def test_kernel_resources_compiles_the_backward_for_hopper(tmp_path: Path) -> No
     assert reductions and all(k.startswith("REDG.E.ADD.F32x4") for k in reductions), reductions
     assert any(k.startswith(("HMMA", "HGMMA")) for k in row["sass"])  # the products on tensor cores
     assert 1 <= row["programs_per_sm"]["resident"] <= 32
+    assert row["loop_instructions"] and all(n > 0 for n in row["loop_instructions"])  # the bin loop(s)
 
 
 def test_learning_record_from_a_log_and_an_evaluation(tmp_path: Path) -> None:
