@@ -86,7 +86,7 @@ GRAPH_POOL_NOTE = (
 )
 SWEEP_FWD = [(16, 4), (32, 4), (64, 4), (32, 8), (64, 8), (128, 8)]  # (block_d, num_warps)
 SWEEP_BWD = [(16, 4), (32, 4), (16, 8), (32, 8)]
-SWEEP_GROUPS = ("pixels", "backward", "tiles")  # --launch-sweep groups
+SWEEP_GROUPS = ("pixels", "backward", "tiles", "taps")  # --launch-sweep groups
 SWEEP_PIXELS = (2, 4)  # consecutive target pixels per program (L1 reuse of neighbouring epipolar lines)
 
 
@@ -524,6 +524,11 @@ def kernels(device, reps: int, warmup: int, launch_sweep: Sequence[str] = (), on
         if "tiles" in launch_sweep:
             configs += [({"block_d_fwd": bd, "num_warps_fwd": nw}, {}) for bd, nw in SWEEP_FWD]
             configs += [({}, {"block_d_bwd": bd, "num_warps_bwd": nw}) for bd, nw in SWEEP_BWD]
+        if "taps" in launch_sweep:  # the tap table's rows one tile ahead, against the default
+            fwd_default = launch.launch_config("fwd", D, C, H, dtype).prefetch_taps
+            bwd_default = launch.launch_config("bwd", D, C, H, dtype).prefetch_taps
+            configs += [({"prefetch_taps_fwd": int(not fwd_default)}, {}), ({}, {"prefetch_taps_bwd": int(not bwd_default)})]
+            configs += [({"block_d_fwd": 32, "prefetch_taps_fwd": int(not fwd_default)}, {})]
         rows = []
         for fwd_cfg, bwd_cfg in configs:
             launch.OVERRIDES.clear()

@@ -126,6 +126,8 @@ def _source(variant: Variant, cfg: launch.LaunchConfig, shape: dict[str, int]) -
         "SOURCE": True, "HEADS": shape["heads"], "BLOCK_D": cfg.block_d, "BLOCK_C": cfg.block_c,
         "BLOCK_H": cfg.block_h, "PRECISION": cfg.precision, "PIXELS": cfg.pixels,
     }  # fmt: skip
+    if "PREFETCH" in fn.arg_names:  # the kernels since the tap table
+        constexprs["PREFETCH"] = cfg.prefetch_taps
     if variant.kernel == "fwd":
         constexprs["NUM_DBLK"] = cfg.num_dblk
     else:
@@ -233,6 +235,8 @@ def variants(sweep: bool) -> list[Variant]:
         out += [Variant("bwd", dt, (("num_warps_bwd", 8),))]
         out += [Variant("bwd", dt, (("block_d_bwd", 64), ("num_warps_bwd", 8)))]
         out += [Variant("bwd", dt, (("fuse_dots", 1),)), Variant("bwd", dt, (("merge_taps", 1),))]
+        out += [Variant("fwd", dt, (("prefetch_taps_fwd", 1),)), Variant("bwd", dt, (("prefetch_taps_bwd", 1),))]
+        out += [Variant("fwd", dt, (("block_d_fwd", 32), ("prefetch_taps_fwd", 1)))]
     return out
 
 

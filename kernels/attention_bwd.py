@@ -11,6 +11,7 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 from depthformer.kernels.candidates import (
+    first_taps,
     layer_norm_rows,
     load_candidates,
     scatter_bilinear,
@@ -35,7 +36,7 @@ def epipolar_attention_bwd_kernel(
     SOURCE: tl.constexpr, HEADS: tl.constexpr, HAS_DATTN: tl.constexpr, HAS_DLOGITS: tl.constexpr,
     NEED_DX: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_H: tl.constexpr,
     PRECISION: tl.constexpr, MERGE_TAPS: tl.constexpr, FUSE_DOTS: tl.constexpr, PIXELS: tl.constexpr,
-    SCATTER: tl.constexpr,
+    SCATTER: tl.constexpr, PREFETCH: tl.constexpr,
 ):  # fmt: skip
     """Gradients of one target pixel's attention: ``dq̃``, ``dc`` and the candidates' ``dX``.
 
@@ -80,7 +81,7 @@ def epipolar_attention_bwd_kernel(
                 qt_ptr, c_ptr, s_ptr, lse_ptr, ds_ptr, dattn_ptr, dlogits_ptr, dctx_ptr, dx_ptr, dqt_ptr, dc_ptr,
                 dmax_ptr, scale_ptr, r // P, r % P, r.to(tl.int64), D, C, H_img, W_img,
                 eps, SOURCE, HEADS, HAS_DATTN, HAS_DLOGITS, NEED_DX, BLOCK_D, BLOCK_C, BLOCK_H, PRECISION,
-                MERGE_TAPS, FUSE_DOTS, SCATTER,
+                MERGE_TAPS, FUSE_DOTS, SCATTER, PREFETCH,
             )  # fmt: skip
 
 
@@ -92,6 +93,7 @@ def _pixel_gradients(
     SOURCE: tl.constexpr, HEADS: tl.constexpr, HAS_DATTN: tl.constexpr, HAS_DLOGITS: tl.constexpr,
     NEED_DX: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_H: tl.constexpr,
     PRECISION: tl.constexpr, MERGE_TAPS: tl.constexpr, FUSE_DOTS: tl.constexpr, SCATTER: tl.constexpr,
+    PREFETCH: tl.constexpr,
 ):  # fmt: skip
     """The gradients of one (sample ``b``, pixel ``p``) row (``row = b·P + p``, int64); see
     :func:`epipolar_attention_bwd_kernel`."""
@@ -117,11 +119,12 @@ def _pixel_gradients(
 
     if HAS_DATTN:
         attn_part = tl.zeros([BLOCK_H], tl.float32)  # Σ_j α_{h,j} dattn_j
+        taps = first_taps(corner_ptr, weights_ptr, row, D, BLOCK_D, SOURCE, PREFETCH)
         for k in range(tl.cdiv(D, BLOCK_D)):
             d_offs = k * BLOCK_D + tl.arange(0, BLOCK_D)
-            x, valid, _, _, _, _, _ = load_candidates(
+            x, valid, _, _, _, _, _, taps = load_candidates(
                 ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
-                b, p, row, d_offs, D, c_offs, c_mask, C, H_img, W_img, SOURCE,
+                b, p, row, d_offs, D, c_offs, c_mask, C, H_img, W_img, taps, SOURCE, PREFETCH,
             )  # fmt: skip
             x_hat, _ = layer_norm_rows(x, c_mask, C, eps)
             ell = tl.dot(x_hat, q_t, input_precision=PRECISION) + c_h[None, :]
@@ -135,11 +138,12 @@ def _pixel_gradients(
     dmax = tl.zeros([1], tl.float32)  # SCATTER_MAX: the largest |dX| so far
     if SCATTER == 2:
         scale = tl.load(scale_ptr)
+    taps = first_taps(corner_ptr, weights_ptr, row, D, BLOCK_D, SOURCE, PREFETCH)
     for k in range(tl.cdiv(D, BLOCK_D)):
         d_offs = k * BLOCK_D + tl.arange(0, BLOCK_D)
-        x, valid, corner, w00, w01, w10, w11 = load_candidates(
+        x, valid, corner, w00, w01, w10, w11, taps = load_candidates(
             ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
-            b, p, row, d_offs, D, c_offs, c_mask, C, H_img, W_img, SOURCE,
+            b, p, row, d_offs, D, c_offs, c_mask, C, H_img, W_img, taps, SOURCE, PREFETCH,
         )  # fmt: skip
         x_hat, rstd = layer_norm_rows(x, c_mask, C, eps)
         keep = valid[:, None] & h_mask[None, :]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import triton
 import triton.language as tl
-from depthformer.kernels.candidates import layer_norm_rows, load_candidates
+from depthformer.kernels.candidates import first_taps, layer_norm_rows, load_candidates
 
 
 @triton.jit
@@ -21,6 +21,7 @@ def epipolar_attention_fwd_kernel(
     BP, P, D, C, H_img, W_img, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr,
     BLOCK_H: tl.constexpr, NUM_DBLK: tl.constexpr, PRECISION: tl.constexpr, PIXELS: tl.constexpr,
+    PREFETCH: tl.constexpr,
 ):  # fmt: skip
     """Attention of one target pixel over its D candidates, online softmax per head.
 
@@ -62,7 +63,7 @@ def epipolar_attention_fwd_kernel(
                 ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
                 qt_ptr, c_ptr, s_ptr, attn_ptr, logits_ptr, lse_ptr,
                 r // P, r % P, r.to(tl.int64), D, C, H_img, W_img, eps,
-                SOURCE, HEADS, BLOCK_D, BLOCK_C, BLOCK_H, NUM_DBLK, PRECISION,
+                SOURCE, HEADS, BLOCK_D, BLOCK_C, BLOCK_H, NUM_DBLK, PRECISION, PREFETCH,
             )  # fmt: skip
 
 
@@ -72,7 +73,7 @@ def _attend_pixel(
     qt_ptr, c_ptr, s_ptr, attn_ptr, logits_ptr, lse_ptr,
     b, p, row, D, C, H_img, W_img, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr,
-    BLOCK_H: tl.constexpr, NUM_DBLK: tl.constexpr, PRECISION: tl.constexpr,
+    BLOCK_H: tl.constexpr, NUM_DBLK: tl.constexpr, PRECISION: tl.constexpr, PREFETCH: tl.constexpr,
 ):  # fmt: skip
     """The forward of one (sample ``b``, pixel ``p``) row (``row = b·P + p``, int64); see
     :func:`epipolar_attention_fwd_kernel`."""
@@ -89,11 +90,12 @@ def _attend_pixel(
     acc = tl.zeros([BLOCK_H, BLOCK_C], tl.float32)
     ell_all = tl.full([NUM_DBLK, BLOCK_D, BLOCK_H], float("-inf"), tl.float32)
     blk = tl.arange(0, NUM_DBLK)
+    taps = first_taps(corner_ptr, weights_ptr, row, D, BLOCK_D, SOURCE, PREFETCH)
     for k in range(tl.cdiv(D, BLOCK_D)):
         d_offs = k * BLOCK_D + tl.arange(0, BLOCK_D)
-        x, valid, _, _, _, _, _ = load_candidates(
+        x, valid, _, _, _, _, _, taps = load_candidates(
             ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
-            b, p, row, d_offs, D, c_offs, c_mask, C, H_img, W_img, SOURCE,
+            b, p, row, d_offs, D, c_offs, c_mask, C, H_img, W_img, taps, SOURCE, PREFETCH,
         )  # fmt: skip
         x_hat, _ = layer_norm_rows(x, c_mask, C, eps)
         keep = valid[:, None] & h_mask[None, :]

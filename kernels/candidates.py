@@ -266,29 +266,51 @@ def layer_norm_rows(x, c_mask, C, eps):
 
 
 @triton.jit
+def first_taps(
+    corner_ptr, weights_ptr, row, D, BLOCK_D: tl.constexpr, SOURCE: tl.constexpr, PREFETCH: tl.constexpr
+):  # fmt: skip
+    """The tap-table rows of a pixel's first tile (``SOURCE`` and ``PREFETCH``), or placeholders:
+    the ``taps`` that :func:`load_candidates` takes and returns one tile ahead."""
+    if SOURCE and PREFETCH:
+        taps = load_taps(corner_ptr, weights_ptr, row, tl.arange(0, BLOCK_D), D)
+    else:
+        zero = tl.zeros([BLOCK_D], tl.float32)
+        taps = tl.full([BLOCK_D], -1, tl.int32), zero, zero, zero, zero
+    return taps
+
+
+@triton.jit
 def load_candidates(
     ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
-    b, p, row, d_offs, D, c_offs, c_mask, C, H_img, W_img, SOURCE: tl.constexpr,
+    b, p, row, d_offs, D, c_offs, c_mask, C, H_img, W_img, taps, SOURCE: tl.constexpr, PREFETCH: tl.constexpr,
 ):  # fmt: skip
     """One candidate tile from either source (``SOURCE``: sampled at the taps of the tap
-    table, :func:`load_taps`; else: a given volume).
+    table; else: a given volume).
+
+    The tile's rows of the tap table are read here, just before its gathers (a second memory
+    round trip before each tile's), or with ``PREFETCH`` one tile ahead: ``taps`` are then this
+    tile's rows (:func:`first_taps`, then this function's last return value), and the next
+    tile's are requested before this tile's gathers, so their latency hides behind this tile's
+    work, for about 40 more registers a thread (offline, ``kernel_resources.py``).
 
     Returns:
-        X: (BLOCK_D, BLOCK_C) fp32, 0 at invalid rows; valid: (BLOCK_D,) bool; the taps
-        ``corner, w00, w01, w10, w11`` for the backward scatter (``−1`` and 0 for a volume).
+        X: (BLOCK_D, BLOCK_C) fp32, 0 at invalid rows; valid: (BLOCK_D,) bool; the tile's taps
+        ``corner, w00, w01, w10, w11`` for the backward scatter (``−1`` and 0 for a volume);
+        the next tile's ``taps`` (with ``PREFETCH``; else those given).
     """
+    corner, w00, w01, w10, w11 = taps
     if SOURCE:
-        corner, w00, w01, w10, w11 = load_taps(corner_ptr, weights_ptr, row, d_offs, D)
+        if PREFETCH:
+            taps = load_taps(corner_ptr, weights_ptr, row, d_offs + d_offs.shape[0], D)
+        else:
+            corner, w00, w01, w10, w11 = load_taps(corner_ptr, weights_ptr, row, d_offs, D)
         x = gather_bilinear(ctx_ptr, b, corner, w00, w01, w10, w11, c_offs, c_mask, C, H_img, W_img)
         valid = corner >= 0
     else:
         x, valid = load_volume(
             x_ptr, valid_ptr, b, p, d_offs, D, c_offs, c_mask, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d
         )
-        w00 = tl.zeros([d_offs.shape[0]], tl.float32)
-        w01, w10, w11 = w00, w00, w00
-        corner = tl.full([d_offs.shape[0]], -1, tl.int32)
-    return x, valid, corner, w00, w01, w10, w11
+    return x, valid, corner, w00, w01, w10, w11, taps
 
 
 @triton.jit

@@ -38,6 +38,8 @@ MERGE_TAPS_DEFAULT = False
 # 3.93 ms; at the old 32-bin tiles it spilled and took 30.8 ms). In bf16 it was level or slower
 # (H200: 1.89 vs 1.76 ms; with ``dattn`` 2.45 vs 2.25).
 FUSE_DOTS_DEFAULT = frozenset({("bwd", torch.float32), ("bwd_dattn", torch.float32)})
+# Where the tap table's rows are read one tile ahead (``prefetch_taps``): not yet timed, so off.
+PREFETCH_TAPS_DEFAULT: frozenset[tuple[str, torch.dtype]] = frozenset()
 # BLOCK_D × BLOCK_C elements up to which the default fuses: the timed 16 × 128. Other tiles of the
 # element count (32 × 64 at C = 64) fuse too but were neither timed nor compiled for registers.
 FUSE_DOTS_MAX_TILE = 2048
@@ -65,6 +67,8 @@ class LaunchConfig:
             ``tl.dot`` of twice the width each (three per tile instead of five).
         pixels: consecutive target pixels per program, done one after the other (1: one
             program per pixel; more: a pixel's gathers may hit the L1 lines of its neighbour's).
+        prefetch_taps: read the tap table's rows of the next bin tile before this tile's
+            gathers (hides that load's latency, costs registers).
     """
 
     block_d: int
@@ -77,17 +81,19 @@ class LaunchConfig:
     merge_taps: bool
     fuse_dots: bool
     pixels: int
+    prefetch_taps: bool = False
 
 
 # Benchmarks may set entries to sweep launch configurations; empty by default. Keys:
 # "block_d_fwd", "block_d_bwd", "num_warps_fwd", "num_warps_bwd", "num_stages", and
 # "precision" (a string, overriding the storage-dtype choice), "merge_taps", "fuse_dots" (0 or 1),
-# "pixels_fwd", "pixels_bwd" (target pixels per program), "deterministic" (0 or 1: the backward's
-# fixed-point context gradient, else as torch.are_deterministic_algorithms_enabled()).
+# "pixels_fwd", "pixels_bwd" (target pixels per program), "prefetch_taps_fwd", "prefetch_taps_bwd"
+# (0 or 1), "deterministic" (0 or 1: the backward's fixed-point context gradient, else as
+# torch.are_deterministic_algorithms_enabled()).
 OVERRIDES: dict[str, int | str] = {}
 OVERRIDE_KEYS = (
     "block_d_fwd", "block_d_bwd", "num_warps_fwd", "num_warps_bwd", "num_stages", "precision", "merge_taps",
-    "fuse_dots", "pixels_fwd", "pixels_bwd", "deterministic",
+    "fuse_dots", "pixels_fwd", "pixels_bwd", "prefetch_taps_fwd", "prefetch_taps_bwd", "deterministic",
 )  # fmt: skip
 PIXELS_DEFAULT = 1  # not yet timed otherwise
 
@@ -144,8 +150,9 @@ def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = to
     pixels = int(OVERRIDES.get(f"pixels_{key}") or PIXELS_DEFAULT)
     if pixels < 1:
         raise ValueError(f"pixels_{key} must be >= 1, got {pixels}")
+    prefetch = bool(OVERRIDES.get(f"prefetch_taps_{key}", (kernel, storage) in PREFETCH_TAPS_DEFAULT))
     return LaunchConfig(
-        block_d, block_c, block_h, num_dblk, num_warps, num_stages, precision, merge_taps, fuse_dots, pixels
+        block_d, block_c, block_h, num_dblk, num_warps, num_stages, precision, merge_taps, fuse_dots, pixels, prefetch
     )
 
 
@@ -267,7 +274,8 @@ def attention_forward(
         *args, qt, c, s, attn, logits, lse,
         B * P, P, D, C, dims["h"], dims["w"], eps,
         SOURCE=dims["source"], HEADS=H, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
-        NUM_DBLK=cfg.num_dblk, PRECISION=cfg.precision, PIXELS=cfg.pixels, num_warps=cfg.num_warps,
+        NUM_DBLK=cfg.num_dblk, PRECISION=cfg.precision, PIXELS=cfg.pixels, PREFETCH=cfg.prefetch_taps,
+        num_warps=cfg.num_warps,
         num_stages=cfg.num_stages,
     )  # fmt: skip
     return s, attn, logits, lse
@@ -348,7 +356,7 @@ def attention_backward(
             SOURCE=dims["source"], HEADS=H, HAS_DATTN=dattn is not None, HAS_DLOGITS=dlogits is not None,
             NEED_DX=need_dx, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
             PRECISION=cfg.precision, MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots, PIXELS=cfg.pixels,
-            SCATTER=scatter, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+            SCATTER=scatter, PREFETCH=cfg.prefetch_taps, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
         )  # fmt: skip
 
     if not fixed:

@@ -235,6 +235,18 @@ def test_pixels_per_program_match_reference(kind, pixels, monkeypatch):
     _layer_matches_reference(kind, 13, (2, 16, 2, 19, 3, 5), f"pixels={pixels}, {kind}, fp32")
 
 
+@pytest.mark.parametrize("prefetch", [0, 1])
+def test_tap_prefetch_matches_reference(prefetch, monkeypatch):
+    """The tap table's rows read one tile ahead or at each tile (``prefetch_taps_*``), forward and
+    backward with 16-bin tiles over D = 37 bins: three tiles, the last one partial."""
+    monkeypatch.setitem(launch.OVERRIDES, "prefetch_taps_fwd", prefetch)
+    monkeypatch.setitem(launch.OVERRIDES, "prefetch_taps_bwd", prefetch)
+    monkeypatch.setitem(launch.OVERRIDES, "block_d_fwd", 16)
+    monkeypatch.setitem(launch.OVERRIDES, "block_d_bwd", 16)
+    assert launch.launch_config("fwd", 37, 16, 2).prefetch_taps == bool(prefetch)
+    _layer_matches_reference("source", 14, (2, 16, 2, 37, 3, 5), f"prefetch_taps={prefetch}, fp32")
+
+
 @pytest.mark.parametrize("pixels", [1, 3])
 def test_deterministic_context_gradient_matches_reference(pixels, monkeypatch):
     """Under ``torch.use_deterministic_algorithms`` the context gradient is summed in int64 fixed
