@@ -20,6 +20,7 @@ import torch
 import torch.nn as nn
 
 from depthformer.data.batch import FrameBatch
+from depthformer.errors import InputError
 from depthformer.geometry import depth_bins, invert_se3, pose_vector_to_matrix, scale_intrinsics
 from depthformer.geometry.bins import spaced_bins
 from depthformer.models.attention import EpipolarTransformer
@@ -128,12 +129,13 @@ class DepthFormer(nn.Module):
         """(B, N, 4, 4) ``T_ctx_tgt`` of every context: :meth:`predict_poses`, or the batch's own.
 
         Raises:
-            ValueError: ``pose_source="dataset"`` and the batch carries no ``T_ctx_tgt_gt``.
+            InputError: ``pose_source="dataset"`` and the batch carries no ``T_ctx_tgt_gt``
+                (e.g. ``predict`` on a frame folder with such a checkpoint).
         """
         if self.pose_source == "network":
             return self.predict_poses(batch.target, batch.contexts, batch.context_offsets)
         if batch.T_ctx_tgt_gt is None:
-            raise ValueError(
+            raise InputError(
                 "model.pose_source=dataset: the batch carries no camera motion (T_ctx_tgt_gt); synthetic "
                 "and DDAD frames have it, KITTI needs data.load_poses=true, a frame folder has none"
             )
