@@ -57,5 +57,5 @@ done
 wait
 tar czf "$OUT/json.tgz" -C "$R" .
 for v in $VARIANTS; do
-  echo "== $v"; grep -v INFO "$R/${v}_eval.log" | head -12; grep -v INFO "$R/${v}_volume.log" | tail -6
+  echo "== $v"; grep -v INFO "$R/${v}_eval.log" | head -12; grep -v INFO "$R/${v}_volume.log" | tail -7
 done

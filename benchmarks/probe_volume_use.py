@@ -1,10 +1,14 @@
 """How much the multi-frame depth network uses its cost volume (issue 7 diagnosis).
 
-Evaluates a checkpoint's decoded depth on the synthetic test split four times, changing only
+Evaluates a checkpoint's decoded depth on the synthetic test split five times, changing only
 the masked cost volume the depth network receives: as computed, all zero (every column
-masked), uniform (``1/D`` in every bin) and another test frame's volume (the batch rolled by
-one). If the decoded depth is the same under all four, the network ignores the volume and is
-a second single-frame network. It also splits the fusion conv (``layer1`` features ⊕ volume →
+masked), uniform (``1/D`` in every bin), another test frame's volume (the batch rolled by one;
+the frames are batched in a fixed random order, so that frame is seldom a neighbour in time,
+whose volume would be nearly the same) and the frame's own volume mirrored left to right
+(the same values, each at another pixel). If the decoded depth is the same under all five, the
+network ignores the volume and is a second single-frame network; if it changes under zero and
+uniform but not under the last two, it uses the volume's presence or its statistics, not what
+it says about each pixel. It also splits the fusion conv (``layer1`` features ⊕ volume →
 64 channels) into the part fed by the features and the part fed by the volume, and prints the
 standard deviation of each part's output over the test frames: the volume's share of what
 reaches ``layer2``.
@@ -40,7 +44,9 @@ EDITS: dict[str, VolumeEdit | None] = {
     "zero": torch.zeros_like,
     "uniform": lambda v: torch.full_like(v, 1.0 / v.shape[1]),
     "other_frame": lambda v: v.roll(1, dims=0),
+    "mirrored": lambda v: v.flip(-1),
 }
+ORDER_SEED = 0  # the fixed random order of the test frames (other_frame pairs them in a batch)
 
 
 def _fusion_shares(model, loader, device) -> dict[str, float]:
@@ -71,7 +77,8 @@ def volume_use(model, loader: DataLoader, protocol, device: torch.device) -> dic
 
     Args:
         model: a :class:`~depthformer.models.depthformer.DepthFormer` on ``device``.
-        loader: test batches (``collate_evaluation``); ``other_frame`` rolls within a batch.
+        loader: test batches (``collate_evaluation``); ``other_frame`` rolls within a batch, so
+            batch the frames out of time order (:func:`shuffled_loader`).
         protocol: the evaluation preset (caps, median scaling).
         device: where the model runs.
 
@@ -100,12 +107,19 @@ def volume_use(model, loader: DataLoader, protocol, device: torch.device) -> dic
     return report
 
 
+def shuffled_loader(loader: DataLoader, seed: int = ORDER_SEED) -> DataLoader:
+    """``loader``'s frames in a fixed random order (the same for every edit and every run)."""
+    order = torch.randperm(len(loader.dataset), generator=torch.Generator().manual_seed(seed)).tolist()
+    return DataLoader(loader.dataset, batch_size=loader.batch_size, sampler=order, collate_fn=loader.collate_fn)
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_probe_arguments(parser, "frames per batch (other_frame rolls within it)")
     args = parser.parse_args(argv)
     inputs = probe_inputs(args)
-    loaded, model, loader, protocol, device = inputs.loaded, inputs.model, inputs.loader, inputs.protocol, inputs.device
+    loaded, model, protocol, device = inputs.loaded, inputs.model, inputs.protocol, inputs.device
+    loader = shuffled_loader(inputs.loader)
     if model.depth_net.fusion is None:
         raise SystemExit("probe_volume_use: the checkpoint's depth network takes no cost volume")
 

@@ -580,12 +580,27 @@ def test_probe_volume_use_tells_an_ignored_volume_from_a_used_one(tmp_path: Path
         path = save_checkpoint(tmp_path / f"g{gain}.pt", Checkpoint(model.state_dict(), cfg, 3, 0, 0))
         reports[gain] = probe.main([str(path), "--batch-size", "2", "--out", str(tmp_path / f"g{gain}.json")])
     ignored, used = reports[0.0], reports[30.0]
-    assert set(ignored["decoded"]) == {"as_computed", "zero", "uniform", "other_frame"}
+    assert set(ignored["decoded"]) == {"as_computed", "zero", "uniform", "other_frame", "mirrored"}
     assert len({m["abs_rel"] for m in ignored["decoded"].values()}) == 1  # the volume changes nothing
     assert ignored["fusion_output_std"]["volume"] == 0.0 < ignored["fusion_output_std"]["features"]
     assert used["decoded"]["zero"]["abs_rel"] != used["decoded"]["as_computed"]["abs_rel"]
+    assert used["decoded"]["mirrored"]["abs_rel"] != used["decoded"]["as_computed"]["abs_rel"]
     assert json.loads((tmp_path / "g0.0.json").read_text())["step"] == 3
     assert "volume zero" in capsys.readouterr().out
+
+
+def test_probe_volume_use_batches_the_frames_out_of_time_order() -> None:
+    """``other_frame`` rolls a batch by one: with the frames in time order that is the next
+    frame, whose volume is nearly the same; the probe's fixed random order pairs distant ones."""
+    from torch.utils.data import DataLoader
+
+    probe = load_script("probe_volume_use")
+    loader = DataLoader(list(range(40)), batch_size=4)
+    order = [i for batch in probe.shuffled_loader(loader) for i in batch.tolist()]
+    assert sorted(order) == list(range(40)) and order != list(range(40))
+    assert order == [i for batch in probe.shuffled_loader(loader) for i in batch.tolist()]  # fixed
+    neighbours = sum(abs(a - b) == 1 for a, b in zip(order[::4], order[1::4]))
+    assert neighbours <= 2  # of the 10 pairs that roll(1) puts side by side
 
 
 def test_probe_geometry_scores_the_truth_one_and_a_turning_camera_zero() -> None:
