@@ -82,7 +82,7 @@ def corner_taps(u_ctx, v_ctx, valid, H_img, W_img):
     corner is clamped into ``[0, w − 2] × [0, h − 2]`` (maps of at least 2×2), so all four taps
     of every candidate lie inside the map and need no per-tap mask; a tap the clamp moved off
     its pixel takes its weight along (it is the other tap of that axis), one outside the map
-    weighs 0. Invalid candidates get the offset ``−1`` and zero weights.
+    weighs 0. Invalid candidates get the corner ``−1`` and zero weights.
 
     Returns:
         corner: (BLOCK_D,) int32 pixel index ``y0·w + x0`` of tap ``(x0, y0)``, ``−1`` where
@@ -149,7 +149,7 @@ def load_taps(corner_ptr, weights_ptr, row, d_offs, D):
     """A tile's rows of the tap table (:func:`epipolar_taps_kernel`) of pixel ``row = b·P + p``.
 
     Returns:
-        corner: (BLOCK_D,) int32 offset, ``−1`` where invalid or ``d ∉ [0, D)``; w00 … w11:
+        corner: (BLOCK_D,) int32 pixel index, ``−1`` where invalid or ``d ∉ [0, D)``; w00 … w11:
         (BLOCK_D,) fp32 weights, 0 there.
     """
     d_mask = (d_offs >= 0) & (d_offs < D)

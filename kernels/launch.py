@@ -38,7 +38,9 @@ MERGE_TAPS_DEFAULT = False
 # 3.93 ms; at the old 32-bin tiles it spilled and took 30.8 ms). In bf16 it was level or slower
 # (H200: 1.89 vs 1.76 ms; with ``dattn`` 2.45 vs 2.25).
 FUSE_DOTS_DEFAULT = frozenset({("bwd", torch.float32), ("bwd_dattn", torch.float32)})
-# Where the tap table's rows are read one tile ahead (``prefetch_taps``): not yet timed, so off.
+# Where the tap table's rows are read one tile ahead (``prefetch_taps``): nowhere. On an H100
+# (commit 5aa8782, ``kernel_taps_sweep_nvidia_h100.json``) it gained nothing: bf16 forward 0.725
+# against 0.621 ms for the default in the same sweep, backward 1.589 against 1.642; fp32 slower.
 PREFETCH_TAPS_DEFAULT: frozenset[tuple[str, torch.dtype]] = frozenset()
 # BLOCK_D × BLOCK_C elements up to which the default fuses: the timed 16 × 128. Other tiles of the
 # element count (32 × 64 at C = 64) fuse too but were neither timed nor compiled for registers.

@@ -582,6 +582,8 @@ def test_triton_refuses_with_reasons(monkeypatch):
         "AttentionParams" in r and "w_q" in r
         for r in reasons(t, source, replace(params, w_q=params.w_q.double()))
     )
+    one_row = EpipolarSource(source.context[:, :, :1], source.K, source.T_ctx_tgt, source.depth_bins)
+    assert any("at least 2x2" in r for r in reasons(t[:, :3], one_row, params))
     if not CUDA:
         monkeypatch.delenv("TRITON_INTERPRET")
         assert any("CUDA device" in r for r in reasons(t, source, params))
