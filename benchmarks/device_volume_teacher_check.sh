@@ -22,40 +22,49 @@
 #
 #   SHA=$(git rev-parse --short HEAD) MINUTES=6 VARIANTS="paper vt" bash benchmarks/device_volume_teacher_check.sh
 # EXTRA (device_synthetic_runs.sh) adds options to every run, e.g. EXTRA="--set model.pose_source=dataset"
-# for the variants with the true camera motion.
+# for the variants with the true camera motion. A variant may name a training seed, NAME@SEED
+# (e.g. "vt_init_bins@0 vt_init_bins@1"): that run gets train.seed=SEED and is named NAME_sSEED.
 set -u
 MINUTES=${MINUTES:-6}; PRE_MINUTES=${PRE_MINUTES:-3}; VARIANTS=${VARIANTS:-paper vt}
 EVAL_SEEDS=${EVAL_SEEDS:-[1000]}; WORKERS=${WORKERS:-3}
+base() { echo "${1%@*}"; }  # the variant of NAME[@SEED]
+run_name() { case $1 in *@*) echo "${1%@*}_s${1#*@}" ;; *) echo "$1" ;; esac; }
+seed_option() { case $1 in *@*) echo "--set train.seed=${1#*@}" ;; esac; }
 for v in $VARIANTS; do
-  case $v in paper|vt|vt_bins|vt_init|vt_init_bins|frozen|given|vt_given) ;;
-    *) echo "unknown variant $v (paper vt vt_bins vt_init vt_init_bins frozen given vt_given)"; exit 2 ;; esac
+  case $(base "$v") in paper|vt|vt_bins|vt_init|vt_init_bins|frozen|given|vt_given) ;;
+    *) echo "unknown variant $v (paper vt vt_bins vt_init vt_init_bins frozen given vt_given, each [@SEED])"; exit 2 ;; esac
+  case $v in *@*) [[ ${v#*@} =~ ^[0-9]+$ ]] || { echo "variant $v: the seed after @ must be a number"; exit 2; } ;; esac
 done
 # shellcheck source=benchmarks/device_synthetic_runs.sh
 source benchmarks/device_synthetic_runs.sh
 prepare
-case " $VARIANTS " in *" vt_init "*|*" vt_init_bins "*|*" frozen "*)
+case " $VARIANTS " in *" vt_init"[\ @]*|*" vt_init_bins"[\ @]*|*" frozen"[\ @]*)
   train matcher "$PRE_MINUTES" --set train.objective=matching_supervised --set loss.matching_volume=1 ;;
 esac
+M="$RUNS/matcher/checkpoints/last.pt"
 for v in $VARIANTS; do
-  case $v in
-    paper) train "$v" "$MINUTES" & ;;
-    vt) train "$v" "$MINUTES" --set loss.volume_teacher=1 & ;;
-    vt_bins) train "$v" "$MINUTES" --set loss.volume_teacher=1 --set model.volume_scale=bins & ;;
-    vt_init) train "$v" "$MINUTES" --set loss.volume_teacher=1 --set train.matcher_init="$RUNS/matcher/checkpoints/last.pt" & ;;
-    vt_init_bins) train "$v" "$MINUTES" --set loss.volume_teacher=1 --set model.volume_scale=bins \
-                    --set train.matcher_init="$RUNS/matcher/checkpoints/last.pt" & ;;
-    given) train "$v" "$MINUTES" --set model.pose_source=dataset & ;;
-    vt_given) train "$v" "$MINUTES" --set model.pose_source=dataset --set loss.volume_teacher=1 & ;;
-    frozen) train "$v" "$MINUTES" --set train.matcher_init="$RUNS/matcher/checkpoints/last.pt" \
-              --set train.freeze_matcher=true & ;;
+  n=$(run_name "$v")
+  # shellcheck disable=SC2046  # seed_option is empty or one "--set key=value" pair, split on purpose
+  set -- $(seed_option "$v")
+  case $(base "$v") in
+    paper) train "$n" "$MINUTES" "$@" & ;;
+    vt) train "$n" "$MINUTES" "$@" --set loss.volume_teacher=1 & ;;
+    vt_bins) train "$n" "$MINUTES" "$@" --set loss.volume_teacher=1 --set model.volume_scale=bins & ;;
+    vt_init) train "$n" "$MINUTES" "$@" --set loss.volume_teacher=1 --set train.matcher_init="$M" & ;;
+    vt_init_bins) train "$n" "$MINUTES" "$@" --set loss.volume_teacher=1 --set model.volume_scale=bins \
+                    --set train.matcher_init="$M" & ;;
+    given) train "$n" "$MINUTES" "$@" --set model.pose_source=dataset & ;;
+    vt_given) train "$n" "$MINUTES" "$@" --set model.pose_source=dataset --set loss.volume_teacher=1 & ;;
+    frozen) train "$n" "$MINUTES" "$@" --set train.matcher_init="$M" --set train.freeze_matcher=true & ;;
   esac
 done
 wait
 for v in $VARIANTS; do
-  ( evaluate "$v"; probe "$v" ) &
+  ( evaluate "$(run_name "$v")"; probe "$(run_name "$v")" ) &
 done
 wait
 tar czf "$OUT/json.tgz" -C "$R" .
 for v in $VARIANTS; do
-  echo "== $v"; grep -v INFO "$R/${v}_eval.log" | head -12; grep -v INFO "$R/${v}_volume.log" | tail -7
+  n=$(run_name "$v")
+  echo "== $n"; grep -v INFO "$R/${n}_eval.log" | head -12; grep -v INFO "$R/${n}_volume.log" | tail -7
 done
