@@ -163,8 +163,9 @@ class Evaluation:
         report: ``run_evaluation``'s JSON report (protocol, split, ground truth, …).
         images: the depth panel PNGs.
         seconds: wall time of evaluation and panels, seconds.
-        volume_use: the decoded depth with the cost volume as computed, zeroed, uniform and another
-            frame's (``probe_volume_use.volume_use``): whether the multi-frame network uses it.
+        volume_use: the decoded depth with the cost volume as computed, zeroed, uniform, another
+            frame's and mirrored (``probe_volume_use.volume_use``): whether the multi-frame
+            network uses it, and its content.
         geometry: on synthetic data, how much of the true parallax the predicted depth and pose
             explain (``probe_geometry.geometry_fit``); on KITTI raw, the predicted camera motion
             against the OXTS one (``probe_geometry.pose_agreement``); None otherwise.

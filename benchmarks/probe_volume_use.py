@@ -77,8 +77,8 @@ def volume_use(model, loader: DataLoader, protocol, device: torch.device) -> dic
 
     Args:
         model: a :class:`~depthformer.models.depthformer.DepthFormer` on ``device``.
-        loader: test batches (``collate_evaluation``); ``other_frame`` rolls within a batch, so
-            batch the frames out of time order (:func:`shuffled_loader`).
+        loader: test batches (``collate_evaluation``); they are re-batched out of time order
+            here (:func:`shuffled_loader`), because ``other_frame`` rolls within a batch.
         protocol: the evaluation preset (caps, median scaling).
         device: where the model runs.
 
@@ -87,6 +87,7 @@ def volume_use(model, loader: DataLoader, protocol, device: torch.device) -> dic
         "fusion_output_std": {features, volume}}``.
     """
     model.eval()
+    loader = shuffled_loader(loader)
     report: dict = {"decoded": {}}
     for name, edit in EDITS.items():
         handle = None
@@ -118,8 +119,7 @@ def main(argv: list[str] | None = None) -> dict:
     add_probe_arguments(parser, "frames per batch (other_frame rolls within it)")
     args = parser.parse_args(argv)
     inputs = probe_inputs(args)
-    loaded, model, protocol, device = inputs.loaded, inputs.model, inputs.protocol, inputs.device
-    loader = shuffled_loader(inputs.loader)
+    loaded, model, loader, protocol, device = inputs.loaded, inputs.model, inputs.loader, inputs.protocol, inputs.device
     if model.depth_net.fusion is None:
         raise SystemExit("probe_volume_use: the checkpoint's depth network takes no cost volume")
 
