@@ -101,6 +101,11 @@ class ModelConfig:
     # frames carry it, KITTI with data.load_poses from its OXTS packets; ours). With a known
     # metric motion the depths are metric and the pose network is not used.
     pose_source: Literal["network", "dataset"] = "network"
+    # Metres at which the untrained depth and teacher networks' output is centred (None:
+    # PyTorch's initialisation, about 0.2 m over 0.1-100 m; ours). With pose_source=dataset the
+    # depth must start near the scene's scale: from 0.2 m the tiny CPU teacher ended at 1/100
+    # of the truth (benchmarks/results/given_pose_fast_tiny_cpu.json).
+    initial_depth: float | None = None
     pretrained: str | None = None
 
 

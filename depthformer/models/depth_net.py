@@ -25,6 +25,8 @@ in ``[1/max_depth, 1/min_depth]``, returned as depth.
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -138,6 +140,11 @@ class DepthNet(nn.Module):
         num_layers: ResNet depth, 18 or 34.
         num_scales: output scales (1 … 5), finest first.
         volume_scale: ``"probability"`` (the volume as given) or ``"bins"`` (× ``num_bins``).
+        initial_depth: metres: the heads' biases are set so that the untrained network's
+            depth is centred there (None: PyTorch's initialisation, about 0.2 m at the default
+            0.1–100 m range). A run with the true metric motion (``model.pose_source=dataset``)
+            needs its depth near the scene's scale from the start: at 0.2 m and a few metres
+            of motion every warp leaves the image.
     """
 
     def __init__(
@@ -148,6 +155,7 @@ class DepthNet(nn.Module):
         num_layers: int = 18,
         num_scales: int = 4,
         volume_scale: str = "probability",
+        initial_depth: float | None = None,
     ) -> None:
         super().__init__()
         if num_bins < 0:
@@ -170,6 +178,14 @@ class DepthNet(nn.Module):
                 nn.ReLU(inplace=True),
             )
         self.decoder = DepthDecoder(self.encoder.num_ch_enc, num_scales, min_depth, max_depth)
+        if initial_depth is not None:
+            if not min_depth < initial_depth < max_depth:
+                raise ValueError(f"initial_depth: expected {min_depth} < initial_depth < {max_depth}, got {initial_depth}")
+            # sigmoid_to_depth(s) = initial_depth  ⇔  s = (1/initial − 1/max) / (1/min − 1/max)
+            s = (1.0 / initial_depth - 1.0 / max_depth) / (1.0 / min_depth - 1.0 / max_depth)
+            with torch.no_grad():
+                for head in self.decoder.heads:
+                    head[1].bias.fill_(math.log(s / (1.0 - s)))
 
     def _check_inputs(self, image: torch.Tensor, cost_volume: torch.Tensor | None) -> None:
         if (image.dim() != 4 or image.shape[1] != 3 or image.shape[2] % 32 or image.shape[3] % 32

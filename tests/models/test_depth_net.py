@@ -163,3 +163,20 @@ def test_bins_volume_scale_feeds_the_volume_times_d(multi_frame: DepthNet) -> No
 def test_image_too_small_or_not_a_multiple_of_32_raises(teacher: DepthNet, size: tuple[int, int]) -> None:
     with pytest.raises(ValueError, match="multiples of 32 and at least 64"):
         teacher(torch.rand(1, 3, *size))
+
+
+def test_initial_depth_centres_the_untrained_output():
+    """``initial_depth``: the untrained network's median depth sits at it (the heads' biases),
+    where PyTorch's initialisation gives about 0.2 m over 0.1–100 m; out of range is an error."""
+    torch.manual_seed(0)
+    image = torch.rand(1, 3, 64, 96)
+    plain = DepthNet(0).eval()
+    torch.manual_seed(0)
+    centred = DepthNet(0, initial_depth=15.0).eval()
+    with torch.no_grad():
+        plain_median = plain(image)[0].median().item()
+        medians = [d.median().item() for d in centred(image)]
+    assert plain_median < 1.0
+    assert all(7.5 < m < 30.0 for m in medians), medians
+    with pytest.raises(ValueError, match="initial_depth"):
+        DepthNet(0, initial_depth=200.0)
