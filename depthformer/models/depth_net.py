@@ -67,6 +67,17 @@ def sigmoid_to_depth(sigmoid: torch.Tensor, min_depth: float, max_depth: float) 
     return 1.0 / (min_inv + (max_inv - min_inv) * sigmoid)
 
 
+def depth_to_sigmoid(depth: float, min_depth: float, max_depth: float) -> float:
+    """Inverse of :func:`sigmoid_to_depth`: the sigmoid value that maps to ``depth`` metres.
+
+    Raises:
+        ValueError: ``depth`` is not strictly inside ``(min_depth, max_depth)``.
+    """
+    if not min_depth < depth < max_depth:
+        raise ValueError(f"depth: expected {min_depth} < depth < {max_depth}, got {depth}")
+    return (1.0 / depth - 1.0 / max_depth) / (1.0 / min_depth - 1.0 / max_depth)
+
+
 class DepthDecoder(nn.Module):
     """Multi-scale depth decoder with skip connections (supp. Table a).
 
@@ -179,13 +190,13 @@ class DepthNet(nn.Module):
             )
         self.decoder = DepthDecoder(self.encoder.num_ch_enc, num_scales, min_depth, max_depth)
         if initial_depth is not None:
-            if not min_depth < initial_depth < max_depth:
-                raise ValueError(f"initial_depth: expected {min_depth} < initial_depth < {max_depth}, got {initial_depth}")
-            # sigmoid_to_depth(s) = initial_depth  ⇔  s = (1/initial − 1/max) / (1/min − 1/max)
-            s = (1.0 / initial_depth - 1.0 / max_depth) / (1.0 / min_depth - 1.0 / max_depth)
+            try:
+                s = depth_to_sigmoid(initial_depth, min_depth, max_depth)
+            except ValueError as error:
+                raise ValueError(f"initial_depth: {error}") from None
             with torch.no_grad():
                 for head in self.decoder.heads:
-                    head[1].bias.fill_(math.log(s / (1.0 - s)))
+                    head[1].bias.fill_(math.log(s / (1.0 - s)))  # the logit: the heads' pre-sigmoid centre
 
     def _check_inputs(self, image: torch.Tensor, cost_volume: torch.Tensor | None) -> None:
         if (image.dim() != 4 or image.shape[1] != 3 or image.shape[2] % 32 or image.shape[3] % 32

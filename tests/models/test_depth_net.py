@@ -180,3 +180,14 @@ def test_initial_depth_centres_the_untrained_output():
     assert all(7.5 < m < 30.0 for m in medians), medians
     with pytest.raises(ValueError, match="initial_depth"):
         DepthNet(0, initial_depth=200.0)
+
+
+def test_depth_to_sigmoid_inverts_sigmoid_to_depth():
+    from depthformer.models.depth_net import depth_to_sigmoid, sigmoid_to_depth
+
+    for depth in (0.15, 1.0, 15.0, 99.0):
+        s = depth_to_sigmoid(depth, 0.1, 100.0)
+        assert 0.0 < s < 1.0
+        assert sigmoid_to_depth(torch.tensor(s, dtype=torch.float64), 0.1, 100.0).item() == pytest.approx(depth)
+    with pytest.raises(ValueError, match="depth"):
+        depth_to_sigmoid(0.1, 0.1, 100.0)
