@@ -18,6 +18,9 @@
 #             network (model.pose_source=dataset): the geometry the photometric loss has not
 #             bootstrapped at 640x192 from scratch (docs/results.md) is then given, and metric
 #   vt_given  given, with loss.volume_teacher=1
+#   (The given-pose runs of given_pose_*_640x192_h200.json ran without model.initial_depth, so
+#   their depth networks probably started and stayed near 0.2 m: on the CPU that left them at
+#   1/100 of the truth, given_pose_fast_tiny_cpu.json. Add EXTRA="--set model.initial_depth=15".)
 # Results: $OUT/json.tgz (records, metrics, logs) and a short table per run on stdout.
 #
 #   SHA=$(git rev-parse --short HEAD) MINUTES=6 VARIANTS="paper vt" bash benchmarks/device_volume_teacher_check.sh
