@@ -156,7 +156,11 @@ def by_parallax(model, loader, protocol, device: torch.device) -> dict:
 
 
 def _summary(result) -> dict:
-    return {name: {"abs_rel": m.abs_rel, "a1": m.a1} for name, m in result.metrics.items()}
+    """AbsRel, δ<1.25 and the mean median-scaling factor (truth / prediction) per output: a
+    factor far from 1 for a run with metric motion means its depth is stuck off the scene's scale."""
+    scales = result.as_dict()["median_scale_mean"]
+    return {name: {"abs_rel": m.abs_rel, "a1": m.a1, "median_scale": scales.get(name)}
+            for name, m in result.metrics.items()}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -179,9 +183,11 @@ def main(argv: list[str] | None = None) -> dict:
         report["true_pose_by_parallax"] = bands
 
     print(f"step {loaded.step}, {inputs.frames} frames, true pose scaled: {args.scale}")
-    print(f"{'output':16s}{'own pose':>12s}{'true pose':>12s}   (AbsRel)")
+    print(f"{'output':16s}{'own pose':>12s}{'true pose':>12s}{'scale':>10s}   (AbsRel; median-scaling factor)")
     for name in own:
-        print(f"{name:16s}{own[name]['abs_rel']:12.3f}{true[name]['abs_rel']:12.3f}")
+        scale = own[name]["median_scale"]
+        print(f"{name:16s}{own[name]['abs_rel']:12.3f}{true[name]['abs_rel']:12.3f}"
+              + (f"{scale:10.3g}" if scale is not None else f"{'-':>10s}"))
     if bands is not None:
         heads = "".join(f"{f'{lo:g}-{hi:g} px' if hi else f'>={lo:g} px':>12s}" for lo, hi in bands["bands"])
         print(f"true pose, AbsRel by grid parallax\n{'output':16s}{heads}\n{'pixels':16s}"

@@ -786,6 +786,7 @@ def test_true_pose_eval_swaps_in_the_true_pose_at_the_runs_scale(tmp_path: Path,
     assert len(bands["pixels"]) == len(bands["bands"]) == len(bands["abs_rel"]["teacher"]) and sum(bands["pixels"]) > 0
     assert bands["bands"][-1][1] is None  # open last band (JSON has no infinity)
     assert report["own_pose"]["teacher"] == report["true_pose"]["teacher"]  # the teacher sees no pose
+    assert report["own_pose"]["teacher"]["median_scale"] > 0  # the protocol's truth / prediction factor
     assert "true pose" in capsys.readouterr().out
 
 
