@@ -149,6 +149,14 @@ class LossConfig:
     # benchmarks/results/synthetic_parallax_fast.json) the full-size loss left the pose at
     # 0.2-4 % of the true translation (benchmarks/results/probe_geometry_tiny_cpu.json).
     photometric_resolution: Literal["full", "native"] = "full"
+    # The L1-to-teacher term at unreliable pixels: "image" (ManyDepth) averages the masked error
+    # over all pixels, so each unreliable pixel weighs what its photometric term would; "mask"
+    # (before session 16) over the unreliable pixels only, a term of constant weight: at 0.6 %
+    # unreliable pixels each got 170x the weight, in metres, and it dominated the loss (issue 7).
+    consistency_mean: Literal["image", "mask"] = "image"
+    # Auto-mask the multi-frame decoded depths too (our earlier reading); ManyDepth auto-masks
+    # only the teacher and trains the multi-frame network on every reliable pixel.
+    automask_multi: bool = True
 
 
 @dataclass(frozen=True)

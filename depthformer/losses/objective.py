@@ -24,8 +24,13 @@ towards the teacher depth of its own resolution, both upsampled to H×W. ``D̂_H
 are not teacher-masked (our reading of DESIGN §3's "multi-frame outputs"): they are the
 matcher's own supervision, and masking them where ``D̂_H`` disagrees with the teacher would
 remove the matcher's training signal exactly where it is still wrong; an L1 term in metres on
-them would also dwarf the photometric terms (``D̂_H`` spans 0.1–100 m). Unlike ManyDepth, which drops auto-masking for its multi-frame network, we
-keep auto-masking on every output (DESIGN §3 lists it as standard practice for ``L_p``).
+them would also dwarf the photometric terms (``D̂_H`` spans 0.1–100 m). The L1 term is averaged
+over all pixels, as ManyDepth does (``consistency_mean="image"``), so an unreliable pixel weighs
+what its photometric term would have; until session 16 it was averaged over the unreliable
+pixels only (``"mask"``), whose constant total weight, in metres, dominated the loss when few
+pixels were unreliable. ManyDepth drops auto-masking for its multi-frame network; by default we
+keep it on every output (DESIGN §3 lists it as standard practice for ``L_p``), and
+``automask_multi=False`` is ManyDepth's choice.
 
 Optional, ours (``volume_teacher > 0``; not the paper's): ``λ_V`` times the cross-entropy of the
 cost volume at the bins of the detached teacher depth
@@ -47,7 +52,7 @@ from depthformer.geometry.camera import resize_intrinsics
 from depthformer.losses.photometric import identity_reprojection_error, reprojection_losses, upsample_depth
 from depthformer.losses.smoothness import edge_aware_smoothness
 from depthformer.losses.supervised import log_depth_on_grid, volume_cross_entropy
-from depthformer.losses.teacher import l1_to_teacher, unreliable_matching_mask
+from depthformer.losses.teacher import CONSISTENCY_MEANS, l1_to_teacher, unreliable_matching_mask
 from depthformer.models.outputs import DepthFormerOutput
 
 PHOTOMETRIC_RESOLUTIONS = ("full", "native")
@@ -80,6 +85,11 @@ class LossWeights:
             scaled), so its coarse scales see motions of many full-resolution pixels as a few.
         volume_teacher: ``λ_V`` of the volume's cross-entropy at the detached teacher depth
             (module docstring; 0: off, the paper).
+        consistency_mean: how the L1-to-teacher term is averaged
+            (:func:`~depthformer.losses.teacher.l1_to_teacher`): ``"image"`` (ManyDepth) over all
+            pixels, ``"mask"`` over the unreliable pixels only (before session 16).
+        automask_multi: auto-mask the multi-frame decoded depths as well (True, our earlier
+            reading of DESIGN §3); ManyDepth auto-masks only its single-frame teacher.
     """
 
     ssim_alpha: float = 0.85
@@ -94,6 +104,8 @@ class LossWeights:
     teacher_mask_confident_only: bool = False
     photometric_resolution: str = "full"
     volume_teacher: float = 0.0
+    consistency_mean: str = "image"
+    automask_multi: bool = True
 
     def __post_init__(self) -> None:
         if self.photometric_resolution not in PHOTOMETRIC_RESOLUTIONS:
@@ -104,6 +116,8 @@ class LossWeights:
             raise ValueError(f"ssim_alpha: expected a value in [0, 1], got {self.ssim_alpha}")
         if self.volume_teacher < 0.0:
             raise ValueError(f"volume_teacher: expected a weight >= 0, got {self.volume_teacher}")
+        if self.consistency_mean not in CONSISTENCY_MEANS:
+            raise ValueError(f"consistency_mean: expected one of {CONSISTENCY_MEANS}, got {self.consistency_mean!r}")
         if self.teacher_ratio <= 1.0:
             raise ValueError(f"teacher_ratio: expected a factor > 1, got {self.teacher_ratio}")
 
@@ -126,7 +140,9 @@ class LossTerms:
             (``λ_H``, ``λ_C``, ``2^{−i}``), added to ``total`` as is.
         smoothness: the weighted contribution of all ``λ_s L_s`` terms to ``total`` (contained in
             the terms above; logged, not added again).
-        automasked_fraction: fraction of pixels auto-masked for the finest multi-frame depth.
+        automasked_fraction: fraction of pixels auto-masked for the finest multi-frame depth
+            (0 without ``automask_multi``).
+        teacher_automasked_fraction: the same for the finest teacher depth.
         unreliable_fraction: fraction of pixels where matching is unreliable.
         confident_fraction: fraction of h×w pixels with confidence ≥ ``λ_min``.
         volume_teacher: the volume's cross-entropy at the teacher's bins (nats, unweighted; 0
@@ -141,6 +157,7 @@ class LossTerms:
     consistency: torch.Tensor
     smoothness: torch.Tensor
     automasked_fraction: torch.Tensor
+    teacher_automasked_fraction: torch.Tensor
     unreliable_fraction: torch.Tensor
     confident_fraction: torch.Tensor
     volume_teacher: torch.Tensor
@@ -155,6 +172,7 @@ class LossTerms:
             "consistency": self.consistency,
             "smoothness": self.smoothness,
             "automasked_fraction": self.automasked_fraction,
+            "teacher_automasked_fraction": self.teacher_automasked_fraction,
             "unreliable_fraction": self.unreliable_fraction,
             "confident_fraction": self.confident_fraction,
             "volume_teacher": self.volume_teacher,
@@ -237,7 +255,7 @@ def _depth_term(
     if teacher_depth is None or teacher_mask is None:
         consistency = torch.zeros((), dtype=depth.dtype, device=depth.device)
     else:
-        consistency = l1_to_teacher(depth, teacher_depth, teacher_mask)
+        consistency = l1_to_teacher(depth, teacher_depth, teacher_mask, weights.consistency_mean)
     return _DepthTerm(photometric, smoothness, consistency, result.automasked.float().mean())
 
 
@@ -323,9 +341,11 @@ def compute_objective(
     unreliable, matchable, confident, confident_low = _matching_masks(output, batch, weights, size)
     reliable = ~unreliable
 
+    student_weights = weights if weights.automask_multi else replace(weights, automask=False)
+
     def student(depth: torch.Tensor) -> _DepthTerm:
         teacher = _teacher_for(depth, output.teacher_depths, size)
-        return _depth_term(depth, views_for(depth), weights, reliable, teacher, unreliable)
+        return _depth_term(depth, views_for(depth), student_weights, reliable, teacher, unreliable)
 
     # D̂_H and D̂_C are the matcher's own outputs: they learn from the photometric loss wherever
     # matching is confident (D̂_H) or possible at all (D̂_C: a valid candidate, and not a
@@ -393,6 +413,7 @@ def _combine(
         consistency=consistency,
         smoothness=smoothness,
         automasked_fraction=multi[0].automasked_fraction,
+        teacher_automasked_fraction=teach[0].automasked_fraction,
         unreliable_fraction=unreliable_fraction,
         confident_fraction=confident_fraction,
         volume_teacher=torch.zeros_like(total),

@@ -15,6 +15,9 @@ import torch.nn.functional as F
 
 from depthformer.losses.photometric import masked_mean, upsample_depth
 
+# How the L1-to-teacher term is averaged (l1_to_teacher).
+CONSISTENCY_MEANS = ("image", "mask")
+
 
 def unreliable_matching_mask(
     high_response_depth: torch.Tensor,
@@ -73,20 +76,31 @@ def unreliable_matching_mask(
     return disagrees | ~has_candidate | augmented
 
 
-def l1_to_teacher(depth: torch.Tensor, teacher_depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean ``|depth − teacher|`` over the masked pixels, no gradient into the teacher.
+def l1_to_teacher(
+    depth: torch.Tensor, teacher_depth: torch.Tensor, mask: torch.Tensor, mean_over: str = "image"
+) -> torch.Tensor:
+    """``|depth − teacher|`` on the masked pixels, averaged, no gradient into the teacher.
 
     Args:
         depth: (B, 1, h, w) multi-frame z-depth in metres; bilinearly upsampled to H×W first.
         teacher_depth: (B, 1, H, W) teacher z-depth in metres (detached here).
         mask: (B, 1, H, W) bool, the pixels that get the term (the unreliable ones).
+        mean_over: ``"image"`` (ManyDepth): the masked error averaged over all ``B·H·W``
+            pixels, so that each masked pixel weighs what it would weigh in the photometric
+            mean it replaces and the term shrinks with the mask; ``"mask"``: averaged over the
+            masked pixels only, a term of constant total weight however few they are.
 
     Returns:
         Scalar in metres; 0 (still connected to ``depth``'s graph) when the mask is empty.
     """
+    if mean_over not in CONSISTENCY_MEANS:
+        raise ValueError(f"mean_over: expected one of {CONSISTENCY_MEANS}, got {mean_over!r}")
     if teacher_depth.dim() != 4 or teacher_depth.shape[1] != 1:
         raise ValueError(f"teacher_depth: expected shape (B, 1, H, W), got {tuple(teacher_depth.shape)}")
     if mask.shape != teacher_depth.shape:
         raise ValueError(f"mask: expected shape {tuple(teacher_depth.shape)}, got {tuple(mask.shape)}")
     depth = upsample_depth(depth, teacher_depth.shape[-2:])
-    return masked_mean((depth - teacher_depth.detach()).abs(), mask)
+    error = (depth - teacher_depth.detach()).abs()
+    if mean_over == "image":
+        return (error * mask).mean()
+    return masked_mean(error, mask)

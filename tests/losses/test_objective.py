@@ -166,6 +166,25 @@ def test_switches_change_the_masks(batch: FrameBatch) -> None:
         default.unreliable_fraction.item())
     no_automask = compute_objective(output, batch, LossWeights(automask=False))
     assert no_automask.automasked_fraction == 0 and default.automasked_fraction > 0
+    assert no_automask.teacher_automasked_fraction == 0 < default.teacher_automasked_fraction
+    seeded = {"generator": torch.Generator().manual_seed(3)}  # the same tie-break noise twice
+    both = compute_objective(output, batch, **seeded)
+    seeded = {"generator": torch.Generator().manual_seed(3)}
+    teacher_only = compute_objective(output, batch, LossWeights(automask_multi=False), **seeded)  # ManyDepth's
+    assert teacher_only.automasked_fraction == 0 < both.automasked_fraction
+    assert teacher_only.teacher_automasked_fraction == both.teacher_automasked_fraction
+    assert torch.equal(teacher_only.teacher, both.teacher)
+    assert teacher_only.multi_scale[0] != both.multi_scale[0]
+
+
+def test_consistency_mean_scales_the_teacher_term_by_the_unreliable_fraction(batch: FrameBatch) -> None:
+    output = _output(batch)
+    image = compute_objective(output, batch, generator=torch.Generator().manual_seed(3))  # the default: ManyDepth's
+    masked = compute_objective(output, batch, LossWeights(consistency_mean="mask"), generator=torch.Generator().manual_seed(3))
+    assert torch.allclose(image.consistency, masked.consistency * image.unreliable_fraction, rtol=1e-5)
+    assert torch.equal(image.teacher, masked.teacher)
+    with pytest.raises(ValueError, match="consistency_mean"):
+        LossWeights(consistency_mean="pixels")
 
 
 def test_as_floats_and_shape_errors(batch: FrameBatch) -> None:

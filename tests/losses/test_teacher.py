@@ -83,11 +83,26 @@ def test_l1_to_teacher_averages_over_mask_without_teacher_gradient() -> None:
     teacher = torch.full((B, 1, H, W), 10.0, requires_grad=True)
     mask = torch.zeros(B, 1, H, W, dtype=torch.bool)
     mask[0, 0, :4, :4] = True
-    loss = l1_to_teacher(depth, teacher, mask)
+    loss = l1_to_teacher(depth, teacher, mask, mean_over="mask")
     assert torch.isclose(loss, torch.tensor(6.0))
     loss.backward()
     assert teacher.grad is None
     assert depth.grad[0, 0, 0, 0] < 0 and depth.grad[1].abs().sum() == 0
+
+
+def test_l1_to_teacher_over_the_image_weighs_each_pixel_as_the_photometric_mean_does() -> None:
+    """ManyDepth's reading: the masked error averaged over all pixels, so the term scales with
+    the mask's size, where the masked mean stays 6 m however few pixels are masked."""
+    depth = torch.full((B, 1, h, w), 4.0, requires_grad=True)
+    teacher = torch.full((B, 1, H, W), 10.0)
+    for pixels in (4, 16):
+        mask = torch.zeros(B, 1, H, W, dtype=torch.bool)
+        mask.view(-1)[:pixels] = True
+        loss = l1_to_teacher(depth, teacher, mask)
+        assert torch.isclose(loss, torch.tensor(6.0 * pixels / mask.numel()))
+        assert torch.isclose(l1_to_teacher(depth, teacher, mask, mean_over="mask"), torch.tensor(6.0))
+    with pytest.raises(ValueError, match="mean_over"):
+        l1_to_teacher(depth, teacher, mask, mean_over="pixels")
 
 
 def test_l1_to_teacher_is_zero_for_empty_mask() -> None:
