@@ -18,6 +18,8 @@
 #             network (model.pose_source=dataset): the geometry the photometric loss has not
 #             bootstrapped at 640x192 from scratch (docs/results.md) is then given, and metric
 #   vt_given  given, with loss.volume_teacher=1
+#   am_off    the configuration with loss.automask_multi=false (ManyDepth: only the teacher is
+#             auto-masked)
 #   (The given-pose runs of given_pose_*_640x192_h200.json ran without model.initial_depth, so
 #   their depth networks probably started and stayed near 0.2 m: on the CPU that left them at
 #   1/100 of the truth, given_pose_fast_tiny_cpu.json. Add EXTRA="--set model.initial_depth=15".)
@@ -34,8 +36,8 @@ base() { echo "${1%@*}"; }  # the variant of NAME[@SEED]
 run_name() { case $1 in *@*) echo "${1%@*}_s${1#*@}" ;; *) echo "$1" ;; esac; }
 seed_option() { case $1 in *@*) echo "--set train.seed=${1#*@}" ;; esac; }
 for v in $VARIANTS; do
-  case $(base "$v") in paper|vt|vt_bins|vt_init|vt_init_bins|frozen|given|vt_given) ;;
-    *) echo "unknown variant $v (paper vt vt_bins vt_init vt_init_bins frozen given vt_given, each [@SEED])"; exit 2 ;; esac
+  case $(base "$v") in paper|vt|vt_bins|vt_init|vt_init_bins|frozen|given|vt_given|am_off) ;;
+    *) echo "unknown variant $v (paper vt vt_bins vt_init vt_init_bins frozen given vt_given am_off, each [@SEED])"; exit 2 ;; esac
   case $v in *@*) [[ ${v#*@} =~ ^[0-9]+$ ]] || { echo "variant $v: the seed after @ must be a number"; exit 2; } ;; esac
 done
 # shellcheck source=benchmarks/device_synthetic_runs.sh
@@ -59,6 +61,7 @@ for v in $VARIANTS; do
     given) train "$n" "$MINUTES" "$@" --set model.pose_source=dataset & ;;
     vt_given) train "$n" "$MINUTES" "$@" --set model.pose_source=dataset --set loss.volume_teacher=1 & ;;
     frozen) train "$n" "$MINUTES" "$@" --set train.matcher_init="$M" --set train.freeze_matcher=true & ;;
+    am_off) train "$n" "$MINUTES" "$@" --set loss.automask_multi=false & ;;
   esac
 done
 wait
