@@ -157,6 +157,10 @@ class LossConfig:
     # Auto-mask the multi-frame decoded depths too (our earlier reading); ManyDepth auto-masks
     # only the teacher and trains the multi-frame network on every reliable pixel.
     automask_multi: bool = True
+    # Grid pixels (ours; 0 = off, the paper): cells where the teacher's depth and teacher_ratio
+    # times more or less project closer than this in the matching context are unreliable too:
+    # the volume cannot resolve depth there (losses.teacher.unresolved_matching_mask).
+    min_match_parallax: float = 0.0
 
 
 @dataclass(frozen=True)

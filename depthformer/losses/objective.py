@@ -48,11 +48,16 @@ import torch
 import torch.nn.functional as F
 
 from depthformer.data.batch import FrameBatch
-from depthformer.geometry.camera import resize_intrinsics
+from depthformer.geometry.camera import resize_intrinsics, scale_intrinsics
 from depthformer.losses.photometric import identity_reprojection_error, reprojection_losses, upsample_depth
 from depthformer.losses.smoothness import edge_aware_smoothness
 from depthformer.losses.supervised import log_depth_on_grid, volume_cross_entropy
-from depthformer.losses.teacher import CONSISTENCY_MEANS, l1_to_teacher, unreliable_matching_mask
+from depthformer.losses.teacher import (
+    CONSISTENCY_MEANS,
+    l1_to_teacher,
+    unreliable_matching_mask,
+    unresolved_matching_mask,
+)
 from depthformer.models.outputs import DepthFormerOutput
 
 PHOTOMETRIC_RESOLUTIONS = ("full", "native")
@@ -90,6 +95,10 @@ class LossWeights:
             pixels, ``"mask"`` over the unreliable pixels only (before session 16).
         automask_multi: auto-mask the multi-frame decoded depths as well (True, our earlier
             reading of DESIGN §3); ManyDepth auto-masks only its single-frame teacher.
+        min_match_parallax: grid pixels (ours; 0: off, the paper). Cells where the teacher's
+            depth and ``teacher_ratio`` times more or less project closer than this in the
+            matching context are unreliable too
+            (:func:`~depthformer.losses.teacher.unresolved_matching_mask`).
     """
 
     ssim_alpha: float = 0.85
@@ -106,6 +115,7 @@ class LossWeights:
     volume_teacher: float = 0.0
     consistency_mean: str = "image"
     automask_multi: bool = True
+    min_match_parallax: float = 0.0
 
     def __post_init__(self) -> None:
         if self.photometric_resolution not in PHOTOMETRIC_RESOLUTIONS:
@@ -118,6 +128,8 @@ class LossWeights:
             raise ValueError(f"volume_teacher: expected a weight >= 0, got {self.volume_teacher}")
         if self.consistency_mean not in CONSISTENCY_MEANS:
             raise ValueError(f"consistency_mean: expected one of {CONSISTENCY_MEANS}, got {self.consistency_mean!r}")
+        if self.min_match_parallax < 0.0:
+            raise ValueError(f"min_match_parallax: expected grid pixels >= 0, got {self.min_match_parallax}")
         if self.teacher_ratio <= 1.0:
             raise ValueError(f"teacher_ratio: expected a factor > 1, got {self.teacher_ratio}")
 
@@ -295,6 +307,16 @@ def _matching_masks(
         matching_valid, batch.matching_augmented, ratio,
         tested=confident_low if weights.teacher_mask_confident_only else None,
     )
+    if weights.min_match_parallax > 0:
+        h, w = matching_valid.shape[-2:]
+        H, W = batch.target_photo.shape[-2:]
+        teacher_low = F.interpolate(output.teacher_depths[0].detach(), size=(h, w), mode="area")
+        T_match = output.T_ctx_tgt[:, batch.context_index(output.matching_offset)]
+        unresolved = unresolved_matching_mask(
+            teacher_low, scale_intrinsics(batch.K, w / W, h / H), T_match, weights.teacher_ratio,
+            weights.min_match_parallax,
+        )
+        unreliable = unreliable | (F.interpolate(unresolved.float(), size=size, mode="nearest") > 0.5)
     augmented = batch.matching_augmented.to(matching_valid.device)[:, None, None, None]
     matchable_low = matching_valid & ~augmented
     matchable = F.interpolate(matchable_low.float(), size=size, mode="nearest") > 0.5

@@ -13,6 +13,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from depthformer.geometry.projection import MIN_PROJECTED_DEPTH, backproject, project, transform_points
 from depthformer.losses.photometric import masked_mean, upsample_depth
 
 # How the L1-to-teacher term is averaged (l1_to_teacher).
@@ -74,6 +75,42 @@ def unreliable_matching_mask(
         disagrees &= F.interpolate(tested.float(), size=(H, W), mode="nearest") > 0.5
     augmented = matching_augmented.to(teacher.device).view(B, 1, 1, 1)
     return disagrees | ~has_candidate | augmented
+
+
+def unresolved_matching_mask(
+    teacher_depth: torch.Tensor, K: torch.Tensor, T_ctx_tgt: torch.Tensor, ratio: float, min_parallax: float
+) -> torch.Tensor:
+    """Cells whose match cannot tell the teacher's depth from ``ratio`` times more or less (ours).
+
+    The points at ``teacher / ratio`` and ``teacher · ratio`` on a cell's ray are projected into
+    the matching context; where they land within ``min_parallax`` pixels of each other, the cost
+    volume cannot resolve depth to the ratio test's precision (near the epipole, far away, or a
+    small motion), so the ratio test cannot vouch for the cell either. The untrained matcher's
+    answer there is noise that the photometric loss cannot correct (the decoded depth's worst
+    band in ``benchmarks/results/consistency_mean_tiny_cpu.json``).
+
+    Args:
+        teacher_depth: (B, 1, h, w) detached teacher z-depth in metres at the matching grid.
+        K: (B, 3, 3) intrinsics of that grid, in its pixels.
+        T_ctx_tgt: (B, 4, 4) target → matching-context transform (detached).
+        ratio: the ratio test's factor (> 1).
+        min_parallax: grid pixels.
+
+    Returns:
+        (B, 1, h, w) bool, True where both points are in front of the context camera and
+        project closer than ``min_parallax``. A point behind the camera counts as resolved:
+        its candidates are invalid, which the validity masks handle.
+    """
+    if teacher_depth.dim() != 4 or teacher_depth.shape[1] != 1:
+        raise ValueError(f"teacher_depth: expected shape (B, 1, h, w), got {tuple(teacher_depth.shape)}")
+    if ratio <= 1.0:
+        raise ValueError(f"ratio: expected a factor > 1, got {ratio}")
+    depth = teacher_depth.detach()
+    T = T_ctx_tgt.detach()
+    uv_near, z_near = project(transform_points(T, backproject(depth / ratio, K)), K)
+    uv_far, z_far = project(transform_points(T, backproject(depth * ratio, K)), K)
+    in_front = (z_near > MIN_PROJECTED_DEPTH) & (z_far > MIN_PROJECTED_DEPTH)
+    return in_front & ((uv_near - uv_far).norm(dim=1, keepdim=True) < min_parallax)
 
 
 def l1_to_teacher(
