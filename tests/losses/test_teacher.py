@@ -117,14 +117,16 @@ def test_unresolved_cells_are_those_whose_ratio_interval_projects_within_min_par
     depth[:, :, 0, 0] = 100.0  # far: its interval [50, 200] m moves 0.4 − 0.1 = 0.3 px
     T = torch.eye(4).repeat(2, 1, 1)
     T[:, 0, 3] = 0.2  # sideways: a point at z moves 100 · 0.2 / z grid pixels
-    # near: [2.5, 10] m moves 8 − 2 = 6 px, resolved below 6 px and not at 7
+    # near: [2.5, 10] m moves 8 − 2 = 6 px: resolved at min_parallax 1, unresolved at 6.5
     got = unresolved_matching_mask(depth, K, T, ratio=2.0, min_parallax=1.0)
     assert got[:, :, 0, 0].all() and got.sum() == 2
     assert unresolved_matching_mask(depth, K, T, 2.0, 6.5).all()
     still = torch.eye(4).repeat(2, 1, 1)  # no motion: nothing can be matched
     assert unresolved_matching_mask(depth, K, still, 2.0, 1e-3).all()
-    T[1, 2, 3] = -20.0  # the second camera moves 20 m back: the 5 m points fall behind it (left to
-    back = unresolved_matching_mask(depth, K, T, 2.0, 1e6)[1]  # validity), the far one stays in front
+    # The second camera moves 20 m back: the 5 m points fall behind it (resolved, left to the
+    # validity masks), the far one stays in front.
+    T[1, 2, 3] = -20.0
+    back = unresolved_matching_mask(depth, K, T, 2.0, 1e6)[1]
     assert back[0, 0, 0] and back.sum() == 1
     with pytest.raises(ValueError, match="ratio"):
         unresolved_matching_mask(depth, K, T, 1.0, 1.0)
