@@ -19,6 +19,7 @@ from depthformer.geometry.projection import (
     pixel_grid,
     pixel_to_grid,
     project,
+    reproject,
     transform_points,
 )
 from depthformer.geometry.transforms import (
@@ -49,6 +50,7 @@ __all__ = [
     "pixel_to_grid",
     "pose_vector_to_matrix",
     "project",
+    "reproject",
     "resize_intrinsics",
     "scale_intrinsics",
     "transform_points",

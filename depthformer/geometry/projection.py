@@ -93,6 +93,21 @@ def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.
     return uv.reshape(B, 2, *spatial), z.reshape(B, 1, *spatial)
 
 
+def reproject(depth: torch.Tensor, K: torch.Tensor, T_ctx_tgt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where every target pixel, at its depth, lands in a context view with the same intrinsics.
+
+    Args:
+        depth: (B, 1, H, W) target z-depth in metres.
+        K: (B, 3, 3) intrinsics in pixels at H×W, shared by both views.
+        T_ctx_tgt: (B, 4, 4) target camera frame → context camera frame.
+
+    Returns:
+        uv: (B, 2, H, W) continuous pixel coordinates in the context view (see :func:`project`).
+        z: (B, 1, H, W) depth in the context camera, metres.
+    """
+    return project(transform_points(T_ctx_tgt, backproject(depth, K)), K)
+
+
 def in_view_mask(uv: torch.Tensor, z: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Validity of projections: ``0 ≤ u ≤ W − 1``, ``0 ≤ v ≤ H − 1`` and ``z > MIN_PROJECTED_DEPTH``.
 

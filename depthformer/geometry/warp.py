@@ -12,13 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from depthformer.geometry.precision import full_precision
-from depthformer.geometry.projection import (
-    backproject,
-    in_view_mask,
-    pixel_to_grid,
-    project,
-    transform_points,
-)
+from depthformer.geometry.projection import in_view_mask, pixel_to_grid, reproject
 
 
 @full_precision
@@ -48,8 +42,7 @@ def inverse_warp(
             f"image_ctx {tuple(image_ctx.shape)} and depth_tgt {tuple(depth_tgt.shape)} differ in size"
         )
     H, W = depth_tgt.shape[-2:]
-    points_ctx = transform_points(T_ctx_tgt, backproject(depth_tgt, K))
-    uv, z = project(points_ctx, K)
+    uv, z = reproject(depth_tgt, K, T_ctx_tgt)
     grid = pixel_to_grid(uv, H, W)  # (B, H, W, 2)
     warped = F.grid_sample(image_ctx, grid, mode="bilinear", padding_mode=padding_mode, align_corners=False)
     return warped, in_view_mask(uv, z, H, W)

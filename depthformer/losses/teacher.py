@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from depthformer.geometry.projection import MIN_PROJECTED_DEPTH, backproject, project, transform_points
+from depthformer.geometry.projection import MIN_PROJECTED_DEPTH, reproject
 from depthformer.losses.photometric import masked_mean, upsample_depth
 
 # How the L1-to-teacher term is averaged (l1_to_teacher).
@@ -107,8 +107,8 @@ def unresolved_matching_mask(
         raise ValueError(f"ratio: expected a factor > 1, got {ratio}")
     depth = teacher_depth.detach()
     T = T_ctx_tgt.detach()
-    uv_near, z_near = project(transform_points(T, backproject(depth / ratio, K)), K)
-    uv_far, z_far = project(transform_points(T, backproject(depth * ratio, K)), K)
+    uv_near, z_near = reproject(depth / ratio, K, T)
+    uv_far, z_far = reproject(depth * ratio, K, T)
     in_front = (z_near > MIN_PROJECTED_DEPTH) & (z_far > MIN_PROJECTED_DEPTH)
     return in_front & ((uv_near - uv_far).norm(dim=1, keepdim=True) < min_parallax)
 

@@ -251,3 +251,21 @@ def test_nearest_depth_map_keeps_the_closest_point():
     expected = np.zeros((3, 4), dtype=np.float32)
     expected[0, 1], expected[2, 3] = 4.0, 7.0
     np.testing.assert_array_equal(depth, expected)
+
+
+def test_reproject_moves_each_pixel_by_its_parallax() -> None:
+    from depthformer.geometry import pixel_grid, reproject
+
+    K = torch.tensor([[100.0, 0.0, 10.0], [0.0, 100.0, 5.0], [0.0, 0.0, 1.0]]).expand(2, 3, 3)
+    depth = torch.full((2, 1, 4, 6), 5.0)
+    depth[1] = 20.0
+    still = torch.eye(4).repeat(2, 1, 1)
+    uv, z = reproject(depth, K, still)
+    assert torch.allclose(uv, pixel_grid(4, 6)[:2].expand(2, 2, 4, 6), atol=1e-5) and torch.allclose(z, depth)
+    T = still.clone()
+    T[:, 0, 3] = 0.2  # sideways: u moves f·t/z, v stays
+    uv, z = reproject(depth, K, T)
+    shift = uv - pixel_grid(4, 6)[:2]
+    assert torch.allclose(shift[0, 0], torch.full((4, 6), 100 * 0.2 / 5.0), atol=1e-5)
+    assert torch.allclose(shift[1, 0], torch.full((4, 6), 100 * 0.2 / 20.0), atol=1e-5)
+    assert torch.allclose(shift[:, 1], torch.zeros(2, 4, 6), atol=1e-5)
