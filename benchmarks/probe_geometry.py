@@ -17,12 +17,19 @@ no auto-masking, over the pixels some context sees), the share of the parallax e
 than a camera that only turns), and the predicted translation against the true one (cosine of
 the directions, median ratio of the lengths) for samples whose camera moved.
 
-    python benchmarks/probe_geometry.py RUN_DIR/checkpoints/last.pt [--out probe.json] [--device cuda]
+With ``--by-parallax`` it asks the same question per band of true parallax on the matching grid
+(:func:`true_pose_eval.grid_parallax`): the mean error of every warp over the pixels with true
+depth that every warp sees, the context-adjusted depth ``D̂_C`` warped as well, and how often
+the truth's error is below the teacher's and the decoded depth's. Where the objective prefers
+a wrong depth to the truth, no network trained on it alone can learn the truth there.
+
+    python benchmarks/probe_geometry.py RUN_DIR/checkpoints/last.pt [--by-parallax] [--set key=value ...] [--out probe.json] [--device cuda]
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 from pathlib import Path
 
@@ -31,8 +38,11 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 BENCH = Path(__file__).resolve().parent
-if str(BENCH.parent) not in sys.path:
-    sys.path.insert(0, str(BENCH.parent))
+for path in (BENCH.parent, BENCH):  # the package, and true_pose_eval beside this file
+    if str(path) not in sys.path:
+        sys.path.insert(0, str(path))
+
+from true_pose_eval import PARALLAX_BANDS, grid_parallax  # noqa: E402
 
 from depthformer.data.batch import FrameBatch, collate_frames  # noqa: E402
 from depthformer.evaluation.evaluate import evaluation_dataset  # noqa: E402
@@ -142,15 +152,80 @@ def geometry_fit(model, loader, device: torch.device) -> dict:
     }
 
 
+BAND_WARPS = ("truth", "teacher", "decoded", "context")
+
+
+def photometric_by_parallax(model, loader, device: torch.device) -> dict:
+    """The photometric error of each warp of :data:`BAND_WARPS` per band of true grid parallax.
+
+    Each warp is ``L_p`` (minimum over the batch's contexts — the evaluation split has ``t−1``
+    alone, the matching context whose parallax makes the bands — no auto-masking) of that depth with the
+    model's own poses, except ``truth`` (true depth and poses); ``context`` is ``D̂_C``. The
+    pixels counted have true depth and are seen by every warp.
+
+    Returns:
+        ``{"bands": [[lo, hi], ...], "pixels": [...], "error": {warp: [...]},
+        "truth_below": {"teacher": [...], "decoded": [...]}}``, the last the share of the band's
+        pixels where the truth's error is the smaller (the last band's ``hi`` is None: open).
+    """
+    edges = [*PARALLAX_BANDS, float("inf")]
+    n_bands = len(PARALLAX_BANDS)
+    errors = {name: torch.zeros(n_bands, dtype=torch.float64) for name in BAND_WARPS}
+    below = {name: torch.zeros(n_bands, dtype=torch.float64) for name in ("teacher", "decoded")}
+    counts = torch.zeros(n_bands, dtype=torch.float64)
+    model.eval()
+    with torch.no_grad():
+        for batch in loader:
+            if batch.depth_gt is None or batch.T_ctx_tgt_gt is None:
+                raise ValueError("probe_geometry: the test frames carry no true depth and poses (synthetic data only)")
+            batch = batch.to(device)
+            out = model(batch)
+            T_pred, gt = out.T_ctx_tgt.float(), batch.depth_gt
+            warps = {
+                "truth": (torch.where(gt > 0, gt, torch.full_like(gt, FAR_M)), batch.T_ctx_tgt_gt),
+                "teacher": (out.teacher_depths[0].float(), T_pred),
+                "decoded": (out.depths[0].float(), T_pred),
+                "context": (out.context_depth.float(), T_pred),
+            }
+            per_pixel, seen = {}, gt > 0
+            for name, (depth, T) in warps.items():
+                r = reprojection_losses(batch.target_photo, batch.contexts_photo, depth, batch.K, T, automask=False)
+                per_pixel[name], seen = r.loss, seen & r.mask
+            m = batch.context_index(model.matching_offset)
+            for i in range(gt.shape[0]):
+                parallax = grid_parallax(gt[i, 0].double().cpu(), batch.K[i].double().cpu(),
+                                         batch.T_ctx_tgt_gt[i, m].double().cpu())  # fmt: skip
+                band = torch.bucketize(parallax, torch.tensor(edges[1:-1], dtype=torch.float64), right=True)
+                keep = seen[i, 0].cpu()
+                band = band[keep]
+                counts += torch.bincount(band, minlength=n_bands).double()
+                err = {name: e[i, 0].cpu()[keep].double() for name, e in per_pixel.items()}
+                for name in BAND_WARPS:
+                    errors[name] += torch.bincount(band, weights=err[name], minlength=n_bands)
+                for name in below:
+                    below[name] += torch.bincount(band, weights=(err["truth"] < err[name]).double(), minlength=n_bands)
+    share = counts.clamp_min(1.0)
+    return {
+        "bands": [[lo, hi if hi < float("inf") else None] for lo, hi in itertools.pairwise(edges)],
+        "pixels": counts.long().tolist(),
+        "error": {name: [round(float(v), 5) for v in total / share] for name, total in errors.items()},
+        "truth_below": {name: [round(float(v), 4) for v in total / share] for name, total in below.items()},
+    }
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--out", type=Path, default=None, help="JSON record")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override of the checkpoint's, e.g. data.synthetic.val_seeds=[0] (training frames)")
+    parser.add_argument("--by-parallax", action="store_true",
+                        help="also the error of every warp per band of true grid parallax")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
-    loaded = load_model(args.checkpoint, device)
+    loaded = load_model(args.checkpoint, device, None, args.overrides)
     dataset = evaluation_dataset(loaded.config, "synthetic", None)
     loader = DataLoader(dataset, batch_size=args.batch_size, collate_fn=collate_frames)  # keeps depth_gt
     report = {"benchmark": "probe_geometry", "checkpoint": str(args.checkpoint), "step": loaded.step,
@@ -160,6 +235,13 @@ def main(argv: list[str] | None = None) -> dict:
           f"teacher {e['teacher']:.4f}, decoded {e['decoded']:.4f}; parallax explained teacher {x['teacher']:.2f}, "
           f"decoded {x['decoded']:.2f}; translation cos {report['translation_cosine_mean']}, "
           f"length ratio {report['translation_ratio_median']}")  # fmt: skip
+    if args.by_parallax:
+        bands = report["photometric_by_parallax"] = photometric_by_parallax(loaded.model, loader, device)
+        heads = "".join(f"{lo:>5g}-{'' if hi is None else f'{hi:g}':<4s}" for lo, hi in bands["bands"])
+        print(f"photometric error by grid parallax\n{'warp':16s}{heads}\n{'pixels':16s}"
+              + "".join(f"{n:>10d}" for n in bands["pixels"]))  # fmt: skip
+        for name, values in [*bands["error"].items(), *((f"truth < {k}", v) for k, v in bands["truth_below"].items())]:
+            print(f"{name:16s}" + "".join(f"{v:10.4f}" for v in values))
     if args.out is not None:
         write_json(args.out, report)
     return report

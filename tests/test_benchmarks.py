@@ -628,8 +628,9 @@ def test_probe_geometry_scores_the_truth_one_and_a_turning_camera_zero() -> None
             T = b.T_ctx_tgt_gt.clone()
             if not self.truth:
                 T[..., :3, 3] = T[..., :3, 3] * 1e-3  # same direction, a thousandth of the length
-            return SimpleNamespace(teacher_depths=[depth], depths=[depth], T_ctx_tgt=T)
+            return SimpleNamespace(teacher_depths=[depth], depths=[depth], context_depth=depth, T_ctx_tgt=T)
 
+    Fake.matching_offset = -1
     good = probe.geometry_fit(Fake(True), [batch], torch.device("cpu"))
     bad = probe.geometry_fit(Fake(False), [batch], torch.device("cpu"))
     assert good["parallax_explained"]["teacher"] == pytest.approx(1.0, abs=1e-3)
@@ -637,6 +638,21 @@ def test_probe_geometry_scores_the_truth_one_and_a_turning_camera_zero() -> None
     assert good["photometric_error"]["truth"] < good["photometric_error"]["rotation_only"]
     assert good["translation_cosine_mean"] == pytest.approx(1.0) and good["translation_ratio_median"] == pytest.approx(1.0)
     assert bad["translation_ratio_median"] == pytest.approx(1e-3, rel=1e-3)
+
+    # Per band of true parallax (the evaluation's one context, t-1; a second one that saw a
+    # paused camera would explain every pixel): the truth's own warp ties with itself, and beats
+    # a far depth with a camera that hardly moves wherever the true parallax is large.
+    cfg = load_config(BENCHMARKS.parent / "configs" / "tiny.yaml",
+                      ["data.synthetic.frames_per_sequence=5", "data.synthetic.num_boxes=2", "data.context_offsets=[-1]"])  # fmt: skip
+    batch = collate_frames([build_dataset(cfg.data, "train")[i] for i in (1, 2)])
+    good = probe.photometric_by_parallax(Fake(True), [batch], torch.device("cpu"))
+    assert len(good["pixels"]) == len(good["bands"]) == 5 and sum(good["pixels"]) > 0
+    assert good["error"]["teacher"] == good["error"]["truth"] == good["error"]["context"]
+    assert good["truth_below"]["teacher"] == [0.0] * 5  # never strictly below itself
+    bad = probe.photometric_by_parallax(Fake(False), [batch], torch.device("cpu"))
+    moving = [i for i, n in enumerate(bad["pixels"]) if n > 0 and bad["bands"][i][0] >= 1.0]
+    assert moving and all(bad["truth_below"]["decoded"][i] > 0.5 for i in moving)
+    assert all(bad["error"]["decoded"][i] > bad["error"]["truth"][i] for i in moving)
 
 
 def test_oracle_volume_is_one_hot_at_the_scaled_true_depth() -> None:
