@@ -161,6 +161,13 @@ class LossConfig:
     # times more or less project closer than this in the matching context are unreliable too:
     # the volume cannot resolve depth there (losses.teacher.unresolved_matching_mask).
     min_match_parallax: float = 0.0
+    # Weight of depth hints from the matcher's detached D̂_C for the decoded depths (ours; 0 =
+    # the paper): Watson et al. 2019's hint loss |ln D − ln D̂_C| where D̂_C warps with the lower
+    # photometric error and the two project hint_min_shift image pixels apart or more
+    # (losses.hints). Near points' single-frame depth can be grossly wrong where the photometric
+    # gradient cannot reach the truth but the matcher's search does (issue 7).
+    volume_hints: float = 0.0
+    hint_min_shift: float = 1.0
 
 
 @dataclass(frozen=True)

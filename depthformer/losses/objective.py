@@ -37,6 +37,12 @@ cost volume at the bins of the detached teacher depth
 (:func:`~depthformer.losses.supervised.volume_cross_entropy`) on the matchable h×w pixels. The
 photometric ``L_H`` reaches the volume only through the ``2s + 1`` bins around its arg-max; the
 cross-entropy reaches every bin, as it did for the depth-supervised matcher (issue 7).
+
+Optional, ours (``volume_hints > 0``; not the paper's): depth hints (Watson et al. 2019) from
+the matcher's detached ``D̂_C`` for the decoded depths, ``λ_hint Σ_i 2^{−i} mean(|ln D_i − ln
+D̂_C| · m_i)``, ``m_i`` the pixels where ``D̂_C`` warps with a lower photometric error than
+``D_i`` and the two project ``hint_min_shift`` pixels apart or more in the matching context, in
+the matchable cells (:mod:`depthformer.losses.hints`).
 """
 
 from __future__ import annotations
@@ -49,6 +55,7 @@ import torch.nn.functional as F
 
 from depthformer.data.batch import FrameBatch
 from depthformer.geometry.camera import resize_intrinsics, scale_intrinsics
+from depthformer.losses.hints import hint_error_map, hint_loss, hint_mask
 from depthformer.losses.photometric import identity_reprojection_error, reprojection_losses, upsample_depth
 from depthformer.losses.smoothness import edge_aware_smoothness
 from depthformer.losses.supervised import log_depth_on_grid, volume_cross_entropy
@@ -99,6 +106,10 @@ class LossWeights:
             depth and ``teacher_ratio`` times more or less project closer than this in the
             matching context are unreliable too
             (:func:`~depthformer.losses.teacher.unresolved_matching_mask`).
+        volume_hints: ``λ_hint`` of the depth hints from ``D̂_C`` (module docstring; 0: off,
+            the paper).
+        hint_min_shift: image pixels by which ``D̂_C`` and a decoded depth must project apart
+            in the matching context for the photometric comparison to pick one.
     """
 
     ssim_alpha: float = 0.85
@@ -116,6 +127,8 @@ class LossWeights:
     consistency_mean: str = "image"
     automask_multi: bool = True
     min_match_parallax: float = 0.0
+    volume_hints: float = 0.0
+    hint_min_shift: float = 1.0
 
     def __post_init__(self) -> None:
         if self.photometric_resolution not in PHOTOMETRIC_RESOLUTIONS:
@@ -124,6 +137,10 @@ class LossWeights:
             )
         if not 0.0 <= self.ssim_alpha <= 1.0:
             raise ValueError(f"ssim_alpha: expected a value in [0, 1], got {self.ssim_alpha}")
+        if self.volume_hints < 0.0 or self.hint_min_shift < 0.0:
+            raise ValueError(
+                f"volume_hints, hint_min_shift: expected values >= 0, got {self.volume_hints}, {self.hint_min_shift}"
+            )
         if self.volume_teacher < 0.0:
             raise ValueError(f"volume_teacher: expected a weight >= 0, got {self.volume_teacher}")
         if self.consistency_mean not in CONSISTENCY_MEANS:
@@ -159,6 +176,8 @@ class LossTerms:
         confident_fraction: fraction of h×w pixels with confidence ≥ ``λ_min``.
         volume_teacher: the volume's cross-entropy at the teacher's bins (nats, unweighted; 0
             when its weight is 0).
+        volume_hints: ``Σ_i 2^{−i}`` of the hint terms (unweighted by ``λ_hint``; 0 when off).
+        hint_fraction: fraction of pixels the finest decoded depth is hinted at (0 when off).
     """
 
     total: torch.Tensor
@@ -173,6 +192,8 @@ class LossTerms:
     unreliable_fraction: torch.Tensor
     confident_fraction: torch.Tensor
     volume_teacher: torch.Tensor
+    volume_hints: torch.Tensor
+    hint_fraction: torch.Tensor
 
     def as_floats(self) -> dict[str, float]:
         """Every term as a Python float, keyed ``"total"``, ``"multi_scale/0"`` (finest), …"""
@@ -188,6 +209,8 @@ class LossTerms:
             "unreliable_fraction": self.unreliable_fraction,
             "confident_fraction": self.confident_fraction,
             "volume_teacher": self.volume_teacher,
+            "volume_hints": self.volume_hints,
+            "hint_fraction": self.hint_fraction,
         }
         values.update({f"multi_scale/{i}": term for i, term in enumerate(self.multi_scale)})
         return {name: float(value.detach()) for name, value in values.items()}
@@ -381,7 +404,34 @@ def compute_objective(
     if weights.volume_teacher > 0:
         volume = _volume_teacher_term(output, batch)
         terms = replace(terms, total=terms.total + weights.volume_teacher * volume, volume_teacher=volume)
+    if weights.volume_hints > 0:
+        hints, fraction = _hint_terms(output, batch, weights, matchable)
+        terms = replace(terms, total=terms.total + weights.volume_hints * hints, volume_hints=hints,
+                        hint_fraction=fraction)  # fmt: skip
     return terms
+
+
+def _hint_terms(
+    output: DepthFormerOutput, batch: FrameBatch, weights: LossWeights, matchable: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``Σ_i 2^{−i}`` hint loss of the decoded scales towards the detached ``D̂_C`` at H×W, and
+    the fraction of pixels the finest scale is hinted at (:mod:`depthformer.losses.hints`)."""
+    size = tuple(batch.target_photo.shape[-2:])
+    hint = upsample_depth(output.context_depth.detach(), size)
+    args = (batch.target_photo, batch.contexts_photo)
+    error = hint_error_map(*args, hint, batch.K, output.T_ctx_tgt, weights.ssim_alpha)
+    match_index = batch.context_index(output.matching_offset)
+    total = torch.zeros((), dtype=hint.dtype, device=hint.device)
+    fraction = torch.zeros_like(total)
+    for i, (w, depth) in enumerate(zip(scale_weights(len(output.depths)), output.depths)):
+        mask = matchable & hint_mask(
+            *args, depth, hint, batch.K, output.T_ctx_tgt, match_index, weights.hint_min_shift,
+            weights.ssim_alpha, hint_error=error,
+        )  # fmt: skip
+        total = total + w * hint_loss(depth, hint, mask)
+        if i == 0:
+            fraction = mask.float().mean()
+    return total, fraction
 
 
 def _volume_teacher_term(output: DepthFormerOutput, batch: FrameBatch) -> torch.Tensor:
@@ -439,4 +489,6 @@ def _combine(
         unreliable_fraction=unreliable_fraction,
         confident_fraction=confident_fraction,
         volume_teacher=torch.zeros_like(total),
+        volume_hints=torch.zeros_like(total),
+        hint_fraction=torch.zeros_like(total),
     )

@@ -262,3 +262,26 @@ def test_volume_teacher_term_pulls_the_volume_towards_the_teachers_bins(batch: F
     assert compute_objective(output, augmented, LossWeights(volume_teacher=1.0)).volume_teacher.item() == 0.0
     with pytest.raises(ValueError, match="volume_teacher"):
         LossWeights(volume_teacher=-1.0)
+
+
+def test_objective_adds_the_weighted_hints_on_matchable_pixels_only(batch: FrameBatch) -> None:
+    output = _output(batch)
+    def seeded() -> torch.Generator:  # the same auto-masking noise in both
+        return torch.Generator().manual_seed(0)
+
+    off = compute_objective(output, batch, LossWeights(), seeded())
+    assert off.volume_hints.item() == 0.0 and off.hint_fraction.item() == 0.0
+    on = compute_objective(output, batch, LossWeights(volume_hints=0.5, hint_min_shift=0.5), seeded())
+    assert torch.allclose(on.total, off.total + 0.5 * on.volume_hints)
+    assert on.volume_hints.item() > 0 and 0.0 < on.hint_fraction.item() < 1.0
+    assert set(on.as_floats()) >= {"volume_hints", "hint_fraction"}
+    # Only the decoded depths learn from it: D̂_C, the hint, is detached.
+    (grad_decoded, grad_context) = torch.autograd.grad(
+        on.volume_hints, [output.depths[0], output.context_depth], allow_unused=True
+    )
+    assert grad_decoded.abs().sum() > 0 and grad_context is None
+    # A matching-augmented sample's volume says nothing: no hints there.
+    augmented = replace(batch, matching_augmented=torch.ones(B, dtype=torch.bool))
+    assert compute_objective(output, augmented, LossWeights(volume_hints=1.0)).hint_fraction.item() == 0.0
+    with pytest.raises(ValueError, match="volume_hints"):
+        LossWeights(volume_hints=-1.0)

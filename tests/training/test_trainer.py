@@ -229,3 +229,25 @@ def test_dataset_pose_source_trains_without_the_pose_network(tmp_path):
     assert pose and all(torch.equal(trained[k], initial[k]) for k in pose)
     teacher = [k for k in trained if k.startswith("teacher.") and k.endswith(".weight")]
     assert any(not torch.equal(trained[k], initial[k]) for k in teacher)
+
+
+def test_every_loss_option_reaches_the_objective_weights() -> None:
+    """Each ``loss.*`` option the objective shares by name is passed through, not left at its
+    default (a new option that the trainer forgot to map would be silently ignored)."""
+    from dataclasses import fields
+
+    from depthformer.losses.objective import LossWeights
+    from depthformer.training.trainer import loss_weights
+
+    shared = {f.name for f in fields(LossWeights)} & {f.name for f in fields(load_config(None).loss)}
+    overrides = {
+        "automask": "false", "use_teacher_mask": "false", "teacher_mask_confident_only": "true",
+        "automask_multi": "false", "photometric_resolution": "native", "consistency_mean": "mask",
+    }  # fmt: skip
+    numbers = {name: "3" for name in shared if name not in overrides}
+    numbers["ssim_alpha"] = "0.5"
+    cfg = load_config(None, [f"loss.{k}={v}" for k, v in {**overrides, **numbers}.items()])
+    weights, default = loss_weights(cfg), LossWeights()
+    assert {"volume_hints", "hint_min_shift", "min_match_parallax"} <= shared
+    for name in sorted(shared):
+        assert getattr(weights, name) != getattr(default, name), name
