@@ -122,11 +122,15 @@ def by_parallax(model, loader, protocol, device: torch.device) -> dict:
     """Mean AbsRel of every output per band of true grid parallax (module docstring).
 
     Returns:
-        ``{"bands": [[lo, hi], ...], "pixels": [...], "abs_rel": {output: [...]}}`` (grid px;
-        the last band's ``hi`` is None: open).
+        ``{"bands": [[lo, hi], ...], "pixels": [...], "abs_rel": {output: [...]}, "a1": ...,
+        "over_2x": ...}`` (grid px; the last band's ``hi`` is None: open): per band the mean
+        AbsRel, the share within δ < 1.25 and the share off by more than ×2, after the
+        protocol's median scaling (per image, over all its pixels).
     """
     edges = [*PARALLAX_BANDS, float("inf")]
-    sums: dict[str, np.ndarray] = {}
+    sums: dict[str, np.ndarray] = {}  # AbsRel
+    within: dict[str, np.ndarray] = {}  # δ < 1.25
+    gross: dict[str, np.ndarray] = {}  # off by more than a factor of 2
     counts = np.zeros(len(PARALLAX_BANDS))
     model.eval()
     for batch, maps in loader:
@@ -145,13 +149,20 @@ def by_parallax(model, loader, protocol, device: torch.device) -> dict:
                 pred = pred[0, 0].numpy()[mask]
                 if protocol.median_scaling:
                     pred = pred * np.median(g) / np.median(pred)
-                err = np.abs(np.clip(pred, protocol.min_depth, protocol.max_depth) - g) / g
-                sums.setdefault(name, np.zeros(len(PARALLAX_BANDS)))
-                sums[name] += np.bincount(band, weights=err, minlength=len(PARALLAX_BANDS))
+                pred = np.clip(pred, protocol.min_depth, protocol.max_depth)
+                ratio = np.maximum(pred / g, g / pred)
+                for totals, values in ((sums, np.abs(pred - g) / g), (within, ratio < 1.25), (gross, ratio > 2.0)):
+                    totals.setdefault(name, np.zeros(len(PARALLAX_BANDS)))
+                    totals[name] += np.bincount(band, weights=values.astype(np.float64), minlength=len(PARALLAX_BANDS))
+    def per_band(totals: dict[str, np.ndarray]) -> dict[str, list[float]]:
+        return {name: (total / np.maximum(counts, 1)).tolist() for name, total in totals.items()}
+
     return {
         "bands": [[lo, hi if hi < float("inf") else None] for lo, hi in itertools.pairwise(edges)],
         "pixels": counts.astype(int).tolist(),
-        "abs_rel": {name: (total / np.maximum(counts, 1)).tolist() for name, total in sums.items()},
+        "abs_rel": per_band(sums),
+        "a1": per_band(within),
+        "over_2x": per_band(gross),
     }
 
 

@@ -801,6 +801,9 @@ def test_true_pose_eval_swaps_in_the_true_pose_at_the_runs_scale(tmp_path: Path,
     bands = report["true_pose_by_parallax"]
     assert len(bands["pixels"]) == len(bands["bands"]) == len(bands["abs_rel"]["teacher"]) and sum(bands["pixels"]) > 0
     assert bands["bands"][-1][1] is None  # open last band (JSON has no infinity)
+    for share in (bands["a1"]["teacher"], bands["over_2x"]["teacher"]):
+        assert all(0.0 <= v <= 1.0 for v in share)
+    assert all(a + o <= 1.0 + 1e-9 for a, o in zip(bands["a1"]["decoded_s0"], bands["over_2x"]["decoded_s0"]))
     assert report["own_pose"]["teacher"] == report["true_pose"]["teacher"]  # the teacher sees no pose
     assert report["own_pose"]["teacher"]["median_scale"] > 0  # the protocol's truth / prediction factor
     assert "true pose" in capsys.readouterr().out
