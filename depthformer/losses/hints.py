@@ -8,8 +8,8 @@ with the hint is below the prediction's. Here the hint is the matcher's context-
 
 Why (issue 7, ``benchmarks/results/photometric_by_parallax_tiny_cpu.json``): where pixels move
 far between frames (near points), the single-frame cues of the teacher and of the decoded
-depth fail grossly at a few per cent of the pixels (depth 2–4× the truth), while the matcher,
-which searches the whole epipolar line, does not. The photometric loss prefers the truth there,
+depth are off by more than 2× at about 4 % of the pixels, while the matcher (taught on the truth),
+which searches the whole epipolar line, is at 0.5 %. The photometric loss prefers the truth there,
 but from a depth that far off its warp lands many pixels away, outside the reach of a 3×3 SSIM
 and bilinear gradient, so it cannot pull the decoded depth over; the decoded network never learns
 to read the volume where the volume is right. A hint gives that gradient, and only where the
