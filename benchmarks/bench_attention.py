@@ -86,7 +86,8 @@ GRAPH_POOL_NOTE = (
 )
 SWEEP_FWD = [(16, 4), (32, 4), (64, 4), (32, 8), (64, 8), (128, 8)]  # (block_d, num_warps)
 SWEEP_BWD = [(16, 4), (32, 4), (16, 8), (32, 8)]
-SWEEP_GROUPS = ("pixels", "backward", "tiles", "taps")  # --launch-sweep groups
+SWEEP_GROUPS = ("pixels", "backward", "tiles", "taps", "registers")  # --launch-sweep groups
+SWEEP_MAXNREG = (168, 128)  # register caps of the "registers" group: 3 and 4 programs of 4 warps per SM
 SWEEP_PIXELS = (2, 4)  # consecutive target pixels per program (L1 reuse of neighbouring epipolar lines)
 
 
@@ -529,6 +530,10 @@ def kernels(device, reps: int, warmup: int, launch_sweep: Sequence[str] = (), on
             bwd_default = launch.launch_config("bwd", D, C, H, dtype).prefetch_taps
             configs += [({"prefetch_taps_fwd": int(not fwd_default)}, {}), ({}, {"prefetch_taps_bwd": int(not bwd_default)})]
             configs += [({"block_d_fwd": 32, "prefetch_taps_fwd": int(not fwd_default)}, {})]
+        if "registers" in launch_sweep:  # a register cap for more programs per SM, then the defaults again
+            configs += [({"maxnreg_fwd": cap}, {}) for cap in SWEEP_MAXNREG]
+            configs += [({}, {"maxnreg_bwd": cap}) for cap in SWEEP_MAXNREG]
+            configs += [({}, {})]  # the first rows of a process run slow on an H100: the defaults last too
         rows = []
         for fwd_cfg, bwd_cfg in configs:
             launch.OVERRIDES.clear()

@@ -208,7 +208,7 @@ def inspect_variant(
     """Compile one variant with its launch config ``cfg`` and return its static resource facts."""
     compiled = triton.compile(
         _source(variant, cfg, shape), target=GPUTarget("cuda", arch, 32),
-        options={"num_warps": cfg.num_warps, "num_stages": cfg.num_stages},
+        options=launch.launch_options(cfg),
     )  # fmt: skip
     facts = cubin_facts(compiled.asm["cubin"], workdir)
     shared = int(compiled.metadata.shared)
@@ -237,6 +237,9 @@ def variants(sweep: bool) -> list[Variant]:
         out += [Variant("bwd", dt, (("fuse_dots", 1),)), Variant("bwd", dt, (("merge_taps", 1),))]
         out += [Variant("fwd", dt, (("prefetch_taps_fwd", 1),)), Variant("bwd", dt, (("prefetch_taps_bwd", 1),))]
         out += [Variant("fwd", dt, (("block_d_fwd", 32), ("prefetch_taps_fwd", 1)))]
+        for cap in (168, 128):  # 3 and 4 programs of 4 warps per SM
+            out += [Variant("fwd", dt, (("maxnreg_fwd", cap),)), Variant("bwd", dt, (("maxnreg_bwd", cap),))]
+            out += [Variant("bwd_dattn", dt, (("maxnreg_bwd", cap),))]
     return out
 
 

@@ -71,6 +71,9 @@ class LaunchConfig:
             program per pixel; more: a pixel's gathers may hit the L1 lines of its neighbour's).
         prefetch_taps: read the tap table's rows of the next bin tile before this tile's
             gathers (hides that load's latency, costs registers).
+        maxnreg: cap on the registers per thread the compiler may use (``None``: its own
+            choice, up to 255). A lower cap lets an SM hold more programs (at most 168: 3 of
+            4 warps, 128: 4) at the price of spills to local memory.
     """
 
     block_d: int
@@ -84,6 +87,7 @@ class LaunchConfig:
     fuse_dots: bool
     pixels: int
     prefetch_taps: bool = False
+    maxnreg: int | None = None
 
 
 # Benchmarks may set entries to sweep launch configurations; empty by default. Keys:
@@ -91,11 +95,13 @@ class LaunchConfig:
 # "precision" (a string, overriding the storage-dtype choice), "merge_taps", "fuse_dots" (0 or 1),
 # "pixels_fwd", "pixels_bwd" (target pixels per program), "prefetch_taps_fwd", "prefetch_taps_bwd"
 # (0 or 1), "deterministic" (0 or 1: the backward's fixed-point context gradient, else as
-# torch.are_deterministic_algorithms_enabled()).
+# torch.are_deterministic_algorithms_enabled()), "maxnreg_fwd", "maxnreg_bwd" (register cap per
+# thread, e.g. 168 or 128; 0: none).
 OVERRIDES: dict[str, int | str] = {}
 OVERRIDE_KEYS = (
     "block_d_fwd", "block_d_bwd", "num_warps_fwd", "num_warps_bwd", "num_stages", "precision", "merge_taps",
     "fuse_dots", "pixels_fwd", "pixels_bwd", "prefetch_taps_fwd", "prefetch_taps_bwd", "deterministic",
+    "maxnreg_fwd", "maxnreg_bwd",
 )  # fmt: skip
 PIXELS_DEFAULT = 1  # not yet timed otherwise
 
@@ -153,9 +159,21 @@ def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = to
     if pixels < 1:
         raise ValueError(f"pixels_{key} must be >= 1, got {pixels}")
     prefetch = bool(OVERRIDES.get(f"prefetch_taps_{key}", (kernel, storage) in PREFETCH_TAPS_DEFAULT))
+    maxnreg = int(OVERRIDES.get(f"maxnreg_{key}") or 0) or None
+    if maxnreg is not None and not 24 <= maxnreg <= 255:
+        raise ValueError(f"maxnreg_{key} must be in [24, 255], got {maxnreg}")
     return LaunchConfig(
-        block_d, block_c, block_h, num_dblk, num_warps, num_stages, precision, merge_taps, fuse_dots, pixels, prefetch
-    )
+        block_d, block_c, block_h, num_dblk, num_warps, num_stages, precision, merge_taps, fuse_dots, pixels, prefetch,
+        maxnreg,
+    )  # fmt: skip
+
+
+def launch_options(cfg: LaunchConfig) -> dict[str, int]:
+    """The compiler options of a launch with ``cfg``: warps, stages and the register cap if set."""
+    options = {"num_warps": cfg.num_warps, "num_stages": cfg.num_stages}
+    if cfg.maxnreg is not None:
+        options["maxnreg"] = cfg.maxnreg
+    return options
 
 
 def _bounds(ops: SourceOperands, h: int, w: int) -> tuple[float, float, float, float]:
@@ -277,8 +295,7 @@ def attention_forward(
         B * P, P, D, C, dims["h"], dims["w"], eps,
         SOURCE=dims["source"], HEADS=H, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
         NUM_DBLK=cfg.num_dblk, PRECISION=cfg.precision, PIXELS=cfg.pixels, PREFETCH=cfg.prefetch_taps,
-        num_warps=cfg.num_warps,
-        num_stages=cfg.num_stages,
+        **launch_options(cfg),
     )  # fmt: skip
     return s, attn, logits, lse
 
@@ -358,7 +375,7 @@ def attention_backward(
             SOURCE=dims["source"], HEADS=H, HAS_DATTN=dattn is not None, HAS_DLOGITS=dlogits is not None,
             NEED_DX=need_dx, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
             PRECISION=cfg.precision, MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots, PIXELS=cfg.pixels,
-            SCATTER=scatter, PREFETCH=cfg.prefetch_taps, num_warps=cfg.num_warps, num_stages=cfg.num_stages,
+            SCATTER=scatter, PREFETCH=cfg.prefetch_taps, **launch_options(cfg),
         )  # fmt: skip
 
     if not fixed:

@@ -911,3 +911,39 @@ def test_ncu_attention_profile_runs_the_child_under_ncu(tmp_path: Path) -> None:
     assert record["summary"]["duration_us"] == 2000.5 and record["summary"]["stalls_per_issue"] == {"wait": 0.8}
     failed = ncu.profile(ncu.Variant.parse("fwd:fp32"), str(fake), timeout=30)
     assert "error" in failed and "bad command" in " ".join(failed["output_tail"])
+
+
+def _register_record(fwd: dict[int, float], bwd: dict[int, tuple[float, float]]) -> dict:
+    """A ``--launch-sweep registers`` record of one dtype: defaults first and last, caps between."""
+    def row(overrides, f=None, b=None):
+        out = {"overrides": overrides}
+        if f is not None:
+            out["forward"] = {"median_ms": f}
+        if b is not None:
+            out["backward"], out["backward_with_dattn"] = {"median_ms": b[0]}, {"median_ms": b[1]}
+        return out
+
+    runs = [row({}, 0.62, (1.60, 1.90))]
+    runs += [row({"maxnreg_fwd": cap}, f=ms) for cap, ms in fwd.items()]
+    runs += [row({"maxnreg_bwd": cap}, b=ms) for cap, ms in bwd.items()]
+    runs += [row({}, 0.60, (1.62, 1.92))]
+    return {"kernels": {"bf16": {"runs": runs}}}
+
+
+def test_summarise_registers_picks_only_caps_that_beat_both_default_rows(tmp_path: Path, capsys) -> None:
+    summarise = load_script("summarise_registers")
+    # forward: 168 beats the better default (0.60) by 10 %; backward: 128 wins on 5 plain + 1 dattn
+    record = _register_record({168: 0.54, 128: 0.70}, {168: (1.59, 1.89), 128: (1.40, 1.80)})
+    picked, why = summarise.pick(record, "bf16", 0.03)
+    assert picked == ["maxnreg_fwd=168", "maxnreg_bwd=128"] and len(why) == 2
+    # within the margin of the faster default row: not picked
+    record = _register_record({168: 0.59}, {168: (1.58, 1.88)})
+    assert summarise.pick(record, "bf16", 0.03)[0] == []
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(_register_record({168: 0.5}, {})))
+    assert summarise.main([str(path), "--pick", "bf16"]) == 0
+    out, err = capsys.readouterr()
+    assert out.strip() == "maxnreg_fwd=168" and "no cap was timed" in err
+    assert summarise.main([str(path)]) == 0 and 'bf16 {"maxnreg_fwd": 168} forward=0.500' in capsys.readouterr().out
+    assert summarise.main([str(path), "--pick", "fp32"]) == 1
+    assert summarise.main([str(tmp_path / "missing.json")]) == 1

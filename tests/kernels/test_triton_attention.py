@@ -285,6 +285,21 @@ def test_parse_override_checks_key_and_value():
             launch.parse_override(bad)
 
 
+def test_register_cap_matches_reference_and_reaches_the_launch(monkeypatch):
+    """A register cap (``maxnreg_fwd`` / ``maxnreg_bwd``) changes only the compiled code: the
+    layer still matches the reference, and the launches receive the cap as a compiler option."""
+    monkeypatch.setitem(launch.OVERRIDES, "maxnreg_fwd", 168)
+    monkeypatch.setitem(launch.OVERRIDES, "maxnreg_bwd", 128)
+    assert launch.launch_options(launch.launch_config("fwd", 128, 128, 8))["maxnreg"] == 168
+    assert launch.launch_options(launch.launch_config("bwd_dattn", 128, 128, 8))["maxnreg"] == 128
+    _layer_matches_reference("source", 15, (2, 16, 2, 19, 3, 5), "maxnreg, fp32")
+    monkeypatch.setitem(launch.OVERRIDES, "maxnreg_fwd", 0)  # 0: no cap
+    assert "maxnreg" not in launch.launch_options(launch.launch_config("fwd", 128, 128, 8))
+    monkeypatch.setitem(launch.OVERRIDES, "maxnreg_fwd", 300)
+    with pytest.raises(ValueError, match="maxnreg_fwd"):
+        launch.launch_config("fwd", 128, 128, 8)
+
+
 def test_pixels_per_program_default_and_bad_value(monkeypatch):
     assert launch.launch_config("fwd", 128, 128, 8).pixels == launch.PIXELS_DEFAULT == 1
     monkeypatch.setitem(launch.OVERRIDES, "pixels_bwd", 2)
