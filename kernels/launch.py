@@ -73,7 +73,7 @@ class LaunchConfig:
             gathers (hides that load's latency, costs registers).
         maxnreg: cap on the registers per thread the compiler may use (``None``: its own
             choice, up to 255). A lower cap lets an SM hold more programs (at most 168: 3 of
-            4 warps, 128: 4) at the price of spills to local memory.
+            4 warps, 128: 4) at the price of spills to local memory; :data:`MAXNREG_DEFAULT`.
     """
 
     block_d: int
@@ -96,7 +96,7 @@ class LaunchConfig:
 # "pixels_fwd", "pixels_bwd" (target pixels per program), "prefetch_taps_fwd", "prefetch_taps_bwd"
 # (0 or 1), "deterministic" (0 or 1: the backward's fixed-point context gradient, else as
 # torch.are_deterministic_algorithms_enabled()), "maxnreg_fwd", "maxnreg_bwd" (register cap per
-# thread, e.g. 168 or 128; 0: none).
+# thread, e.g. 168 or 128; 0: none, also where MAXNREG_DEFAULT has one).
 OVERRIDES: dict[str, int | str] = {}
 OVERRIDE_KEYS = (
     "block_d_fwd", "block_d_bwd", "num_warps_fwd", "num_warps_bwd", "num_stages", "precision", "merge_taps",
@@ -104,6 +104,17 @@ OVERRIDE_KEYS = (
     "maxnreg_fwd", "maxnreg_bwd",
 )  # fmt: skip
 PIXELS_DEFAULT = 1  # not yet timed otherwise
+# Register caps per (kernel, storage): 168 registers a thread let an SM hold 3 programs of 4 warps
+# instead of 2. Timed on an H100 (commit 339d794, ``kernel_registers_nvidia_h100.json``, one layer's
+# ops, ms, defaults timed first and last): bf16 forward 0.517 against 0.534 / 0.542, backward 1.477
+# against 1.635 / 1.642, with ``dattn`` 1.824 against 1.932 / 1.946 (offline, the bf16 forward
+# needs no spill at 168, the backward 64 bytes a thread: ``kernel_resources_sm90_triton36_maxnreg.json``);
+# 128 was no better (0.538, 1.563, 2.054). In fp32, which spills already, every cap was slower
+# (forward 1.595 at 168 against 1.289), so fp32 has none.
+MAXNREG_DEFAULT: dict[tuple[str, torch.dtype], int] = {
+    ("fwd", torch.bfloat16): 168, ("bwd", torch.bfloat16): 168, ("bwd_dattn", torch.bfloat16): 168,
+}  # fmt: skip
+MAXNREG_MAX_CHANNELS = 128  # the caps hold up to the timed (padded) C; wider tiles use 8 warps, untimed
 
 
 def parse_override(item: str) -> tuple[str, int | str]:
@@ -159,7 +170,8 @@ def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = to
     if pixels < 1:
         raise ValueError(f"pixels_{key} must be >= 1, got {pixels}")
     prefetch = bool(OVERRIDES.get(f"prefetch_taps_{key}", (kernel, storage) in PREFETCH_TAPS_DEFAULT))
-    maxnreg = int(OVERRIDES.get(f"maxnreg_{key}") or 0) or None
+    cap_default = MAXNREG_DEFAULT.get((kernel, storage), 0) if block_c <= MAXNREG_MAX_CHANNELS else 0
+    maxnreg = int(OVERRIDES.get(f"maxnreg_{key}", cap_default)) or None
     if maxnreg is not None and not 24 <= maxnreg <= 255:
         raise ValueError(f"maxnreg_{key} must be in [24, 255], got {maxnreg}")
     return LaunchConfig(

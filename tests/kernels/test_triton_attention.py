@@ -293,11 +293,20 @@ def test_register_cap_matches_reference_and_reaches_the_launch(monkeypatch):
     assert launch.launch_options(launch.launch_config("fwd", 128, 128, 8))["maxnreg"] == 168
     assert launch.launch_options(launch.launch_config("bwd_dattn", 128, 128, 8))["maxnreg"] == 128
     _layer_matches_reference("source", 15, (2, 16, 2, 19, 3, 5), "maxnreg, fp32")
-    monkeypatch.setitem(launch.OVERRIDES, "maxnreg_fwd", 0)  # 0: no cap
-    assert "maxnreg" not in launch.launch_options(launch.launch_config("fwd", 128, 128, 8))
+    monkeypatch.setitem(launch.OVERRIDES, "maxnreg_fwd", 0)  # 0: no cap, not even the default
+    assert "maxnreg" not in launch.launch_options(launch.launch_config("fwd", 128, 128, 8, torch.bfloat16))
     monkeypatch.setitem(launch.OVERRIDES, "maxnreg_fwd", 300)
     with pytest.raises(ValueError, match="maxnreg_fwd"):
         launch.launch_config("fwd", 128, 128, 8)
+
+
+def test_register_cap_default_only_where_timed():
+    """168 registers for the bf16 kernels at the timed channel widths; none in fp32 or beyond."""
+    for kernel in ("fwd", "bwd", "bwd_dattn"):
+        assert launch.launch_config(kernel, 128, 128, 8, torch.bfloat16).maxnreg == 168
+        assert launch.launch_config(kernel, 64, 64, 8, torch.bfloat16).maxnreg == 168
+        assert launch.launch_config(kernel, 128, 128, 8, torch.float32).maxnreg is None
+        assert launch.launch_config(kernel, 128, 256, 8, torch.bfloat16).maxnreg is None
 
 
 def test_pixels_per_program_default_and_bad_value(monkeypatch):
