@@ -86,8 +86,18 @@ GRAPH_POOL_NOTE = (
 )
 SWEEP_FWD = [(16, 4), (32, 4), (64, 4), (32, 8), (64, 8), (128, 8)]  # (block_d, num_warps)
 SWEEP_BWD = [(16, 4), (32, 4), (16, 8), (32, 8)]
-SWEEP_GROUPS = ("pixels", "backward", "tiles", "taps", "registers")  # --launch-sweep groups
+SWEEP_GROUPS = ("pixels", "backward", "tiles", "taps", "registers", "occupancy")  # --launch-sweep groups
 SWEEP_MAXNREG = (168, 128)  # register caps of the "registers" group: 3 and 4 programs of 4 warps per SM
+# bf16 only: 16 resident warps per SM by a 128-register cap with 32-bin tiles or 8 warps (offline for
+# sm_90a with Triton 3.6 these spill 8-96 bytes a thread, the 8-warp backward with dattn 264), and the
+# backward's fused products under the default cap (24 bytes).
+SWEEP_OCCUPANCY = (
+    ({"block_d_fwd": 32, "maxnreg_fwd": 128}, {}),
+    ({"block_d_fwd": 32, "num_warps_fwd": 8, "maxnreg_fwd": 128}, {}),
+    ({"num_warps_fwd": 8, "maxnreg_fwd": 128}, {}),
+    ({}, {"num_warps_bwd": 8, "maxnreg_bwd": 128}),
+    ({}, {"fuse_dots": 1}),
+)
 SWEEP_PIXELS = (2, 4)  # consecutive target pixels per program (L1 reuse of neighbouring epipolar lines)
 
 
@@ -534,6 +544,8 @@ def kernels(device, reps: int, warmup: int, launch_sweep: Sequence[str] = (), on
             configs += [({"maxnreg_fwd": cap}, {}) for cap in SWEEP_MAXNREG]
             configs += [({}, {"maxnreg_bwd": cap}) for cap in SWEEP_MAXNREG]
             configs += [({}, {})]  # the first rows of a process run slow on an H100: the defaults last too
+        if "occupancy" in launch_sweep and dname == "bf16":
+            configs += [*SWEEP_OCCUPANCY, ({}, {})]
         rows = []
         for fwd_cfg, bwd_cfg in configs:
             launch.OVERRIDES.clear()

@@ -930,8 +930,8 @@ def _register_record(fwd: dict[int, float], bwd: dict[int, tuple[float, float]])
     return {"kernels": {"bf16": {"runs": runs}}}
 
 
-def test_summarise_registers_picks_only_caps_that_beat_both_default_rows(tmp_path: Path, capsys) -> None:
-    summarise = load_script("summarise_registers")
+def test_summarise_sweep_picks_only_overrides_that_beat_both_default_rows(tmp_path: Path, capsys) -> None:
+    summarise = load_script("summarise_sweep")
     # forward: 168 beats the better default (0.60) by 10 %; backward: 128 wins on 5 plain + 1 dattn
     record = _register_record({168: 0.54, 128: 0.70}, {168: (1.59, 1.89), 128: (1.40, 1.80)})
     picked, why = summarise.pick(record, "bf16", 0.03)
@@ -943,7 +943,15 @@ def test_summarise_registers_picks_only_caps_that_beat_both_default_rows(tmp_pat
     path.write_text(json.dumps(_register_record({168: 0.5}, {})))
     assert summarise.main([str(path), "--pick", "bf16"]) == 0
     out, err = capsys.readouterr()
-    assert out.strip() == "maxnreg_fwd=168" and "no cap was timed" in err
+    assert out.strip() == "maxnreg_fwd=168" and "no configuration was timed" in err
     assert summarise.main([str(path)]) == 0 and 'bf16 {"maxnreg_fwd": 168} forward=0.500' in capsys.readouterr().out
     assert summarise.main([str(path), "--pick", "fp32"]) == 1
     assert summarise.main([str(tmp_path / "missing.json")]) == 1
+    # several keys of one kernel win together; a row that mixes both kernels is never picked
+    record = _register_record({}, {})
+    runs = record["kernels"]["bf16"]["runs"]
+    runs.insert(1, {"overrides": {"num_warps_bwd": 8, "maxnreg_bwd": 128},
+                    "backward": {"median_ms": 1.3}, "backward_with_dattn": {"median_ms": 1.7}})
+    runs.insert(1, {"overrides": {"fuse_dots": 1}, "backward": {"median_ms": 1.5}, "backward_with_dattn": {"median_ms": 1.8}})
+    runs.insert(1, {"overrides": {"block_d_fwd": 32, "maxnreg_bwd": 128}, "forward": {"median_ms": 0.1}})
+    assert summarise.pick(record, "bf16", 0.03)[0] == ["num_warps_bwd=8", "maxnreg_bwd=128"]

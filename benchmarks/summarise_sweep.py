@@ -1,14 +1,15 @@
-"""Read a ``bench_attention.py --launch-sweep registers`` record: the time of each register cap.
+"""Read a ``bench_attention.py --launch-sweep`` record: the time of each launch configuration.
 
 Prints one line per timed configuration and dtype (medians per layer, ms). With ``--pick DTYPE``
-prints instead, on stdout, the caps that beat that dtype's defaults by more than ``--margin``
-(the defaults are timed first and last in that group; their faster row is the bar, so a cap
-must beat the better of the two), as ``KEY=VALUE`` words for ``bench_attention.py --launch``,
-and why on stderr. A cap is picked per kernel: the forward's ``maxnreg_fwd`` on the forward
-time, the backward's ``maxnreg_bwd`` on the backward with ``dattn`` and without, summed in the
-proportion a 6-layer stack has them (one layer with ``dattn``, five without).
+prints instead, on stdout, the overrides that beat that dtype's defaults by more than
+``--margin``, as ``KEY=VALUE`` words for ``bench_attention.py --launch``, and why on stderr. The
+defaults are timed first and last in the ``registers`` and ``occupancy`` groups; the faster of
+those rows is the bar, so a configuration must beat the better of the two. One configuration
+is picked per kernel: among the rows that override only forward keys (``*_fwd``), on the forward
+time; among those that override only backward keys, on the backward with ``dattn`` and without,
+summed in the proportion a 6-layer stack has them (one layer with ``dattn``, five without).
 
-    python benchmarks/summarise_registers.py RECORD.json [--pick bf16] [--margin 0.03]
+    python benchmarks/summarise_sweep.py RECORD.json [--pick bf16] [--margin 0.03]
 """
 
 from __future__ import annotations
@@ -47,8 +48,14 @@ def _backward_cost(row: dict[str, Any]) -> float | None:
     return (STACK_LAYERS - 1) * plain + dattn
 
 
+def _side(overrides: dict[str, Any]) -> str | None:
+    """``"fwd"`` or ``"bwd"`` for a row that overrides keys of one kernel only, else ``None``."""
+    sides = {"fwd" if key.endswith("_fwd") else "bwd" for key in overrides}
+    return sides.pop() if len(sides) == 1 else None
+
+
 def pick(record: dict[str, Any], dtype: str, margin: float) -> tuple[list[str], list[str]]:
-    """(``KEY=VALUE`` caps that win, the reasons) for ``dtype``'s rows of ``record``.
+    """(``KEY=VALUE`` overrides that win, the reasons) for ``dtype``'s rows of ``record``.
 
     Raises:
         ValueError: the record has no rows of ``dtype`` or no default row.
@@ -60,30 +67,32 @@ def pick(record: dict[str, Any], dtype: str, margin: float) -> tuple[list[str], 
     if not defaults:
         raise ValueError(f"no default row for {dtype}")
     picked, why = [], []
-    for key, cost in (("maxnreg_fwd", lambda r: _ms(r, "forward")), ("maxnreg_bwd", _backward_cost)):
+    for side, cost in (("fwd", lambda r: _ms(r, "forward")), ("bwd", _backward_cost)):
         bars = [c for c in map(cost, defaults) if c is not None]
         if not bars:
-            why.append(f"{key}: the defaults were not timed")
+            why.append(f"{side}: the defaults were not timed")
             continue
         bar = min(bars)
-        timed = [(cost(r), r["overrides"][key]) for r in runs if set(r["overrides"]) == {key}]
-        timed = [(c, cap) for c, cap in timed if c is not None]
+        timed = [(cost(r), i) for i, r in enumerate(runs) if r["overrides"] and _side(r["overrides"]) == side]
+        timed = [(c, i) for c, i in timed if c is not None]
         if not timed:
-            why.append(f"{key}: no cap was timed")
+            why.append(f"{side}: no configuration was timed")
             continue
-        best, cap = min(timed)
+        best, i = min(timed)
+        words = [f"{k}={v}" for k, v in runs[i]["overrides"].items()]
         wins = best < bar * (1 - margin)
-        why.append(f"{key}={cap}: {best:.3f} against the defaults' {bar:.3f} ms ({'picked' if wins else 'not picked'})")
+        verdict = "picked" if wins else "not picked"
+        why.append(f"{side} {' '.join(words)}: {best:.3f} against the defaults' {bar:.3f} ms ({verdict})")
         if wins:
-            picked.append(f"{key}={cap}")
+            picked += words
     return picked, why
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("record", type=Path)
-    parser.add_argument("--pick", default=None, metavar="DTYPE", help="print the winning caps of bf16 or fp32")
-    parser.add_argument("--margin", type=float, default=0.03, help="a cap must be this much faster")
+    parser.add_argument("--pick", default=None, metavar="DTYPE", help="print the winning overrides of bf16 or fp32")
+    parser.add_argument("--margin", type=float, default=0.03, help="a configuration must be this much faster")
     args = parser.parse_args(argv)
     if not args.record.exists():
         print(f"{args.record}: no record (the sweep did not run)", file=sys.stderr)
