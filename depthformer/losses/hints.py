@@ -40,6 +40,7 @@ def hint_mask(
     min_shift: float,
     alpha: float = 0.85,
     hint_error: torch.Tensor | None = None,
+    own_error: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Pixels where the hint explains the frames better than the prediction (no gradient).
 
@@ -55,6 +56,8 @@ def hint_mask(
         alpha: SSIM weight of the photometric error.
         hint_error: (B, 1, H, W) the hint's per-pixel minimum reprojection error, +inf where no
             context sees it (:func:`hint_error_map`); computed here when None.
+        own_error: (B, 1, H, W) the same map of ``depth`` (upsampled to H×W); computed here
+            when None.
 
     Returns:
         (B, 1, H, W) bool: some context sees the pixel with both depths, the hint's error is the
@@ -67,7 +70,8 @@ def hint_mask(
         depth = upsample_depth(depth.detach(), (H, W))
         if hint_error is None:
             hint_error = hint_error_map(target_photo, contexts_photo, hint, K, T_ctx_tgt, alpha)
-        own_error = hint_error_map(target_photo, contexts_photo, depth, K, T_ctx_tgt, alpha)
+        if own_error is None:
+            own_error = hint_error_map(target_photo, contexts_photo, depth, K, T_ctx_tgt, alpha)
         T = T_ctx_tgt[:, match_index].detach()
         uv_own, z_own = reproject(depth, K, T)
         uv_hint, z_hint = reproject(hint.detach(), K, T)

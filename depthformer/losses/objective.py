@@ -253,6 +253,9 @@ class _DepthTerm:
     smoothness: torch.Tensor
     consistency: torch.Tensor
     automasked_fraction: torch.Tensor
+    # (B, 1, H', W') detached per-pixel minimum reprojection error at the views' size, +inf where
+    # no context sees the pixel (what losses.hints.hint_error_map computes; the hints reuse it).
+    error_map: torch.Tensor
 
     def value(self, smoothness_weight: float) -> torch.Tensor:
         """``L_p + λ_s L_s`` (the L1-to-teacher term is accounted separately)."""
@@ -291,7 +294,8 @@ def _depth_term(
         consistency = torch.zeros((), dtype=depth.dtype, device=depth.device)
     else:
         consistency = l1_to_teacher(depth, teacher_depth, teacher_mask, weights.consistency_mean)
-    return _DepthTerm(photometric, smoothness, consistency, result.automasked.float().mean())
+    error_map = torch.where(result.out_of_view, torch.full_like(result.loss, float("inf")), result.loss.detach())
+    return _DepthTerm(photometric, smoothness, consistency, result.automasked.float().mean(), error_map)
 
 
 def _teacher_for(
@@ -405,28 +409,44 @@ def compute_objective(
         volume = _volume_teacher_term(output, batch)
         terms = replace(terms, total=terms.total + weights.volume_teacher * volume, volume_teacher=volume)
     if weights.volume_hints > 0:
-        hints, fraction = _hint_terms(output, batch, weights, matchable)
+        hints, fraction = _hint_terms(output, batch, weights, matchable, ctx, multi)
         terms = replace(terms, total=terms.total + weights.volume_hints * hints, volume_hints=hints,
                         hint_fraction=fraction)  # fmt: skip
     return terms
 
 
 def _hint_terms(
-    output: DepthFormerOutput, batch: FrameBatch, weights: LossWeights, matchable: torch.Tensor
+    output: DepthFormerOutput,
+    batch: FrameBatch,
+    weights: LossWeights,
+    matchable: torch.Tensor,
+    ctx: _DepthTerm | None = None,
+    multi: list[_DepthTerm] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``Σ_i 2^{−i}`` hint loss of the decoded scales towards the detached ``D̂_C`` at H×W, and
-    the fraction of pixels the finest scale is hinted at (:mod:`depthformer.losses.hints`)."""
+    the fraction of pixels the finest scale is hinted at (:mod:`depthformer.losses.hints`).
+
+    ``ctx`` and ``multi``, the photometric terms of ``D̂_C`` and of the decoded depths, lend their
+    per-pixel error maps where those are at H×W (``loss.photometric_resolution=full``), so the
+    comparison warps nothing again; otherwise the maps are computed here at H×W.
+    """
     size = tuple(batch.target_photo.shape[-2:])
     hint = upsample_depth(output.context_depth.detach(), size)
     args = (batch.target_photo, batch.contexts_photo)
-    error = hint_error_map(*args, hint, batch.K, output.T_ctx_tgt, weights.ssim_alpha)
+
+    def full_map(term: _DepthTerm | None) -> torch.Tensor | None:
+        return term.error_map if term is not None and tuple(term.error_map.shape[-2:]) == size else None
+
+    error = full_map(ctx)
+    if error is None:
+        error = hint_error_map(*args, hint, batch.K, output.T_ctx_tgt, weights.ssim_alpha)
     match_index = batch.context_index(output.matching_offset)
     total = torch.zeros((), dtype=hint.dtype, device=hint.device)
     fraction = torch.zeros_like(total)
     for i, (w, depth) in enumerate(zip(scale_weights(len(output.depths)), output.depths)):
         mask = matchable & hint_mask(
             *args, depth, hint, batch.K, output.T_ctx_tgt, match_index, weights.hint_min_shift,
-            weights.ssim_alpha, hint_error=error,
+            weights.ssim_alpha, hint_error=error, own_error=full_map(multi[i]) if multi else None,
         )  # fmt: skip
         total = total + w * hint_loss(depth, hint, mask)
         if i == 0:

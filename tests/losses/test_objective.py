@@ -264,6 +264,49 @@ def test_volume_teacher_term_pulls_the_volume_towards_the_teachers_bins(batch: F
         LossWeights(volume_teacher=-1.0)
 
 
+def test_hints_reuse_the_photometric_error_maps_at_full_resolution(batch: FrameBatch, monkeypatch) -> None:
+    """At full photometric resolution the hints take D̂_C's and the decoded depths' per-pixel
+    errors from their photometric terms (no warp again) and get what a fresh warp gives; at
+    native resolution the maps of the coarser depths are at the wrong size and are computed afresh."""
+    from depthformer.losses import hints, objective
+
+    output = _output(batch)
+    fresh_calls = []
+    real_map = hints.hint_error_map
+
+    def counted(*args, **kwargs):
+        fresh_calls.append(1)
+        return real_map(*args, **kwargs)
+
+    monkeypatch.setattr(hints, "hint_error_map", counted)
+    monkeypatch.setattr(objective, "hint_error_map", counted)
+    weights = LossWeights(volume_hints=1.0, hint_min_shift=0.5)
+    reused = compute_objective(output, batch, weights, torch.Generator().manual_seed(0))
+    assert fresh_calls == []
+    matchable = torch.ones_like(batch.target_photo[:, :1], dtype=torch.bool)
+    fresh = objective._hint_terms(output, batch, weights, matchable)  # no terms given: all warped here
+    assert len(fresh_calls) == 1 + len(output.depths)
+    lent = objective._hint_terms(
+        output, batch, weights, matchable,
+        objective._depth_term(output.context_depth, _views(batch, output), weights),
+        [objective._depth_term(d, _views(batch, output), weights) for d in output.depths],
+    )  # fmt: skip
+    assert torch.allclose(lent[0], fresh[0]) and torch.equal(lent[1], fresh[1])
+    assert reused.volume_hints.item() > 0
+    fresh_calls.clear()
+    native = compute_objective(output, batch, replace(weights, photometric_resolution="native"))
+    size = batch.target_photo.shape[-2:]
+    coarse = [d for d in (output.context_depth, *output.depths) if d.shape[-2:] != size]
+    assert 0 < len(fresh_calls) == len(coarse) and native.volume_hints.item() >= 0
+
+
+def _views(batch: FrameBatch, output: DepthFormerOutput):
+    from depthformer.losses import objective
+
+    identity = identity_reprojection_error(batch.target_photo, batch.contexts_photo, 0.85, generator=torch.Generator().manual_seed(0))
+    return objective._Views(batch.target_photo, batch.contexts_photo, batch.K, output.T_ctx_tgt, identity)
+
+
 def test_objective_adds_the_weighted_hints_on_matchable_pixels_only(batch: FrameBatch) -> None:
     output = _output(batch)
     def seeded() -> torch.Generator:  # the same auto-masking noise in both
