@@ -28,6 +28,10 @@
 #   frozen_noratio    frozen with fixed bins (model.adaptive_bins=false) and no ratio test
 #   frozen_noratio_hints  frozen_noratio with loss.volume_hints=1 (on the CPU: decoded 0.084 against
 #             the teacher's 0.099, reading its volume: photometric_by_parallax_tiny_cpu.json)
+#   frozen_adaptive_noratio_hints  frozen_noratio_hints with adaptive bins (model.adaptive_bins=true): for the
+#             pose network, whose scale is its own, so fixed metric bins would not match it (run without
+#             EXTRA's model.pose_source=dataset and model.initial_depth)
+#   frozen_adaptive_noratio  the same without hints
 #   (The given-pose runs of given_pose_*_640x192_h200.json ran without model.initial_depth, so
 #   their depth networks probably started and stayed near 0.2 m: on the CPU that left them at
 #   1/100 of the truth, given_pose_fast_tiny_cpu.json. Add EXTRA="--set model.initial_depth=15".)
@@ -44,8 +48,8 @@ base() { echo "${1%@*}"; }  # the variant of NAME[@SEED]
 run_name() { case $1 in *@*) echo "${1%@*}_s${1#*@}" ;; *) echo "$1" ;; esac; }
 seed_option() { case $1 in *@*) echo "--set train.seed=${1#*@}" ;; esac; }
 for v in $VARIANTS; do
-  case $(base "$v") in paper|vt|vt_bins|vt_init|vt_init_bins|frozen|given|vt_given|am_off|noratio|vt_noratio|vt_noratio_hints|frozen_noratio|frozen_noratio_hints) ;;
-    *) echo "unknown variant $v (paper vt vt_bins vt_init vt_init_bins frozen given vt_given am_off noratio vt_noratio vt_noratio_hints frozen_noratio frozen_noratio_hints, each [@SEED])"; exit 2 ;; esac
+  case $(base "$v") in paper|vt|vt_bins|vt_init|vt_init_bins|frozen|given|vt_given|am_off|noratio|vt_noratio|vt_noratio_hints|frozen_noratio|frozen_noratio_hints|frozen_adaptive_noratio|frozen_adaptive_noratio_hints) ;;
+    *) echo "unknown variant $v (paper vt vt_bins vt_init vt_init_bins frozen given vt_given am_off noratio vt_noratio vt_noratio_hints frozen_noratio frozen_noratio_hints frozen_adaptive_noratio frozen_adaptive_noratio_hints, each [@SEED])"; exit 2 ;; esac
   case $v in *@*) [[ ${v#*@} =~ ^[0-9]+$ ]] || { echo "variant $v: the seed after @ must be a number"; exit 2; } ;; esac
 done
 # shellcheck source=benchmarks/device_synthetic_runs.sh
@@ -74,6 +78,10 @@ for v in $VARIANTS; do
                       --set model.adaptive_bins=false --set loss.use_teacher_mask=false & ;;
     frozen_noratio_hints) train "$n" "$MINUTES" "$@" --set train.matcher_init="$M" --set train.freeze_matcher=true \
                             --set model.adaptive_bins=false --set loss.use_teacher_mask=false --set loss.volume_hints=1 & ;;
+    frozen_adaptive_noratio) train "$n" "$MINUTES" "$@" --set train.matcher_init="$M" --set train.freeze_matcher=true \
+                               --set model.adaptive_bins=true --set loss.use_teacher_mask=false & ;;
+    frozen_adaptive_noratio_hints) train "$n" "$MINUTES" "$@" --set train.matcher_init="$M" --set train.freeze_matcher=true \
+                                     --set model.adaptive_bins=true --set loss.use_teacher_mask=false --set loss.volume_hints=1 & ;;
     noratio) train "$n" "$MINUTES" "$@" --set loss.use_teacher_mask=false & ;;
     vt_noratio) train "$n" "$MINUTES" "$@" --set loss.use_teacher_mask=false --set loss.volume_teacher=1 & ;;
     vt_noratio_hints) train "$n" "$MINUTES" "$@" --set loss.use_teacher_mask=false --set loss.volume_teacher=1 \
