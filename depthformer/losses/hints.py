@@ -94,7 +94,7 @@ def hint_error_map(
         r = reprojection_losses(
             target_photo, contexts_photo, depth.detach(), K, T_ctx_tgt.detach(), automask=False, alpha=alpha
         )
-        return torch.where(r.mask, r.loss, torch.full_like(r.loss, float("inf")))
+        return r.seen_error()
 
 
 def hint_loss(depth: torch.Tensor, hint: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

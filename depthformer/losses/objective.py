@@ -253,9 +253,9 @@ class _DepthTerm:
     smoothness: torch.Tensor
     consistency: torch.Tensor
     automasked_fraction: torch.Tensor
-    # (B, 1, H', W') detached per-pixel minimum reprojection error at the views' size, +inf where
-    # no context sees the pixel (what losses.hints.hint_error_map computes; the hints reuse it).
-    error_map: torch.Tensor
+    # (B, 1, H', W') ReprojectionResult.seen_error at the views' size, kept only with hints on
+    # (they reuse it rather than warp again); None otherwise.
+    error_map: torch.Tensor | None = None
 
     def value(self, smoothness_weight: float) -> torch.Tensor:
         """``L_p + λ_s L_s`` (the L1-to-teacher term is accounted separately)."""
@@ -294,7 +294,7 @@ def _depth_term(
         consistency = torch.zeros((), dtype=depth.dtype, device=depth.device)
     else:
         consistency = l1_to_teacher(depth, teacher_depth, teacher_mask, weights.consistency_mean)
-    error_map = torch.where(result.out_of_view, torch.full_like(result.loss, float("inf")), result.loss.detach())
+    error_map = result.seen_error() if weights.volume_hints > 0 else None
     return _DepthTerm(photometric, smoothness, consistency, result.automasked.float().mean(), error_map)
 
 
@@ -435,7 +435,8 @@ def _hint_terms(
     args = (batch.target_photo, batch.contexts_photo)
 
     def full_map(term: _DepthTerm | None) -> torch.Tensor | None:
-        return term.error_map if term is not None and tuple(term.error_map.shape[-2:]) == size else None
+        usable = term is not None and term.error_map is not None and tuple(term.error_map.shape[-2:]) == size
+        return term.error_map if usable else None
 
     error = full_map(ctx)
     if error is None:

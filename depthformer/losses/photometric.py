@@ -148,6 +148,11 @@ class ReprojectionResult:
     warped: torch.Tensor
     valid: torch.Tensor
 
+    def seen_error(self) -> torch.Tensor:
+        """(B, 1, H, W) detached ``loss``, ``+inf`` where no context sees the pixel (auto-masked
+        pixels keep their error): what the depth hints compare (:mod:`depthformer.losses.hints`)."""
+        return torch.where(self.out_of_view, torch.full_like(self.loss, float("inf")), self.loss.detach())
+
     def masked_mean(self, extra_mask: torch.Tensor | None = None) -> torch.Tensor:
         """Mean of ``loss`` over ``mask`` (and ``extra_mask``, (B, 1, H, W) bool); 0 when empty."""
         mask = self.mask if extra_mask is None else self.mask & extra_mask

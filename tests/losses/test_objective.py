@@ -292,6 +292,8 @@ def test_hints_reuse_the_photometric_error_maps_at_full_resolution(batch: FrameB
         [objective._depth_term(d, _views(batch, output), weights) for d in output.depths],
     )  # fmt: skip
     assert torch.allclose(lent[0], fresh[0]) and torch.equal(lent[1], fresh[1])
+    # Without hints no term keeps a map (nothing extra on the training path).
+    assert objective._depth_term(output.context_depth, _views(batch, output), LossWeights()).error_map is None
     assert reused.volume_hints.item() > 0
     fresh_calls.clear()
     native = compute_objective(output, batch, replace(weights, photometric_resolution="native"))
