@@ -12,6 +12,8 @@
 #      the bf16 overrides that beat the defaults in step 1 (summarise_sweep.py --pick; none:
 #      skipped), each against its own torch fp32 reference in the same process;
 #   3. gpu_check_attention.py parity with those overrides.
+# --launch applies to every dtype, so the second headline's fp32 rows run with the bf16 picks too:
+# read its bf16 rows (and the fp32 rows of the first).
 #
 #   SHA=$(git rev-parse --short HEAD) [SWEEP=occupancy] bash benchmarks/device_register_check.sh
 set -u

@@ -48,10 +48,17 @@ def _backward_cost(row: dict[str, Any]) -> float | None:
     return (STACK_LAYERS - 1) * plain + dattn
 
 
+BACKWARD_ONLY_KEYS = frozenset({"fuse_dots", "merge_taps", "deterministic"})  # launch keys without a suffix
+
+
 def _side(overrides: dict[str, Any]) -> str | None:
-    """``"fwd"`` or ``"bwd"`` for a row that overrides keys of one kernel only, else ``None``."""
-    sides = {"fwd" if key.endswith("_fwd") else "bwd" for key in overrides}
-    return sides.pop() if len(sides) == 1 else None
+    """``"fwd"`` or ``"bwd"`` for a row that overrides keys of one kernel only, else ``None``
+    (also for keys of both, such as ``precision`` or ``num_stages``)."""
+    sides = {
+        "fwd" if key.endswith("_fwd") else "bwd" if key.endswith("_bwd") or key in BACKWARD_ONLY_KEYS else "both"
+        for key in overrides
+    }
+    return sides.pop() if len(sides) == 1 and sides != {"both"} else None
 
 
 def pick(record: dict[str, Any], dtype: str, margin: float) -> tuple[list[str], list[str]]:

@@ -954,4 +954,5 @@ def test_summarise_sweep_picks_only_overrides_that_beat_both_default_rows(tmp_pa
                     "backward": {"median_ms": 1.3}, "backward_with_dattn": {"median_ms": 1.7}})
     runs.insert(1, {"overrides": {"fuse_dots": 1}, "backward": {"median_ms": 1.5}, "backward_with_dattn": {"median_ms": 1.8}})
     runs.insert(1, {"overrides": {"block_d_fwd": 32, "maxnreg_bwd": 128}, "forward": {"median_ms": 0.1}})
+    runs.insert(1, {"overrides": {"num_stages": 2}, "backward": {"median_ms": 0.1}, "backward_with_dattn": {"median_ms": 0.1}})
     assert summarise.pick(record, "bf16", 0.03)[0] == ["num_warps_bwd=8", "maxnreg_bwd=128"]
