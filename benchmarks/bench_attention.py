@@ -397,12 +397,17 @@ def _device_us(event, self_only: bool) -> float:
     return 0.0
 
 
-def profile_stack(device, top: int = 12) -> dict:
-    """Device time per custom op and the top kernels of one fused forward+backward of the stack."""
+def profile_stack(device, top: int = 24, tf32: bool = False) -> dict:
+    """Device time per custom op and the top kernels of one fused forward+backward of the stack.
+
+    Eager (a CUDA-graph replay would hide the kernels); ``tf32``: with TF32 cuBLAS products for the
+    fp32 dense parts, as the headline's ``*_tf32`` runs.
+    """
     from torch.profiler import ProfilerActivity, profile
 
-    out = {"shape": HEADLINE.as_dict(), "layers": HEADLINE.layers}
+    out = {"shape": HEADLINE.as_dict(), "layers": HEADLINE.layers, "tf32": tf32}
     for dname, dtype in DTYPES.items():
+        torch.backends.cuda.matmul.allow_tf32 = tf32
         fns, leaves = stack_fns(HEADLINE, "triton", dtype, device)
         for _ in range(2):  # compile and warm up
             fns["forward_backward"]()
@@ -437,6 +442,7 @@ def profile_stack(device, top: int = 12) -> dict:
             ],
         }
         del fns, leaves, prof
+        torch.backends.cuda.matmul.allow_tf32 = False
         _free(device)
     return out
 
@@ -480,7 +486,8 @@ def kernel_calls(dtype: torch.dtype, device, shape: Shape = HEADLINE):
     """The custom ops of one cross layer at ``shape`` on fixed random operands, as two callables.
 
     Returns:
-        fwd(): the forward op; bwd(with_dattn, need_dx=True): the backward op, with the
+        fwd(need_attn=True): the forward op, with the attention output (the last layer's case)
+        or without (the others'); bwd(with_dattn, need_dx=True): the backward op, with the
         attention's own cotangent (the last layer's case) or without, with or without the
         context gradient. Both run with the launch configuration current at the call.
     """
@@ -493,15 +500,16 @@ def kernel_calls(dtype: torch.dtype, device, shape: Shape = HEADLINE):
     w_key = (torch.randn(C, C, device=device, generator=g) * C**-0.5).to(dtype)
     c = torch.randn(B, P, H, device=device, generator=g)
     args = (source.context, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, 1e-5)
-    s, attn, _, lse = tb.source_attention_fwd(*args)
+    s, alpha, _, lse = tb.source_attention_fwd(*args)
     ds = torch.randn_like(s)
-    dattn = torch.randn_like(attn)
+    dalpha = torch.randn_like(alpha)
 
-    def fwd():
-        return tb.source_attention_fwd(*args)
+    def fwd(need_attn: bool = True):
+        return tb.source_attention_fwd(*args, need_attn)
 
     def bwd(with_dattn: bool, need_dx: bool = True):
-        return tb.source_attention_bwd(*args[:7], s, lse, ds, dattn if with_dattn else None, None, H, 1e-5, need_dx)
+        dalpha_in = dalpha if with_dattn else None
+        return tb.source_attention_bwd(*args[:7], s, lse, alpha, ds, dalpha_in, None, H, 1e-5, need_dx)
 
     return fwd, bwd
 
@@ -555,6 +563,8 @@ def kernels(device, reps: int, warmup: int, launch_sweep: Sequence[str] = (), on
                 row[f"{kernel}_config"] = str(launch.launch_config(kernel, D, C, H, dtype))
             if fwd_cfg or not bwd_cfg:
                 row["forward"] = measure(fwd, device, reps, warmup)
+                # the other layers of a stack: no attention output
+                row["forward_no_attn"] = measure(lambda fwd=fwd: fwd(False), device, reps, warmup)
             if bwd_cfg or not fwd_cfg:
                 row["backward"] = measure(lambda bwd=bwd: bwd(False), device, reps, warmup)
                 row["backward_with_dattn"] = measure(lambda bwd=bwd: bwd(True), device, reps, warmup)
@@ -570,17 +580,17 @@ def kernels(device, reps: int, warmup: int, launch_sweep: Sequence[str] = (), on
             "candidates": candidates,
             "gathered_bytes_per_sweep": candidates * 4 * C * element,  # 4 bilinear taps × C channels
             "atomics_per_backward": candidates * 4 * C,  # fp32 atomic adds into the context gradient
-            "sweeps": {"forward": 1, "backward": 1, "backward_with_dattn": 2, "backward_no_dx": 1},
+            "sweeps": {"forward": 1, "forward_no_attn": 1, "backward": 1, "backward_with_dattn": 1, "backward_no_dx": 1},
         }
         for row in rows:
-            for name in ("forward", "backward", "backward_with_dattn", "backward_no_dx"):
+            for name in ("forward", "forward_no_attn", "backward", "backward_with_dattn", "backward_no_dx"):
                 ms = row.get(name, {}).get("median_ms")
                 if ms:
                     sweeps = traffic["sweeps"][name]
                     row[name]["gather_GBps"] = round(
                         sweeps * traffic["gathered_bytes_per_sweep"] / ms / 1e6, 1
                     )
-                    if name not in ("forward", "backward_no_dx"):
+                    if name not in ("forward", "forward_no_attn", "backward_no_dx"):
                         row[name]["Gatomics_per_s"] = round(traffic["atomics_per_backward"] / ms / 1e6, 2)
         out[dname] = {"traffic": traffic, "runs": rows}
         del fwd, bwd
@@ -779,7 +789,7 @@ def parse_args(argv):
     )  # fmt: skip
     parser.add_argument(
         "--tf32", action="store_true",
-        help="also time every fused headline run with TF32 cuBLAS products for its dense parts",
+        help="also time every fused headline run with TF32 cuBLAS products for its dense parts (the profile: only with them)",
     )  # fmt: skip
     parser.add_argument("--commit", default=None, help="commit SHA to record when the checkout has no .git")
     args = parser.parse_args(argv)
@@ -851,7 +861,7 @@ def main(argv=None) -> dict:
         finally:
             launch.OVERRIDES.clear()
     if "profile" not in args.skip:
-        _section(record, "profile", path, lambda: profile_stack(device))
+        _section(record, "profile", path, lambda: profile_stack(device, tf32=args.tf32))
     if "kernels" not in args.skip:
 
         def save_partial(partial):

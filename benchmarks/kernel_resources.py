@@ -74,6 +74,7 @@ _POINTERS = {
     "x_ptr": "s", "valid_ptr": "u8",
     "qt_ptr": "fp32", "c_ptr": "fp32", "s_ptr": "fp32", "lse_ptr": "fp32", "attn_ptr": "s", "logits_ptr": "s",
     "ds_ptr": "fp32", "dattn_ptr": "s", "dlogits_ptr": "s", "dctx_ptr": "fp32", "dx_ptr": "s",
+    "alpha_ptr": "fp32", "dalpha_ptr": "fp32", "adot_ptr": "fp32",  # the per-head attention, since session 19
     "dqt_ptr": "fp32", "dc_ptr": "fp32", "dmax_ptr": "fp32", "scale_ptr": "fp32",
 }  # fmt: skip
 _FLOATS = {"eps", "min_depth", "lo", "u_hi", "v_hi"}
@@ -100,7 +101,9 @@ def loop_instructions(sass: str) -> list[int]:
 class Variant:
     """One compiled kernel: which kernel, storage dtype, and the launch overrides on top of defaults."""
 
-    kernel: str  # "fwd", "bwd" (source, context gradient) or "bwd_dattn" (also the attention's gradient)
+    # "fwd" (with the attention output: a stack's last layer), "fwd_no_attn" (without: the other
+    # layers), "bwd" (source, context gradient) or "bwd_dattn" (also the attention's gradient)
+    kernel: str
     dtype: str  # "float32" or "bfloat16"
     overrides: tuple[tuple[str, int], ...] = ()
 
@@ -112,7 +115,8 @@ def _config(variant: Variant, D: int, C: int, heads: int) -> launch.LaunchConfig
     launch.OVERRIDES.clear()
     launch.OVERRIDES.update(dict(variant.overrides))
     try:
-        return launch.launch_config(variant.kernel, D, C, heads, getattr(torch, variant.dtype))
+        kernel = "fwd" if variant.kernel == "fwd_no_attn" else variant.kernel
+        return launch.launch_config(kernel, D, C, heads, getattr(torch, variant.dtype))
     finally:
         launch.OVERRIDES.clear()
         launch.OVERRIDES.update(saved)
@@ -120,7 +124,8 @@ def _config(variant: Variant, D: int, C: int, heads: int) -> launch.LaunchConfig
 
 def _source(variant: Variant, cfg: launch.LaunchConfig, shape: dict[str, int]) -> ASTSource:
     """The kernel as the launcher would specialise it for a source layer at ``shape``."""
-    fn = epipolar_attention_fwd_kernel if variant.kernel == "fwd" else epipolar_attention_bwd_kernel
+    forward = variant.kernel in ("fwd", "fwd_no_attn")
+    fn = epipolar_attention_fwd_kernel if forward else epipolar_attention_bwd_kernel
     storage = {"float32": "fp32", "bfloat16": "bf16"}[variant.dtype]
     constexprs: dict[str, Any] = {
         "SOURCE": True, "HEADS": shape["heads"], "BLOCK_D": cfg.block_d, "BLOCK_C": cfg.block_c,
@@ -128,11 +133,16 @@ def _source(variant: Variant, cfg: launch.LaunchConfig, shape: dict[str, int]) -
     }  # fmt: skip
     if "PREFETCH" in fn.arg_names:  # the kernels since the tap table
         constexprs["PREFETCH"] = cfg.prefetch_taps
-    if variant.kernel == "fwd":
+    if forward:
         constexprs["NUM_DBLK"] = cfg.num_dblk
+        if "NEED_ATTN" in fn.arg_names:  # since the forward can leave out its attention output
+            constexprs["NEED_ATTN"] = variant.kernel == "fwd"
     else:
+        has_dattn = variant.kernel == "bwd_dattn"
+        # HAS_DATTN: the kernel before session 19, which swept the bins twice for the attention's gradient
+        constexprs["HAS_DALPHA" if "HAS_DALPHA" in fn.arg_names else "HAS_DATTN"] = has_dattn
         constexprs.update(
-            HAS_DATTN=variant.kernel == "bwd_dattn", HAS_DLOGITS=False, NEED_DX=True,
+            HAS_DLOGITS=False, NEED_DX=True,
             MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots,
             SCATTER=SCATTER_FIXED if dict(variant.overrides).get("deterministic") else SCATTER_FLOAT,
         )  # fmt: skip
@@ -223,7 +233,7 @@ def inspect_variant(
 def variants(sweep: bool) -> list[Variant]:
     """The defaults of each kernel and dtype; with ``sweep`` also the launch options of ``--launch-sweep``
     (``main`` skips a variant whose launch config equals an earlier one's, e.g. a default tile)."""
-    out = [Variant(k, dt) for dt in ("bfloat16", "float32") for k in ("fwd", "bwd", "bwd_dattn")]
+    out = [Variant(k, dt) for dt in ("bfloat16", "float32") for k in ("fwd", "fwd_no_attn", "bwd", "bwd_dattn")]
     if not sweep:
         return out
     for dt in ("bfloat16", "float32"):

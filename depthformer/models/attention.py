@@ -85,7 +85,8 @@ class EpipolarCrossAttention(nn.Module):
         source: EpipolarSource | CandidateVolume,
         backend: str | None = None,
         return_logits: bool = False,
-    ) -> tuple[torch.Tensor, torch.Tensor] | tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        need_attention: bool = True,
+    ) -> tuple[torch.Tensor, torch.Tensor | None] | tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Apply the layer.
 
         Args:
@@ -93,11 +94,15 @@ class EpipolarCrossAttention(nn.Module):
             source: context view or candidate volume.
             backend: see :func:`~depthformer.ops.epipolar_cross_attention`.
             return_logits: also return the (B, P, D) head-summed logits.
+            need_attention: False: attn and logits come back as None (a layer whose attention
+                nobody reads; the fused backends then skip it).
 
         Returns:
             t_out: (B, P, C); attn: (B, P, D) head-averaged attention; [logits: (B, P, D)].
         """
-        return epipolar_cross_attention(t, source, self.params(), backend=backend, return_logits=return_logits)
+        return epipolar_cross_attention(
+            t, source, self.params(), backend=backend, return_logits=return_logits, need_attention=need_attention
+        )
 
 
 class CandidateSelfAttention(nn.Module):
@@ -253,10 +258,12 @@ class EpipolarTransformer(nn.Module):
         t = target_features.flatten(2).transpose(1, 2)  # (B, C, h, w) → (B, P, C)
         current: EpipolarSource | CandidateVolume = source
         valid = None
+        last = len(self.cross) - 1
         for index, cross in enumerate(self.cross):
             if self.target_refine:
                 t = self.target_refine[index](t)
-            t, attn, logits = cross(t, current, backend=backend, return_logits=True)
+            # only the last layer's attention is the cost volume
+            t, attn, logits = cross(t, current, backend=backend, return_logits=True, need_attention=index == last)
             if index < len(self.candidate_refine):
                 if isinstance(current, EpipolarSource):
                     x, valid = epipolar_sample(current)  # (B, P, D, C): the volume exists from here on

@@ -29,8 +29,11 @@ if TYPE_CHECKING:
     from depthformer.ops.epipolar_attention import AttentionParams, CandidateVolume, EpipolarSource
 
     Source = Union[EpipolarSource, CandidateVolume]
+    # (t, source, params, need_attention) → (t_out, attn, logits); attn and logits are None when
+    # need_attention is False (a backend may then skip them)
     Implementation = Callable[
-        [torch.Tensor, Source, AttentionParams], tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+        [torch.Tensor, Source, AttentionParams, bool],
+        tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None],
     ]
     Check = Callable[[torch.Tensor, Source, AttentionParams], list[str]]
 
@@ -184,7 +187,11 @@ def _torch_check(t: torch.Tensor, source: Source, params: AttentionParams) -> li
 def _torch_load() -> Implementation:
     from depthformer.ops.epipolar_attention import epipolar_cross_attention_reference
 
-    return epipolar_cross_attention_reference
+    def reference(t: torch.Tensor, source: Source, params: AttentionParams, need_attention: bool = True):
+        t_out, attn, logits = epipolar_cross_attention_reference(t, source, params)  # t_out needs attn
+        return (t_out, attn, logits) if need_attention else (t_out, None, None)
+
+    return reference
 
 
 TRITON_DTYPES = (torch.float32, torch.bfloat16)

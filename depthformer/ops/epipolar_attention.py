@@ -306,7 +306,8 @@ def epipolar_cross_attention(
     params: AttentionParams,
     backend: str | None = None,
     return_logits: bool = False,
-) -> tuple[torch.Tensor, torch.Tensor] | tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    need_attention: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor | None] | tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
     """One epipolar cross-attention layer on the selected backend (DESIGN §5).
 
     Args:
@@ -317,6 +318,9 @@ def epipolar_cross_attention(
         backend: ``"torch"``, ``"triton"``, ``"cuda"``, ``"auto"``, or ``None`` (then
             ``DEPTHFORMER_BACKEND``, then ``"auto"``).
         return_logits: also return the head-summed logits.
+        need_attention: False when the caller reads only ``t_out`` (every layer of a stack but
+            the last): ``attn`` and ``logits`` are then ``None``, and the fused backends neither
+            compute nor keep them.
 
     Returns:
         t_out: (B, P, C) updated tokens; attn: (B, P, D) head-averaged attention;
@@ -330,5 +334,5 @@ def epipolar_cross_attention(
     _check_inputs(t, source, params)
     t, source, params = _autocast_inputs(t, source, params)
     implementation = _dispatch.select_backend(t, source, params, backend).load()
-    t_out, attn, logits = implementation(t, source, params)
+    t_out, attn, logits = implementation(t, source, params, need_attention)
     return (t_out, attn, logits) if return_logits else (t_out, attn)

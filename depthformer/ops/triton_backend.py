@@ -86,25 +86,25 @@ def _volume_operands(x: Tensor, valid: Tensor) -> kernels.VolumeOperands:
     return kernels.VolumeOperands(x=x.detach(), valid=valid.detach().view(torch.uint8))
 
 
-def _attention_fwd(ops, q: Tensor, w_key: Tensor, c: Tensor, heads: int, eps: float):
+def _attention_fwd(ops, q: Tensor, w_key: Tensor, c: Tensor, heads: int, eps: float, need_attn: bool):
     qt = _effective_query(q, w_key, heads)
-    return kernels.attention_forward(ops, qt, c.detach().float().contiguous(), eps, q.dtype)
+    return kernels.attention_forward(ops, qt, c.detach().float().contiguous(), eps, q.dtype, need_attn)
 
 
-def _attention_bwd(ops, q, w_key, c, s, lse, ds, dattn, dlogits, heads, eps, need_dx):
+def _attention_bwd(ops, q, w_key, c, s, lse, alpha, ds, dalpha, dlogits, heads, eps, need_dx):
     qt = _effective_query(q, w_key, heads)
     dx, dqt, dc = kernels.attention_backward(
-        ops, qt, c.detach().float().contiguous(), s, lse, ds, dattn, dlogits, eps, need_dx
+        ops, qt, c.detach().float().contiguous(), s, lse, ds, alpha, dalpha, dlogits, eps, need_dx
     )
     dq, dw = _query_grads(q, w_key, dqt, heads)
     return dx, dq, dw, dc.to(c.dtype)
 
 
-def _fake_outputs(q: Tensor, B: int, P: int, D: int, C: int, heads: int):
+def _fake_outputs(q: Tensor, B: int, P: int, D: int, C: int, heads: int, need_attn: bool):
     return (
         q.new_empty(B, P, heads, C, dtype=torch.float32),
-        q.new_empty(B, P, D),
-        q.new_empty(B, P, D),
+        q.new_empty((B, P, heads, D) if need_attn else (0,), dtype=torch.float32),
+        q.new_empty((B, P, D) if need_attn else (0,)),
         q.new_empty(B, P, heads, dtype=torch.float32),
     )
 
@@ -121,7 +121,7 @@ def _fake_grads(
 
 def _source_fwd(
     context: Tensor, K: Tensor, T_ctx_tgt: Tensor, depth_bins: Tensor,
-    q: Tensor, w_key: Tensor, c: Tensor, heads: int, eps: float,
+    q: Tensor, w_key: Tensor, c: Tensor, heads: int, eps: float, need_attn: bool = True,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
     """Fused attention core over candidates sampled from the context map.
 
@@ -129,14 +129,17 @@ def _source_fwd(
         context: (B, C, h, w) context features (fp32 or bf16); K: (B, 3, 3) at h×w;
         T_ctx_tgt: (B, 4, 4) target → context; depth_bins: (B, D) metres.
         q: (B, P, C) queries ``W_q LN_t(t) + b_q``; w_key: (C, C) ``W_k diag(γ) / √C_h``;
-        c: (B, P, H) logit offsets ``q_h·b̃_k,h``; heads: H; eps: LayerNorm epsilon of LN_x.
+        c: (B, P, H) logit offsets ``q_h·b̃_k,h``; heads: H; eps: LayerNorm epsilon of LN_x;
+        need_attn: compute ``alpha`` and ``logits`` (a layer whose attention nobody reads
+        passes False and gets them with D = 0, and its kernel does less).
 
     Returns:
-        s: (B, P, H, C) ``Σ_i α_{h,i} x̂_i`` (context dtype); attn: (B, P, D) head-mean ``α``;
-        logits: (B, P, D) head-summed logits; lse: (B, P, H) fp32, ``+inf`` at pixels
-        without a valid candidate.
+        s: (B, P, H, C) fp32 ``Σ_i α_{h,i} x̂_i``; alpha: (B, P, H, D) fp32 per-head ``α``
+        (0 at invalid candidates); logits: (B, P, D) head-summed logits (q's dtype); lse:
+        (B, P, H) fp32, ``+inf`` at pixels without a valid candidate.
     """
-    return _attention_fwd(_source_operands(context, K, T_ctx_tgt, depth_bins), q, w_key, c, heads, eps)
+    ops = _source_operands(context, K, T_ctx_tgt, depth_bins)
+    return _attention_fwd(ops, q, w_key, c, heads, eps, need_attn)
 
 
 source_attention_fwd = torch.library.custom_op(
@@ -145,25 +148,26 @@ source_attention_fwd = torch.library.custom_op(
 
 
 @source_attention_fwd.register_fake
-def _(context, K, T_ctx_tgt, depth_bins, q, w_key, c, heads, eps):
+def _(context, K, T_ctx_tgt, depth_bins, q, w_key, c, heads, eps, need_attn=True):
     B, C, h, w = context.shape
-    return _fake_outputs(q, B, h * w, depth_bins.shape[1], C, heads)
+    return _fake_outputs(q, B, h * w, depth_bins.shape[1], C, heads, need_attn)
 
 
 def _source_bwd(
     context: Tensor, K: Tensor, T_ctx_tgt: Tensor, depth_bins: Tensor,
-    q: Tensor, w_key: Tensor, c: Tensor, s: Tensor, lse: Tensor,
-    ds: Tensor, dattn: Tensor | None, dlogits: Tensor | None,
+    q: Tensor, w_key: Tensor, c: Tensor, s: Tensor, lse: Tensor, alpha: Tensor,
+    ds: Tensor, dalpha: Tensor | None, dlogits: Tensor | None,
     heads: int, eps: float, need_dcontext: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
-    """Backward of :func:`source_attention_fwd`.
+    """Backward of :func:`source_attention_fwd` (``s``, ``lse``, ``alpha``: its outputs;
+    ``ds``, ``dalpha``, ``dlogits``: their gradients, the last two ``None`` when unused).
 
     Returns:
         dcontext: (B, C, h, w) (zeros without ``need_dcontext``); dq: (B, P, C);
         dw_key: (C, C); dc: (B, P, H).
     """
     ops = _source_operands(context, K, T_ctx_tgt, depth_bins)
-    dx, dq, dw, dc = _attention_bwd(ops, q, w_key, c, s, lse, ds, dattn, dlogits, heads, eps, need_dcontext)
+    dx, dq, dw, dc = _attention_bwd(ops, q, w_key, c, s, lse, alpha, ds, dalpha, dlogits, heads, eps, need_dcontext)
     if dx is None:
         dcontext = torch.zeros_like(context, memory_format=torch.contiguous_format)
     else:
@@ -177,23 +181,25 @@ source_attention_bwd = torch.library.custom_op(
 
 
 @source_attention_bwd.register_fake
-def _(context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse, ds, dattn, dlogits, heads, eps, need_dcontext):
+def _(context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse, alpha, ds, dalpha, dlogits, heads, eps, need_dcontext):
     return _fake_grads(context, q, w_key, c)
 
 
 def _setup_source(ctx, inputs, output) -> None:
-    context, K, T_ctx_tgt, depth_bins, q, w_key, c, heads, eps = inputs
-    s, _, _, lse = output
-    ctx.save_for_backward(context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse)
-    ctx.heads, ctx.eps = heads, eps
+    context, K, T_ctx_tgt, depth_bins, q, w_key, c, heads, eps, *need_attn = inputs
+    s, alpha, _, lse = output
+    ctx.save_for_backward(context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse, alpha)
+    ctx.heads, ctx.eps, ctx.need_attn = heads, eps, all(need_attn)
     ctx.mark_non_differentiable(lse)
-    ctx.set_materialize_grads(False)  # unused attn/logits (5 of 6 layers) skip a sweep over D
+    ctx.set_materialize_grads(False)  # unused alpha / logits stay None: the kernel skips their terms
 
 
 @full_precision  # a CPU backward runs on the calling thread, under its autocast
-def _backward_source(ctx, ds, dattn, dlogits, _dlse):
-    context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse = ctx.saved_tensors
+def _backward_source(ctx, ds, dalpha, dlogits, _dlse):
+    context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse, alpha = ctx.saved_tensors
     need = ctx.needs_input_grad
+    if not ctx.need_attn:  # empty outputs: a caller may still hand in (empty) gradients for them
+        dalpha = dlogits = None
     ds = torch.zeros_like(s) if ds is None else ds
     dcontext, dq, dw, dc = source_attention_bwd(
         context,
@@ -205,14 +211,15 @@ def _backward_source(ctx, ds, dattn, dlogits, _dlse):
         c,
         s,
         lse,
+        alpha,
         ds,
-        dattn,
+        dalpha,
         dlogits,
         ctx.heads,
         ctx.eps,
         need[0],
     )
-    return (dcontext if need[0] else None), None, None, None, dq, dw, dc, None, None
+    return (dcontext if need[0] else None), None, None, None, dq, dw, dc, None, None, None
 
 
 source_attention_fwd.register_autograd(_backward_source, setup_context=_setup_source)
@@ -222,18 +229,19 @@ source_attention_fwd.register_autograd(_backward_source, setup_context=_setup_so
 
 
 def _volume_fwd(
-    x: Tensor, valid: Tensor, q: Tensor, w_key: Tensor, c: Tensor, heads: int, eps: float
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    x: Tensor, valid: Tensor, q: Tensor, w_key: Tensor, c: Tensor, heads: int, eps: float,
+    need_attn: bool = True,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
     """Fused LayerNorm + attention core over a given volume (no K/V/LN copies of it).
 
     Args:
         x: (B, P, D, C) candidates (fp32 or bf16, any strides); valid: (B, P, D) bool;
-        q, w_key, c, heads, eps: as for :func:`source_attention_fwd`.
+        q, w_key, c, heads, eps, need_attn: as for :func:`source_attention_fwd`.
 
     Returns:
-        s, attn, logits, lse: as for :func:`source_attention_fwd`.
+        s, alpha, logits, lse: as for :func:`source_attention_fwd`.
     """
-    return _attention_fwd(_volume_operands(x, valid), q, w_key, c, heads, eps)
+    return _attention_fwd(_volume_operands(x, valid), q, w_key, c, heads, eps, need_attn)
 
 
 volume_attention_fwd = torch.library.custom_op(
@@ -242,19 +250,19 @@ volume_attention_fwd = torch.library.custom_op(
 
 
 @volume_attention_fwd.register_fake
-def _(x, valid, q, w_key, c, heads, eps):
+def _(x, valid, q, w_key, c, heads, eps, need_attn=True):
     B, P, D, C = x.shape
-    return _fake_outputs(q, B, P, D, C, heads)
+    return _fake_outputs(q, B, P, D, C, heads, need_attn)
 
 
 def _volume_bwd(
-    x: Tensor, valid: Tensor, q: Tensor, w_key: Tensor, c: Tensor, s: Tensor, lse: Tensor,
-    ds: Tensor, dattn: Tensor | None, dlogits: Tensor | None,
+    x: Tensor, valid: Tensor, q: Tensor, w_key: Tensor, c: Tensor, s: Tensor, lse: Tensor, alpha: Tensor,
+    ds: Tensor, dalpha: Tensor | None, dlogits: Tensor | None,
     heads: int, eps: float, need_dx: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
     """Backward of :func:`volume_attention_fwd`: dx (B, P, D, C), dq, dw_key, dc."""
     ops = _volume_operands(x, valid)
-    dx, dq, dw, dc = _attention_bwd(ops, q, w_key, c, s, lse, ds, dattn, dlogits, heads, eps, need_dx)
+    dx, dq, dw, dc = _attention_bwd(ops, q, w_key, c, s, lse, alpha, ds, dalpha, dlogits, heads, eps, need_dx)
     if dx is None:
         dx = torch.zeros_like(x, memory_format=torch.contiguous_format)
     return dx, dq, dw, dc
@@ -266,28 +274,30 @@ volume_attention_bwd = torch.library.custom_op(
 
 
 @volume_attention_bwd.register_fake
-def _(x, valid, q, w_key, c, s, lse, ds, dattn, dlogits, heads, eps, need_dx):
+def _(x, valid, q, w_key, c, s, lse, alpha, ds, dalpha, dlogits, heads, eps, need_dx):
     return _fake_grads(x, q, w_key, c)
 
 
 def _setup_volume(ctx, inputs, output) -> None:
-    x, valid, q, w_key, c, heads, eps = inputs
-    s, _, _, lse = output
-    ctx.save_for_backward(x, valid, q, w_key, c, s, lse)
-    ctx.heads, ctx.eps = heads, eps
+    x, valid, q, w_key, c, heads, eps, *need_attn = inputs
+    s, alpha, _, lse = output
+    ctx.save_for_backward(x, valid, q, w_key, c, s, lse, alpha)
+    ctx.heads, ctx.eps, ctx.need_attn = heads, eps, all(need_attn)
     ctx.mark_non_differentiable(lse)
     ctx.set_materialize_grads(False)
 
 
 @full_precision  # a CPU backward runs on the calling thread, under its autocast
-def _backward_volume(ctx, ds, dattn, dlogits, _dlse):
-    x, valid, q, w_key, c, s, lse = ctx.saved_tensors
+def _backward_volume(ctx, ds, dalpha, dlogits, _dlse):
+    x, valid, q, w_key, c, s, lse, alpha = ctx.saved_tensors
     need = ctx.needs_input_grad
+    if not ctx.need_attn:
+        dalpha = dlogits = None
     ds = torch.zeros_like(s) if ds is None else ds
     dx, dq, dw, dc = volume_attention_bwd(
-        x, valid, q, w_key, c, s, lse, ds, dattn, dlogits, ctx.heads, ctx.eps, need[0]
+        x, valid, q, w_key, c, s, lse, alpha, ds, dalpha, dlogits, ctx.heads, ctx.eps, need[0]
     )
-    return (dx if need[0] else None), None, dq, dw, dc, None, None
+    return (dx if need[0] else None), None, dq, dw, dc, None, None, None
 
 
 volume_attention_fwd.register_autograd(_backward_volume, setup_context=_setup_volume)
@@ -307,8 +317,8 @@ IMPLEMENTATIONS = {
 
 
 def epipolar_cross_attention_triton(
-    t: Tensor, source: EpipolarSource | CandidateVolume, params: AttentionParams
-) -> tuple[Tensor, Tensor, Tensor]:
+    t: Tensor, source: EpipolarSource | CandidateVolume, params: AttentionParams, need_attention: bool = True
+) -> tuple[Tensor, Tensor | None, Tensor | None]:
     """One epipolar cross-attention layer on the fused kernels (same contract as the reference).
 
     Args:
@@ -317,6 +327,8 @@ def epipolar_cross_attention_triton(
             the kernels' per-pixel output ``s`` and the dense projections).
         source: :class:`EpipolarSource` or :class:`CandidateVolume`.
         params: the layer's tensors.
+        need_attention: False when nobody reads ``attn`` and ``logits`` (then ``None``): the
+            forward kernel neither computes nor keeps them.
 
     Returns:
         t_out: (B, P, C); attn: (B, P, D) head-mean of ``α``; logits: (B, P, D) head-summed
@@ -326,12 +338,12 @@ def epipolar_cross_attention_triton(
     # Under autocast (mixed-precision training) the dense parts would run in bf16 and hand the
     # kernels bf16 queries beside fp32 candidates: they are computed here in fp32 by hand.
     with torch.autocast(t.device.type, enabled=False):
-        return _layer(t, source, params)
+        return _layer(t, source, params, need_attention)
 
 
 def _layer(
-    t: Tensor, source: EpipolarSource | CandidateVolume, params: AttentionParams
-) -> tuple[Tensor, Tensor, Tensor]:
+    t: Tensor, source: EpipolarSource | CandidateVolume, params: AttentionParams, need_attention: bool
+) -> tuple[Tensor, Tensor | None, Tensor | None]:
     B, P, C = t.shape
     H = params.heads
     Ch = C // H
@@ -347,15 +359,21 @@ def _layer(
     b_key = (f32["w_k"] @ beta + f32["b_k"]) * scale  # (C,)
     c = (q.reshape(B, P, H, Ch) * b_key.reshape(H, Ch)).sum(-1)  # (B, P, H)
     if isinstance(source, EpipolarSource):
-        s, attn, logits, lse = source_attention_fwd(
-            source.context, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, params.eps
+        s, alpha, logits, lse = source_attention_fwd(
+            source.context, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, params.eps,
+            need_attention,
         )
     else:
-        s, attn, logits, lse = volume_attention_fwd(source.x, source.valid, q, w_key, c, H, params.eps)
+        s, alpha, logits, lse = volume_attention_fwd(
+            source.x, source.valid, q, w_key, c, H, params.eps, need_attention
+        )
     w_val = (f32["w_v"] * gamma[None, :]).reshape(H, Ch, C)  # W_v diag(γ), rows by head
     b_val = f32["w_v"] @ beta + f32["b_v"]  # (C,)
     mixed = torch.einsum("bphc,hkc->bphk", s, w_val).reshape(B, P, C) + b_val  # (B, P, H, C_h) → (B, P, C)
     update = F.linear(mixed, f32["w_o"], f32["b_o"])
     any_valid = torch.isfinite(lse[..., :1])  # (B, P, 1): +inf marks a pixel without valid candidates
     t_out = torch.where(any_valid, t32 + update, t32).to(t.dtype)
+    if not need_attention:
+        return t_out, None, None
+    attn = alpha.mean(dim=2)  # (B, P, H, D) → (B, P, D)
     return t_out, attn.to(t.dtype), logits.to(t.dtype)

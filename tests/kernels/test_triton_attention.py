@@ -175,6 +175,50 @@ def test_source_matches_reference(C, heads, h, w, D, tiles, monkeypatch):
     want = run_layer("torch", t, source, params, weights)
     assert_matches(got, want, TOL["fp32"], "EpipolarSource fp32")
 
+@pytest.mark.parametrize("kind", ["source", "volume"])
+def test_layer_without_attention_output(kind, monkeypatch):
+    """``need_attention=False`` (a stack's inner layers): attn and logits are None, t_out and every
+    gradient as with them, on both backends; the forward kernel gets ``NEED_ATTN=False``."""
+    g = torch.Generator().manual_seed(21)
+    B, C, heads, D, h, w = 2, 16, 2, 19, 3, 5
+    source = make_source(B, C, h, w, D, g)
+    if kind == "volume":
+        x, valid = epipolar_sample(source)
+        source = CandidateVolume(x, valid)
+    t = torch.randn(B, h * w, C, generator=g).to(DEVICE)
+    params = random_params(C, heads, g)
+    cotangent = torch.randn(B, h * w, C, generator=g).to(DEVICE)
+    flags = []
+    kernel = launch.epipolar_attention_fwd_kernel
+
+    class Recorder:  # the forward kernel, noting how it is launched
+        def __getitem__(self, grid):
+            def run(*args, **kwargs):
+                flags.append(kwargs["NEED_ATTN"])
+                return kernel[grid](*args, **kwargs)
+
+            return run
+
+    monkeypatch.setattr(launch, "epipolar_attention_fwd_kernel", Recorder())
+    results = {}
+    for backend in ("triton", "torch"):
+        features = source.context if kind == "source" else source.x
+        t_leaf, f_leaf, p_leaf = leaves(t, features, params)
+        if kind == "source":
+            src = EpipolarSource(f_leaf, source.K, source.T_ctx_tgt, source.depth_bins)
+        else:
+            src = CandidateVolume(f_leaf, source.valid)
+        t_out, attn, logits = epipolar_cross_attention(
+            t_leaf, src, p_leaf, backend=backend, return_logits=True, need_attention=False
+        )
+        assert attn is None and logits is None
+        (t_out * cotangent).sum().backward()
+        results[backend] = (t_out, t_leaf.grad, f_leaf.grad, p_leaf.w_q.grad, p_leaf.w_k.grad)
+    assert flags == [False]
+    for got, want, name in zip(results["triton"], results["torch"], ("t_out", "dt", "dfeatures", "dW_q", "dW_k")):
+        assert rel_err(got, want) <= TOL["fp32"], name
+
+
 
 def test_merged_scatter_matches_reference(monkeypatch):
     """The backward with the atomics of consecutive same-corner bins merged (``merge_taps``)."""
@@ -562,12 +606,14 @@ def test_opcheck():
     context = source.context.clone().requires_grad_()
     args = (context, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, 1e-5)
     torch.library.opcheck(tb.source_attention_fwd, args)
+    torch.library.opcheck(tb.source_attention_fwd, (*args, False))  # without the attention output
     x, valid = epipolar_sample(source)
     torch.library.opcheck(tb.volume_attention_fwd, (x.detach().requires_grad_(), valid, q, w_key, c, H, 1e-5))
-    s, attn, _, lse = tb.source_attention_fwd(*args)
+    s, alpha, _, lse = tb.source_attention_fwd(*args)
     ds = torch.randn(s.shape, generator=g).to(DEVICE)
-    bwd_args = (*[a.detach() if isinstance(a, torch.Tensor) else a for a in args[:7]], s.detach(), lse, ds)
-    torch.library.opcheck(tb.source_attention_bwd, (*bwd_args, attn.detach(), None, H, 1e-5, True))
+    detached = [a.detach() if isinstance(a, torch.Tensor) else a for a in args[:7]]
+    bwd_args = (*detached, s.detach(), lse, alpha.detach(), ds)
+    torch.library.opcheck(tb.source_attention_bwd, (*bwd_args, alpha.detach(), None, H, 1e-5, True))
 
 
 def test_dispatcher_picks_triton_and_names_its_implementation(monkeypatch):
