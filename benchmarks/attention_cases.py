@@ -321,14 +321,14 @@ def opcheck_inputs(device) -> dict:
     args = (context, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, 1e-5)
     x, valid = epipolar_sample(source)
     vargs = (x.detach().requires_grad_(), valid, q, w_key, c, H, 1e-5)
-    s, alpha, logits, lse = (o.detach() for o in tb.source_attention_fwd(*args))
-    vs, valpha, vlogits, vlse = (o.detach() for o in tb.volume_attention_fwd(*vargs))
+    s, attn, logits, lse, alpha = (o.detach() for o in tb.source_attention_fwd(*args))
+    vs, vattn, vlogits, vlse, valpha = (o.detach() for o in tb.volume_attention_fwd(*vargs))
     ds = torch.randn(s.shape, device=device, generator=g).to(s.dtype)
     detached = [a.detach() if isinstance(a, torch.Tensor) else a for a in args[:7]]
     vdetached = [a.detach() if isinstance(a, torch.Tensor) else a for a in vargs[:5]]
     return {
         "epipolar_source_attention_fwd": (tb.source_attention_fwd, args),
         "candidate_volume_attention_fwd": (tb.volume_attention_fwd, vargs),
-        "epipolar_source_attention_bwd": (tb.source_attention_bwd, (*detached, s, lse, alpha, ds, alpha, logits, H, 1e-5, True)),
-        "candidate_volume_attention_bwd": (tb.volume_attention_bwd, (*vdetached, vs, vlse, valpha, ds, valpha, vlogits, H, 1e-5, True)),
+        "epipolar_source_attention_bwd": (tb.source_attention_bwd, (*detached, s, lse, alpha, ds, attn, logits, H, 1e-5, True)),
+        "candidate_volume_attention_bwd": (tb.volume_attention_bwd, (*vdetached, vs, vlse, valpha, ds, vattn, vlogits, H, 1e-5, True)),
     }  # fmt: skip

@@ -228,6 +228,11 @@ def headline(device, reps: int, warmup: int, compile_modes: tuple[str, ...] = ()
         name = _run_name(backend, dtype, mode, tf32_run)
         start = time.perf_counter()
         torch.backends.cuda.matmul.allow_tf32 = tf32_run
+        if mode is not None:
+            # Each compiled run starts afresh: the runs share the layers' code, and their dtypes, grad
+            # modes, TF32 flag and the layers' need_attention add up past dynamo's recompile limit
+            # (8), after which it runs the frames eagerly (session 19: the TF32 runs at eager speed).
+            torch._dynamo.reset()
         try:
             fns, leaves = stack_fns(HEADLINE, backend, DTYPES[dtype], device, mode)
             extra = 3 if mode else 0  # compiled runs: warm-up calls that compile and record graphs
@@ -500,16 +505,16 @@ def kernel_calls(dtype: torch.dtype, device, shape: Shape = HEADLINE):
     w_key = (torch.randn(C, C, device=device, generator=g) * C**-0.5).to(dtype)
     c = torch.randn(B, P, H, device=device, generator=g)
     args = (source.context, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, 1e-5)
-    s, alpha, _, lse = tb.source_attention_fwd(*args)
+    s, attn, _, lse, alpha = tb.source_attention_fwd(*args)
     ds = torch.randn_like(s)
-    dalpha = torch.randn_like(alpha)
+    dattn = torch.randn_like(attn)
 
     def fwd(need_attn: bool = True):
         return tb.source_attention_fwd(*args, need_attn)
 
     def bwd(with_dattn: bool, need_dx: bool = True):
-        dalpha_in = dalpha if with_dattn else None
-        return tb.source_attention_bwd(*args[:7], s, lse, alpha, ds, dalpha_in, None, H, 1e-5, need_dx)
+        dattn_in = dattn if with_dattn else None
+        return tb.source_attention_bwd(*args[:7], s, lse, alpha, ds, dattn_in, None, H, 1e-5, need_dx)
 
     return fwd, bwd
 

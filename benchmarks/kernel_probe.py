@@ -70,8 +70,8 @@ def ops(dev: torch.device) -> list[dict]:
         w_key = torch.randn(C, C, device=dev, generator=g) * C**-0.5
         c = torch.randn(B, P, H, device=dev, generator=g)
         args = (ctx, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, 1e-5)
-        s, alpha, _, lse = tb.source_attention_fwd(*args)
-        ds, dattn = torch.randn_like(s), torch.randn_like(alpha)
+        s, attn, _, lse, alpha = tb.source_attention_fwd(*args)
+        ds, dattn = torch.randn_like(s), torch.randn_like(attn)
 
         def bwd(dattn_in, need_dx):
             return tb.source_attention_bwd(*args[:7], s, lse, alpha, ds, dattn_in, None, H, 1e-5, need_dx)

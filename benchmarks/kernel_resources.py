@@ -74,7 +74,7 @@ _POINTERS = {
     "x_ptr": "s", "valid_ptr": "u8",
     "qt_ptr": "fp32", "c_ptr": "fp32", "s_ptr": "fp32", "lse_ptr": "fp32", "attn_ptr": "s", "logits_ptr": "s",
     "ds_ptr": "fp32", "dattn_ptr": "s", "dlogits_ptr": "s", "dctx_ptr": "fp32", "dx_ptr": "s",
-    "alpha_ptr": "fp32", "dalpha_ptr": "fp32", "adot_ptr": "fp32",  # the per-head attention, since session 19
+    "alpha_ptr": "fp32", "adot_ptr": "fp32",  # the per-head attention and Σα·dattn, since session 19
     "dqt_ptr": "fp32", "dc_ptr": "fp32", "dmax_ptr": "fp32", "scale_ptr": "fp32",
 }  # fmt: skip
 _FLOATS = {"eps", "min_depth", "lo", "u_hi", "v_hi"}
@@ -138,11 +138,8 @@ def _source(variant: Variant, cfg: launch.LaunchConfig, shape: dict[str, int]) -
         if "NEED_ATTN" in fn.arg_names:  # since the forward can leave out its attention output
             constexprs["NEED_ATTN"] = variant.kernel == "fwd"
     else:
-        has_dattn = variant.kernel == "bwd_dattn"
-        # HAS_DATTN: the kernel before session 19, which swept the bins twice for the attention's gradient
-        constexprs["HAS_DALPHA" if "HAS_DALPHA" in fn.arg_names else "HAS_DATTN"] = has_dattn
         constexprs.update(
-            HAS_DLOGITS=False, NEED_DX=True,
+            HAS_DATTN=variant.kernel == "bwd_dattn", HAS_DLOGITS=False, NEED_DX=True,
             MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots,
             SCATTER=SCATTER_FIXED if dict(variant.overrides).get("deterministic") else SCATTER_FLOAT,
         )  # fmt: skip

@@ -29,11 +29,11 @@ def epipolar_attention_bwd_kernel(
     ctx_ptr, corner_ptr, weights_ptr,  # EpipolarSource: (B, h, w, C), its tap table (B, P, D), (B, P, 4, D)
     x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,  # CandidateVolume
     qt_ptr, c_ptr, s_ptr, lse_ptr,  # saved: (B, P, H, C) fp32, (B, P, H) fp32, (B, P, H, C), (B, P, H) fp32
-    ds_ptr, dalpha_ptr, adot_ptr, dlogits_ptr,  # incoming: (B, P, H, C), (B, P, H, D), (B, P, H), (B, P, D)
+    ds_ptr, dattn_ptr, adot_ptr, dlogits_ptr,  # incoming: (B, P, H, C), (B, P, D), (B, P, H) fp32, (B, P, D)
     dctx_ptr, dx_ptr, dqt_ptr, dc_ptr,  # outgoing: (B, h, w, C) fp32 / int64 | (B, P, D, C); (B, P, H, C); (B, P, H)
     dmax_ptr, scale_ptr,  # SCATTER_MAX: (1,) fp32 max |dX|; SCATTER_FIXED: (1,) fp32 power-of-two scale
     BP, P, D, C, H_img, W_img, eps,
-    SOURCE: tl.constexpr, HEADS: tl.constexpr, HAS_DALPHA: tl.constexpr, HAS_DLOGITS: tl.constexpr,
+    SOURCE: tl.constexpr, HEADS: tl.constexpr, HAS_DATTN: tl.constexpr, HAS_DLOGITS: tl.constexpr,
     NEED_DX: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_H: tl.constexpr,
     PRECISION: tl.constexpr, MERGE_TAPS: tl.constexpr, FUSE_DOTS: tl.constexpr, PIXELS: tl.constexpr,
     SCATTER: tl.constexpr, PREFETCH: tl.constexpr,
@@ -42,10 +42,10 @@ def epipolar_attention_bwd_kernel(
 
     Maths (per pixel, head ``h``, valid candidate ``i``; ``α`` recomputed from ``lse``):
 
-    * ``dα_{h,i} = ds_h·x̂_i + g_{h,i}`` with ``g`` the gradient of the forward's ``α`` output,
-      and ``δ_h = Σ_j α_{h,j} dα_{h,j} = ds_h·s_h + a_h``, where the host computes
-      ``a_h = Σ_j α_{h,j} g_{h,j}`` from the saved ``α`` (``adot``), so no sweep over the bins
-      has to come first;
+    * ``dα_{h,i} = ds_h·x̂_i + dattn_i / H`` and
+      ``δ_h = Σ_j α_{h,j} dα_{h,j} = ds_h·s_h + a_h``, where the host computes
+      ``a_h = (1/H) Σ_j α_{h,j} dattn_j`` from the forward's saved per-head ``α`` (``adot``),
+      so no sweep over the bins has to come first;
     * ``dℓ_{h,i} = α_{h,i} (dα_{h,i} − δ_h) + m_i dlogits_i`` (softmax and the head-summed
       logits);
     * ``dq̃_h = Σ_i dℓ_{h,i} x̂_i``, ``dc_h = Σ_i dℓ_{h,i}``;
@@ -62,7 +62,7 @@ def epipolar_attention_bwd_kernel(
 
     Programs: one per ``PIXELS`` consecutive (sample, pixel) rows, ``grid = (⌈B·P / PIXELS⌉,)``,
     done one after the other (as in the forward kernel). The pixel's ``q̃``, ``ds`` (H, C) are
-    loaded once (with ``HAS_DALPHA`` also ``a``); one sweep over the D bins recomputes the gather
+    loaded once (with ``HAS_DATTN`` also ``a``); one sweep over the D bins recomputes the gather
     and ``α`` and produces every gradient.
     Per tile the products are five ``tl.dot`` (``PRECISION`` as in the forward): ``ℓ = x̂ q̃ᵀ``,
     ``ds·x̂ = x̂ dsᵀ``, ``dq̃ += dℓᵀ x̂``, ``dx̂ = α ds + dℓ q̃`` (heads padded to
@@ -80,9 +80,9 @@ def epipolar_attention_bwd_kernel(
         if r < BP:
             _pixel_gradients(
                 ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
-                qt_ptr, c_ptr, s_ptr, lse_ptr, ds_ptr, dalpha_ptr, adot_ptr, dlogits_ptr, dctx_ptr, dx_ptr, dqt_ptr,
+                qt_ptr, c_ptr, s_ptr, lse_ptr, ds_ptr, dattn_ptr, adot_ptr, dlogits_ptr, dctx_ptr, dx_ptr, dqt_ptr,
                 dc_ptr, dmax_ptr, scale_ptr, r // P, r % P, r.to(tl.int64), D, C, H_img, W_img,
-                eps, SOURCE, HEADS, HAS_DALPHA, HAS_DLOGITS, NEED_DX, BLOCK_D, BLOCK_C, BLOCK_H, PRECISION,
+                eps, SOURCE, HEADS, HAS_DATTN, HAS_DLOGITS, NEED_DX, BLOCK_D, BLOCK_C, BLOCK_H, PRECISION,
                 MERGE_TAPS, FUSE_DOTS, SCATTER, PREFETCH,
             )  # fmt: skip
 
@@ -90,9 +90,9 @@ def epipolar_attention_bwd_kernel(
 @triton.jit
 def _pixel_gradients(
     ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
-    qt_ptr, c_ptr, s_ptr, lse_ptr, ds_ptr, dalpha_ptr, adot_ptr, dlogits_ptr, dctx_ptr, dx_ptr, dqt_ptr, dc_ptr,
+    qt_ptr, c_ptr, s_ptr, lse_ptr, ds_ptr, dattn_ptr, adot_ptr, dlogits_ptr, dctx_ptr, dx_ptr, dqt_ptr, dc_ptr,
     dmax_ptr, scale_ptr, b, p, row, D, C, H_img, W_img, eps,
-    SOURCE: tl.constexpr, HEADS: tl.constexpr, HAS_DALPHA: tl.constexpr, HAS_DLOGITS: tl.constexpr,
+    SOURCE: tl.constexpr, HEADS: tl.constexpr, HAS_DATTN: tl.constexpr, HAS_DLOGITS: tl.constexpr,
     NEED_DX: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_H: tl.constexpr,
     PRECISION: tl.constexpr, MERGE_TAPS: tl.constexpr, FUSE_DOTS: tl.constexpr, SCATTER: tl.constexpr,
     PREFETCH: tl.constexpr,
@@ -119,9 +119,8 @@ def _pixel_gradients(
         # row 2h: ds_h, row 2h + 1: q̃_h — (2·BLOCK_H, BLOCK_C)
         dq_rows = tl.reshape(tl.permute(tl.join(ds_h, q_h), (0, 2, 1)), (2 * BLOCK_H, BLOCK_C))
 
-    if HAS_DALPHA:
-        delta += tl.load(adot_ptr + row * HEADS + h_offs, mask=h_mask, other=0.0)  # Σ_j α_{h,j} g_{h,j}
-        dalpha_row = dalpha_ptr + row * HEADS * D  # this pixel's (H, D) block of the (B, P, H, D) gradient
+    if HAS_DATTN:
+        delta += tl.load(adot_ptr + row * HEADS + h_offs, mask=h_mask, other=0.0)  # (1/H) Σ_j α_{h,j} dattn_j
 
     dqt = tl.zeros([BLOCK_H, BLOCK_C], tl.float32)
     dc = tl.zeros([BLOCK_H], tl.float32)
@@ -145,9 +144,9 @@ def _pixel_gradients(
             ell = tl.dot(x_hat, q_t, input_precision=PRECISION) + c_h[None, :]  # (BLOCK_D, BLOCK_H)
             d_alpha = tl.dot(x_hat, ds_t, input_precision=PRECISION)  # (BLOCK_D, BLOCK_H)
         alpha = tl.where(keep, tl.exp(ell - lse[None, :]), 0.0)
-        if HAS_DALPHA:
-            g_offs = h_offs[None, :] * D + d_offs[:, None]  # (BLOCK_D, BLOCK_H) of this pixel's (H, D) block
-            d_alpha += tl.load(dalpha_row + g_offs, mask=(d_offs < D)[:, None] & h_mask[None, :], other=0.0)
+        if HAS_DATTN:
+            g_attn = tl.load(dattn_ptr + row * D + d_offs, mask=d_offs < D, other=0.0).to(tl.float32)
+            d_alpha += g_attn[:, None] * (1.0 / HEADS)
         d_ell = alpha * (d_alpha - delta[None, :])
         if HAS_DLOGITS:
             g_logit = tl.load(dlogits_ptr + row * D + d_offs, mask=valid, other=0.0).to(tl.float32)

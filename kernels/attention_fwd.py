@@ -17,7 +17,7 @@ def epipolar_attention_fwd_kernel(
     ctx_ptr, corner_ptr, weights_ptr,  # EpipolarSource: (B, h, w, C), its tap table (B, P, D), (B, P, 4, D)
     x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,  # CandidateVolume
     qt_ptr, c_ptr,  # (B, P, H, C) fp32 effective queries, (B, P, H) fp32 logit offsets
-    s_ptr, alpha_ptr, logits_ptr, lse_ptr,  # outputs
+    s_ptr, attn_ptr, logits_ptr, lse_ptr, alpha_ptr,  # outputs
     BP, P, D, C, H_img, W_img, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr,
     BLOCK_H: tl.constexpr, NUM_DBLK: tl.constexpr, PRECISION: tl.constexpr, PIXELS: tl.constexpr,
@@ -33,12 +33,12 @@ def epipolar_attention_fwd_kernel(
 
     * ``s_h = Σ_i α_{h,i} x̂_i``  (B, P, H, C), storage dtype; the host applies
       ``W_v diag(γ)``, the value bias and ``W_o`` (valid because ``Σ_i α_{h,i} = 1``);
-    * ``α_{h,i}`` (B, P, H, D) fp32 (the host averages the heads for the cost volume, and the
-      backward reads it back) and ``logits_i = m_i Σ_h ℓ_{h,i}`` (B, P, D);
+    * ``attn_i = (1/H) Σ_h α_{h,i}`` and ``logits_i = m_i Σ_h ℓ_{h,i}``  (B, P, D), and the
+      per-head ``α_{h,i}`` (B, P, H, D) fp32, which the backward reads back;
     * ``lse_h = log Σ_i m_i exp ℓ_{h,i}`` (B, P, H) fp32, ``+inf`` when no candidate is valid
       (then ``α = 0``, ``s = 0``); the backward kernel recomputes ``α`` from it.
 
-    Memory layout: ``q̃``, ``s`` contiguous (B, P, H, C); ``α`` (B, P, H, D); ``logits`` (B, P, D);
+    Memory layout: ``q̃``, ``s`` contiguous (B, P, H, C); ``attn``, ``logits`` (B, P, D); ``α`` (B, P, H, D);
     candidates from the channels-last context at the taps of the tap table
     (``SOURCE``; :func:`~depthformer.kernels.candidates.epipolar_taps_kernel`) or a strided
     (B, P, D, C) volume.
@@ -53,9 +53,10 @@ def epipolar_attention_fwd_kernel(
     Both products are ``tl.dot`` with ``PRECISION`` (``"ieee"``: exact fp32 FMAs; ``"tf32"``:
     tensor cores, used with bf16 storage); heads are padded to ``BLOCK_H ≥ 16`` (zero rows of
     ``q̃``). The per-head logits of all bins stay in registers (NUM_DBLK, BLOCK_D, BLOCK_H) so
-    ``α`` is written after the last tile without a second gather. Without ``NEED_ATTN`` (a
-    layer whose attention and logits nobody reads: all but the last of a stack) neither is
-    computed nor stored, nor are the logits kept. Per-pixel state: ``O(H·C + H·D)``.
+    ``attn`` and ``α`` are written after the last tile without a second gather. Without
+    ``NEED_ATTN`` (a layer whose attention nobody reads: all but the last of a stack) ``attn``,
+    ``logits`` and ``α`` are neither computed nor stored, nor are the logits kept. Per-pixel
+    state: ``O(H·C + H·D)``.
     """
     pid = tl.program_id(0)
     for j in range(PIXELS):
@@ -63,7 +64,7 @@ def epipolar_attention_fwd_kernel(
         if r < BP:
             _attend_pixel(
                 ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
-                qt_ptr, c_ptr, s_ptr, alpha_ptr, logits_ptr, lse_ptr,
+                qt_ptr, c_ptr, s_ptr, attn_ptr, logits_ptr, lse_ptr, alpha_ptr,
                 r // P, r % P, r.to(tl.int64), D, C, H_img, W_img, eps,
                 SOURCE, HEADS, BLOCK_D, BLOCK_C, BLOCK_H, NUM_DBLK, PRECISION, PREFETCH, NEED_ATTN,
             )  # fmt: skip
@@ -72,7 +73,7 @@ def epipolar_attention_fwd_kernel(
 @triton.jit
 def _attend_pixel(
     ctx_ptr, corner_ptr, weights_ptr, x_ptr, valid_ptr, sx_b, sx_p, sx_d, sx_c, sv_b, sv_p, sv_d,
-    qt_ptr, c_ptr, s_ptr, alpha_ptr, logits_ptr, lse_ptr,
+    qt_ptr, c_ptr, s_ptr, attn_ptr, logits_ptr, lse_ptr, alpha_ptr,
     b, p, row, D, C, H_img, W_img, eps,
     SOURCE: tl.constexpr, HEADS: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_C: tl.constexpr,
     BLOCK_H: tl.constexpr, NUM_DBLK: tl.constexpr, PRECISION: tl.constexpr, PREFETCH: tl.constexpr,
@@ -128,7 +129,9 @@ def _attend_pixel(
 
     if NEED_ATTN:
         alpha_all = tl.exp(ell_all - lse[None, None, :])  # (NUM_DBLK, BLOCK_D, BLOCK_H); 0 where invalid
-        d_all = blk[:, None, None] * BLOCK_D + tl.arange(0, BLOCK_D)[None, :, None]
+        attn = tl.sum(alpha_all, axis=2) * (1.0 / HEADS)  # (NUM_DBLK, BLOCK_D)
+        d_all = blk[:, None] * BLOCK_D + tl.arange(0, BLOCK_D)[None, :]
+        tl.store(attn_ptr + row * D + d_all, attn.to(attn_ptr.dtype.element_ty), mask=d_all < D)
         alpha_row = alpha_ptr + row * HEADS * D  # this pixel's (H, D) block of the (B, P, H, D) tensor
-        alpha_offs = h_offs[None, None, :] * D + d_all  # int32: H·D is small
-        tl.store(alpha_row + alpha_offs, alpha_all, mask=(d_all < D) & h_mask[None, None, :])
+        alpha_offs = h_offs[None, None, :] * D + d_all[:, :, None]  # int32: H·D is small
+        tl.store(alpha_row + alpha_offs, alpha_all, mask=(d_all < D)[:, :, None] & h_mask[None, None, :])

@@ -274,7 +274,7 @@ def _candidate_args(ops: Operands, dummy: torch.Tensor) -> tuple[list, dict]:
 
 def attention_forward(
     ops: Operands, qt: torch.Tensor, c: torch.Tensor, eps: float, out_dtype: torch.dtype, need_attn: bool = True
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Run the forward kernel.
 
     Args:
@@ -282,17 +282,18 @@ def attention_forward(
         qt: (B, P, H, C) fp32 contiguous effective queries ``q̃``.
         c: (B, P, H) fp32 contiguous logit offsets.
         eps: LayerNorm epsilon of the candidates.
-        out_dtype: dtype of ``logits``.
-        need_attn: compute ``alpha`` and ``logits``; without, both come back empty, shape (0,).
+        out_dtype: dtype of ``attn`` and ``logits``.
+        need_attn: compute ``attn``, ``logits`` and ``alpha``; without, they come back empty,
+            shape (0,).
 
     Returns:
         s: (B, P, H, C) fp32 ``Σ_i α_{h,i} x̂_i``, also with bf16 storage: the output projection
         and the backward's ``δ = ds·s`` (which cancels against ``dα``) use it; on an H100 the
         fp32 ``s`` lowered the worst bf16 errors of ``t_out`` from 3.5e-3 to 2.8e-3 and of
         ``dW_o`` from 6.5e-3 to 4.0e-3 (``gpu_check_attention.py``, f1bd1de vs 0fab718), for
-        2 more bytes per element saved; alpha: (B, P, H, D) fp32 per-head attention (the
-        backward reads it for ``Σ_j α_{h,j} g_{h,j}``); logits: (B, P, D) out_dtype;
-        lse: (B, P, H) fp32 per-head log-sum-exp (``+inf`` without valid candidates).
+        2 more bytes per element saved; attn, logits: (B, P, D) out_dtype;
+        lse: (B, P, H) fp32 per-head log-sum-exp (``+inf`` without valid candidates);
+        alpha: (B, P, H, D) fp32 per-head attention, for the backward's ``Σ_j α_{h,j} dattn_j``.
     """
     args, dims = _candidate_args(ops, qt)
     B, P, D, C = dims["B"], dims["P"], dims["D"], dims["C"]
@@ -300,19 +301,22 @@ def attention_forward(
     storage = ops.context.dtype if isinstance(ops, SourceOperands) else ops.x.dtype
     cfg = launch_config("fwd", D, C, H, storage)
     s = torch.empty(B, P, H, C, dtype=torch.float32, device=qt.device)
-    alpha = torch.empty((B, P, H, D) if need_attn else (0,), dtype=torch.float32, device=qt.device)
+    attn = torch.empty((B, P, D) if need_attn else (0,), dtype=out_dtype, device=qt.device)
     logits = torch.empty((B, P, D) if need_attn else (0,), dtype=out_dtype, device=qt.device)
     lse = torch.empty(B, P, H, dtype=torch.float32, device=qt.device)
+    alpha = torch.empty((B, P, H, D) if need_attn else (0,), dtype=torch.float32, device=qt.device)
     if B * P == 0:
-        return s, alpha, logits, lse
+        return s, attn, logits, lse, alpha
+    unused = s  # a pointer for the outputs a layer without need_attn never writes
     epipolar_attention_fwd_kernel[(triton.cdiv(B * P, cfg.pixels),)](
-        *args, qt, c, s, alpha if need_attn else s, logits if need_attn else s, lse,
+        *args, qt, c, s, attn if need_attn else unused, logits if need_attn else unused, lse,
+        alpha if need_attn else unused,
         B * P, P, D, C, dims["h"], dims["w"], eps,
         SOURCE=dims["source"], HEADS=H, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
         NUM_DBLK=cfg.num_dblk, PRECISION=cfg.precision, PIXELS=cfg.pixels, PREFETCH=cfg.prefetch_taps,
         NEED_ATTN=need_attn, **launch_options(cfg),
     )  # fmt: skip
-    return s, alpha, logits, lse
+    return s, attn, logits, lse, alpha
 
 
 def fixed_point_scale(dmax: torch.Tensor, terms: int) -> torch.Tensor:
@@ -336,7 +340,7 @@ def attention_backward(
     lse: torch.Tensor,
     ds: torch.Tensor,
     alpha: torch.Tensor | None,
-    dalpha: torch.Tensor | None,
+    dattn: torch.Tensor | None,
     dlogits: torch.Tensor | None,
     eps: float,
     need_dx: bool,
@@ -348,8 +352,7 @@ def attention_backward(
         ops, qt, c, eps: as for :func:`attention_forward`.
         s, lse: (B, P, H, C), (B, P, H) outputs of the forward.
         ds: (B, P, H, C) gradient of ``s``; alpha: (B, P, H, D) the forward's per-head
-        attention (needed with ``dalpha``); dalpha: (B, P, H, D) its gradient or ``None``;
-        dlogits: (B, P, D) gradient of the logits or ``None``.
+        attention (needed with ``dattn``); dattn, dlogits: (B, P, D) gradients or ``None``.
         need_dx: compute the candidates' gradient.
         deterministic: accumulate a source's context gradient in int64 fixed point, which is
             bitwise reproducible (two backward passes: the largest ``|dX|`` first, for the
@@ -366,7 +369,7 @@ def attention_backward(
     B, P, D, C = dims["B"], dims["P"], dims["D"], dims["C"]
     H = qt.shape[2]
     storage = ops.context.dtype if isinstance(ops, SourceOperands) else ops.x.dtype
-    cfg = launch_config("bwd" if dalpha is None else "bwd_dattn", D, C, H, storage)
+    cfg = launch_config("bwd" if dattn is None else "bwd_dattn", D, C, H, storage)
     device = qt.device
     if deterministic is None:
         deterministic = bool(OVERRIDES.get("deterministic", torch.are_deterministic_algorithms_enabled()))
@@ -382,23 +385,23 @@ def attention_backward(
         dctx = None if dctx is None else dctx.float()
         return (dctx if dims["source"] else dx), dqt.zero_(), dc.zero_()
     ds = ds.contiguous()
-    if dalpha is None:
-        dalpha_arg = adot = qt
+    if dattn is None:
+        dattn_arg = adot = qt
     else:
-        want = (B, P, H, D)
-        if alpha is None or tuple(alpha.shape) != want or tuple(dalpha.shape) != want:
+        if alpha is None or tuple(alpha.shape) != (B, P, H, D):
             got = None if alpha is None else tuple(alpha.shape)
-            raise ValueError(f"dalpha {tuple(dalpha.shape)} and the forward's alpha {got} must both be {want}")
-        dalpha_arg = dalpha.float().contiguous()
-        adot = (alpha * dalpha_arg).sum(-1).contiguous()  # (B, P, H) Σ_j α_{h,j} g_{h,j}
+            raise ValueError(f"dattn needs the forward's per-head alpha of shape {(B, P, H, D)}, got {got}")
+        dattn_arg = dattn.contiguous()
+        # (B, P, H) (1/H) Σ_j α_{h,j} dattn_j, a batched matrix-vector product (no (B, P, H, D) temporary)
+        adot = torch.matmul(alpha, dattn_arg.float()[..., None])[..., 0].contiguous() / H
     dlogits_arg = qt if dlogits is None else dlogits.contiguous()
 
     def launch(scatter: int, dmax: torch.Tensor, scale: torch.Tensor) -> None:
         epipolar_attention_bwd_kernel[(triton.cdiv(B * P, cfg.pixels),)](
-            *args, qt, c, s, lse, ds, dalpha_arg, adot, dlogits_arg,
+            *args, qt, c, s, lse, ds, dattn_arg, adot, dlogits_arg,
             qt if dctx is None else dctx, qt if dx is None else dx, dqt, dc, dmax, scale,
             B * P, P, D, C, dims["h"], dims["w"], eps,
-            SOURCE=dims["source"], HEADS=H, HAS_DALPHA=dalpha is not None, HAS_DLOGITS=dlogits is not None,
+            SOURCE=dims["source"], HEADS=H, HAS_DATTN=dattn is not None, HAS_DLOGITS=dlogits is not None,
             NEED_DX=need_dx, BLOCK_D=cfg.block_d, BLOCK_C=cfg.block_c, BLOCK_H=cfg.block_h,
             PRECISION=cfg.precision, MERGE_TAPS=cfg.merge_taps, FUSE_DOTS=cfg.fuse_dots, PIXELS=cfg.pixels,
             SCATTER=scatter, PREFETCH=cfg.prefetch_taps, **launch_options(cfg),

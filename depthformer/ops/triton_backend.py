@@ -91,10 +91,10 @@ def _attention_fwd(ops, q: Tensor, w_key: Tensor, c: Tensor, heads: int, eps: fl
     return kernels.attention_forward(ops, qt, c.detach().float().contiguous(), eps, q.dtype, need_attn)
 
 
-def _attention_bwd(ops, q, w_key, c, s, lse, alpha, ds, dalpha, dlogits, heads, eps, need_dx):
+def _attention_bwd(ops, q, w_key, c, s, lse, alpha, ds, dattn, dlogits, heads, eps, need_dx):
     qt = _effective_query(q, w_key, heads)
     dx, dqt, dc = kernels.attention_backward(
-        ops, qt, c.detach().float().contiguous(), s, lse, ds, alpha, dalpha, dlogits, eps, need_dx
+        ops, qt, c.detach().float().contiguous(), s, lse, ds, alpha, dattn, dlogits, eps, need_dx
     )
     dq, dw = _query_grads(q, w_key, dqt, heads)
     return dx, dq, dw, dc.to(c.dtype)
@@ -103,9 +103,10 @@ def _attention_bwd(ops, q, w_key, c, s, lse, alpha, ds, dalpha, dlogits, heads, 
 def _fake_outputs(q: Tensor, B: int, P: int, D: int, C: int, heads: int, need_attn: bool):
     return (
         q.new_empty(B, P, heads, C, dtype=torch.float32),
-        q.new_empty((B, P, heads, D) if need_attn else (0,), dtype=torch.float32),
+        q.new_empty((B, P, D) if need_attn else (0,)),
         q.new_empty((B, P, D) if need_attn else (0,)),
         q.new_empty(B, P, heads, dtype=torch.float32),
+        q.new_empty((B, P, heads, D) if need_attn else (0,), dtype=torch.float32),
     )
 
 
@@ -122,7 +123,7 @@ def _fake_grads(
 def _source_fwd(
     context: Tensor, K: Tensor, T_ctx_tgt: Tensor, depth_bins: Tensor,
     q: Tensor, w_key: Tensor, c: Tensor, heads: int, eps: float, need_attn: bool = True,
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
     """Fused attention core over candidates sampled from the context map.
 
     Args:
@@ -130,13 +131,14 @@ def _source_fwd(
         T_ctx_tgt: (B, 4, 4) target → context; depth_bins: (B, D) metres.
         q: (B, P, C) queries ``W_q LN_t(t) + b_q``; w_key: (C, C) ``W_k diag(γ) / √C_h``;
         c: (B, P, H) logit offsets ``q_h·b̃_k,h``; heads: H; eps: LayerNorm epsilon of LN_x;
-        need_attn: compute ``alpha`` and ``logits`` (a layer whose attention nobody reads
-        passes False and gets them with D = 0, and its kernel does less).
+        need_attn: compute ``attn``, ``logits`` and ``alpha`` (a layer whose attention nobody
+            reads passes False, gets them empty, shape (0,), and its kernel does less).
 
     Returns:
-        s: (B, P, H, C) fp32 ``Σ_i α_{h,i} x̂_i``; alpha: (B, P, H, D) fp32 per-head ``α``
-        (0 at invalid candidates); logits: (B, P, D) head-summed logits (q's dtype); lse:
-        (B, P, H) fp32, ``+inf`` at pixels without a valid candidate.
+        s: (B, P, H, C) fp32 ``Σ_i α_{h,i} x̂_i``; attn: (B, P, D) head-mean ``α``; logits:
+        (B, P, D) head-summed logits (q's dtype); lse: (B, P, H) fp32, ``+inf`` at pixels
+        without a valid candidate; alpha: (B, P, H, D) fp32 per-head ``α`` (0 at invalid
+        candidates), not differentiable: kept for the backward.
     """
     ops = _source_operands(context, K, T_ctx_tgt, depth_bins)
     return _attention_fwd(ops, q, w_key, c, heads, eps, need_attn)
@@ -156,18 +158,19 @@ def _(context, K, T_ctx_tgt, depth_bins, q, w_key, c, heads, eps, need_attn=True
 def _source_bwd(
     context: Tensor, K: Tensor, T_ctx_tgt: Tensor, depth_bins: Tensor,
     q: Tensor, w_key: Tensor, c: Tensor, s: Tensor, lse: Tensor, alpha: Tensor,
-    ds: Tensor, dalpha: Tensor | None, dlogits: Tensor | None,
+    ds: Tensor, dattn: Tensor | None, dlogits: Tensor | None,
     heads: int, eps: float, need_dcontext: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
     """Backward of :func:`source_attention_fwd` (``s``, ``lse``, ``alpha``: its outputs;
-    ``ds``, ``dalpha``, ``dlogits``: their gradients, the last two ``None`` when unused).
+    ``ds``, ``dattn``, ``dlogits``: the gradients of ``s``, ``attn``, ``logits``, the last two
+    ``None`` when unused).
 
     Returns:
         dcontext: (B, C, h, w) (zeros without ``need_dcontext``); dq: (B, P, C);
         dw_key: (C, C); dc: (B, P, H).
     """
     ops = _source_operands(context, K, T_ctx_tgt, depth_bins)
-    dx, dq, dw, dc = _attention_bwd(ops, q, w_key, c, s, lse, alpha, ds, dalpha, dlogits, heads, eps, need_dcontext)
+    dx, dq, dw, dc = _attention_bwd(ops, q, w_key, c, s, lse, alpha, ds, dattn, dlogits, heads, eps, need_dcontext)
     if dx is None:
         dcontext = torch.zeros_like(context, memory_format=torch.contiguous_format)
     else:
@@ -181,25 +184,25 @@ source_attention_bwd = torch.library.custom_op(
 
 
 @source_attention_bwd.register_fake
-def _(context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse, alpha, ds, dalpha, dlogits, heads, eps, need_dcontext):
+def _(context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse, alpha, ds, dattn, dlogits, heads, eps, need_dcontext):
     return _fake_grads(context, q, w_key, c)
 
 
 def _setup_source(ctx, inputs, output) -> None:
     context, K, T_ctx_tgt, depth_bins, q, w_key, c, heads, eps, *need_attn = inputs
-    s, alpha, _, lse = output
+    s, _, _, lse, alpha = output
     ctx.save_for_backward(context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse, alpha)
     ctx.heads, ctx.eps, ctx.need_attn = heads, eps, all(need_attn)
-    ctx.mark_non_differentiable(lse)
+    ctx.mark_non_differentiable(lse, alpha)
     ctx.set_materialize_grads(False)  # unused alpha / logits stay None: the kernel skips their terms
 
 
 @full_precision  # a CPU backward runs on the calling thread, under its autocast
-def _backward_source(ctx, ds, dalpha, dlogits, _dlse):
+def _backward_source(ctx, ds, dattn, dlogits, _dlse, _dalpha):
     context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse, alpha = ctx.saved_tensors
     need = ctx.needs_input_grad
     if not ctx.need_attn:  # empty outputs: a caller may still hand in (empty) gradients for them
-        dalpha = dlogits = None
+        dattn = dlogits = None
     ds = torch.zeros_like(s) if ds is None else ds
     dcontext, dq, dw, dc = source_attention_bwd(
         context,
@@ -213,7 +216,7 @@ def _backward_source(ctx, ds, dalpha, dlogits, _dlse):
         lse,
         alpha,
         ds,
-        dalpha,
+        dattn,
         dlogits,
         ctx.heads,
         ctx.eps,
@@ -231,7 +234,7 @@ source_attention_fwd.register_autograd(_backward_source, setup_context=_setup_so
 def _volume_fwd(
     x: Tensor, valid: Tensor, q: Tensor, w_key: Tensor, c: Tensor, heads: int, eps: float,
     need_attn: bool = True,
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
     """Fused LayerNorm + attention core over a given volume (no K/V/LN copies of it).
 
     Args:
@@ -239,7 +242,7 @@ def _volume_fwd(
         q, w_key, c, heads, eps, need_attn: as for :func:`source_attention_fwd`.
 
     Returns:
-        s, alpha, logits, lse: as for :func:`source_attention_fwd`.
+        s, attn, logits, lse, alpha: as for :func:`source_attention_fwd`.
     """
     return _attention_fwd(_volume_operands(x, valid), q, w_key, c, heads, eps, need_attn)
 
@@ -257,12 +260,12 @@ def _(x, valid, q, w_key, c, heads, eps, need_attn=True):
 
 def _volume_bwd(
     x: Tensor, valid: Tensor, q: Tensor, w_key: Tensor, c: Tensor, s: Tensor, lse: Tensor, alpha: Tensor,
-    ds: Tensor, dalpha: Tensor | None, dlogits: Tensor | None,
+    ds: Tensor, dattn: Tensor | None, dlogits: Tensor | None,
     heads: int, eps: float, need_dx: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
     """Backward of :func:`volume_attention_fwd`: dx (B, P, D, C), dq, dw_key, dc."""
     ops = _volume_operands(x, valid)
-    dx, dq, dw, dc = _attention_bwd(ops, q, w_key, c, s, lse, alpha, ds, dalpha, dlogits, heads, eps, need_dx)
+    dx, dq, dw, dc = _attention_bwd(ops, q, w_key, c, s, lse, alpha, ds, dattn, dlogits, heads, eps, need_dx)
     if dx is None:
         dx = torch.zeros_like(x, memory_format=torch.contiguous_format)
     return dx, dq, dw, dc
@@ -274,28 +277,28 @@ volume_attention_bwd = torch.library.custom_op(
 
 
 @volume_attention_bwd.register_fake
-def _(x, valid, q, w_key, c, s, lse, alpha, ds, dalpha, dlogits, heads, eps, need_dx):
+def _(x, valid, q, w_key, c, s, lse, alpha, ds, dattn, dlogits, heads, eps, need_dx):
     return _fake_grads(x, q, w_key, c)
 
 
 def _setup_volume(ctx, inputs, output) -> None:
     x, valid, q, w_key, c, heads, eps, *need_attn = inputs
-    s, alpha, _, lse = output
+    s, _, _, lse, alpha = output
     ctx.save_for_backward(x, valid, q, w_key, c, s, lse, alpha)
     ctx.heads, ctx.eps, ctx.need_attn = heads, eps, all(need_attn)
-    ctx.mark_non_differentiable(lse)
+    ctx.mark_non_differentiable(lse, alpha)
     ctx.set_materialize_grads(False)
 
 
 @full_precision  # a CPU backward runs on the calling thread, under its autocast
-def _backward_volume(ctx, ds, dalpha, dlogits, _dlse):
+def _backward_volume(ctx, ds, dattn, dlogits, _dlse, _dalpha):
     x, valid, q, w_key, c, s, lse, alpha = ctx.saved_tensors
     need = ctx.needs_input_grad
     if not ctx.need_attn:
-        dalpha = dlogits = None
+        dattn = dlogits = None
     ds = torch.zeros_like(s) if ds is None else ds
     dx, dq, dw, dc = volume_attention_bwd(
-        x, valid, q, w_key, c, s, lse, alpha, ds, dalpha, dlogits, ctx.heads, ctx.eps, need[0]
+        x, valid, q, w_key, c, s, lse, alpha, ds, dattn, dlogits, ctx.heads, ctx.eps, need[0]
     )
     return (dx if need[0] else None), None, dq, dw, dc, None, None, None
 
@@ -359,12 +362,12 @@ def _layer(
     b_key = (f32["w_k"] @ beta + f32["b_k"]) * scale  # (C,)
     c = (q.reshape(B, P, H, Ch) * b_key.reshape(H, Ch)).sum(-1)  # (B, P, H)
     if isinstance(source, EpipolarSource):
-        s, alpha, logits, lse = source_attention_fwd(
+        s, attn, logits, lse, _ = source_attention_fwd(
             source.context, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, params.eps,
             need_attention,
         )
     else:
-        s, alpha, logits, lse = volume_attention_fwd(
+        s, attn, logits, lse, _ = volume_attention_fwd(
             source.x, source.valid, q, w_key, c, H, params.eps, need_attention
         )
     w_val = (f32["w_v"] * gamma[None, :]).reshape(H, Ch, C)  # W_v diag(γ), rows by head
@@ -375,5 +378,4 @@ def _layer(
     t_out = torch.where(any_valid, t32 + update, t32).to(t.dtype)
     if not need_attention:
         return t_out, None, None
-    attn = alpha.mean(dim=2)  # (B, P, H, D) → (B, P, D)
     return t_out, attn.to(t.dtype), logits.to(t.dtype)

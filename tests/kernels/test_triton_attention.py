@@ -609,11 +609,11 @@ def test_opcheck():
     torch.library.opcheck(tb.source_attention_fwd, (*args, False))  # without the attention output
     x, valid = epipolar_sample(source)
     torch.library.opcheck(tb.volume_attention_fwd, (x.detach().requires_grad_(), valid, q, w_key, c, H, 1e-5))
-    s, alpha, _, lse = tb.source_attention_fwd(*args)
+    s, attn, _, lse, alpha = tb.source_attention_fwd(*args)
     ds = torch.randn(s.shape, generator=g).to(DEVICE)
     detached = [a.detach() if isinstance(a, torch.Tensor) else a for a in args[:7]]
     bwd_args = (*detached, s.detach(), lse, alpha.detach(), ds)
-    torch.library.opcheck(tb.source_attention_bwd, (*bwd_args, alpha.detach(), None, H, 1e-5, True))
+    torch.library.opcheck(tb.source_attention_bwd, (*bwd_args, attn.detach(), None, H, 1e-5, True))
 
 
 def test_dispatcher_picks_triton_and_names_its_implementation(monkeypatch):
