@@ -197,13 +197,14 @@ def ratios(reference: dict, fused: dict) -> dict:
 
 
 def headline_runs(
-    compile_modes: tuple[str, ...] = (), tf32: bool = False
+    compile_modes: tuple[str, ...] = (), tf32: bool = False, only: Sequence[str] = ()
 ) -> list[tuple[str, str, str | None, bool]]:
     """(backend, dtype, compile mode, TF32) of every headline run.
 
     Compiled runs are the fused path's. ``tf32``: every fused run once more with TF32 cuBLAS
     products (``torch.backends.cuda.matmul.allow_tf32``, the ``train.tf32`` option) for its fp32
-    dense parts; the reference runs always use exact fp32 products.
+    dense parts; the reference runs always use exact fp32 products. ``only``: keep the runs of
+    these names (``_run_name``) and the fp32 reference, which every ratio needs.
     """
     runs = [
         ("torch", "fp32", None, False),
@@ -214,6 +215,11 @@ def headline_runs(
     runs += [("triton", dtype, mode, False) for mode in compile_modes for dtype in ("fp32", "bf16")]
     if tf32:
         runs += [(backend, dtype, mode, True) for backend, dtype, mode, _ in runs if backend == "triton"]
+    if only:
+        unknown = set(only) - {_run_name(*run) for run in runs}
+        if unknown:
+            raise ValueError(f"unknown headline runs {sorted(unknown)} (with these --compile / --tf32)")
+        runs = [run for run in runs if run[0:2] == ("torch", "fp32") or _run_name(*run) in only]
     return runs
 
 
@@ -222,9 +228,11 @@ def _run_name(backend: str, dtype: str, mode: str | None, tf32: bool = False) ->
     return f"{backend}_{dtype}{compiled}" + ("_tf32" if tf32 else "")
 
 
-def headline(device, reps: int, warmup: int, compile_modes: tuple[str, ...] = (), tf32: bool = False) -> dict:
+def headline(
+    device, reps: int, warmup: int, compile_modes: tuple[str, ...] = (), tf32: bool = False, only: Sequence[str] = ()
+) -> dict:
     runs = {}
-    for backend, dtype, mode, tf32_run in headline_runs(compile_modes, tf32):
+    for backend, dtype, mode, tf32_run in headline_runs(compile_modes, tf32, only):
         name = _run_name(backend, dtype, mode, tf32_run)
         start = time.perf_counter()
         torch.backends.cuda.matmul.allow_tf32 = tf32_run
@@ -796,6 +804,10 @@ def parse_args(argv):
         "--tf32", action="store_true",
         help="also time every fused headline run with TF32 cuBLAS products for its dense parts (the profile: only with them)",
     )  # fmt: skip
+    parser.add_argument(
+        "--runs", nargs="+", default=[], metavar="NAME",
+        help="headline runs to time (and the torch fp32 reference), e.g. triton_bf16_compiled_reduce_overhead_tf32",
+    )  # fmt: skip
     parser.add_argument("--commit", default=None, help="commit SHA to record when the checkout has no .git")
     args = parser.parse_args(argv)
     if args.no_scaling:
@@ -803,6 +815,10 @@ def parse_args(argv):
     if args.launch_sweep is not None and not args.launch_sweep:
         args.launch_sweep = list(SWEEP_GROUPS)
     args.launch = _launch_overrides(args.launch, parser)
+    try:
+        headline_runs(tuple(args.compile), args.tf32, args.runs)
+    except ValueError as error:
+        parser.error(str(error))
     return args
 
 
@@ -848,6 +864,7 @@ def main(argv=None) -> dict:
         "tf32": "off, except the headline runs named *_tf32 (--tf32)" if args.tf32 else False,
         "timing": "triton.testing.do_bench median; memory: max_memory_allocated above the inputs",
         "options": {"reps": args.reps, "warmup": args.warmup, "sweep": args.sweep, "sweep_reps": args.sweep_reps,
+                    "runs": args.runs,
                     "launch_sweep": args.launch_sweep, "launch": args.launch, "skip": args.skip, "compile": args.compile,
                     "tf32_runs": args.tf32},
         "complete": False,
@@ -861,7 +878,7 @@ def main(argv=None) -> dict:
         try:
             _section(
                 record, "headline", path,
-                lambda: headline(device, args.reps, args.warmup, tuple(args.compile), args.tf32),
+                lambda: headline(device, args.reps, args.warmup, tuple(args.compile), args.tf32, args.runs),
             )
         finally:
             launch.OVERRIDES.clear()

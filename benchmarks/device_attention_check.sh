@@ -8,7 +8,8 @@
 #      backward with and without the attention's gradient, without the context gradient), and
 #      the device time per kernel of one eager forward+backward of the stack (TF32 dense parts);
 #   3. bench_attention.py headline (CUDA graphs, TF32 dense parts, each run against the torch fp32
-#      reference of the same process).
+#      reference of the same process); RUNS (e.g. triton_bf16_compiled_reduce_overhead_tf32) keeps
+#      only those runs and the reference (this checkout only: the option is new in session 19).
 # BASELINE=DIR (a checkout of the code to compare against, e.g. `git archive OLD | tar -x -C DIR`,
 # carried into the call) times steps 2 and 3 for it too, on the same card, interleaved
 # (baseline, this checkout, this checkout, baseline), with BASE_SHA naming it.
@@ -17,7 +18,7 @@
 set -u
 export PYTHONUNBUFFERED=1
 SHA=${SHA:-unknown}; R=${R:-/tmp/R}; OUT=${OUT:-out}; BASELINE=${BASELINE:-}; BASE_SHA=${BASE_SHA:-baseline}
-CASES=${CASES:-}; FULL=${FULL:-0}
+CASES=${CASES:-}; FULL=${FULL:-0}; RUNS=${RUNS:-}
 mkdir -p "$R" "$OUT"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/gpu.txt"; cat "$R/gpu.txt"
 echo "$SHA" > "$R/commit.txt"
@@ -28,9 +29,9 @@ kernels() {
     --commit "$3" --out "$R/kernels_$2.json" > "$R/kernels_$2.log" 2>&1
   pack
 }
-stack() {
+stack() {  # CODE_DIR NAME COMMIT [--runs NAME...]
   PYTHONPATH=$1 timeout 185 python "$1/benchmarks/bench_attention.py" --sweep none --skip kernels profile \
-    --compile reduce-overhead --tf32 --commit "$3" --out "$R/stack_$2.json" > "$R/stack_$2.log" 2>&1
+    --compile reduce-overhead --tf32 --commit "$3" --out "$R/stack_$2.json" "${@:4}" > "$R/stack_$2.log" 2>&1
   pack
 }
 check=(--skip-opcheck --skip-memory)
@@ -42,8 +43,9 @@ grep -E "FAIL|ALL|SOME" "$R/gpu_check.log" | tail -6
 pack
 [ -n "$BASELINE" ] && kernels "$BASELINE" baseline "$BASE_SHA"
 kernels "$PWD" new "$SHA"
-stack "$PWD" new "$SHA"
-[ -n "$BASELINE" ] && stack "$BASELINE" baseline "$BASE_SHA"
+# shellcheck disable=SC2086  # RUNS is a list of run names, split on purpose
+stack "$PWD" new "$SHA" ${RUNS:+--runs $RUNS}
+[ -n "$BASELINE" ] && [ -z "$RUNS" ] && stack "$BASELINE" baseline "$BASE_SHA"
 for f in "$R"/kernels_*.json; do
   echo "== $f"
   python - "$f" <<'PY'

@@ -140,6 +140,11 @@ def test_bench_attention_compiled_runs_are_named_apart() -> None:
     assert bench.parse_args(["--compile", "reduce-overhead"]).compile == ["reduce-overhead"]
     with pytest.raises(SystemExit):
         bench.parse_args(["--compile", "max-autotune"])
+    # --runs: the named runs and the fp32 reference every ratio needs; a name that is no run is refused
+    picked = bench.headline_runs(("reduce-overhead",), True, ["triton_bf16_compiled_reduce_overhead_tf32"])
+    assert [bench._run_name(*r) for r in picked] == ["torch_fp32", "triton_bf16_compiled_reduce_overhead_tf32"]
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--runs", "triton_bf16_compiled_reduce_overhead_tf32"])  # needs --compile and --tf32
 
 
 def test_bench_attention_launch_options() -> None:

@@ -194,7 +194,7 @@ def _setup_source(ctx, inputs, output) -> None:
     ctx.save_for_backward(context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse, alpha)
     ctx.heads, ctx.eps, ctx.need_attn = heads, eps, all(need_attn)
     ctx.mark_non_differentiable(lse, alpha)
-    ctx.set_materialize_grads(False)  # unused alpha / logits stay None: the kernel skips their terms
+    ctx.set_materialize_grads(False)  # unused attn / logits stay None: the kernel skips their terms
 
 
 @full_precision  # a CPU backward runs on the calling thread, under its autocast
