@@ -42,23 +42,40 @@ _PARAM_NAMES = (
 )  # fmt: skip
 
 
+def _block_diagonal(blocks: Tensor) -> Tensor:
+    """(H, R, S) → (H·R, H·S): ``blocks[h]`` on the diagonal, zeros elsewhere (differentiable).
+
+    A per-head product ``y[n, h] = x[n, h] @ blocks[h]`` over N = B·P pixels is then one dense
+    (N, H·R) @ (H·R, H·S) product: H times the multiply-adds (the extra ones are exact zeros), but
+    a shape cuBLAS runs well, with operands and result in their (B, P, H, ·) layout, and its
+    weight gradient an ordinary matrix product. As a product batched over the H heads (what
+    einsum makes of it) the weight gradient contracts all N pixels into H tiny matrices: in the
+    profiles of ``benchmarks/results/attention_nvidia_h100.json`` (fp32, no TF32) cuBLAS ran 11
+    such calls at 0.27 ms each, 3.0 of the stack's 38.7 ms, and einsum's head-major result needed
+    a (B, P, H, C) copy to become contiguous.
+    """
+    H, R, S = blocks.shape
+    eye = torch.eye(H, dtype=blocks.dtype, device=blocks.device)
+    return torch.einsum("hrs,hg->hrgs", blocks, eye).reshape(H * R, H * S)
+
+
 def _effective_query(q: Tensor, w_key: Tensor, heads: int) -> Tensor:
     """``q̃_h = W̃_k,hᵀ q_h``: (B, P, C) q, (C, C) W̃_k → (B, P, H, C) fp32 contiguous."""
     B, P, C = q.shape
-    Ch = C // heads
-    q_heads = q.float().reshape(B, P, heads, Ch)  # (B, P, C) → (B, P, H, C_h)
-    return torch.einsum("bphk,hkc->bphc", q_heads, w_key.float().reshape(heads, Ch, C)).contiguous()
+    w_heads = w_key.float().reshape(heads, C // heads, C)  # (H, C_h, C)
+    return (q.float().reshape(B * P, C) @ _block_diagonal(w_heads)).reshape(B, P, heads, C)
 
 
 def _query_grads(q: Tensor, w_key: Tensor, dqt: Tensor, heads: int) -> tuple[Tensor, Tensor]:
     """Adjoint of :func:`_effective_query`: (B, P, H, C) dq̃ → dq (B, P, C), dW̃_k (C, C)."""
     B, P, C = q.shape
     Ch = C // heads
-    q_heads = q.float().reshape(B, P, heads, Ch)
-    w_heads = w_key.float().reshape(heads, Ch, C)
-    dq = torch.einsum("bphc,hkc->bphk", dqt, w_heads).reshape(B, P, C)  # (B, P, H, C_h) → (B, P, C)
-    dw = torch.einsum("bphk,bphc->hkc", q_heads, dqt).reshape(C, C)  # (H, C_h, C) → (C, C)
-    return dq.to(q.dtype), dw.to(w_key.dtype)
+    w_blocks = _block_diagonal(w_key.float().reshape(heads, Ch, C))  # (C, H·C)
+    dqt_rows = dqt.reshape(B * P, heads * C)
+    dq = (dqt_rows @ w_blocks.T).reshape(B, P, C)
+    dw_blocks = q.float().reshape(B * P, C).T @ dqt_rows  # (C, H·C); only the diagonal blocks count
+    dw = torch.diagonal(dw_blocks.reshape(heads, Ch, heads, C), dim1=0, dim2=2)  # (C_h, C, H)
+    return dq.to(q.dtype), dw.permute(2, 0, 1).reshape(C, C).to(w_key.dtype)
 
 
 def _geometry(K: Tensor, T_ctx_tgt: Tensor) -> Tensor:
@@ -372,7 +389,9 @@ def _layer(
         )
     w_val = (f32["w_v"] * gamma[None, :]).reshape(H, Ch, C)  # W_v diag(γ), rows by head
     b_val = f32["w_v"] @ beta + f32["b_v"]  # (C,)
-    mixed = torch.einsum("bphc,hkc->bphk", s, w_val).reshape(B, P, C) + b_val  # (B, P, H, C_h) → (B, P, C)
+    # mixed[(h, k)] = Σ_c w_val[h, k, c] s[h, c]: per head, as one product (see _block_diagonal)
+    mixed = torch.addmm(b_val, s.reshape(B * P, H * C), _block_diagonal(w_val.transpose(1, 2)))
+    mixed = mixed.reshape(B, P, C)
     update = F.linear(mixed, f32["w_o"], f32["b_o"])
     any_valid = torch.isfinite(lse[..., :1])  # (B, P, 1): +inf marks a pixel without valid candidates
     t_out = torch.where(any_valid, t32 + update, t32).to(t.dtype)

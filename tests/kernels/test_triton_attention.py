@@ -586,8 +586,9 @@ def test_no_candidate_volume_is_allocated(backend):
     } <= set(recorder.ops_seen)
     assert any(name == "aten::empty" for name, _ in recorder.records)  # internals seen
     assert largest[1] < volume, f"{largest[0]} allocated {largest[1]} >= B·P·D·C = {volume} elements"
-    # The largest tensors are per head (B, P, H, C) or the tap table's weights (B, P, 4, D).
-    assert largest[1] <= max(B * h * w * H * C, B * h * w * 4 * D)
+    # The largest tensors are per head (B, P, H, C), the tap table's weights (B, P, 4, D) or a
+    # block-diagonal per-head weight (C, H·C), which does not grow with P.
+    assert largest[1] <= max(B * h * w * H * C, B * h * w * 4 * D, H * C * C)
 
 
 # --- registration and dispatch --------------------------------------------------------------
