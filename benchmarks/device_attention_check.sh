@@ -11,42 +11,58 @@
 #      reference of the same process); RUNS (e.g. triton_bf16_compiled_reduce_overhead_tf32) keeps
 #      only those runs and the reference (this checkout only: the option is new in session 19).
 # BASELINE=DIR (a checkout of the code to compare against, e.g. `git archive OLD | tar -x -C DIR`,
-# carried into the call) times steps 2 and 3 for it too, on the same card, interleaved
-# (baseline, this checkout, this checkout, baseline), with BASE_SHA naming it.
+# carried into the call) times steps 2 and 3 for it too, on the same card: kernels baseline then
+# this checkout, stacks this checkout then baseline; with BASE_SHA naming it. Each checkout's
+# runs compile into caches of their own (TORCHINDUCTOR_CACHE_DIR, TRITON_CACHE_DIR under $R):
+# in session 19 the baseline's compiled stack failed beside this checkout's cached graphs.
+# STEPS (default "check kernels stack") picks the steps, so that a comparison can take one call
+# for the parity check and the kernels and another for the two stacks (each stack up to 185 s).
 #
-#   SHA=$(git rev-parse --short HEAD) [BASELINE=scratch/old BASE_SHA=cc80551] bash benchmarks/device_attention_check.sh
+#   SHA=$(git rev-parse --short HEAD) [BASELINE=scratch/old BASE_SHA=cc80551] [STEPS=stack] \
+#     bash benchmarks/device_attention_check.sh
 set -u
 export PYTHONUNBUFFERED=1
 SHA=${SHA:-unknown}; R=${R:-/tmp/R}; OUT=${OUT:-out}; BASELINE=${BASELINE:-}; BASE_SHA=${BASE_SHA:-baseline}
-CASES=${CASES:-}; FULL=${FULL:-0}; RUNS=${RUNS:-}
+CASES=${CASES:-}; FULL=${FULL:-0}; RUNS=${RUNS:-}; STEPS=${STEPS:-check kernels stack}
+step() { [[ " $STEPS " == *" $1 "* ]]; }
 mkdir -p "$R" "$OUT"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/gpu.txt"; cat "$R/gpu.txt"
 echo "$SHA" > "$R/commit.txt"
-pack() { tar czf "$OUT/json.tgz" -C "$R" .; }
+pack() { tar czf "$OUT/json.tgz" -C "$R" --exclude='cache_*' .; }
 # kernels CODE_DIR NAME COMMIT / stack CODE_DIR NAME COMMIT: bench_attention.py of that checkout
+caches() {  # NAME: environment for a run of that checkout, with compile caches of its own
+  echo "TORCHINDUCTOR_CACHE_DIR=$R/cache_$1/inductor TRITON_CACHE_DIR=$R/cache_$1/triton"
+}
 kernels() {
-  PYTHONPATH=$1 timeout 75 python "$1/benchmarks/bench_attention.py" --sweep none --skip headline --tf32 \
+  env $(caches "$2") PYTHONPATH=$1 timeout 75 python "$1/benchmarks/bench_attention.py" --sweep none --skip headline --tf32 \
     --commit "$3" --out "$R/kernels_$2.json" > "$R/kernels_$2.log" 2>&1
   pack
 }
 stack() {  # CODE_DIR NAME COMMIT [--runs NAME...]
-  PYTHONPATH=$1 timeout 185 python "$1/benchmarks/bench_attention.py" --sweep none --skip kernels profile \
+  env $(caches "$2") PYTHONPATH=$1 timeout 185 python "$1/benchmarks/bench_attention.py" --sweep none --skip kernels profile \
     --compile reduce-overhead --tf32 --commit "$3" --out "$R/stack_$2.json" "${@:4}" > "$R/stack_$2.log" 2>&1
   pack
 }
 check=(--skip-opcheck --skip-memory)
 [ "$FULL" = 1 ] && check=()
-# shellcheck disable=SC2086  # CASES is a list of case names, split on purpose
-PYTHONPATH=$PWD timeout 90 python benchmarks/gpu_check_attention.py ${CASES:+--cases $CASES} "${check[@]}" \
-  --commit "$SHA" --out "$R/gpu_check.json" > "$R/gpu_check.log" 2>&1
-grep -E "FAIL|ALL|SOME" "$R/gpu_check.log" | tail -6
-pack
-[ -n "$BASELINE" ] && kernels "$BASELINE" baseline "$BASE_SHA"
-kernels "$PWD" new "$SHA"
-# shellcheck disable=SC2086  # RUNS is a list of run names, split on purpose
-stack "$PWD" new "$SHA" ${RUNS:+--runs $RUNS}
-[ -n "$BASELINE" ] && [ -z "$RUNS" ] && stack "$BASELINE" baseline "$BASE_SHA"
+if step check; then
+  # shellcheck disable=SC2086  # CASES is a list of case names, split on purpose
+  PYTHONPATH=$PWD timeout 90 python benchmarks/gpu_check_attention.py ${CASES:+--cases $CASES} "${check[@]}" \
+    --commit "$SHA" --out "$R/gpu_check.json" > "$R/gpu_check.log" 2>&1
+  grep -E "FAIL|ALL|SOME" "$R/gpu_check.log" | tail -6
+  pack
+fi
+if step kernels; then
+  [ -n "$BASELINE" ] && kernels "$BASELINE" baseline "$BASE_SHA"
+  kernels "$PWD" new "$SHA"
+fi
+if step stack; then
+  # shellcheck disable=SC2086  # RUNS is a list of run names, split on purpose
+  stack "$PWD" new "$SHA" ${RUNS:+--runs $RUNS}
+  [ -n "$BASELINE" ] && [ -z "$RUNS" ] && stack "$BASELINE" baseline "$BASE_SHA"
+fi
 for f in "$R"/kernels_*.json; do
+  [ -e "$f" ] || continue
   echo "== $f"
   python - "$f" <<'PY'
 import json, sys
@@ -66,4 +82,4 @@ for dtype, prof in (record.get("profile") or {}).items():
         print(f"profile {dtype}: total {prof['total_device_ms']} ms; " + "; ".join(cells))
 PY
 done
-for f in "$R"/stack_*.log; do echo "== $f"; grep -A14 "^6-layer stack" "$f" | grep -E "^run|compiled|torch_fp32 "; done
+for f in "$R"/stack_*.log; do [ -e "$f" ] || continue; echo "== $f"; grep -A14 "^6-layer stack" "$f" | grep -E "^run|compiled|torch_fp32 "; done
