@@ -315,20 +315,20 @@ def opcheck_inputs(device) -> dict:
     g = torch.Generator(device=device).manual_seed(3)
     B, P, C, H = case.B, case.h * case.w, case.C, case.heads
     q = torch.randn(B, P, C, device=device, generator=g).requires_grad_()
-    w_key = (torch.randn(C, C, device=device, generator=g) * 0.3).requires_grad_()
+    w_blocks = tb.key_blocks(torch.randn(C, C, device=device, generator=g) * 0.3, H).requires_grad_()
     c = torch.randn(B, P, H, device=device, generator=g).requires_grad_()
-    context = source.context.clone().requires_grad_()
-    args = (context, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, 1e-5)
+    context = tb.channels_last_context(source.context).detach().requires_grad_()
+    args = (context, tb.geometry_rows(source.K, source.T_ctx_tgt), source.depth_bins, q, w_blocks, c, 1e-5)
     x, valid = epipolar_sample(source)
-    vargs = (x.detach().requires_grad_(), valid, q, w_key, c, H, 1e-5)
+    vargs = (x.detach().requires_grad_(), valid, q, w_blocks, c, 1e-5)
     s, attn, logits, lse, alpha = (o.detach() for o in tb.source_attention_fwd(*args))
     vs, vattn, vlogits, vlse, valpha = (o.detach() for o in tb.volume_attention_fwd(*vargs))
     ds = torch.randn(s.shape, device=device, generator=g).to(s.dtype)
-    detached = [a.detach() if isinstance(a, torch.Tensor) else a for a in args[:7]]
+    detached = [a.detach() if isinstance(a, torch.Tensor) else a for a in args[:6]]
     vdetached = [a.detach() if isinstance(a, torch.Tensor) else a for a in vargs[:5]]
     return {
         "epipolar_source_attention_fwd": (tb.source_attention_fwd, args),
         "candidate_volume_attention_fwd": (tb.volume_attention_fwd, vargs),
-        "epipolar_source_attention_bwd": (tb.source_attention_bwd, (*detached, s, lse, alpha, ds, attn, logits, H, 1e-5, True)),
-        "candidate_volume_attention_bwd": (tb.volume_attention_bwd, (*vdetached, vs, vlse, valpha, ds, vattn, vlogits, H, 1e-5, True)),
+        "epipolar_source_attention_bwd": (tb.source_attention_bwd, (*detached, s, lse, alpha, ds, attn, logits, 1e-5, True)),
+        "candidate_volume_attention_bwd": (tb.volume_attention_bwd, (*vdetached, vs, vlse, valpha, ds, vattn, vlogits, 1e-5, True)),
     }  # fmt: skip

@@ -510,9 +510,10 @@ def kernel_calls(dtype: torch.dtype, device, shape: Shape = HEADLINE):
     _, source, _ = _cast_inputs(*transformer_inputs(shape, device, seed=1), dtype)
     g = torch.Generator(device=device).manual_seed(2)
     q = torch.randn(B, P, C, device=device, generator=g).to(dtype)
-    w_key = (torch.randn(C, C, device=device, generator=g) * C**-0.5).to(dtype)
+    w_blocks = tb.key_blocks(torch.randn(C, C, device=device, generator=g) * C**-0.5, H).to(dtype)
     c = torch.randn(B, P, H, device=device, generator=g)
-    args = (source.context, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, 1e-5)
+    context, geometry = tb.channels_last_context(source.context), tb.geometry_rows(source.K, source.T_ctx_tgt)
+    args = (context, geometry, source.depth_bins, q, w_blocks, c, 1e-5)
     s, attn, _, lse, alpha = tb.source_attention_fwd(*args)
     ds = torch.randn_like(s)
     dattn = torch.randn_like(attn)
@@ -522,7 +523,7 @@ def kernel_calls(dtype: torch.dtype, device, shape: Shape = HEADLINE):
 
     def bwd(with_dattn: bool, need_dx: bool = True):
         dattn_in = dattn if with_dattn else None
-        return tb.source_attention_bwd(*args[:7], s, lse, alpha, ds, dattn_in, None, H, 1e-5, need_dx)
+        return tb.source_attention_bwd(*args[:6], s, lse, alpha, ds, dattn_in, None, 1e-5, need_dx)
 
     return fwd, bwd
 

@@ -6,7 +6,7 @@ At the headline shape (640×192 → 48×160 grid, D = 128, C = 128, 8 heads, bat
 * each custom op alone for (bins per tile, warps) ∈ {16, 32, 64} × {4, 8} and fp32 / bf16
   storage: ``fwd``, ``bwd`` (context gradient with the atomic scatter), ``bwd_nodx`` (no context
   gradient: the difference is the dX computation plus the scatter) and ``bwd_dattn`` (the
-  last layer's backward with the extra sweep for the attention's own gradient); ``merge = 1``
+  last layer's backward with the attention's own gradient); ``merge = 1``
   rows use the merged scatter (``launch.OVERRIDES["merge_taps"]``);
 * ptxas registers / spills of every compiled variant;
 * the 6-layer ``self_attention="target"`` stack forward and forward+backward with the reference
@@ -67,14 +67,15 @@ def ops(dev: torch.device) -> list[dict]:
         P = ctx.shape[2] * ctx.shape[3]
         g = torch.Generator(device=dev).manual_seed(2)
         q = torch.randn(B, P, C, device=dev, generator=g)
-        w_key = torch.randn(C, C, device=dev, generator=g) * C**-0.5
+        w_blocks = tb.key_blocks(torch.randn(C, C, device=dev, generator=g) * C**-0.5, H)
         c = torch.randn(B, P, H, device=dev, generator=g)
-        args = (ctx, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, 1e-5)
+        geometry = tb.geometry_rows(source.K, source.T_ctx_tgt)
+        args = (tb.channels_last_context(ctx), geometry, source.depth_bins, q, w_blocks, c, 1e-5)
         s, attn, _, lse, alpha = tb.source_attention_fwd(*args)
         ds, dattn = torch.randn_like(s), torch.randn_like(attn)
 
         def bwd(dattn_in, need_dx):
-            return tb.source_attention_bwd(*args[:7], s, lse, alpha, ds, dattn_in, None, H, 1e-5, need_dx)
+            return tb.source_attention_bwd(*args[:6], s, lse, alpha, ds, dattn_in, None, 1e-5, need_dx)
 
         for bd, nw, merge in CONFIGS:
             launch.OVERRIDES.clear()

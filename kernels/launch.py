@@ -37,6 +37,8 @@ MERGE_TAPS_DEFAULT = False
 # layer) and without (H200, commit 3caf09a, ``kernel_sweep_nvidia_h200.json``: 2.76 against
 # 3.93 ms; at the old 32-bin tiles it spilled and took 30.8 ms). In bf16 it was level or slower
 # (H200: 1.89 vs 1.76 ms; with ``dattn`` 2.45 vs 2.25).
+# These timings, and the register caps below, predate session 19, when ``bwd_dattn`` still swept the
+# bins twice; its defaults follow ``bwd``'s until they are timed again.
 FUSE_DOTS_DEFAULT = frozenset({("bwd", torch.float32), ("bwd_dattn", torch.float32)})
 # Where the tap table's rows are read one tile ahead (``prefetch_taps``): nowhere. On an H100
 # (commit 5aa8782, ``kernel_taps_sweep_nvidia_h100.json``) it gained nothing: bf16 forward 0.725
@@ -392,7 +394,9 @@ def attention_backward(
             got = None if alpha is None else tuple(alpha.shape)
             raise ValueError(f"dattn needs the forward's per-head alpha of shape {(B, P, H, D)}, got {got}")
         dattn_arg = dattn.contiguous()
-        # (B, P, H) (1/H) Σ_j α_{h,j} dattn_j, a batched matrix-vector product (no (B, P, H, D) temporary)
+        # (B, P, H) (1/H) Σ_j α_{h,j} dattn_j, a batched matrix-vector product (no (B, P, H, D)
+        # temporary); with torch.backends.cuda.matmul.allow_tf32 it may round in TF32, like every
+        # dense fp32 product around the kernels (the fp32 mode's parity is with TF32 off)
         adot = torch.matmul(alpha, dattn_arg.float()[..., None])[..., 0].contiguous() / H
     dlogits_arg = qt if dlogits is None else dlogits.contiguous()
 

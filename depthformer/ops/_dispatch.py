@@ -71,8 +71,9 @@ class Backend:
     Attributes:
         name: ``"torch"``, ``"triton"`` or ``"cuda"``.
         check: ``check(t, source, params) -> list[str]`` reasons it cannot run these inputs.
-        load: returns ``impl(t, source, params) -> (t_out, attn, logits)`` with the shapes of
-            the reference; only called after ``check`` returned no reasons.
+        load: returns ``impl(t, source, params, need_attention) -> (t_out, attn, logits)`` with
+            the shapes of the reference (``attn`` and ``logits`` may be ``None`` when
+            ``need_attention`` is False); only called after ``check`` returned no reasons.
         auto_check: the check ``"auto"`` uses instead of ``check`` (``None``: the same), for
             backends that can run an input but should not be picked as the fastest (the Triton
             CPU interpreter).

@@ -18,6 +18,12 @@ candidate sum to one, ``Σ_i α_{h,i} v_{h,i} = W_v,h diag(γ) s_h + (W_v β + b
 (B, P, C) ``q`` is kept for backward and the (B, P, H, C) ``q̃`` is rebuilt there; the kernels
 keep per-pixel state ``O(H·C + H·D)`` and never hold the ``P·D·C`` candidate volume.
 
+What does not depend on the layer is prepared outside the ops, where ``torch.compile`` computes
+it once for the whole stack: the channels-last context (:func:`channels_last_context`), the
+camera rows (:func:`geometry_rows`) and ``W̃_k`` as a block-diagonal (C, H·C) matrix
+(:func:`key_blocks`, per layer), which makes every per-head product a plain matrix product
+(:func:`_block_diagonal` says why).
+
 Why ``register_autograd`` and not an ``autograd.Function``: the forward and backward are each
 one opaque op with a fake kernel, so ``torch.compile`` / AOT tracing and ``opcheck`` see them;
 everything differentiable around them is ordinary PyTorch.
@@ -59,27 +65,23 @@ def _block_diagonal(blocks: Tensor) -> Tensor:
     return torch.einsum("hrs,hg->hrgs", blocks, eye).reshape(H * R, H * S)
 
 
-def _effective_query(q: Tensor, w_key: Tensor, heads: int) -> Tensor:
-    """``q̃_h = W̃_k,hᵀ q_h``: (B, P, C) q, (C, C) W̃_k → (B, P, H, C) fp32 contiguous."""
-    B, P, C = q.shape
-    w_heads = w_key.float().reshape(heads, C // heads, C)  # (H, C_h, C)
-    return (q.float().reshape(B * P, C) @ _block_diagonal(w_heads)).reshape(B, P, heads, C)
+def key_blocks(w_key: Tensor, heads: int) -> Tensor:
+    """(C, C) ``W̃_k`` (output rows by head) → (C, H·C) block-diagonal weight of the ops.
+
+    Row ``h·C_h + k``, column ``h·C + c`` holds ``W̃_k[h·C_h + k, c]``, so that
+    ``q̃ = q @ key_blocks`` is (B·P, H·C), the (B, P, H, C) effective queries.
+    """
+    C = w_key.shape[1]
+    return _block_diagonal(w_key.reshape(heads, C // heads, C))
 
 
-def _query_grads(q: Tensor, w_key: Tensor, dqt: Tensor, heads: int) -> tuple[Tensor, Tensor]:
-    """Adjoint of :func:`_effective_query`: (B, P, H, C) dq̃ → dq (B, P, C), dW̃_k (C, C)."""
-    B, P, C = q.shape
-    Ch = C // heads
-    w_blocks = _block_diagonal(w_key.float().reshape(heads, Ch, C))  # (C, H·C)
-    dqt_rows = dqt.reshape(B * P, heads * C)
-    dq = (dqt_rows @ w_blocks.T).reshape(B, P, C)
-    dw_blocks = q.float().reshape(B * P, C).T @ dqt_rows  # (C, H·C); only the diagonal blocks count
-    dw = torch.diagonal(dw_blocks.reshape(heads, Ch, heads, C), dim1=0, dim2=2)  # (C_h, C, H)
-    return dq.to(q.dtype), dw.permute(2, 0, 1).reshape(C, C).to(w_key.dtype)
+def channels_last_context(context: Tensor) -> Tensor:
+    """(B, C, h, w) → (B, h, w, C) contiguous, the layout the source ops sample (differentiable)."""
+    return context.permute(0, 2, 3, 1).contiguous()
 
 
-def _geometry(K: Tensor, T_ctx_tgt: Tensor) -> Tensor:
-    """(B, 30) fp32 rows ``K⁻¹ | T[:3, :4] | K``, inverted like the reference (fp32)."""
+def geometry_rows(K: Tensor, T_ctx_tgt: Tensor) -> Tensor:
+    """(B, 30) fp32 rows ``K⁻¹ | T[:3, :4] | K``, inverted like the reference (fp32); no gradient."""
     B = K.shape[0]
     K32 = K.detach().to(torch.float32)
     K_inv = torch.linalg.inv_ex(K32)[0]  # as the reference; no error check, so no stream sync
@@ -87,12 +89,29 @@ def _geometry(K: Tensor, T_ctx_tgt: Tensor) -> Tensor:
     return torch.cat([K_inv.reshape(B, 9), T34.reshape(B, 12), K32.reshape(B, 9)], dim=1).contiguous()
 
 
-def _source_operands(
-    context: Tensor, K: Tensor, T_ctx_tgt: Tensor, depth_bins: Tensor
-) -> kernels.SourceOperands:
+def _effective_query(q: Tensor, w_blocks: Tensor) -> Tensor:
+    """``q̃_h = W̃_k,hᵀ q_h``: (B, P, C) q, (C, H·C) blocks → (B, P, H, C) fp32 contiguous."""
+    B, P, C = q.shape
+    return (q.float().reshape(B * P, C) @ w_blocks.float()).reshape(B, P, -1, C)
+
+
+def _query_grads(q: Tensor, w_blocks: Tensor, dqt: Tensor) -> tuple[Tensor, Tensor]:
+    """Adjoint of :func:`_effective_query`: (B, P, H, C) dq̃ → dq (B, P, C), d blocks (C, H·C).
+
+    The gradient of the whole (C, H·C) matrix, off-diagonal blocks included; the autograd of
+    :func:`key_blocks` keeps the diagonal ones.
+    """
+    B, P, C = q.shape
+    dqt_rows = dqt.reshape(B * P, -1)  # (B·P, H·C)
+    dq = (dqt_rows @ w_blocks.float().T).reshape(B, P, C)
+    dw = q.float().reshape(B * P, C).T @ dqt_rows
+    return dq.to(q.dtype), dw.to(w_blocks.dtype)
+
+
+def _source_operands(context: Tensor, geometry: Tensor, depth_bins: Tensor) -> kernels.SourceOperands:
     return kernels.SourceOperands(
-        context=context.detach().permute(0, 2, 3, 1).contiguous(),  # (B, C, h, w) → (B, h, w, C)
-        geometry=_geometry(K, T_ctx_tgt),
+        context=context.detach().contiguous(),
+        geometry=geometry.detach().to(torch.float32).contiguous(),
         depth_bins=depth_bins.detach().to(torch.float32).contiguous(),
         min_depth=MIN_PROJECTED_DEPTH,
         tolerance_px=VALIDITY_TOLERANCE_PX,
@@ -103,53 +122,56 @@ def _volume_operands(x: Tensor, valid: Tensor) -> kernels.VolumeOperands:
     return kernels.VolumeOperands(x=x.detach(), valid=valid.detach().view(torch.uint8))
 
 
-def _attention_fwd(ops, q: Tensor, w_key: Tensor, c: Tensor, heads: int, eps: float, need_attn: bool):
-    qt = _effective_query(q, w_key, heads)
+def _attention_fwd(ops, q: Tensor, w_blocks: Tensor, c: Tensor, eps: float, need_attn: bool):
+    qt = _effective_query(q, w_blocks)
     return kernels.attention_forward(ops, qt, c.detach().float().contiguous(), eps, q.dtype, need_attn)
 
 
-def _attention_bwd(ops, q, w_key, c, s, lse, alpha, ds, dattn, dlogits, heads, eps, need_dx):
-    qt = _effective_query(q, w_key, heads)
+def _attention_bwd(ops, q, w_blocks, c, s, lse, alpha, ds, dattn, dlogits, eps, need_dx):
+    qt = _effective_query(q, w_blocks)
     dx, dqt, dc = kernels.attention_backward(
         ops, qt, c.detach().float().contiguous(), s, lse, ds, alpha, dattn, dlogits, eps, need_dx
     )
-    dq, dw = _query_grads(q, w_key, dqt, heads)
+    dq, dw = _query_grads(q, w_blocks, dqt)
     return dx, dq, dw, dc.to(c.dtype)
 
 
-def _fake_outputs(q: Tensor, B: int, P: int, D: int, C: int, heads: int, need_attn: bool):
+def _fake_outputs(q: Tensor, w_blocks: Tensor, B: int, P: int, D: int, C: int, need_attn: bool):
+    H = w_blocks.shape[1] // C
     return (
-        q.new_empty(B, P, heads, C, dtype=torch.float32),
+        q.new_empty(B, P, H, C, dtype=torch.float32),
         q.new_empty((B, P, D) if need_attn else (0,)),
         q.new_empty((B, P, D) if need_attn else (0,)),
-        q.new_empty(B, P, heads, dtype=torch.float32),
-        q.new_empty((B, P, heads, D) if need_attn else (0,), dtype=torch.float32),
+        q.new_empty(B, P, H, dtype=torch.float32),
+        q.new_empty((B, P, H, D) if need_attn else (0,), dtype=torch.float32),
     )
 
 
 def _fake_grads(
-    features: Tensor, q: Tensor, w_key: Tensor, c: Tensor
+    features: Tensor, q: Tensor, w_blocks: Tensor, c: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Fake outputs of both backward ops: contiguous tensors shaped like their inputs."""
-    return tuple(torch.empty_like(t, memory_format=torch.contiguous_format) for t in (features, q, w_key, c))
+    return tuple(torch.empty_like(t, memory_format=torch.contiguous_format) for t in (features, q, w_blocks, c))
 
 
 # --- EpipolarSource ---------------------------------------------------------------------------
 
 
 def _source_fwd(
-    context: Tensor, K: Tensor, T_ctx_tgt: Tensor, depth_bins: Tensor,
-    q: Tensor, w_key: Tensor, c: Tensor, heads: int, eps: float, need_attn: bool = True,
+    context: Tensor, geometry: Tensor, depth_bins: Tensor,
+    q: Tensor, w_blocks: Tensor, c: Tensor, eps: float, need_attn: bool = True,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
     """Fused attention core over candidates sampled from the context map.
 
     Args:
-        context: (B, C, h, w) context features (fp32 or bf16); K: (B, 3, 3) at h×w;
-        T_ctx_tgt: (B, 4, 4) target → context; depth_bins: (B, D) metres.
-        q: (B, P, C) queries ``W_q LN_t(t) + b_q``; w_key: (C, C) ``W_k diag(γ) / √C_h``;
-        c: (B, P, H) logit offsets ``q_h·b̃_k,h``; heads: H; eps: LayerNorm epsilon of LN_x;
-        need_attn: compute ``attn``, ``logits`` and ``alpha`` (a layer whose attention nobody
-            reads passes False, gets them empty, shape (0,), and its kernel does less).
+        context: (B, h, w, C) channels-last context features (fp32 or bf16,
+            :func:`channels_last_context`); geometry: (B, 30) fp32 rows of :func:`geometry_rows`
+            (K at h×w, T_ctx_tgt target → context); depth_bins: (B, D) metres.
+        q: (B, P, C) queries ``W_q LN_t(t) + b_q``; w_blocks: (C, H·C) :func:`key_blocks` of
+            ``W̃_k = W_k diag(γ) / √C_h``; c: (B, P, H) logit offsets ``q_h·b̃_k,h``; eps:
+            LayerNorm epsilon of LN_x; need_attn: compute ``attn``, ``logits`` and ``alpha`` (a
+            layer whose attention nobody reads passes False, gets them empty, shape (0,), and
+            its kernel does less).
 
     Returns:
         s: (B, P, H, C) fp32 ``Σ_i α_{h,i} x̂_i``; attn: (B, P, D) head-mean ``α``; logits:
@@ -157,8 +179,8 @@ def _source_fwd(
         without a valid candidate; alpha: (B, P, H, D) fp32 per-head ``α`` (0 at invalid
         candidates), not differentiable: kept for the backward.
     """
-    ops = _source_operands(context, K, T_ctx_tgt, depth_bins)
-    return _attention_fwd(ops, q, w_key, c, heads, eps, need_attn)
+    ops = _source_operands(context, geometry, depth_bins)
+    return _attention_fwd(ops, q, w_blocks, c, eps, need_attn)
 
 
 source_attention_fwd = torch.library.custom_op(
@@ -167,31 +189,27 @@ source_attention_fwd = torch.library.custom_op(
 
 
 @source_attention_fwd.register_fake
-def _(context, K, T_ctx_tgt, depth_bins, q, w_key, c, heads, eps, need_attn=True):
-    B, C, h, w = context.shape
-    return _fake_outputs(q, B, h * w, depth_bins.shape[1], C, heads, need_attn)
+def _(context, geometry, depth_bins, q, w_blocks, c, eps, need_attn=True):
+    B, h, w, C = context.shape
+    return _fake_outputs(q, w_blocks, B, h * w, depth_bins.shape[1], C, need_attn)
 
 
 def _source_bwd(
-    context: Tensor, K: Tensor, T_ctx_tgt: Tensor, depth_bins: Tensor,
-    q: Tensor, w_key: Tensor, c: Tensor, s: Tensor, lse: Tensor, alpha: Tensor,
-    ds: Tensor, dattn: Tensor | None, dlogits: Tensor | None,
-    heads: int, eps: float, need_dcontext: bool,
+    context: Tensor, geometry: Tensor, depth_bins: Tensor,
+    q: Tensor, w_blocks: Tensor, c: Tensor, s: Tensor, lse: Tensor, alpha: Tensor,
+    ds: Tensor, dattn: Tensor | None, dlogits: Tensor | None, eps: float, need_dcontext: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
     """Backward of :func:`source_attention_fwd` (``s``, ``lse``, ``alpha``: its outputs;
     ``ds``, ``dattn``, ``dlogits``: the gradients of ``s``, ``attn``, ``logits``, the last two
     ``None`` when unused).
 
     Returns:
-        dcontext: (B, C, h, w) (zeros without ``need_dcontext``); dq: (B, P, C);
-        dw_key: (C, C); dc: (B, P, H).
+        dcontext: (B, h, w, C) in the context's dtype (zeros without ``need_dcontext``);
+        dq: (B, P, C); dw_blocks: (C, H·C), every block; dc: (B, P, H).
     """
-    ops = _source_operands(context, K, T_ctx_tgt, depth_bins)
-    dx, dq, dw, dc = _attention_bwd(ops, q, w_key, c, s, lse, alpha, ds, dattn, dlogits, heads, eps, need_dcontext)
-    if dx is None:
-        dcontext = torch.zeros_like(context, memory_format=torch.contiguous_format)
-    else:
-        dcontext = dx.permute(0, 3, 1, 2).to(context.dtype).contiguous()  # (B, h, w, C) → (B, C, h, w)
+    ops = _source_operands(context, geometry, depth_bins)
+    dx, dq, dw, dc = _attention_bwd(ops, q, w_blocks, c, s, lse, alpha, ds, dattn, dlogits, eps, need_dcontext)
+    dcontext = torch.zeros_like(context, memory_format=torch.contiguous_format) if dx is None else dx.to(context.dtype)
     return dcontext, dq, dw, dc
 
 
@@ -201,45 +219,30 @@ source_attention_bwd = torch.library.custom_op(
 
 
 @source_attention_bwd.register_fake
-def _(context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse, alpha, ds, dattn, dlogits, heads, eps, need_dcontext):
-    return _fake_grads(context, q, w_key, c)
+def _(context, geometry, depth_bins, q, w_blocks, c, s, lse, alpha, ds, dattn, dlogits, eps, need_dcontext):
+    return _fake_grads(context, q, w_blocks, c)
 
 
 def _setup_source(ctx, inputs, output) -> None:
-    context, K, T_ctx_tgt, depth_bins, q, w_key, c, heads, eps, *need_attn = inputs
+    context, geometry, depth_bins, q, w_blocks, c, eps, *need_attn = inputs
     s, _, _, lse, alpha = output
-    ctx.save_for_backward(context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse, alpha)
-    ctx.heads, ctx.eps, ctx.need_attn = heads, eps, all(need_attn)
+    ctx.save_for_backward(context, geometry, depth_bins, q, w_blocks, c, s, lse, alpha)
+    ctx.eps, ctx.need_attn = eps, all(need_attn)
     ctx.mark_non_differentiable(lse, alpha)
     ctx.set_materialize_grads(False)  # unused attn / logits stay None: the kernel skips their terms
 
 
 @full_precision  # a CPU backward runs on the calling thread, under its autocast
 def _backward_source(ctx, ds, dattn, dlogits, _dlse, _dalpha):
-    context, K, T_ctx_tgt, depth_bins, q, w_key, c, s, lse, alpha = ctx.saved_tensors
+    context, geometry, depth_bins, q, w_blocks, c, s, lse, alpha = ctx.saved_tensors
     need = ctx.needs_input_grad
     if not ctx.need_attn:  # empty outputs: a caller may still hand in (empty) gradients for them
         dattn = dlogits = None
     ds = torch.zeros_like(s) if ds is None else ds
     dcontext, dq, dw, dc = source_attention_bwd(
-        context,
-        K,
-        T_ctx_tgt,
-        depth_bins,
-        q,
-        w_key,
-        c,
-        s,
-        lse,
-        alpha,
-        ds,
-        dattn,
-        dlogits,
-        ctx.heads,
-        ctx.eps,
-        need[0],
+        context, geometry, depth_bins, q, w_blocks, c, s, lse, alpha, ds, dattn, dlogits, ctx.eps, need[0]
     )
-    return (dcontext if need[0] else None), None, None, None, dq, dw, dc, None, None, None
+    return (dcontext if need[0] else None), None, None, dq, dw, dc, None, None
 
 
 source_attention_fwd.register_autograd(_backward_source, setup_context=_setup_source)
@@ -249,19 +252,18 @@ source_attention_fwd.register_autograd(_backward_source, setup_context=_setup_so
 
 
 def _volume_fwd(
-    x: Tensor, valid: Tensor, q: Tensor, w_key: Tensor, c: Tensor, heads: int, eps: float,
-    need_attn: bool = True,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
+    x: Tensor, valid: Tensor, q: Tensor, w_blocks: Tensor, c: Tensor, eps: float, need_attn: bool = True
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Fused LayerNorm + attention core over a given volume (no K/V/LN copies of it).
 
     Args:
         x: (B, P, D, C) candidates (fp32 or bf16, any strides); valid: (B, P, D) bool;
-        q, w_key, c, heads, eps, need_attn: as for :func:`source_attention_fwd`.
+        q, w_blocks, c, eps, need_attn: as for :func:`source_attention_fwd`.
 
     Returns:
         s, attn, logits, lse, alpha: as for :func:`source_attention_fwd`.
     """
-    return _attention_fwd(_volume_operands(x, valid), q, w_key, c, heads, eps, need_attn)
+    return _attention_fwd(_volume_operands(x, valid), q, w_blocks, c, eps, need_attn)
 
 
 volume_attention_fwd = torch.library.custom_op(
@@ -270,19 +272,18 @@ volume_attention_fwd = torch.library.custom_op(
 
 
 @volume_attention_fwd.register_fake
-def _(x, valid, q, w_key, c, heads, eps, need_attn=True):
+def _(x, valid, q, w_blocks, c, eps, need_attn=True):
     B, P, D, C = x.shape
-    return _fake_outputs(q, B, P, D, C, heads, need_attn)
+    return _fake_outputs(q, w_blocks, B, P, D, C, need_attn)
 
 
 def _volume_bwd(
-    x: Tensor, valid: Tensor, q: Tensor, w_key: Tensor, c: Tensor, s: Tensor, lse: Tensor, alpha: Tensor,
-    ds: Tensor, dattn: Tensor | None, dlogits: Tensor | None,
-    heads: int, eps: float, need_dx: bool,
+    x: Tensor, valid: Tensor, q: Tensor, w_blocks: Tensor, c: Tensor, s: Tensor, lse: Tensor, alpha: Tensor,
+    ds: Tensor, dattn: Tensor | None, dlogits: Tensor | None, eps: float, need_dx: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
-    """Backward of :func:`volume_attention_fwd`: dx (B, P, D, C), dq, dw_key, dc."""
+    """Backward of :func:`volume_attention_fwd`: dx (B, P, D, C), dq, dw_blocks, dc."""
     ops = _volume_operands(x, valid)
-    dx, dq, dw, dc = _attention_bwd(ops, q, w_key, c, s, lse, alpha, ds, dattn, dlogits, heads, eps, need_dx)
+    dx, dq, dw, dc = _attention_bwd(ops, q, w_blocks, c, s, lse, alpha, ds, dattn, dlogits, eps, need_dx)
     if dx is None:
         dx = torch.zeros_like(x, memory_format=torch.contiguous_format)
     return dx, dq, dw, dc
@@ -294,30 +295,30 @@ volume_attention_bwd = torch.library.custom_op(
 
 
 @volume_attention_bwd.register_fake
-def _(x, valid, q, w_key, c, s, lse, alpha, ds, dattn, dlogits, heads, eps, need_dx):
-    return _fake_grads(x, q, w_key, c)
+def _(x, valid, q, w_blocks, c, s, lse, alpha, ds, dattn, dlogits, eps, need_dx):
+    return _fake_grads(x, q, w_blocks, c)
 
 
 def _setup_volume(ctx, inputs, output) -> None:
-    x, valid, q, w_key, c, heads, eps, *need_attn = inputs
+    x, valid, q, w_blocks, c, eps, *need_attn = inputs
     s, _, _, lse, alpha = output
-    ctx.save_for_backward(x, valid, q, w_key, c, s, lse, alpha)
-    ctx.heads, ctx.eps, ctx.need_attn = heads, eps, all(need_attn)
+    ctx.save_for_backward(x, valid, q, w_blocks, c, s, lse, alpha)
+    ctx.eps, ctx.need_attn = eps, all(need_attn)
     ctx.mark_non_differentiable(lse, alpha)
     ctx.set_materialize_grads(False)
 
 
 @full_precision  # a CPU backward runs on the calling thread, under its autocast
 def _backward_volume(ctx, ds, dattn, dlogits, _dlse, _dalpha):
-    x, valid, q, w_key, c, s, lse, alpha = ctx.saved_tensors
+    x, valid, q, w_blocks, c, s, lse, alpha = ctx.saved_tensors
     need = ctx.needs_input_grad
     if not ctx.need_attn:
         dattn = dlogits = None
     ds = torch.zeros_like(s) if ds is None else ds
     dx, dq, dw, dc = volume_attention_bwd(
-        x, valid, q, w_key, c, s, lse, alpha, ds, dattn, dlogits, ctx.heads, ctx.eps, need[0]
+        x, valid, q, w_blocks, c, s, lse, alpha, ds, dattn, dlogits, ctx.eps, need[0]
     )
-    return (dx if need[0] else None), None, dq, dw, dc, None, None, None
+    return (dx if need[0] else None), None, dq, dw, dc, None, None
 
 
 volume_attention_fwd.register_autograd(_backward_volume, setup_context=_setup_volume)
@@ -375,18 +376,16 @@ def _layer(
     t_norm = F.layer_norm(t32, (C,), f32["ln_t_weight"], f32["ln_t_bias"], params.eps)
     q = F.linear(t_norm, f32["w_q"], f32["b_q"])  # (B, P, C)
     gamma, beta = f32["ln_x_weight"], f32["ln_x_bias"]
-    w_key = f32["w_k"] * (gamma[None, :] * scale)  # (C, C) = W_k diag(γ) / √C_h
+    w_blocks = key_blocks(f32["w_k"] * (gamma[None, :] * scale), H)  # (C, H·C) of W_k diag(γ) / √C_h
     b_key = (f32["w_k"] @ beta + f32["b_k"]) * scale  # (C,)
     c = (q.reshape(B, P, H, Ch) * b_key.reshape(H, Ch)).sum(-1)  # (B, P, H)
     if isinstance(source, EpipolarSource):
+        context, geometry = channels_last_context(source.context), geometry_rows(source.K, source.T_ctx_tgt)
         s, attn, logits, lse, _ = source_attention_fwd(
-            source.context, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, params.eps,
-            need_attention,
+            context, geometry, source.depth_bins, q, w_blocks, c, params.eps, need_attention
         )
     else:
-        s, attn, logits, lse, _ = volume_attention_fwd(
-            source.x, source.valid, q, w_key, c, H, params.eps, need_attention
-        )
+        s, attn, logits, lse, _ = volume_attention_fwd(source.x, source.valid, q, w_blocks, c, params.eps, need_attention)
     w_val = (f32["w_v"] * gamma[None, :]).reshape(H, Ch, C)  # W_v diag(γ), rows by head
     b_val = f32["w_v"] @ beta + f32["b_v"]  # (C,)
     # mixed[(h, k)] = Σ_c w_val[h, k, c] s[h, c]: per head, as one product (see _block_diagonal)

@@ -175,6 +175,23 @@ def test_source_matches_reference(C, heads, h, w, D, tiles, monkeypatch):
     want = run_layer("torch", t, source, params, weights)
     assert_matches(got, want, TOL["fp32"], "EpipolarSource fp32")
 
+def record_need_attention(monkeypatch) -> list[bool]:
+    """Wrap the forward kernel: the returned list gets its ``NEED_ATTN`` at every launch."""
+    flags = []
+    kernel = launch.epipolar_attention_fwd_kernel
+
+    class Recorder:
+        def __getitem__(self, grid):
+            def run(*args, **kwargs):
+                flags.append(kwargs["NEED_ATTN"])
+                return kernel[grid](*args, **kwargs)
+
+            return run
+
+    monkeypatch.setattr(launch, "epipolar_attention_fwd_kernel", Recorder())
+    return flags
+
+
 @pytest.mark.parametrize("kind", ["source", "volume"])
 def test_layer_without_attention_output(kind, monkeypatch):
     """``need_attention=False`` (a stack's inner layers): attn and logits are None, t_out and every
@@ -188,18 +205,7 @@ def test_layer_without_attention_output(kind, monkeypatch):
     t = torch.randn(B, h * w, C, generator=g).to(DEVICE)
     params = random_params(C, heads, g)
     cotangent = torch.randn(B, h * w, C, generator=g).to(DEVICE)
-    flags = []
-    kernel = launch.epipolar_attention_fwd_kernel
-
-    class Recorder:  # the forward kernel, noting how it is launched
-        def __getitem__(self, grid):
-            def run(*args, **kwargs):
-                flags.append(kwargs["NEED_ATTN"])
-                return kernel[grid](*args, **kwargs)
-
-            return run
-
-    monkeypatch.setattr(launch, "epipolar_attention_fwd_kernel", Recorder())
+    flags = record_need_attention(monkeypatch)
     results = {}
     for backend in ("triton", "torch"):
         features = source.context if kind == "source" else source.x
@@ -244,7 +250,7 @@ def test_merged_scatter_matches_reference(monkeypatch):
 def test_fused_dots_match_reference(kind, fuse, monkeypatch):
     """The backward with its paired products fused (``fuse_dots``, the fp32 default) and not (the
     bf16 default, run here in fp32): odd sizes, C and H padded, several bin tiles, gradients of
-    all three outputs (so the ``dattn`` sweep runs too)."""
+    all three outputs (so the ``dattn`` terms run too)."""
     monkeypatch.setitem(launch.OVERRIDES, "fuse_dots", fuse)
     monkeypatch.setitem(launch.OVERRIDES, "block_d_bwd", 16)
     _layer_matches_reference(kind, 12, (2, 24, 3, 37, 3, 5), f"fuse_dots={fuse}, {kind}, fp32")
@@ -383,7 +389,12 @@ def test_tap_table_reproduces_the_bilinear_samples_at_the_map_edges():
     """The tap table (clamped corner + four weights) gives ``epipolar_sample``'s candidates,
     also where a candidate lies within the validity tolerance outside the map, so its corner
     (x0 = −1 or x0 = w − 1, likewise in y) is clamped; invalid candidates get corner −1."""
-    from depthformer.ops.triton_backend import _source_operands
+    from depthformer.ops.triton_backend import _source_operands, channels_last_context, geometry_rows
+
+    def operands(context):
+        return _source_operands(
+            channels_last_context(context), geometry_rows(source.K, source.T_ctx_tgt), source.depth_bins
+        )
 
     B, C, h, w = 2, 3, 3, 4
     shifts = torch.tensor([0.0005, 0.3, 1.0, 1.7, 2.5, 4.0])  # pixels moved along x and y
@@ -399,7 +410,7 @@ def test_tap_table_reproduces_the_bilinear_samples_at_the_map_edges():
     corner_x = uv[..., 0].floor()
     assert ((corner_x == -1) & valid).any() and ((corner_x == w - 1) & valid).any()  # both clamps happen
     want, _ = epipolar_sample(source)  # (B, P, D, C)
-    ops = _source_operands(source.context, source.K, source.T_ctx_tgt, source.depth_bins)
+    ops = operands(source.context)
     corner, weights = launch.tap_table(ops)  # (B, P, D), (B, P, 4, D)
     assert torch.equal(corner >= 0, valid)
     flat = ops.context.reshape(B, -1)  # (B, h·w·C)
@@ -411,7 +422,7 @@ def test_tap_table_reproduces_the_bilinear_samples_at_the_map_edges():
     torch.testing.assert_close(got[valid], want[valid], rtol=1e-6, atol=1e-6)
     assert not weights.permute(0, 1, 3, 2)[~valid].any()
     with pytest.raises(ValueError, match="at least 2x2"):
-        launch.tap_table(_source_operands(source.context[:, :, :1], source.K, source.T_ctx_tgt, source.depth_bins))
+        launch.tap_table(operands(source.context[:, :, :1]))
 
 
 def test_all_invalid_sample_keeps_tokens():
@@ -602,19 +613,22 @@ def test_opcheck():
     source = make_source(B, C, h, w, D, g)
     P = h * w
     q = torch.randn(B, P, C, generator=g).to(DEVICE).requires_grad_()
-    w_key = (torch.randn(C, C, generator=g) * 0.3).to(DEVICE).requires_grad_()
+    w_blocks = tb.key_blocks(torch.randn(C, C, generator=g) * 0.3, H).to(DEVICE).requires_grad_()
     c = torch.randn(B, P, H, generator=g).to(DEVICE).requires_grad_()
-    context = source.context.clone().requires_grad_()
-    args = (context, source.K, source.T_ctx_tgt, source.depth_bins, q, w_key, c, H, 1e-5)
+    context = tb.channels_last_context(source.context).detach().requires_grad_()
+    geometry = tb.geometry_rows(source.K, source.T_ctx_tgt)
+    args = (context, geometry, source.depth_bins, q, w_blocks, c, 1e-5)
     torch.library.opcheck(tb.source_attention_fwd, args)
     torch.library.opcheck(tb.source_attention_fwd, (*args, False))  # without the attention output
     x, valid = epipolar_sample(source)
-    torch.library.opcheck(tb.volume_attention_fwd, (x.detach().requires_grad_(), valid, q, w_key, c, H, 1e-5))
+    vargs = (x.detach().requires_grad_(), valid, q, w_blocks, c, 1e-5)
+    torch.library.opcheck(tb.volume_attention_fwd, vargs)
+    torch.library.opcheck(tb.volume_attention_fwd, (*vargs, False))
     s, attn, _, lse, alpha = tb.source_attention_fwd(*args)
     ds = torch.randn(s.shape, generator=g).to(DEVICE)
-    detached = [a.detach() if isinstance(a, torch.Tensor) else a for a in args[:7]]
+    detached = [a.detach() if isinstance(a, torch.Tensor) else a for a in args[:6]]
     bwd_args = (*detached, s.detach(), lse, alpha.detach(), ds)
-    torch.library.opcheck(tb.source_attention_bwd, (*bwd_args, attn.detach(), None, H, 1e-5, True))
+    torch.library.opcheck(tb.source_attention_bwd, (*bwd_args, attn.detach(), None, 1e-5, True))
 
 
 def test_dispatcher_picks_triton_and_names_its_implementation(monkeypatch):
@@ -681,7 +695,8 @@ def test_import_problem_names_a_missing_package(monkeypatch):
 
 
 @pytest.mark.parametrize("mode", ["target", "none", "candidates"])
-def test_transformer_end_to_end(mode):
+def test_transformer_end_to_end(mode, monkeypatch):
+    """Three layers against the reference; only the last one asks its kernel for the attention."""
     from depthformer.models.attention import EpipolarTransformer
 
     g = torch.Generator().manual_seed(12)
@@ -689,9 +704,10 @@ def test_transformer_end_to_end(mode):
     source = make_source(B, C, h, w, D, g)
     target = torch.randn(B, C, h, w, generator=g).to(DEVICE)
     torch.manual_seed(0)
-    model = EpipolarTransformer(C, H, layers=2, self_attention=mode, candidate_heads=2, chunk_size=5).to(
+    model = EpipolarTransformer(C, H, layers=3, self_attention=mode, candidate_heads=2, chunk_size=5).to(
         DEVICE
     )
+    flags = record_need_attention(monkeypatch)
 
     def run(backend):
         model.zero_grad()
@@ -703,6 +719,7 @@ def test_transformer_end_to_end(mode):
         return out, context.grad, grads
 
     got, want = run("triton"), run("torch")
+    assert flags == [False, False, True]
     for name in ("attention", "logits", "tokens"):
         assert rel_err(getattr(got[0], name), getattr(want[0], name)) <= TOL["fp32"], name
     assert torch.equal(got[0].valid, want[0].valid)
