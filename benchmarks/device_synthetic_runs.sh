@@ -8,6 +8,8 @@
 #   train NAME MINUTES [--set ...]   one run into RUNS/NAME, its log and metrics into R
 #   evaluate NAME [--scale S]        true_pose_eval.py --by-parallax of RUNS/NAME into R
 #   probe NAME                       probe_volume_use.py of RUNS/NAME into R
+#   geometry NAME                    probe_geometry.py of RUNS/NAME into R (the predicted motion
+#                                    against the true one, the parallax its depth explains)
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1
 SHA=${SHA:-unknown}; DEVICE=${DEVICE:-cuda}; R=${R:-/tmp/R}; OUT=${OUT:-out}; RUNS=${RUNS:-/tmp/runs}
 CACHE=${CACHE:-/tmp/cache}; CONFIG=${CONFIG:-configs/synthetic_benchmark.yaml}; WORKERS=${WORKERS:-4}
@@ -39,4 +41,8 @@ evaluate() {  # name [true_pose_eval options]
 probe() {  # name
   python benchmarks/probe_volume_use.py "$RUNS/$1/checkpoints/last.pt" "${evalset[@]}" \
     --out "$R/$1_volume_use.json" > "$R/$1_volume.log" 2>&1
+}
+geometry() {  # name
+  python benchmarks/probe_geometry.py "$RUNS/$1/checkpoints/last.pt" "${evalset[@]}" \
+    --out "$R/$1_geometry.json" > "$R/$1_geometry.log" 2>&1
 }

@@ -5,7 +5,8 @@
 # give the multi-frame network a volume it uses? Self-supervised runs side by side on the one GPU
 # for MINUTES each, configs/synthetic_benchmark.yaml (640x192, D=64, C=64, target self-attention),
 # triton backend, fp32; then each last checkpoint evaluated with its own pose and the true one
-# (benchmarks/true_pose_eval.py --by-parallax) and probed for volume use (probe_volume_use.py).
+# (benchmarks/true_pose_eval.py --by-parallax), probed for volume use (probe_volume_use.py) and
+# for its motion against the true one (probe_geometry.py).
 # VARIANTS, space-separated, from:
 #   paper     the configuration as it is (loss.volume_teacher=0)
 #   vt        loss.volume_teacher=1
@@ -90,11 +91,12 @@ for v in $VARIANTS; do
 done
 wait
 for v in $VARIANTS; do
-  ( evaluate "$(run_name "$v")"; probe "$(run_name "$v")" ) &
+  ( evaluate "$(run_name "$v")"; probe "$(run_name "$v")"; geometry "$(run_name "$v")" ) &
 done
 wait
 tar czf "$OUT/json.tgz" -C "$R" .
 for v in $VARIANTS; do
   n=$(run_name "$v")
   echo "== $n"; grep -v INFO "$R/${n}_eval.log" | head -12; grep -v INFO "$R/${n}_volume.log" | tail -7
+  grep -v INFO "$R/${n}_geometry.log" | tail -2
 done

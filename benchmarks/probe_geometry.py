@@ -114,7 +114,7 @@ def geometry_fit(model, loader, device: torch.device) -> dict:
     """The probe over ``loader``'s batches (:class:`FrameBatch` with ``depth_gt`` and
     ``T_ctx_tgt_gt``); returns the JSON-ready report described in the module docstring."""
     totals = {name: [0.0, 0.0] for name in WARPS}
-    cosines, ratios = [], []
+    cosines, ratios, angles = [], [], []
     model.eval()
     with torch.no_grad():
         for batch in loader:
@@ -130,16 +130,17 @@ def geometry_fit(model, loader, device: torch.device) -> dict:
             ).items():
                 totals[name][0] += float(s)
                 totals[name][1] += float(n)
-            cosine, ratio, _ = _motion_agreement(T_pred, batch.T_ctx_tgt_gt.float())
+            cosine, ratio, angle = _motion_agreement(T_pred, batch.T_ctx_tgt_gt.float())
             cosines.append(cosine)
             ratios.append(ratio)
+            angles.append(angle)
     error = {name: s / max(n, 1.0) for name, (s, n) in totals.items()}
     parallax = error["rotation_only"] - error["truth"]
 
     def explained(name: str) -> float:
         return (error["rotation_only"] - error[name]) / parallax if parallax > 0 else float("nan")
 
-    cosine, ratio = torch.cat(cosines), torch.cat(ratios)
+    cosine, ratio, angle = torch.cat(cosines), torch.cat(ratios), torch.cat(angles)
     return {
         "photometric_error": {k: round(v, 5) for k, v in error.items()},
         "parallax_explained": {
@@ -148,6 +149,7 @@ def geometry_fit(model, loader, device: torch.device) -> dict:
         },
         "translation_cosine_mean": round(float(cosine.mean()), 3) if cosine.numel() else None,
         "translation_ratio_median": round(float(ratio.median()), 5) if ratio.numel() else None,
+        "rotation_error_deg_median": round(float(angle.median()), 3) if angle.numel() else None,
         "moving_pairs": int(cosine.numel()),
     }
 
@@ -234,7 +236,8 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"step {loaded.step}: photometric error truth {e['truth']:.4f}, rotation only {e['rotation_only']:.4f}, "
           f"teacher {e['teacher']:.4f}, decoded {e['decoded']:.4f}; parallax explained teacher {x['teacher']:.2f}, "
           f"decoded {x['decoded']:.2f}; translation cos {report['translation_cosine_mean']}, "
-          f"length ratio {report['translation_ratio_median']}")  # fmt: skip
+          f"length ratio {report['translation_ratio_median']}, "
+          f"rotation error {report['rotation_error_deg_median']} deg")  # fmt: skip
     if args.by_parallax:
         bands = report["photometric_by_parallax"] = photometric_by_parallax(loaded.model, loader, device)
         heads = "".join(f"{lo:>5g}-{'' if hi is None else f'{hi:g}':<4s}" for lo, hi in bands["bands"])

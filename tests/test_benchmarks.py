@@ -643,6 +643,19 @@ def test_probe_geometry_scores_the_truth_one_and_a_turning_camera_zero() -> None
     assert good["photometric_error"]["truth"] < good["photometric_error"]["rotation_only"]
     assert good["translation_cosine_mean"] == pytest.approx(1.0) and good["translation_ratio_median"] == pytest.approx(1.0)
     assert bad["translation_ratio_median"] == pytest.approx(1e-3, rel=1e-3)
+    assert good["rotation_error_deg_median"] == pytest.approx(0.0, abs=1e-2)  # both keep the true rotation
+    assert bad["rotation_error_deg_median"] == pytest.approx(0.0, abs=1e-2)
+
+    class Turned(Fake):  # the truth with its rotation turned 2 degrees further about the y axis
+        def forward(self, b):
+            out = super().forward(b)
+            a = math.radians(2.0)
+            turn = torch.tensor([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0], [-math.sin(a), 0.0, math.cos(a)]])
+            out.T_ctx_tgt[..., :3, :3] = turn @ out.T_ctx_tgt[..., :3, :3]
+            return out
+
+    turned = probe.geometry_fit(Turned(True), [batch], torch.device("cpu"))
+    assert turned["rotation_error_deg_median"] == pytest.approx(2.0, abs=1e-2)
 
     # Per band of true parallax (the evaluation's one context, t-1; a second one that saw a
     # paused camera would explain every pixel): the truth's own warp ties with itself, and beats
