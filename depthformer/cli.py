@@ -8,6 +8,7 @@ or key, with a non-zero exit; ``DEPTHFORMER_DEBUG=1`` shows the traceback instea
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import sys
@@ -45,8 +46,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _overrides(args: argparse.Namespace) -> list[str]:
-    """``--set`` items, plus ``data.skip_bad_samples=true`` for ``--skip-bad-samples``."""
-    return [*args.overrides, *(["data.skip_bad_samples=true"] if getattr(args, "skip_bad_samples", False) else [])]
+    """``--set`` items, plus ``data.skip_bad_samples=true`` for ``--skip-bad-samples`` and
+    ``model.pretrained=PATH`` for ``--pretrained PATH``."""
+    items = [*args.overrides, *(["data.skip_bad_samples=true"] if getattr(args, "skip_bad_samples", False) else [])]
+    if getattr(args, "pretrained", None):
+        items.append(f"model.pretrained={json.dumps(args.pretrained)}")  # quoted: any path stays a string
+    return items
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -164,6 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.add_argument("--resume", metavar="CKPT", help="continue from a checkpoint ('last' = the run dir's latest)")
     p.add_argument("--skip-bad-samples", action="store_true", help=skip_help)
+    p.add_argument("--pretrained", metavar="PTH", help="torchvision-format ResNet state_dict for the depth, "
+                   "teacher and pose ResNets (sets model.pretrained; nothing is downloaded)")  # fmt: skip
     p.set_defaults(func=_cmd_train)
 
     _add_evaluation_commands(sub, skip_help)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -27,6 +28,15 @@ def test_missing_config_file(capsys, tmp_path):
 def test_bad_override_names_the_key(capsys):
     assert main(["train", "--set", "model.num_bins=lots"]) == EXIT_INPUT_ERROR
     assert "model.num_bins: expected an integer" in capsys.readouterr().err
+
+
+def test_train_pretrained_weights_must_exist(capsys, tmp_path):
+    missing = tmp_path / "1e5 weights.pth"  # a path YAML would read as a number, with a space
+    config = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
+    code = main(["train", "--config", str(config), "--pretrained", str(missing), "--run-dir", str(tmp_path / "run")])
+    assert code == EXIT_INPUT_ERROR
+    err = capsys.readouterr().err
+    assert str(missing) in err and "not found" in err and "Traceback" not in err
 
 
 def test_benchmark_lists_and_runs_the_scripts(capsys, tmp_path):
