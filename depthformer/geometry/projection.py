@@ -7,6 +7,8 @@ Target pixel ``p = (u, v)`` at z-depth ``d``: ``X = d · K⁻¹ [u, v, 1]ᵀ``; 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -67,7 +69,7 @@ def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         (B, 3, *S) points in the destination frame.
     """
     B = points.shape[0]
-    flat = points.reshape(B, 3, -1)
+    flat = points.reshape(B, 3, math.prod(points.shape[2:]))  # not -1: a batch of zero is fine too
     out = small_matmul(T[:, :3, :3], flat) + T[:, :3, 3:]
     return out.reshape(points.shape)
 
@@ -86,7 +88,7 @@ def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.
         z: (B, 1, *S) projected depth in metres; ``z > MIN_PROJECTED_DEPTH`` marks validity.
     """
     B = points.shape[0]
-    flat = small_matmul(K, points.reshape(B, 3, -1))  # (B, 3, N)
+    flat = small_matmul(K, points.reshape(B, 3, math.prod(points.shape[2:])))  # (B, 3, N)
     z = flat[:, 2:3]
     uv = flat[:, :2] / z.clamp(min=MIN_PROJECTED_DEPTH)
     spatial = points.shape[2:]

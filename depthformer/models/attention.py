@@ -154,7 +154,7 @@ class CandidateSelfAttention(nn.Module):
         """
         B, P, D, C = x.shape
         flat_x, flat_valid = x.reshape(B * P, D, C), valid.reshape(B * P, D)  # pixels are independent
-        if self.chunk_size is None:
+        if self.chunk_size is None or B * P == 0:  # (an empty batch has no chunks to concatenate)
             return self._block(flat_x, flat_valid).reshape(B, P, D, C)
         recompute = torch.is_grad_enabled()
         chunks = []

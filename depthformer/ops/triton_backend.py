@@ -92,7 +92,7 @@ def geometry_rows(K: Tensor, T_ctx_tgt: Tensor) -> Tensor:
 def _effective_query(q: Tensor, w_blocks: Tensor) -> Tensor:
     """``q̃_h = W̃_k,hᵀ q_h``: (B, P, C) q, (C, H·C) blocks → (B, P, H, C) fp32 contiguous."""
     B, P, C = q.shape
-    return (q.float().reshape(B * P, C) @ w_blocks.float()).reshape(B, P, -1, C)
+    return (q.float().reshape(B * P, C) @ w_blocks.float()).reshape(B, P, w_blocks.shape[1] // C, C)
 
 
 def _query_grads(q: Tensor, w_blocks: Tensor, dqt: Tensor) -> tuple[Tensor, Tensor]:
@@ -102,7 +102,7 @@ def _query_grads(q: Tensor, w_blocks: Tensor, dqt: Tensor) -> tuple[Tensor, Tens
     :func:`key_blocks` keeps the diagonal ones.
     """
     B, P, C = q.shape
-    dqt_rows = dqt.reshape(B * P, -1)  # (B·P, H·C)
+    dqt_rows = dqt.reshape(B * P, w_blocks.shape[1])  # (B·P, H·C)
     dq = (dqt_rows @ w_blocks.float().T).reshape(B, P, C)
     dw = q.float().reshape(B * P, C).T @ dqt_rows
     return dq.to(q.dtype), dw.to(w_blocks.dtype)

@@ -733,6 +733,28 @@ def test_transformer_end_to_end(mode, monkeypatch):
         assert float((got[2][name] - grad).abs().max()) <= TOL["fp32"] * scale, name
 
 
+@pytest.mark.parametrize("mode", ["target", "candidates"])
+@pytest.mark.parametrize("backend", ["triton", "torch"])
+def test_transformer_on_an_empty_batch(backend, mode):
+    """B = 0 (e.g. the last, empty shard of a split): empty outputs of the right shapes and a
+    backward that runs, on both backends (the reference's point transforms once reshaped to -1)."""
+    from depthformer.models.attention import EpipolarTransformer
+
+    B, C, h, w, D = 0, 16, 3, 4, 5
+    context = torch.randn(B, C, h, w, device=DEVICE, requires_grad=True)
+    source = EpipolarSource(
+        context, torch.eye(3, device=DEVICE).expand(B, 3, 3), torch.eye(4, device=DEVICE).expand(B, 4, 4),
+        torch.linspace(1.0, 10.0, D, device=DEVICE).expand(B, D),
+    )  # fmt: skip
+    target = torch.randn(B, C, h, w, device=DEVICE, requires_grad=True)
+    model = EpipolarTransformer(C, 2, layers=2, self_attention=mode, candidate_heads=2).to(DEVICE)
+    out = model(target, source, backend=backend)
+    assert out.attention.shape == out.logits.shape == out.valid.shape == (0, D, h, w)
+    assert out.tokens.shape == (0, C, h, w)
+    (out.tokens.sum() + out.attention.sum()).backward()
+    assert context.grad.shape == context.shape and target.grad.shape == target.shape
+
+
 def test_transformer_under_autocast_matches_reference():
     """Mixed-precision training runs the layer under ``torch.autocast``: its inputs are cast to
     bf16 like an autocast op's, and the triton wrapper's dense parts stay fp32 (autocast once
