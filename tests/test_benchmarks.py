@@ -974,3 +974,16 @@ def test_summarise_sweep_picks_only_overrides_that_beat_both_default_rows(tmp_pa
     runs.insert(1, {"overrides": {"block_d_fwd": 32, "maxnreg_bwd": 128}, "forward": {"median_ms": 0.1}})
     runs.insert(1, {"overrides": {"num_stages": 2}, "backward": {"median_ms": 0.1}, "backward_with_dattn": {"median_ms": 0.1}})
     assert summarise.pick(record, "bf16", 0.03)[0] == ["num_warps_bwd=8", "maxnreg_bwd=128"]
+
+
+def test_host_overhead_times_both_backends_and_restores_the_kernels(tmp_path: Path) -> None:
+    import depthformer
+    from depthformer.kernels import launch
+
+    before = launch.epipolar_attention_fwd_kernel
+    code = str(Path(depthformer.__file__).resolve().parents[1])
+    record = load_script("host_overhead").main(["--layers", "1", "--reps", "2", "--code", code, "--out", str(tmp_path / "h.json")])
+    assert set(record["forward_backward"]) == {"triton_fp32", "torch_fp32", "triton_bf16", "torch_bf16"}
+    assert all(row["median_ms"] > 0 for row in record["forward_backward"].values())
+    assert json.loads((tmp_path / "h.json").read_text())["shape"]["layers"] == 1
+    assert launch.epipolar_attention_fwd_kernel is before
