@@ -25,29 +25,35 @@ export PYTHONUNBUFFERED=1
 SHA=${SHA:-unknown}; R=${R:-/tmp/R}; OUT=${OUT:-out}; BASELINE=${BASELINE:-}; BASE_SHA=${BASE_SHA:-baseline}
 CASES=${CASES:-}; FULL=${FULL:-0}; RUNS=${RUNS:-}; STEPS=${STEPS:-check kernels stack}
 step() { [[ " $STEPS " == *" $1 "* ]]; }
+for s in $STEPS; do
+  case $s in check|kernels|stack) ;; *) echo "STEPS: unknown step '$s' (check kernels stack, space-separated)"; exit 2 ;; esac
+done
 mkdir -p "$R" "$OUT"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/gpu.txt"; cat "$R/gpu.txt"
 echo "$SHA" > "$R/commit.txt"
 pack() { tar czf "$OUT/json.tgz" -C "$R" --exclude='cache_*' .; }
 # kernels CODE_DIR NAME COMMIT / stack CODE_DIR NAME COMMIT: bench_attention.py of that checkout
-caches() {  # NAME: environment for a run of that checkout, with compile caches of its own
-  echo "TORCHINDUCTOR_CACHE_DIR=$R/cache_$1/inductor TRITON_CACHE_DIR=$R/cache_$1/triton"
+caches() {  # NAME: the environment of a run of that checkout, with compile caches of its own
+  vars=("TORCHINDUCTOR_CACHE_DIR=$R/cache_$1/inductor" "TRITON_CACHE_DIR=$R/cache_$1/triton")
 }
 kernels() {
-  env $(caches "$2") PYTHONPATH=$1 timeout 75 python "$1/benchmarks/bench_attention.py" --sweep none --skip headline --tf32 \
+  caches "$2"
+  env "${vars[@]}" PYTHONPATH="$1" timeout 75 python "$1/benchmarks/bench_attention.py" --sweep none --skip headline --tf32 \
     --commit "$3" --out "$R/kernels_$2.json" > "$R/kernels_$2.log" 2>&1
   pack
 }
 stack() {  # CODE_DIR NAME COMMIT [--runs NAME...]
-  env $(caches "$2") PYTHONPATH=$1 timeout 185 python "$1/benchmarks/bench_attention.py" --sweep none --skip kernels profile \
+  caches "$2"
+  env "${vars[@]}" PYTHONPATH="$1" timeout 185 python "$1/benchmarks/bench_attention.py" --sweep none --skip kernels profile \
     --compile reduce-overhead --tf32 --commit "$3" --out "$R/stack_$2.json" "${@:4}" > "$R/stack_$2.log" 2>&1
   pack
 }
 check=(--skip-opcheck --skip-memory)
 [ "$FULL" = 1 ] && check=()
 if step check; then
+  caches new  # the checkout's kernels compile here once, for the kernels step too
   # shellcheck disable=SC2086  # CASES is a list of case names, split on purpose
-  PYTHONPATH=$PWD timeout 90 python benchmarks/gpu_check_attention.py ${CASES:+--cases $CASES} "${check[@]}" \
+  env "${vars[@]}" PYTHONPATH="$PWD" timeout 90 python benchmarks/gpu_check_attention.py ${CASES:+--cases $CASES} "${check[@]}" \
     --commit "$SHA" --out "$R/gpu_check.json" > "$R/gpu_check.log" 2>&1
   grep -E "FAIL|ALL|SOME" "$R/gpu_check.log" | tail -6
   pack

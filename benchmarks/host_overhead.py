@@ -41,6 +41,16 @@ class _NoLaunch:
         return lambda *args, **kwargs: None
 
 
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def _median_ms(step, reps: int, warmup: int = 5) -> dict:
     for _ in range(warmup):
         step()
@@ -122,7 +132,7 @@ def main(argv=None) -> dict:
         "commit": args.commit or git_commit(),
         "torch": torch.__version__,
         "python": platform.python_version(),
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": _cpu_name(),
         "threads": 1,
         "shape": {**SHAPE, "layers": args.layers},
         "reps": args.reps,

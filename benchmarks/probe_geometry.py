@@ -14,8 +14,9 @@ explains: on the synthetic test frames it warps the context frames into the targ
 and reports the mean photometric error of each (DESIGN §3's ``L_p``, minimum over the contexts,
 no auto-masking, over the pixels some context sees), the share of the parallax explained,
 ``(rotation_only − teacher) / (rotation_only − truth)`` (1: as good as the truth; ≤ 0: no better
-than a camera that only turns), and the predicted translation against the true one (cosine of
-the directions, median ratio of the lengths) for samples whose camera moved.
+than a camera that only turns), and the predicted motion against the true one for samples whose
+camera moved: the cosine of the translation directions, the median ratio of their lengths and
+the median angle of the relative rotation ``R_predᵀ R_true`` (degrees).
 
 With ``--by-parallax`` it asks the same question per band of true parallax on the matching grid
 (:func:`true_pose_eval.grid_parallax`): the mean error of every warp over the pixels with true
@@ -80,9 +81,13 @@ def _motion_agreement(T_pred: torch.Tensor, T_true: torch.Tensor) -> tuple[torch
     moving = t_true.norm(dim=-1) > MOVING_M
     cosine = F.cosine_similarity(t_pred, t_true, dim=-1)[moving]
     ratio = (t_pred.norm(dim=-1) / t_true.norm(dim=-1).clamp_min(MOVING_M))[moving]
-    relative = T_pred[..., :3, :3].transpose(-1, -2) @ T_true[..., :3, :3]
-    trace = relative.diagonal(dim1=-2, dim2=-1).sum(-1)
-    angle = torch.rad2deg(torch.acos(((trace - 1) / 2).clamp(-1.0, 1.0)))[moving]
+    # atan2(sin, cos) in float64: acos of (trace − 1) / 2 cannot tell angles below ~0.02° from 0 in
+    # float32 (the order of per-frame errors) and reads a float32 rotation's non-orthogonality as
+    # one in float64; the antisymmetric part gives the sine without either problem.
+    r = T_pred[..., :3, :3].double().transpose(-1, -2) @ T_true[..., :3, :3].double()
+    axis = torch.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1)
+    cos = (r.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    angle = torch.rad2deg(torch.atan2(axis.norm(dim=-1) / 2, cos))[moving].float()
     return cosine, ratio, angle
 
 

@@ -136,6 +136,27 @@ def _attention_bwd(ops, q, w_blocks, c, s, lse, alpha, ds, dattn, dlogits, eps, 
     return dx, dq, dw, dc.to(c.dtype)
 
 
+def _check_operands(features: Tensor, q: Tensor, w_blocks: Tensor, c: Tensor, kind: str) -> None:
+    """The ops read their operands' memory by these shapes: a mismatch would read out of bounds.
+
+    ``features``: the source's (B, h, w, C) channels-last context or the volume's (B, P, D, C).
+    """
+    B, P, C = q.shape
+    H = c.shape[-1]
+    if kind == "source":
+        B_f, h, w, C_f = features.shape
+        where, P_f = f"context (B, h, w, C) = {tuple(features.shape)}", h * w
+    else:
+        B_f, P_f, _, C_f = features.shape
+        where = f"x (B, P, D, C) = {tuple(features.shape)}"
+    if (B_f, P_f, C_f) != (B, P, C):
+        raise ValueError(f"{where} does not match q (B, P, C) = {tuple(q.shape)} (a (B, C, h, w) context "
+                         "needs channels_last_context)")  # fmt: skip
+    if tuple(c.shape) != (B, P, H) or tuple(w_blocks.shape) != (C, H * C):
+        raise ValueError(f"w_blocks {tuple(w_blocks.shape)} and c {tuple(c.shape)}: expected (C, H·C) = "
+                         f"({C}, H·{C}) from key_blocks and (B, P, H) = ({B}, {P}, H)")  # fmt: skip
+
+
 def _fake_outputs(q: Tensor, w_blocks: Tensor, B: int, P: int, D: int, C: int, need_attn: bool):
     H = w_blocks.shape[1] // C
     return (
@@ -179,6 +200,7 @@ def _source_fwd(
         without a valid candidate; alpha: (B, P, H, D) fp32 per-head ``α`` (0 at invalid
         candidates), not differentiable: kept for the backward.
     """
+    _check_operands(context, q, w_blocks, c, "source")
     ops = _source_operands(context, geometry, depth_bins)
     return _attention_fwd(ops, q, w_blocks, c, eps, need_attn)
 
@@ -190,6 +212,7 @@ source_attention_fwd = torch.library.custom_op(
 
 @source_attention_fwd.register_fake
 def _(context, geometry, depth_bins, q, w_blocks, c, eps, need_attn=True):
+    _check_operands(context, q, w_blocks, c, "source")
     B, h, w, C = context.shape
     return _fake_outputs(q, w_blocks, B, h * w, depth_bins.shape[1], C, need_attn)
 
@@ -207,6 +230,7 @@ def _source_bwd(
         dcontext: (B, h, w, C) in the context's dtype (zeros without ``need_dcontext``);
         dq: (B, P, C); dw_blocks: (C, H·C), every block; dc: (B, P, H).
     """
+    _check_operands(context, q, w_blocks, c, "source")
     ops = _source_operands(context, geometry, depth_bins)
     dx, dq, dw, dc = _attention_bwd(ops, q, w_blocks, c, s, lse, alpha, ds, dattn, dlogits, eps, need_dcontext)
     dcontext = torch.zeros_like(context, memory_format=torch.contiguous_format) if dx is None else dx.to(context.dtype)
@@ -263,6 +287,7 @@ def _volume_fwd(
     Returns:
         s, attn, logits, lse, alpha: as for :func:`source_attention_fwd`.
     """
+    _check_operands(x, q, w_blocks, c, "volume")
     return _attention_fwd(_volume_operands(x, valid), q, w_blocks, c, eps, need_attn)
 
 
@@ -273,6 +298,7 @@ volume_attention_fwd = torch.library.custom_op(
 
 @volume_attention_fwd.register_fake
 def _(x, valid, q, w_blocks, c, eps, need_attn=True):
+    _check_operands(x, q, w_blocks, c, "volume")
     B, P, D, C = x.shape
     return _fake_outputs(q, w_blocks, B, P, D, C, need_attn)
 
@@ -282,6 +308,7 @@ def _volume_bwd(
     ds: Tensor, dattn: Tensor | None, dlogits: Tensor | None, eps: float, need_dx: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
     """Backward of :func:`volume_attention_fwd`: dx (B, P, D, C), dq, dw_blocks, dc."""
+    _check_operands(x, q, w_blocks, c, "volume")
     ops = _volume_operands(x, valid)
     dx, dq, dw, dc = _attention_bwd(ops, q, w_blocks, c, s, lse, alpha, ds, dattn, dlogits, eps, need_dx)
     if dx is None:

@@ -605,6 +605,28 @@ def test_no_candidate_volume_is_allocated(backend):
 # --- registration and dispatch --------------------------------------------------------------
 
 
+def test_ops_refuse_operands_of_the_wrong_layout():
+    """The kernels index their operands' memory by shape: a (B, C, h, w) context, a (C, C) key
+    weight or a volume of another pixel count must raise, not read out of bounds."""
+    from depthformer.ops import triton_backend as tb
+
+    g = torch.Generator().manual_seed(19)
+    B, C, H, D, h, w = 1, 16, 2, 3, 3, 4
+    source = make_source(B, C, h, w, D, g)
+    q = torch.randn(B, h * w, C, generator=g).to(DEVICE)
+    c = torch.randn(B, h * w, H, generator=g).to(DEVICE)
+    w_key = torch.randn(C, C, generator=g).to(DEVICE)
+    geometry = tb.geometry_rows(source.K, source.T_ctx_tgt)
+    context = tb.channels_last_context(source.context)
+    with pytest.raises(ValueError, match="channels_last_context"):
+        tb.source_attention_fwd(source.context, geometry, source.depth_bins, q, tb.key_blocks(w_key, H), c, 1e-5)
+    with pytest.raises(ValueError, match="key_blocks"):
+        tb.source_attention_fwd(context, geometry, source.depth_bins, q, w_key, c, 1e-5)
+    x, valid = epipolar_sample(source)
+    with pytest.raises(ValueError, match=r"x \(B, P, D, C\)"):
+        tb.volume_attention_fwd(x[:, 1:], valid[:, 1:], q, tb.key_blocks(w_key, H), c, 1e-5)
+
+
 def test_opcheck():
     from depthformer.ops import triton_backend as tb
 
