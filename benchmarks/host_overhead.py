@@ -20,7 +20,6 @@ so two commits can be compared on one machine.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -125,6 +124,7 @@ def main(argv=None) -> dict:
     if Path(depthformer.__file__).resolve().parents[1] != args.code.resolve():
         raise SystemExit(f"host_overhead: depthformer was already imported from {depthformer.__file__}")
     from depthformer.training.checkpoint import git_commit
+    from depthformer.viz.files import write_json
 
     record = {
         "benchmark": "benchmarks/host_overhead.py (eager host time of the fused stack, Triton launches stubbed)",
@@ -141,8 +141,7 @@ def main(argv=None) -> dict:
     for name, row in record["forward_backward"].items():
         print(f"{name:14s} {row['median_ms']:8.2f} ms (min {row['min_ms']:.2f})")
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(record, indent=1) + "\n")
+        write_json(args.out, record)
     return record
 
 
