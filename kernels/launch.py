@@ -16,7 +16,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import triton
 from depthformer.kernels.attention_bwd import (
     SCATTER_FIXED,
     SCATTER_FLOAT,
@@ -137,6 +136,18 @@ def parse_override(item: str) -> tuple[str, int | str]:
         raise ValueError(f"{item!r}: {key} takes an integer") from None
 
 
+def _cdiv(a: int, b: int) -> int:
+    """``⌈a / b⌉`` of ints. In recent Triton (3.9 on the CPU machine) ``triton.cdiv`` is a
+    constexpr function, a call of which costs the host ~9 µs; the launches need plain integers,
+    several per op call."""
+    return -(-a // b)
+
+
+def _next_power_of_2(n: int) -> int:
+    """The smallest power of two ≥ n (0 for 0), like ``triton.next_power_of_2``."""
+    return 1 << (n - 1).bit_length() if n > 0 else 0
+
+
 def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = torch.float32) -> LaunchConfig:
     """Tile sizes of ``kernel`` for D bins, C channels, H heads.
 
@@ -155,13 +166,13 @@ def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = to
     stays at the same number of elements. Pipelining (``num_stages > 1``) buffers the four
     gathers in shared memory, so it is off.
     """
-    block_c = max(MIN_DOT, triton.next_power_of_2(C))
-    block_h = max(MIN_DOT, triton.next_power_of_2(H))
+    block_c = max(MIN_DOT, _next_power_of_2(C))
+    block_h = max(MIN_DOT, _next_power_of_2(H))
     budget = {"fwd": 8192, "bwd": 2048, "bwd_dattn": 2048}[kernel]  # tile elements (BLOCK_D × BLOCK_C)
     key = "bwd" if kernel == "bwd_dattn" else kernel
     block_d = int(OVERRIDES.get(f"block_d_{key}") or min(max(budget // block_c, MIN_DOT), 64))
-    block_d = max(MIN_DOT, min(block_d, triton.next_power_of_2(D)))
-    num_dblk = triton.next_power_of_2(triton.cdiv(D, block_d))
+    block_d = max(MIN_DOT, min(block_d, _next_power_of_2(D)))
+    num_dblk = _next_power_of_2(_cdiv(D, block_d))
     num_warps = int(OVERRIDES.get(f"num_warps_{key}") or (8 if block_c >= 256 else 4))
     num_stages = int(OVERRIDES.get("num_stages") or 1)
     precision = str(OVERRIDES.get("precision") or ("ieee" if storage == torch.float32 else "tf32"))
@@ -254,7 +265,7 @@ def tap_table(ops: SourceOperands) -> tuple[torch.Tensor, torch.Tensor]:
     corner = torch.empty(B, h * w, D, dtype=torch.int32, device=device)
     weights = torch.empty(B, h * w, 4, D, dtype=torch.float32, device=device)
     if B * h * w * D:
-        epipolar_taps_kernel[(triton.cdiv(h * w * D, TAPS_BLOCK), B)](
+        epipolar_taps_kernel[(_cdiv(h * w * D, TAPS_BLOCK), B)](
             ops.geometry, ops.depth_bins, corner, weights, h * w, D, h, w, *_bounds(ops, h, w),
             BLOCK=TAPS_BLOCK,
         )  # fmt: skip
@@ -310,7 +321,7 @@ def attention_forward(
     if B * P == 0:
         return s, attn, logits, lse, alpha
     unused = s  # a pointer for the outputs a layer without need_attn never writes
-    epipolar_attention_fwd_kernel[(triton.cdiv(B * P, cfg.pixels),)](
+    epipolar_attention_fwd_kernel[(_cdiv(B * P, cfg.pixels),)](
         *args, qt, c, s, attn if need_attn else unused, logits if need_attn else unused, lse,
         alpha if need_attn else unused,
         B * P, P, D, C, dims["h"], dims["w"], eps,
@@ -401,7 +412,7 @@ def attention_backward(
     dlogits_arg = qt if dlogits is None else dlogits.contiguous()
 
     def launch(scatter: int, dmax: torch.Tensor, scale: torch.Tensor) -> None:
-        epipolar_attention_bwd_kernel[(triton.cdiv(B * P, cfg.pixels),)](
+        epipolar_attention_bwd_kernel[(_cdiv(B * P, cfg.pixels),)](
             *args, qt, c, s, lse, ds, dattn_arg, adot, dlogits_arg,
             qt if dctx is None else dctx, qt if dx is None else dx, dqt, dc, dmax, scale,
             B * P, P, D, C, dims["h"], dims["w"], eps,
