@@ -1,4 +1,4 @@
-"""Host time of the fused stack in eager mode, without a GPU (issue 6: eager training is host-bound).
+"""Host time of the fused stack in eager mode, without a GPU (issue 6: the eager stack is host-bound).
 
 On an H100 the eager fused stack took 24.7–26.5 ms forward+backward in bf16 against 14.6–17.0 ms
 replayed as a CUDA graph (``attention_maxnreg_nvidia_h100.json``): eager, the host's Python and
