@@ -70,22 +70,6 @@ fi
 for f in "$R"/kernels_*.json; do
   [ -e "$f" ] || continue
   echo "== $f"
-  python - "$f" <<'PY'
-import json, sys
-record = json.load(open(sys.argv[1]))
-for dtype, block in record.get("kernels", {}).items():
-    if dtype == "compiled" or not isinstance(block, dict) or "runs" not in block:
-        continue
-    for row in block["runs"]:
-        names = ("forward", "forward_no_attn", "backward", "backward_with_dattn", "backward_no_dx")
-        cells = [f"{k}={row[k]['median_ms']:.3f}" for k in names if "median_ms" in row.get(k, {})]
-        print(dtype, row["overrides"], " ".join(cells))
-for dtype, prof in (record.get("profile") or {}).items():
-    if isinstance(prof, dict) and "top_kernels" in prof:
-        top = {k["name"]: k for k in prof["top_kernels"]}
-        cells = [f"{n} {top[n]['self_device_ms_total']:.3f} ms x{top[n]['calls']}" for n in
-                 ("epipolar_attention_fwd_kernel", "epipolar_attention_bwd_kernel") if n in top]
-        print(f"profile {dtype}: total {prof['total_device_ms']} ms; " + "; ".join(cells))
-PY
+  python benchmarks/summarise_sweep.py "$f"
 done
 for f in "$R"/stack_*.log; do [ -e "$f" ] || continue; echo "== $f"; grep -A14 "^6-layer stack" "$f" | grep -E "^run|compiled|torch_fp32 "; done

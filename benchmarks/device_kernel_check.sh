@@ -18,14 +18,4 @@ tar czf "$OUT/json.tgz" -C "$R" .
 timeout "$KERNELS_S" python benchmarks/bench_attention.py --sweep none --skip headline profile --launch-sweep \
   --commit "$SHA" --out "$R/kernels.json" > "$R/kernels.log" 2>&1
 tar czf "$OUT/json.tgz" -C "$R" .
-python - "$R/kernels.json" <<'PY'
-import json, sys
-record = json.load(open(sys.argv[1]))
-for dtype, block in record.get("kernels", {}).items():
-    if dtype == "compiled" or not isinstance(block, dict) or "runs" not in block:
-        continue
-    for row in block["runs"]:
-        cells = [f"{k}={row[k]['median_ms']:.3f}" for k in ("forward", "backward", "backward_with_dattn", "backward_no_dx")
-                 if isinstance(row.get(k), dict) and "median_ms" in row[k]]
-        print(dtype, row["overrides"], " ".join(cells))
-PY
+python benchmarks/summarise_sweep.py "$R/kernels.json"

@@ -1,6 +1,7 @@
 """Read a ``bench_attention.py --launch-sweep`` record: the time of each launch configuration.
 
-Prints one line per timed configuration and dtype (medians per layer, ms). With ``--pick DTYPE``
+Prints one line per timed configuration and dtype (medians per layer, ms), then, for a record
+with the ``profile`` section, the device time of the two fused kernels in the eager stack. With ``--pick DTYPE``
 prints instead, on stdout, the overrides that beat that dtype's defaults by more than
 ``--margin``, as ``KEY=VALUE`` words for ``bench_attention.py --launch``, and why on stderr. The
 defaults are timed first and last in the ``registers`` and ``occupancy`` groups; the faster of
@@ -20,7 +21,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-MEASURES = ("forward", "backward", "backward_with_dattn", "backward_no_dx")
+MEASURES = ("forward", "forward_no_attn", "backward", "backward_with_dattn", "backward_no_dx")
+PROFILED = ("epipolar_attention_fwd_kernel", "epipolar_attention_bwd_kernel")
 STACK_LAYERS = 6  # the headline stack: the last layer's backward also has dattn
 
 
@@ -38,6 +40,11 @@ def table(record: dict[str, Any]) -> str:
         for row in block["runs"]:
             cells = [f"{m}={_ms(row, m):.3f}" for m in MEASURES if _ms(row, m) is not None]
             lines.append(f"{dtype} {json.dumps(row['overrides'])} " + " ".join(cells))
+    for dtype, prof in (record.get("profile") or {}).items():
+        if isinstance(prof, dict) and "top_kernels" in prof:
+            top = {k["name"]: k for k in prof["top_kernels"]}
+            cells = [f"{n} {top[n]['self_device_ms_total']:.3f} ms x{top[n]['calls']}" for n in PROFILED if n in top]
+            lines.append(f"profile {dtype}: total {prof['total_device_ms']} ms; " + "; ".join(cells))
     return "\n".join(lines)
 
 

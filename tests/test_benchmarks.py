@@ -963,6 +963,11 @@ def test_summarise_sweep_picks_only_overrides_that_beat_both_default_rows(tmp_pa
     out, err = capsys.readouterr()
     assert out.strip() == "maxnreg_fwd=168" and "no configuration was timed" in err
     assert summarise.main([str(path)]) == 0 and 'bf16 {"maxnreg_fwd": 168} forward=0.500' in capsys.readouterr().out
+    profiled = {**_register_record({}, {}), "profile": {"bf16": {"total_device_ms": 9.5, "top_kernels": [
+        {"name": "epipolar_attention_fwd_kernel", "calls": 6, "self_device_ms_total": 1.857}]}}}  # fmt: skip
+    profiled["kernels"]["bf16"]["runs"][0]["forward_no_attn"] = {"median_ms": 0.25}
+    text = summarise.table(profiled)
+    assert "forward_no_attn=0.250" in text and "profile bf16: total 9.5 ms; epipolar_attention_fwd_kernel 1.857 ms x6" in text
     assert summarise.main([str(path), "--pick", "fp32"]) == 1
     assert summarise.main([str(tmp_path / "missing.json")]) == 1
     # several keys of one kernel win together; a row that mixes both kernels is never picked

@@ -146,12 +146,12 @@ def _check_operands(features: Tensor, q: Tensor, w_blocks: Tensor, c: Tensor, ki
     if kind == "source":
         B_f, h, w, C_f = features.shape
         where, P_f = f"context (B, h, w, C) = {tuple(features.shape)}", h * w
+        hint = " (a (B, C, h, w) context needs channels_last_context)"
     else:
         B_f, P_f, _, C_f = features.shape
-        where = f"x (B, P, D, C) = {tuple(features.shape)}"
+        where, hint = f"x (B, P, D, C) = {tuple(features.shape)}", ""
     if (B_f, P_f, C_f) != (B, P, C):
-        raise ValueError(f"{where} does not match q (B, P, C) = {tuple(q.shape)} (a (B, C, h, w) context "
-                         "needs channels_last_context)")  # fmt: skip
+        raise ValueError(f"{where} does not match q (B, P, C) = {tuple(q.shape)}{hint}")
     if tuple(c.shape) != (B, P, H) or tuple(w_blocks.shape) != (C, H * C):
         raise ValueError(f"w_blocks {tuple(w_blocks.shape)} and c {tuple(c.shape)}: expected (C, H·C) = "
                          f"({C}, H·{C}) from key_blocks and (B, P, H) = ({B}, {P}, H)")  # fmt: skip
