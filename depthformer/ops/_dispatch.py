@@ -221,14 +221,29 @@ def triton_interpreted() -> bool:
     return os.environ.get("TRITON_INTERPRET") == "1"
 
 
+# Under torch.compile the two probes below run once, when the layer is traced, and their results
+# are baked into the graph: dynamo cannot trace ``importlib.util.find_spec``, and on the GPU
+# machine's torch 2.11 the compiled 6-layer stack ran as 16 graphs with a CUDA-graph replay
+# each, its host time per forward 4.2 ms against 2.8 ms of kernels
+# (``compiled_timeline_80cbc28_nvidia_h100.json``).
+@torch.compiler.assume_constant_result
+def _triton_import_problem_traced() -> str | None:
+    return triton_import_problem()
+
+
+@torch.compiler.assume_constant_result
+def _triton_interpreted_traced() -> bool:
+    return triton_interpreted()
+
+
 def _triton_check(t: torch.Tensor, source: Source, params: AttentionParams) -> list[str]:
     from depthformer.ops.epipolar_attention import EpipolarSource
 
     reasons = []
-    problem = triton_import_problem()
+    problem = _triton_import_problem_traced()
     if problem is not None:
         reasons.append(problem)
-    if t.device.type != "cuda" and not triton_interpreted():
+    if t.device.type != "cuda" and not _triton_interpreted_traced():
         reasons.append(f"inputs are on {t.device}; Triton needs a CUDA device (or TRITON_INTERPRET=1)")
     if isinstance(source, EpipolarSource):
         features, D = source.context, source.depth_bins.shape[1]
