@@ -231,7 +231,7 @@ def _run_name(backend: str, dtype: str, mode: str | None, tf32: bool = False) ->
 def headline(
     device, reps: int, warmup: int, compile_modes: tuple[str, ...] = (), tf32: bool = False, only: Sequence[str] = ()
 ) -> dict:
-    runs = {}
+    runs, compile_stats = {}, {}
     for backend, dtype, mode, tf32_run in headline_runs(compile_modes, tf32, only):
         name = _run_name(backend, dtype, mode, tf32_run)
         start = time.perf_counter()
@@ -241,10 +241,13 @@ def headline(
             # modes, TF32 flag and the layers' need_attention add up past dynamo's recompile limit
             # (8), after which it runs the frames eagerly (session 19: the TF32 runs at eager speed).
             torch._dynamo.reset()
+            torch._dynamo.utils.counters.clear()
         try:
             fns, leaves = stack_fns(HEADLINE, backend, DTYPES[dtype], device, mode)
             extra = 3 if mode else 0  # compiled runs: warm-up calls that compile and record graphs
             runs[name] = _measure_all(fns, fns, leaves, device, reps, warmup + extra)
+            if mode is not None:  # one graph is the aim: each break costs a graph launch and host work
+                compile_stats[name] = _compile_stats()
             if mode == "reduce-overhead":
                 for entry in runs[name].values():  # the graphs' memory pool predates the measured call
                     entry.update(peak_bytes=None, peak_mib=None, peak_note=GRAPH_POOL_NOTE)
@@ -259,7 +262,17 @@ def headline(
     return {
         "shape": HEADLINE.as_dict(),
         "runs": runs,
+        "compile_stats": compile_stats,
         "vs_reference_fp32": {k: ratios(base, v) for k, v in runs.items() if k != "torch_fp32"},
+    }
+
+
+def _compile_stats() -> dict:
+    """Dynamo's counters since the last ``counters.clear()``: graphs compiled, graph breaks by reason."""
+    counters = torch._dynamo.utils.counters
+    return {
+        "unique_graphs": int(counters["stats"].get("unique_graphs", 0)),
+        "graph_breaks": {reason.splitlines()[0][:200]: n for reason, n in counters["graph_break"].items()},
     }
 
 
@@ -644,6 +657,9 @@ def format_table(record: dict) -> str:
                 for k, v in r.items()
             ]
             lines.append(f"{name} vs torch_fp32: " + "; ".join(parts))
+        for name, stats in record["headline"].get("compile_stats", {}).items():
+            breaks = sum(stats["graph_breaks"].values())
+            lines.append(f"{name}: {stats['unique_graphs']} graphs compiled, {breaks} graph breaks")
     for dname, prof in (record.get("profile") or {}).items():
         if isinstance(prof, dict) and "custom_ops" in prof:
             parts = [

@@ -3,12 +3,12 @@
 The headline's compiled bf16 stack took 4.68 ms forward with autograd recording but 2.87 ms
 without (``attention_stack_80cbc28_nvidia_h100.json``, CUDA graphs, TF32 dense parts), while in
 fp32 the two were level (7.85 / 7.84 ms). The kernels are the same in both modes, so the
-difference is either work the training graph adds on the GPU or host work (CUDA-graph trees'
-bookkeeping, autograd) that the GPU waits for. This times each of the headline's three calls
-of :func:`bench_attention.stack_fns` (``forward``, ``forward_backward``, ``inference``) four ways:
+difference is either work the training graph adds on the GPU or host work that the GPU waits
+for. This times each of the headline's three calls of :func:`bench_attention.stack_fns`
+(``forward``, ``forward_backward``, ``inference``) four ways, each call alone (the GPU idle
+before it, so these are not the headline's pipelined ``do_bench`` medians):
 
-- ``host_ms``: from the call's start to its return, the GPU idle before (what the host spends
-  enqueueing it);
+- ``host_ms``: from the call's start to its return (what the host spends enqueueing it);
 - ``wall_ms``: the same up to ``torch.cuda.synchronize()`` after it;
 - ``events_ms``: CUDA events around it, as ``do_bench`` takes them (includes the GPU's waits for
   the host);
@@ -16,9 +16,15 @@ of :func:`bench_attention.stack_fns` (``forward``, ``forward_backward``, ``infer
   kernels and the time from its first kernel's start to its last one's end;
 - ``host_profile``: cProfile's top functions by cumulative host time per call.
 
-``kernel_ms`` well below ``events_ms`` with ``host_ms`` near it: the host sets the pace.
+``--explain`` first records ``torch._dynamo.explain`` of the stack's forward (graphs, breaks).
+What it found on an H100 with torch 2.11 (``compiled_timeline_80cbc28_nvidia_h100.json``): the
+bf16 forward took 4.2 ms of host time for 2.8 ms of kernels, forward+backward 11.2 ms for
+10.4 ms; the stack ran as 16 compiled graphs per forward (13 CUDA-graph replays), because
+``vars(params).items()`` in the Triton backend's check broke the graph in every layer
+(``graph_breaks_4210637_nvidia_h100.log``). So the compiled headline was host-bound and moved
+with the host: 10.7 to 17.1 ms forward+backward for the same code on two machines.
 
-    python benchmarks/compiled_timeline.py [--dtype bf16] [--tf32] [--reps 20] [--out timeline.json]
+    python benchmarks/compiled_timeline.py [--explain] [--dtype bf16] [--tf32] [--reps 20] [--out timeline.json]
 """
 
 from __future__ import annotations

@@ -32,6 +32,6 @@ if [ "$MINUTES" != 0 ]; then
   done
   wait
 fi
-tar czf "$OUT/json.tgz" -C "$R" .
+pack
 [ -f "$R/attention.log" ] && tail -22 "$R/attention.log"
 for f in "$R"/*_eval.log "$R"/*_volume.log; do [ -f "$f" ] && { echo "== $(basename "$f" .log)"; grep -v INFO "$f" | tail -12; }; done

@@ -10,6 +10,10 @@
 #   probe NAME                       probe_volume_use.py of RUNS/NAME into R
 #   geometry NAME                    probe_geometry.py of RUNS/NAME into R (the predicted motion
 #                                    against the true one, the parallax its depth explains)
+#   pack                             $R (records, metrics, logs) into $OUT/json.tgz; every step
+#                                    above packs when it ends and prints a timestamped line, so
+#                                    a call cut off at its time limit keeps what finished (in
+#                                    session 21 one that packed only at its end lost 10 minutes)
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1
 SHA=${SHA:-unknown}; DEVICE=${DEVICE:-cuda}; R=${R:-/tmp/R}; OUT=${OUT:-out}; RUNS=${RUNS:-/tmp/runs}
 CACHE=${CACHE:-/tmp/cache}; CONFIG=${CONFIG:-configs/synthetic_benchmark.yaml}; WORKERS=${WORKERS:-4}
@@ -23,26 +27,34 @@ common=(--config "$CONFIG" --set data.synthetic.cache_dir="$CACHE" --set model.a
         --set model.self_attention=target --set train.precision=fp32 --set train.max_steps=1000000
         --set train.log_every=25 --set data.num_workers="$WORKERS" --device "$DEVICE" $EXTRA)
 evalset=(--set data.synthetic.val_seeds="$EVAL_SEEDS" --device "$DEVICE")
+START_S=$SECONDS
+pack() { local tmp="$OUT/.json.tgz.$BASHPID"; tar czf "$tmp" -C "$R" . 2>/dev/null; mv -f "$tmp" "$OUT/json.tgz"; }  # tar exits 1 when a log grows meanwhile
+done_step() { echo "[$((SECONDS - START_S)) s] $*"; pack; }
 prepare() {
   python benchmarks/synthetic_depth.py --prepare-only --config "$CONFIG" --cache "$CACHE" --render-processes 8 \
     > "$R/prep.log" 2>&1
+  done_step prepared
 }
 train() {  # name minutes [--set ...]
   local name=$1 minutes=$2; shift 2
   python -m depthformer train "${common[@]}" --set train.max_minutes="$minutes" "$@" --run-dir "$RUNS/$name" \
     > "$R/$name.log" 2>&1
   cp "$RUNS/$name/metrics.jsonl" "$R/${name}_metrics.jsonl"
+  done_step "trained $name"
 }
 evaluate() {  # name [true_pose_eval options]
   local name=$1; shift
   python benchmarks/true_pose_eval.py "$RUNS/$name/checkpoints/last.pt" "$@" --by-parallax "${evalset[@]}" \
     --out "$R/${name}_true_pose.json" > "$R/${name}_eval.log" 2>&1
+  done_step "evaluated $name"
 }
 probe() {  # name
   python benchmarks/probe_volume_use.py "$RUNS/$1/checkpoints/last.pt" "${evalset[@]}" \
     --out "$R/$1_volume_use.json" > "$R/$1_volume.log" 2>&1
+  done_step "probed $1"
 }
 geometry() {  # name
   python benchmarks/probe_geometry.py "$RUNS/$1/checkpoints/last.pt" "${evalset[@]}" \
     --out "$R/$1_geometry.json" > "$R/$1_geometry.log" 2>&1
+  done_step "geometry of $1"
 }

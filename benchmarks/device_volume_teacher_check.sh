@@ -53,6 +53,11 @@ for v in $VARIANTS; do
     *) echo "unknown variant $v (paper vt vt_bins vt_init vt_init_bins frozen given vt_given am_off noratio vt_noratio vt_noratio_hints frozen_noratio frozen_noratio_hints frozen_adaptive_noratio frozen_adaptive_noratio_hints, each [@SEED])"; exit 2 ;; esac
   case $v in *@*) [[ ${v#*@} =~ ^[0-9]+$ ]] || { echo "variant $v: the seed after @ must be a number"; exit 2; } ;; esac
 done
+# The whole call must fit the device's 10 minutes per command: rendering, the pre-training (for the
+# frozen and vt_init variants), the runs side by side, then ~1-2 minutes of evaluations. Session 21's
+# PRE_MINUTES=2 MINUTES=6 did not, and was cut off before its evaluations.
+case " $VARIANTS " in *" vt_init"*|*" frozen"*) pre=$PRE_MINUTES ;; *) pre=0 ;; esac
+echo "plan: ${pre} + ${MINUTES} minutes of training, then the evaluations (the call's limit is 10 minutes)"
 # shellcheck source=benchmarks/device_synthetic_runs.sh
 source benchmarks/device_synthetic_runs.sh
 prepare
@@ -94,7 +99,7 @@ for v in $VARIANTS; do
   ( evaluate "$(run_name "$v")"; probe "$(run_name "$v")"; geometry "$(run_name "$v")" ) &
 done
 wait
-tar czf "$OUT/json.tgz" -C "$R" .
+pack
 for v in $VARIANTS; do
   n=$(run_name "$v")
   echo "== $n"; grep -v INFO "$R/${n}_eval.log" | head -12; grep -v INFO "$R/${n}_volume.log" | tail -7

@@ -992,3 +992,26 @@ def test_host_overhead_times_both_backends_and_restores_the_kernels(tmp_path: Pa
     assert all(row["median_ms"] > 0 for row in record["forward_backward"].values())
     assert json.loads((tmp_path / "h.json").read_text())["shape"]["layers"] == 1
     assert launch.epipolar_attention_fwd_kernel is before
+
+
+def test_bench_attention_compile_stats_count_graph_breaks() -> None:
+    """The headline's ``compile_stats`` see a graph break (each one costs a CUDA-graph replay and
+    host work per call: on torch 2.11 one per layer made the compiled stack host-bound)."""
+    import torch._dynamo
+
+    bench = load_script("bench_attention")
+
+    def broken(x):
+        x = x + 1
+        torch._dynamo.graph_break()
+        return x * 2
+
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    torch.compile(broken, backend="eager")(torch.ones(3))
+    stats = bench._compile_stats()
+    assert stats["unique_graphs"] == 2 and sum(stats["graph_breaks"].values()) == 1
+    timed = {m: {"median_ms": 1.0, "peak_mib": None} for m in ("forward", "forward_backward", "inference")}
+    record = {"headline": {"runs": {"run_x": timed}, "vs_reference_fp32": {}, "compile_stats": {"run_x": stats}}}
+    assert "run_x: 2 graphs compiled, 1 graph breaks" in bench.format_table(record)
+    torch._dynamo.reset()

@@ -221,29 +221,14 @@ def triton_interpreted() -> bool:
     return os.environ.get("TRITON_INTERPRET") == "1"
 
 
-# Under torch.compile the two probes below run once, when the layer is traced, and their results
-# are baked into the graph: dynamo cannot trace ``importlib.util.find_spec``, and on the GPU
-# machine's torch 2.11 the compiled 6-layer stack ran as 16 graphs with a CUDA-graph replay
-# each, its host time per forward 4.2 ms against 2.8 ms of kernels
-# (``compiled_timeline_80cbc28_nvidia_h100.json``).
-@torch.compiler.assume_constant_result
-def _triton_import_problem_traced() -> str | None:
-    return triton_import_problem()
-
-
-@torch.compiler.assume_constant_result
-def _triton_interpreted_traced() -> bool:
-    return triton_interpreted()
-
-
 def _triton_check(t: torch.Tensor, source: Source, params: AttentionParams) -> list[str]:
-    from depthformer.ops.epipolar_attention import EpipolarSource
+    from depthformer.ops.epipolar_attention import PARAM_TENSOR_NAMES, EpipolarSource
 
     reasons = []
-    problem = _triton_import_problem_traced()
+    problem = triton_import_problem()
     if problem is not None:
         reasons.append(problem)
-    if t.device.type != "cuda" and not _triton_interpreted_traced():
+    if t.device.type != "cuda" and not triton_interpreted():
         reasons.append(f"inputs are on {t.device}; Triton needs a CUDA device (or TRITON_INTERPRET=1)")
     if isinstance(source, EpipolarSource):
         features, D = source.context, source.depth_bins.shape[1]
@@ -256,11 +241,7 @@ def _triton_check(t: torch.Tensor, source: Source, params: AttentionParams) -> l
         reasons.append(f"t has dtype {t.dtype}; the triton backend supports float32 and bfloat16")
     if features.dtype != t.dtype:
         reasons.append(f"candidate features have dtype {features.dtype} but t has {t.dtype}; they must match")
-    mismatched = sorted(
-        name
-        for name, value in vars(params).items()
-        if isinstance(value, torch.Tensor) and value.dtype != t.dtype
-    )
+    mismatched = [name for name in PARAM_TENSOR_NAMES if getattr(params, name).dtype != t.dtype]
     if mismatched:
         reasons.append(f"AttentionParams {', '.join(mismatched)} not in t's dtype {t.dtype}")
     C = t.shape[-1]

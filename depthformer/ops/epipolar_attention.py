@@ -20,7 +20,7 @@ the public op, which picks a backend through :mod:`depthformer.ops._dispatch`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -115,6 +115,16 @@ class CandidateVolume:
             raise ValueError(
                 f"CandidateVolume.valid: on {self.valid.device}, expected {self.x.device} (x's device)"
             )
+
+
+# The tensor fields of AttentionParams, in declaration order. Code that runs under torch.compile
+# iterates over these names: ``vars(params).items()`` broke the graph in every layer on the GPU
+# machine's torch 2.11 (the compiled 6-layer stack ran as 16 graphs, its host time above its
+# kernels' time: ``benchmarks/results/compiled_timeline_80cbc28_nvidia_h100.json``).
+PARAM_TENSOR_NAMES = (
+    "ln_t_weight", "ln_t_bias", "ln_x_weight", "ln_x_bias",
+    "w_q", "w_k", "w_v", "w_o", "b_q", "b_k", "b_v", "b_o",
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -292,11 +302,7 @@ def _autocast_inputs(
         source = replace(source, context=source.context.to(dtype))
     else:
         source = replace(source, x=source.x.to(dtype))
-    cast = {
-        f.name: getattr(params, f.name).to(dtype)
-        for f in fields(params)
-        if isinstance(getattr(params, f.name), torch.Tensor)
-    }
+    cast = {name: getattr(params, name).to(dtype) for name in PARAM_TENSOR_NAMES}
     return t.to(dtype), source, replace(params, **cast)
 
 

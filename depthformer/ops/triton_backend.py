@@ -39,13 +39,9 @@ import torch.nn.functional as F
 from depthformer import kernels
 from depthformer.geometry.precision import full_precision
 from depthformer.geometry.projection import MIN_PROJECTED_DEPTH, VALIDITY_TOLERANCE_PX
-from depthformer.ops.epipolar_attention import AttentionParams, CandidateVolume, EpipolarSource
+from depthformer.ops.epipolar_attention import PARAM_TENSOR_NAMES, AttentionParams, CandidateVolume, EpipolarSource
 
 Tensor = torch.Tensor
-_PARAM_NAMES = (
-    "ln_t_weight", "ln_t_bias", "ln_x_weight", "ln_x_bias",
-    "w_q", "w_k", "w_v", "w_o", "b_q", "b_k", "b_v", "b_o",
-)  # fmt: skip
 
 
 def _block_diagonal(blocks: Tensor) -> Tensor:
@@ -398,7 +394,7 @@ def _layer(
     scale = 1.0 / math.sqrt(Ch)
     # The dense parts run in fp32 whatever the storage dtype (they are O(P·C) and cheap), and so
     # does the kernels' per-pixel (B, P, H, C) output s, which the backward needs exactly.
-    f32 = {name: getattr(params, name).float() for name in _PARAM_NAMES}
+    f32 = {name: getattr(params, name).float() for name in PARAM_TENSOR_NAMES}
     t32 = t.float()
     t_norm = F.layer_norm(t32, (C,), f32["ln_t_weight"], f32["ln_t_bias"], params.eps)
     q = F.linear(t_norm, f32["w_q"], f32["b_q"])  # (B, P, C)

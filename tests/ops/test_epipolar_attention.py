@@ -333,3 +333,14 @@ def test_auto_picks_torch_on_cpu(volume_case, monkeypatch):
     # With the interpreter on (tests/conftest.py), Triton can run CPU inputs when asked by name.
     interpreted = os.environ.get("TRITON_INTERPRET") == "1" and importlib.util.find_spec("triton") is not None
     assert (table["triton"] == []) == interpreted
+
+
+def test_param_tensor_names_are_the_tensor_fields():
+    """``PARAM_TENSOR_NAMES`` (what compiled code iterates over instead of ``vars(params)``)
+    lists every tensor field of ``AttentionParams``, in order, and nothing else."""
+    import dataclasses
+
+    from depthformer.ops.epipolar_attention import PARAM_TENSOR_NAMES, AttentionParams
+
+    tensors = [f.name for f in dataclasses.fields(AttentionParams) if f.type in ("torch.Tensor", torch.Tensor)]
+    assert list(PARAM_TENSOR_NAMES) == tensors
