@@ -3,6 +3,7 @@
 # one job at a time:
 #   1. gpu_check_attention.py: parity with the reference (CASES, default: every case), fp32 and
 #      bf16, outputs and gradients; with FULL=1 also torch.library.opcheck and the memory check;
+#      then the test that the compiled stack has no graph break, on the card's torch;
 #   2. bench_attention.py kernels and profile sections: one layer's custom ops alone at the
 #      headline shape with the launch defaults (forward with and without the attention output,
 #      backward with and without the attention's gradient, without the context gradient), and
@@ -18,6 +19,7 @@
 # STEPS (default "check kernels stack") picks the steps, so that a comparison can take one call
 # for the parity check and the kernels and another for the two stacks (each stack up to 185 s).
 #
+# SHA: expand it on this machine and write it into the command (the device's git HEAD is stale).
 #   SHA=$(git rev-parse --short HEAD) [BASELINE=scratch/old BASE_SHA=cc80551] [STEPS=stack] \
 #     bash benchmarks/device_attention_check.sh
 set -u
@@ -56,6 +58,11 @@ if step check; then
   env "${vars[@]}" PYTHONPATH="$PWD" timeout 90 python benchmarks/gpu_check_attention.py ${CASES:+--cases $CASES} "${check[@]}" \
     --commit "$SHA" --out "$R/gpu_check.json" > "$R/gpu_check.log" 2>&1
   grep -E "FAIL|ALL|SOME" "$R/gpu_check.log" | tail -6
+  # The compiled stack must be one graph on the card's torch too: on torch 2.11 a graph break
+  # per layer that the CPU's torch did not have made it host-bound (session 21).
+  env "${vars[@]}" PYTHONPATH="$PWD" timeout 120 python -m pytest -q -p no:cacheprovider tests/kernels/test_triton_attention.py \
+    -k under_torch_compile > "$R/compile_test.log" 2>&1
+  echo "compiled stack without graph breaks (pytest): $(tail -n 1 "$R/compile_test.log")"
   pack
 fi
 if step kernels; then
