@@ -200,6 +200,12 @@ class TrainConfig:
     # of the fused attention layer, which run in fp32 also under bf16 autocast. Off: exact fp32
     # products, PyTorch's default (cuDNN convolutions use TF32 by PyTorch's default either way).
     tf32: bool = False
+    # "transformer": run the epipolar transformer (the cost volume's 6 layers) under torch.compile
+    # (Inductor, shapes specialised). Eager, its many small operators leave the fused stack bound
+    # by the host: on H100s its bf16 forward+backward took 32-46 ms eager against 11-17 ms compiled
+    # with CUDA graphs (benchmarks/results/attention_stack_{80cbc28,4210637}_nvidia_h100.json). The
+    # first steps compile (a minute or more). Not yet timed in a training step.
+    compile: Literal["none", "transformer"] = "none"
     grad_clip: float | None = None
     seed: int = 0
     # torch.use_deterministic_algorithms(True, warn_only=True); the triton backend then sums the

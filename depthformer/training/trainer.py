@@ -178,6 +178,8 @@ class Trainer:
         self.model: DepthFormer = build_model(cfg.model).to(device)
         if t.matcher_init:
             load_matcher(self.model, t.matcher_init)
+        if t.compile == "transformer":  # in place: the state dict's keys stay the module's own
+            self.model.transformer.compile(dynamic=False)
         self.net: torch.nn.Module = self.model
         if self.dist.enabled:
             ids = [device.index] if device.type == "cuda" else None

@@ -66,6 +66,27 @@ def test_resume_is_bit_for_bit(straight_run, tmp_path):
     assert not mismatched, f"resumed weights differ from the straight run: {mismatched[:5]}"
 
 
+def test_compiled_transformer_trains_like_eager(tmp_path):
+    """``train.compile=transformer``: the first step's loss of eager up to Inductor's reordering
+    of fp32 sums, the second close (after Adam's first, sign-like update, the eager loss itself
+    moved by 3e-3 between this test and a script run of the same config), and a checkpoint with
+    the eager model's keys (compiled in place).
+    The compiled stack's gradients are checked against eager in tests/kernels."""
+    import json
+
+    eager = train(small_config(2), tmp_path / "eager", device="cpu")
+    torch._dynamo.reset()
+    compiled = train(small_config(2, "train.compile=transformer"), tmp_path / "compiled", device="cpu")
+    torch._dynamo.reset()
+
+    def totals(name):
+        return [json.loads(line)["total"] for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+
+    (first, second), (first_eager, second_eager) = totals("compiled"), totals("eager")
+    assert first == pytest.approx(first_eager, rel=1e-4) and second == pytest.approx(second_eager, rel=2e-2)
+    assert load_checkpoint(compiled.checkpoint).model.keys() == load_checkpoint(eager.checkpoint).model.keys()
+
+
 def test_sigterm_writes_a_checkpoint(tmp_path):
     from depthformer.data.factory import build_dataset
 
