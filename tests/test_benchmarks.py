@@ -1015,3 +1015,20 @@ def test_bench_attention_compile_stats_count_graph_breaks() -> None:
     record = {"headline": {"runs": {"run_x": timed}, "vs_reference_fp32": {}, "compile_stats": {"run_x": stats}}}
     assert "run_x: 2 graphs compiled, 1 graph breaks" in bench.format_table(record)
     torch._dynamo.reset()
+
+
+def test_bench_train_step_variants_and_tiny_cpu_run(tmp_path: Path) -> None:
+    """Variant names map to config overrides (bad ones refused); a tiny CPU run writes the record,
+    with the torch fp32 reference added when not asked for."""
+    bench = load_script("bench_train_step")
+    assert bench.variant_overrides("triton_bf16_tf32_compiled") == [
+        "model.attention_backend=triton", "train.precision=bf16", "train.tf32=true", "train.compile=transformer",
+    ]  # fmt: skip
+    with pytest.raises(ValueError, match="expected"):
+        bench.variant_overrides("triton_fp16")
+    out = tmp_path / "step.json"
+    record = bench.main(["--tiny", "--device", "cpu", "--variants", "torch_fp32_tf32", "--reps", "1", "--warmup", "1",
+                         "--out", str(out)])  # fmt: skip
+    assert list(record["runs"]) == ["torch_fp32", "torch_fp32_tf32"]
+    assert all(run["median_ms"] > 0 and math.isfinite(run["last_loss"]) for run in record["runs"].values())
+    assert json.loads(out.read_text())["shape"]["height"] == 64

@@ -249,6 +249,12 @@ class Trainer:
             pin_memory=self.device.type == "cuda", persistent_workers=False,
         )
 
+    def train_step(self, batch: FrameBatch) -> dict[str, float]:
+        """One optimisation step on ``batch`` as the loop runs it (objective, backward, freezing,
+        clipping, Adam), without advancing the step counter or logging: what
+        ``benchmarks/bench_train_step.py`` times. Returns the loss terms as floats."""
+        return self._train_step(batch)
+
     def _train_step(self, batch: FrameBatch) -> dict[str, float]:
         t = self.cfg.train
         torch.manual_seed(t.seed + self.step)
