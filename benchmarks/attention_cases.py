@@ -36,13 +36,14 @@ from depthformer.ops import (
     epipolar_cross_attention,
     epipolar_sample,
 )
+from depthformer.ops.epipolar_attention import PARAM_TENSOR_NAMES
 
 # Tolerances (one table). bf16: outputs and input gradients 5e-3 (issue 6); parameter gradients
 # are sums over all B·P pixels of bf16-rounded cotangents (the gradient reaching a bf16 output is
 # itself bf16), 1e-2.
 TOL = {"fp32": 1e-4, "bf16": 5e-3, "bf16_param": 1e-2}
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
-PARAM_NAMES = [f.name for f in fields(AttentionParams) if f.name not in ("heads", "eps")]
+PARAM_NAMES = PARAM_TENSOR_NAMES
 OUTPUT_NAMES = ("t_out", "attn", "logits")
 
 # torch.library.opcheck utilities. test_aot_dispatch_dynamic traces the op (and its backward)

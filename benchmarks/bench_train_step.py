@@ -73,6 +73,7 @@ def time_variant(cfg: Config, device: torch.device, reps: int, warmup: int, seed
     """Median time and peak memory of one training step of ``cfg``'s model."""
     shape = _shape(cfg)
     with tempfile.TemporaryDirectory() as run_dir:  # the trainer writes nothing before it saves
+        # The trainer's sampler only counts the dataset: the step gets its batch from here.
         trainer = Trainer(cfg, run_dir, device, dataset=[None] * cfg.train.batch_size)
         batch = random_frames(shape, device, seed)
         started = time.perf_counter()

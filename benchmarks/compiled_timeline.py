@@ -44,7 +44,7 @@ for path in (str(BENCH.parent), str(BENCH)):
 
 import torch
 from bench_attention import DTYPES, HEADLINE, stack_fns
-from bench_reference import environment
+from bench_reference import _events_median, environment
 
 CALLS = ("forward", "forward_backward", "inference")
 
@@ -63,19 +63,6 @@ def _host_and_wall(call, reps: int) -> tuple[float, float]:
         torch.cuda.synchronize()
         wall.append(1e3 * (time.perf_counter() - start))
     return _median(host), _median(wall)
-
-
-def _events(call, reps: int) -> float:
-    times = []
-    for _ in range(reps):
-        torch.cuda.synchronize()
-        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        start.record()
-        call()
-        end.record()
-        torch.cuda.synchronize()
-        times.append(start.elapsed_time(end))
-    return _median(times)
 
 
 def _kernels(call, reps: int) -> tuple[float, float, int]:
@@ -151,7 +138,7 @@ def timeline(dtype: str, tf32: bool, reps: int, device: torch.device) -> dict:
         host, wall = _host_and_wall(call, reps)
         kernel, span, count = _kernels(call, max(3, reps // 4))
         out[name] = {
-            "host_ms": host, "wall_ms": wall, "events_ms": _events(call, reps),
+            "host_ms": host, "wall_ms": wall, "events_ms": round(_events_median(call, reps), 4),
             "kernel_ms": kernel, "span_ms": span, "kernels": count,
         }  # fmt: skip
         out[name]["host_profile"] = _host_profile(call, 10)

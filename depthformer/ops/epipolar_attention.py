@@ -20,7 +20,7 @@ the public op, which picks a backend through :mod:`depthformer.ops._dispatch`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import torch
 import torch.nn.functional as F
@@ -117,16 +117,6 @@ class CandidateVolume:
             )
 
 
-# The tensor fields of AttentionParams, in declaration order. Code that runs under torch.compile
-# iterates over these names: ``vars(params).items()`` broke the graph in every layer on the GPU
-# machine's torch 2.11 (the compiled 6-layer stack ran as 16 graphs, its host time above its
-# kernels' time: ``benchmarks/results/compiled_timeline_80cbc28_nvidia_h100.json``).
-PARAM_TENSOR_NAMES = (
-    "ln_t_weight", "ln_t_bias", "ln_x_weight", "ln_x_bias",
-    "w_q", "w_k", "w_v", "w_o", "b_q", "b_k", "b_v", "b_o",
-)  # fmt: skip
-
-
 @dataclass(frozen=True)
 class AttentionParams:
     """The tensors of one cross-attention layer (``nn.Linear`` layout: weight is out × in).
@@ -165,6 +155,15 @@ class AttentionParams:
             _expect(
                 f"AttentionParams.{name}", getattr(self, name), (channels, channels), f"(C={channels}, C)"
             )
+
+
+# The tensor fields of AttentionParams, in declaration order. Code that runs under torch.compile
+# iterates over these names: ``vars(params).items()`` broke the graph in every layer on the GPU
+# machine's torch 2.11 (the compiled 6-layer stack ran as 16 graphs, its host time above its
+# kernels' time: ``benchmarks/results/compiled_timeline_80cbc28_nvidia_h100.json``).
+PARAM_TENSOR_NAMES = tuple(
+    f.name for f in fields(AttentionParams) if f.type in ("torch.Tensor", torch.Tensor)
+)
 
 
 def epipolar_coordinates(source: EpipolarSource) -> tuple[torch.Tensor, torch.Tensor]:

@@ -39,7 +39,12 @@ import torch.nn.functional as F
 from depthformer import kernels
 from depthformer.geometry.precision import full_precision
 from depthformer.geometry.projection import MIN_PROJECTED_DEPTH, VALIDITY_TOLERANCE_PX
-from depthformer.ops.epipolar_attention import PARAM_TENSOR_NAMES, AttentionParams, CandidateVolume, EpipolarSource
+from depthformer.ops.epipolar_attention import (
+    PARAM_TENSOR_NAMES,
+    AttentionParams,
+    CandidateVolume,
+    EpipolarSource,
+)
 
 Tensor = torch.Tensor
 

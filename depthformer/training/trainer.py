@@ -250,12 +250,8 @@ class Trainer:
         )
 
     def train_step(self, batch: FrameBatch) -> dict[str, float]:
-        """One optimisation step on ``batch`` as the loop runs it (objective, backward, freezing,
-        clipping, Adam), without advancing the step counter or logging: what
-        ``benchmarks/bench_train_step.py`` times. Returns the loss terms as floats."""
-        return self._train_step(batch)
-
-    def _train_step(self, batch: FrameBatch) -> dict[str, float]:
+        """One optimisation step on ``batch`` (objective, backward, freezing, clipping, Adam); the
+        loop advances the step counter and logs. Returns the loss terms as floats."""
         t = self.cfg.train
         torch.manual_seed(t.seed + self.step)
         if t.matching_augmentation > 0:
@@ -357,7 +353,7 @@ class Trainer:
         with _StopFlag() as flag:
             while self.step < self.total_steps and not stopped:
                 for i, batch in enumerate(self._loader(self.epoch, self.epoch_batch), start=self.epoch_batch):
-                    logs = self._train_step(batch)
+                    logs = self.train_step(batch)
                     self.step += 1
                     self.epoch_batch = i + 1
                     self._log(logs, run_log, bar, start, start_step)

@@ -9,7 +9,7 @@ pixel), so the CPU shapes stay tiny.
 from __future__ import annotations
 
 import math
-from dataclasses import fields, replace
+from dataclasses import replace
 
 import pytest
 import torch
@@ -26,6 +26,7 @@ from depthformer.ops import (
     epipolar_cross_attention,
     epipolar_sample,
 )
+from depthformer.ops.epipolar_attention import PARAM_TENSOR_NAMES
 
 triton = pytest.importorskip("triton")
 launch = pytest.importorskip("depthformer.kernels.launch")
@@ -44,7 +45,7 @@ TOL = {
 F32 = torch.float32
 CUDA = torch.cuda.is_available()
 DEVICE = "cuda" if CUDA else "cpu"
-PARAM_NAMES = [f.name for f in fields(AttentionParams) if f.name not in ("heads", "eps")]
+PARAM_NAMES = PARAM_TENSOR_NAMES
 
 
 def rel_err(got: torch.Tensor, want: torch.Tensor) -> float:

@@ -336,11 +336,11 @@ def test_auto_picks_torch_on_cpu(volume_case, monkeypatch):
 
 
 def test_param_tensor_names_are_the_tensor_fields():
-    """``PARAM_TENSOR_NAMES`` (what compiled code iterates over instead of ``vars(params)``)
-    lists every tensor field of ``AttentionParams``, in order, and nothing else."""
-    import dataclasses
+    """``PARAM_TENSOR_NAMES`` (what compiled code iterates over instead of ``vars(params)``):
+    the twelve tensors of ``AttentionParams`` in declaration order, not ``heads`` or ``eps``."""
+    from depthformer.ops.epipolar_attention import PARAM_TENSOR_NAMES
 
-    from depthformer.ops.epipolar_attention import PARAM_TENSOR_NAMES, AttentionParams
-
-    tensors = [f.name for f in dataclasses.fields(AttentionParams) if f.type in ("torch.Tensor", torch.Tensor)]
-    assert list(PARAM_TENSOR_NAMES) == tensors
+    assert PARAM_TENSOR_NAMES == (
+        "ln_t_weight", "ln_t_bias", "ln_x_weight", "ln_x_bias",
+        "w_q", "w_k", "w_v", "w_o", "b_q", "b_k", "b_v", "b_o",
+    )  # fmt: skip
