@@ -15,7 +15,6 @@ environment variable ``DEPTHFORMER_BACKEND``, then ``"auto"``: the first of ``cu
 
 from __future__ import annotations
 
-import functools
 import importlib.util
 import logging
 import os
@@ -201,9 +200,10 @@ TRITON_MAX_BINS = 512  # mirrors depthformer.kernels.launch.MAX_BINS
 TRITON_MIN_MAP_SIZE = 2  # mirrors depthformer.kernels.launch.MIN_MAP_SIZE
 
 
-@functools.lru_cache(maxsize=1)
-def triton_import_problem() -> str | None:
-    """Why Triton cannot be used at all (``None``: importable and recent enough)."""
+_TRITON_PROBE: dict[str, str | None] = {}  # "problem" -> the probe's answer, once per process
+
+
+def _probe_triton() -> str | None:
     if importlib.util.find_spec("triton") is None:
         return "the triton package is not installed"
     try:
@@ -214,6 +214,24 @@ def triton_import_problem() -> str | None:
     if major < 3:
         return f"triton {triton.__version__} is too old (need >= 3.0)"
     return None
+
+
+@torch.compiler.assume_constant_result
+def triton_import_problem() -> str | None:
+    """Why Triton cannot be used at all (``None``: importable and recent enough).
+
+    Probed once per process (:func:`forget_triton_probe` forgets the answer). Under
+    ``torch.compile`` the answer is a trace-time constant: dynamo will not trace the probe's
+    ``importlib`` calls, and on torch 2.11 it broke the graph there once per layer (session 22).
+    """
+    if "problem" not in _TRITON_PROBE:
+        _TRITON_PROBE["problem"] = _probe_triton()
+    return _TRITON_PROBE["problem"]
+
+
+def forget_triton_probe() -> None:
+    """Make the next :func:`triton_import_problem` probe again (tests that fake a missing Triton)."""
+    _TRITON_PROBE.clear()
 
 
 def triton_interpreted() -> bool:

@@ -704,13 +704,13 @@ def test_triton_refuses_with_reasons(monkeypatch):
 def test_import_problem_names_a_missing_package(monkeypatch):
     import importlib.util
 
-    _dispatch.triton_import_problem.cache_clear()
+    _dispatch.forget_triton_probe()
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a, **k: None)
     try:
         assert _dispatch.triton_import_problem() == "the triton package is not installed"
     finally:
         monkeypatch.undo()
-        _dispatch.triton_import_problem.cache_clear()
+        _dispatch.forget_triton_probe()
     assert _dispatch.triton_import_problem() is None
 
 
@@ -832,6 +832,19 @@ def test_transformer_under_torch_compile_matches_eager():
     torch._dynamo.reset()
     torch._dynamo.utils.counters.clear()
     got = grads(torch.compile(run))
-    assert not torch._dynamo.utils.counters["graph_break"], dict(torch._dynamo.utils.counters["graph_break"])
+    breaks = torch._dynamo.utils.counters["graph_break"]
+    assert not breaks, "graph breaks:\n" + "\n\n".join(f"{count}x {reason}" for reason, count in breaks.items())
     for a, b in zip(got, want, strict=True):
         assert rel_err(a, b) <= TOL["fp32"]
+
+
+def test_import_probe_is_a_constant_under_torch_compile():
+    """The probe's ``importlib`` calls are ones dynamo will not trace (torch 2.11 broke every
+    layer's graph there): the compiled dispatch must take its answer as a constant, even when the
+    first probe of the process happens while tracing."""
+    _dispatch.forget_triton_probe()
+    try:
+        compiled = torch.compile(lambda x: x + float(_dispatch.triton_import_problem() is None), fullgraph=True)
+        assert torch.equal(compiled(torch.zeros(3)), torch.ones(3))
+    finally:
+        _dispatch.forget_triton_probe()
