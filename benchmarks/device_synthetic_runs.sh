@@ -28,7 +28,16 @@ common=(--config "$CONFIG" --set data.synthetic.cache_dir="$CACHE" --set model.a
         --set train.log_every=25 --set data.num_workers="$WORKERS" --device "$DEVICE" $EXTRA)
 evalset=(--set data.synthetic.val_seeds="$EVAL_SEEDS" --device "$DEVICE")
 START_S=$SECONDS
-pack() { local tmp="$OUT/.json.tgz.$BASHPID"; tar czf "$tmp" -C "$R" . 2>/dev/null; mv -f "$tmp" "$OUT/json.tgz"; }  # tar exits 1 when a log grows meanwhile
+# Only files under 2 MiB travel back (the device returns files of at most 16 MiB: session 22's
+# archive of every file in $R was refused for its size and nothing came back); the rest is named,
+# and of a log that large its last 2000 lines travel as NAME.log.tail.
+pack() {
+  local tmp="$OUT/.json.tgz.$BASHPID" list="/tmp/pack_list.$BASHPID"
+  local big; while IFS= read -r big; do tail -n 2000 "$big" > "$big.tail"; done < <(find "$R" -name '*.log' -size +2M)
+  (cd "$R" && find . -type f -size -2M > "$list" && find . -type f -size +2M -printf "left out of json.tgz: %p (%s bytes)\n" >&2)
+  tar czf "$tmp" -C "$R" -T "$list" 2>/dev/null; rm -f "$list"  # tar exits 1 when a log grows meanwhile
+  mv -f "$tmp" "$OUT/json.tgz"
+}
 done_step() { echo "[$((SECONDS - START_S)) s] $*"; pack; }
 prepare() {
   python benchmarks/synthetic_depth.py --prepare-only --config "$CONFIG" --cache "$CACHE" --render-processes 8 \
