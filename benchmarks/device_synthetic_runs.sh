@@ -6,7 +6,7 @@
 #   evalset     the evaluation options (test seeds EVAL_SEEDS, the device)
 #   prepare     render the benchmark's sequences into CACHE
 #   train NAME MINUTES [--set ...]   one run into RUNS/NAME, its log and metrics into R
-#   evaluate NAME [--scale S]        true_pose_eval.py --by-parallax of RUNS/NAME into R
+#   evaluate NAME [--scale S]        true_pose_eval.py --by-parallax --split-motion of RUNS/NAME into R
 #   probe NAME                       probe_volume_use.py of RUNS/NAME into R
 #   geometry NAME                    probe_geometry.py of RUNS/NAME into R (the predicted motion
 #                                    against the true one, the parallax its depth explains)
@@ -53,7 +53,7 @@ train() {  # name minutes [--set ...]
 }
 evaluate() {  # name [true_pose_eval options]
   local name=$1; shift
-  python benchmarks/true_pose_eval.py "$RUNS/$name/checkpoints/last.pt" "$@" --by-parallax "${evalset[@]}" \
+  python benchmarks/true_pose_eval.py "$RUNS/$name/checkpoints/last.pt" "$@" --by-parallax --split-motion "${evalset[@]}" \
     --out "$R/${name}_true_pose.json" > "$R/${name}_eval.log" 2>&1
   done_step "evaluated $name"
 }

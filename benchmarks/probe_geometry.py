@@ -75,8 +75,10 @@ def _warp_errors(batch: FrameBatch, teacher: torch.Tensor, decoded: torch.Tensor
 
 def _motion_agreement(T_pred: torch.Tensor, T_true: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """Of the (…, 4, 4) motions whose true translation exceeds :data:`MOVING_M`: the cosine of the
-    translation directions, the ratio of their lengths (predicted / true) and the angle of the
-    relative rotation ``R_predᵀ R_true`` in degrees (1-D tensors)."""
+    translation directions, the ratio of their lengths (predicted / true), the angle of the
+    relative rotation ``R_predᵀ R_true`` and the angle between the translation directions, both
+    in degrees (1-D tensors). The direction's angle is what moves the epipole: a cosine of 0.9995
+    is 1.8°, some 10 px of a forward camera's epipole at 640 px wide (KITTI-like focal length)."""
     t_pred, t_true = T_pred[..., :3, 3], T_true[..., :3, 3]
     moving = t_true.norm(dim=-1) > MOVING_M
     cosine = F.cosine_similarity(t_pred, t_true, dim=-1)[moving]
@@ -88,14 +90,16 @@ def _motion_agreement(T_pred: torch.Tensor, T_true: torch.Tensor) -> tuple[torch
     axis = torch.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1)
     cos = (r.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
     angle = torch.rad2deg(torch.atan2(axis.norm(dim=-1) / 2, cos))[moving].float()
-    return cosine, ratio, angle
+    tp, tt = t_pred.double(), t_true.double()  # atan2(|a × b|, a · b): exact near 0°, unlike acos
+    direction = torch.rad2deg(torch.atan2(torch.linalg.cross(tp, tt).norm(dim=-1), (tp * tt).sum(-1)))
+    return cosine, ratio, angle, direction[moving].float()
 
 
 def pose_agreement(model, loader, device: torch.device, source: str) -> dict:
     """The predicted camera motion against a true one (``T_ctx_tgt_gt``, e.g. KITTI's OXTS)
     over ``loader``'s batches, for data without dense true depth: direction cosine (mean),
     length ratio and rotation error (medians) over the moving pairs."""
-    parts: list[list[torch.Tensor]] = [[], [], []]
+    parts: list[list[torch.Tensor]] = [[], [], [], []]
     model.eval()
     with torch.no_grad():
         for batch in loader:
@@ -104,13 +108,14 @@ def pose_agreement(model, loader, device: torch.device, source: str) -> dict:
             batch = batch.to(device)
             for part, values in zip(parts, _motion_agreement(model(batch).T_ctx_tgt.float(), batch.T_ctx_tgt_gt.float())):
                 part.append(values.cpu())
-    cosine, ratio, angle = (torch.cat(p) for p in parts)
+    cosine, ratio, angle, direction = (torch.cat(p) for p in parts)
     n = int(cosine.numel())
     return {
         "pose_source": source,
         "translation_cosine_mean": round(float(cosine.mean()), 3) if n else None,
         "translation_ratio_median": round(float(ratio.median()), 5) if n else None,
         "rotation_error_deg_median": round(float(angle.median()), 3) if n else None,
+        "translation_direction_error_deg_median": round(float(direction.median()), 3) if n else None,
         "moving_pairs": n,
     }
 
@@ -119,7 +124,7 @@ def geometry_fit(model, loader, device: torch.device) -> dict:
     """The probe over ``loader``'s batches (:class:`FrameBatch` with ``depth_gt`` and
     ``T_ctx_tgt_gt``); returns the JSON-ready report described in the module docstring."""
     totals = {name: [0.0, 0.0] for name in WARPS}
-    cosines, ratios, angles = [], [], []
+    cosines, ratios, angles, directions = [], [], [], []
     model.eval()
     with torch.no_grad():
         for batch in loader:
@@ -135,17 +140,18 @@ def geometry_fit(model, loader, device: torch.device) -> dict:
             ).items():
                 totals[name][0] += float(s)
                 totals[name][1] += float(n)
-            cosine, ratio, angle = _motion_agreement(T_pred, batch.T_ctx_tgt_gt.float())
+            cosine, ratio, angle, direction = _motion_agreement(T_pred, batch.T_ctx_tgt_gt.float())
             cosines.append(cosine)
             ratios.append(ratio)
             angles.append(angle)
+            directions.append(direction)
     error = {name: s / max(n, 1.0) for name, (s, n) in totals.items()}
     parallax = error["rotation_only"] - error["truth"]
 
     def explained(name: str) -> float:
         return (error["rotation_only"] - error[name]) / parallax if parallax > 0 else float("nan")
 
-    cosine, ratio, angle = torch.cat(cosines), torch.cat(ratios), torch.cat(angles)
+    cosine, ratio, angle, direction = (torch.cat(v) for v in (cosines, ratios, angles, directions))
     return {
         "photometric_error": {k: round(v, 5) for k, v in error.items()},
         "parallax_explained": {
@@ -155,6 +161,7 @@ def geometry_fit(model, loader, device: torch.device) -> dict:
         "translation_cosine_mean": round(float(cosine.mean()), 3) if cosine.numel() else None,
         "translation_ratio_median": round(float(ratio.median()), 5) if ratio.numel() else None,
         "rotation_error_deg_median": round(float(angle.median()), 3) if angle.numel() else None,
+        "translation_direction_error_deg_median": round(float(direction.median()), 3) if direction.numel() else None,
         "moving_pairs": int(cosine.numel()),
     }
 
@@ -242,7 +249,8 @@ def main(argv: list[str] | None = None) -> dict:
           f"teacher {e['teacher']:.4f}, decoded {e['decoded']:.4f}; parallax explained teacher {x['teacher']:.2f}, "
           f"decoded {x['decoded']:.2f}; translation cos {report['translation_cosine_mean']}, "
           f"length ratio {report['translation_ratio_median']}, "
-          f"rotation error {report['rotation_error_deg_median']} deg")  # fmt: skip
+          f"rotation error {report['rotation_error_deg_median']} deg, "
+          f"translation direction error {report['translation_direction_error_deg_median']} deg")  # fmt: skip
     if args.by_parallax:
         bands = report["photometric_by_parallax"] = photometric_by_parallax(loaded.model, loader, device)
         heads = "".join(f"{lo:>5g}-{'' if hi is None else f'{hi:g}':<4s}" for lo, hi in bands["bands"])

@@ -19,7 +19,7 @@ that parallax it reports the mean absolute relative error of every output over t
 pixels (each image median-scaled over all its pixels, as the protocol does).
 
     python benchmarks/true_pose_eval.py RUN_DIR/checkpoints/last.pt [--scale predicted|metric]
-        [--by-parallax] [--set key=value ...] [--out record.json] [--device cuda]
+        [--split-motion] [--by-parallax] [--set key=value ...] [--out record.json] [--device cuda]
 """
 
 from __future__ import annotations
@@ -48,6 +48,10 @@ from depthformer.losses.supervised import STILL_TRANSLATION, still_camera
 from depthformer.viz.files import write_json
 
 SCALES = ("predicted", "metric")
+# What of the true motion replaces the network's: all of it, its rotation alone (the network's
+# translation kept) or its translation alone (direction, at the length of --scale; the network's
+# rotation kept). The two halves say which part of the pose's error costs the depth (--split-motion).
+PARTS = ("motion", "rotation", "translation")
 # Bands of true parallax on the matching grid, in grid pixels (lower edges; the last is open).
 PARALLAX_BANDS = (0.0, 0.5, 1.0, 2.0, 4.0)
 GRID = 4  # the matching grid is a quarter of the input
@@ -61,10 +65,12 @@ class TruePose:
     under ``STILL_TRANSLATION`` metres) stays still.
     """
 
-    def __init__(self, model, scale: str = "predicted") -> None:
+    def __init__(self, model, scale: str = "predicted", part: str = "motion") -> None:
         if scale not in SCALES:
             raise ValueError(f"scale: expected one of {SCALES}, got {scale!r}")
-        self.model, self.scale = model, scale
+        if part not in PARTS:
+            raise ValueError(f"part: expected one of {PARTS}, got {part!r}")
+        self.model, self.scale, self.part = model, scale, part
         self._batch = None
         self._own = model.predict_poses
         self._hook = model.register_forward_pre_hook(self._remember)
@@ -77,12 +83,16 @@ class TruePose:
         if T_true is None:
             raise SystemExit("true_pose_eval: the test batches carry no true poses (synthetic data only)")
         T_true = T_true.to(target.device, target.dtype).clone()
+        predicted = self._own(target, contexts, offsets) if self.scale == "predicted" or self.part != "motion" else None
         if self.scale == "predicted":
-            predicted = self._own(target, contexts, offsets)
             length = predicted[..., :3, 3].norm(dim=-1, keepdim=True)
             true_length = T_true[..., :3, 3].norm(dim=-1, keepdim=True)
             moved = ~still_camera(T_true)[..., None]
             T_true[..., :3, 3] *= length / true_length.clamp_min(STILL_TRANSLATION) * moved
+        if self.part == "rotation":
+            T_true[..., :3, 3] = predicted[..., :3, 3]
+        elif self.part == "translation":
+            T_true[..., :3, :3] = predicted[..., :3, :3]
         return T_true
 
     def __enter__(self) -> Self:
@@ -179,6 +189,8 @@ def main(argv: list[str] | None = None) -> dict:
     add_probe_arguments(parser)
     parser.add_argument("--scale", choices=SCALES, default="predicted",
                         help="the true translation's length: the pose network's own (default) or metric")
+    parser.add_argument("--split-motion", action="store_true",
+                        help="also the true rotation alone and the true translation alone (PARTS)")
     parser.add_argument("--by-parallax", action="store_true",
                         help="also split the true-pose row by bands of true parallax on the grid")
     args = parser.parse_args(argv)
@@ -188,16 +200,24 @@ def main(argv: list[str] | None = None) -> dict:
     with TruePose(model, args.scale):
         true = _summary(evaluate_model(model, loader, protocol, device))
         bands = by_parallax(model, loader, protocol, device) if args.by_parallax else None
+    halves = {}
+    for part in PARTS[1:] if args.split_motion else ():
+        with TruePose(model, args.scale, part):
+            halves[part] = _summary(evaluate_model(model, loader, protocol, device))
     report = {"benchmark": "true_pose_eval", "checkpoint": str(args.checkpoint), "step": loaded.step,
               "frames": inputs.frames, "true_pose_scale": args.scale, "own_pose": own, "true_pose": true}
+    if halves:
+        report["true_rotation_only"], report["true_translation_only"] = halves["rotation"], halves["translation"]
     if bands is not None:
         report["true_pose_by_parallax"] = bands
 
     print(f"step {loaded.step}, {inputs.frames} frames, true pose scaled: {args.scale}")
-    print(f"{'output':16s}{'own pose':>12s}{'true pose':>12s}{'scale':>10s}   (AbsRel; median-scaling factor)")
+    extra = "".join(f"{f'true {part[:3]}.':>12s}" for part in halves)
+    print(f"{'output':16s}{'own pose':>12s}{'true pose':>12s}{extra}{'scale':>10s}   (AbsRel; median-scaling factor)")
     for name in own:
         scale = own[name]["median_scale"]
         print(f"{name:16s}{own[name]['abs_rel']:12.3f}{true[name]['abs_rel']:12.3f}"
+              + "".join(f"{half[name]['abs_rel']:12.3f}" for half in halves.values())
               + (f"{scale:10.3g}" if scale is not None else f"{'-':>10s}"))
     if bands is not None:
         heads = "".join(f"{f'{lo:g}-{hi:g} px' if hi else f'>={lo:g} px':>12s}" for lo, hi in bands["bands"])

@@ -656,6 +656,22 @@ def test_probe_geometry_scores_the_truth_one_and_a_turning_camera_zero() -> None
 
     turned = probe.geometry_fit(Turned(True), [batch], torch.device("cpu"))
     assert turned["rotation_error_deg_median"] == pytest.approx(2.0, abs=1e-2)
+    assert good["translation_direction_error_deg_median"] == pytest.approx(0.0, abs=1e-3)
+
+    class Veered(Fake):  # the true translation turned 3 degrees about an axis across it
+        def forward(self, b):
+            out = super().forward(b)
+            t = out.T_ctx_tgt[..., :3, 3].double()
+            across = torch.linalg.cross(t, torch.tensor([0.3, 1.0, 0.2], dtype=torch.float64).expand_as(t))
+            across = across / across.norm(dim=-1, keepdim=True)
+            a = math.radians(3.0)  # Rodrigues for a vector perpendicular to the axis
+            veered = t * math.cos(a) + torch.linalg.cross(across, t) * math.sin(a)
+            out.T_ctx_tgt[..., :3, 3] = veered.float()
+            return out
+
+    veered = probe.geometry_fit(Veered(True), [batch], torch.device("cpu"))
+    assert veered["translation_direction_error_deg_median"] == pytest.approx(3.0, abs=1e-2)
+    assert veered["rotation_error_deg_median"] == pytest.approx(0.0, abs=1e-2)
 
     # Per band of true parallax (the evaluation's one context, t-1; a second one that saw a
     # paused camera would explain every pixel): the truth's own warp ties with itself, and beats
@@ -811,10 +827,25 @@ def test_true_pose_eval_swaps_in_the_true_pose_at_the_runs_scale(tmp_path: Path,
         assert torch.allclose(lengths, expected, rtol=1e-5) and moved.any()
         cosine = torch.nn.functional.cosine_similarity(got[..., :3, 3], T_true[..., :3, 3], dim=-1)
         assert torch.allclose(cosine[moved], torch.ones_like(cosine[moved]), atol=1e-5)
+    for part in ("rotation", "translation"):  # one half of the true motion, the other the network's
+        with script.TruePose(model, "predicted", part) as swap:
+            model(batch)
+            got = swap.predict_poses(batch.target, batch.contexts, batch.context_offsets)
+        if part == "rotation":
+            assert torch.allclose(got[..., :3, :3], T_true[..., :3, :3])
+            assert torch.equal(got[..., :3, 3], own[..., :3, 3])
+        else:
+            assert torch.equal(got[..., :3, :3], own[..., :3, :3])
+            cosine = torch.nn.functional.cosine_similarity(got[..., :3, 3], T_true[..., :3, 3], dim=-1)
+            assert torch.allclose(cosine[moved], torch.ones_like(cosine[moved]), atol=1e-5)
+    with pytest.raises(ValueError, match="part"):
+        script.TruePose(model, "predicted", "scale")
     assert model.predict_poses.__func__ is type(model).predict_poses  # restored
     assert not model._forward_pre_hooks
     path = save_checkpoint(tmp_path / "c.pt", Checkpoint(model.state_dict(), cfg, 2, 0, 0))
-    report = script.main([str(path), "--batch-size", "2", "--by-parallax", "--out", str(tmp_path / "r.json")])
+    report = script.main([str(path), "--batch-size", "2", "--by-parallax", "--split-motion",
+                          "--out", str(tmp_path / "r.json")])
+    assert set(report["true_rotation_only"]) == set(report["true_translation_only"]) == set(report["own_pose"])
     assert set(report["own_pose"]) == set(report["true_pose"]) and "high_response" in report["true_pose"]
     bands = report["true_pose_by_parallax"]
     assert len(bands["pixels"]) == len(bands["bands"]) == len(bands["abs_rel"]["teacher"]) and sum(bands["pixels"]) > 0
