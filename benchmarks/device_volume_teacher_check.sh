@@ -95,8 +95,8 @@ for v in $VARIANTS; do
   esac
 done
 wait
-for v in $VARIANTS; do
-  ( evaluate "$(run_name "$v")"; probe "$(run_name "$v")"; geometry "$(run_name "$v")" ) &
+for v in $VARIANTS; do  # the three probes of a run side by side (session 22: 110 s one after the other)
+  evaluate "$(run_name "$v")" & probe "$(run_name "$v")" & geometry "$(run_name "$v")" &
 done
 wait
 pack
