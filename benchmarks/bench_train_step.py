@@ -77,11 +77,15 @@ def time_variant(cfg: Config, device: torch.device, reps: int, warmup: int, seed
         trainer = Trainer(cfg, run_dir, device, dataset=[None] * cfg.train.batch_size)
         batch = random_frames(shape, device, seed)
         started = time.perf_counter()
+        losses = []
         for _ in range(warmup):  # the compiled variants compile here; Adam allocates its state
-            logs = trainer.train_step(batch)
+            losses.append(trainer.train_step(batch)["total"])
         warm_s = time.perf_counter() - started
         record = measure(lambda: trainer.train_step(batch), device, reps, 0)
-        record.update(warmup_s=round(warm_s, 1), last_loss=round(logs["total"], 6) if warmup else None)
+        # The first step's loss is of the initial weights, the same in every variant: a check of the
+        # backends against each other (the later ones also move with the updates' rounding).
+        record.update(warmup_s=round(warm_s, 1), first_loss=round(losses[0], 6) if losses else None,
+                      last_loss=round(losses[-1], 6) if losses else None)
     torch.backends.cuda.matmul.allow_tf32 = False
     return record
 
@@ -133,14 +137,17 @@ def main(argv: list[str] | None = None) -> dict:
         print(name, record["runs"][name], flush=True)
         args.out.write_text(json.dumps(record, indent=1))
     reference = record["runs"][REFERENCE].get("median_ms")
-    print(f"{'variant':<30}{'step ms':>10}{'vs ref':>8}{'peak MiB':>10}")
+    first = record["runs"][REFERENCE].get("first_loss")
+    print(f"{'variant':<30}{'step ms':>10}{'vs ref':>8}{'peak MiB':>10}{'1st loss':>11}{'rel. to ref':>12}")
     for name, run in record["runs"].items():
         if "median_ms" not in run:
             print(f"{name:<30}{run.get('error', 'failed')}")
             continue
         ratio = f"{reference / run['median_ms']:.2f}x" if reference else "-"
         mib = "-" if run.get("peak_mib") is None else f"{run['peak_mib']:.0f}"
-        print(f"{name:<30}{run['median_ms']:>10.1f}{ratio:>8}{mib:>10}")
+        loss = run.get("first_loss")
+        gap = f"{abs(loss - first) / abs(first):.1e}" if loss is not None and first else "-"
+        print(f"{name:<30}{run['median_ms']:>10.1f}{ratio:>8}{mib:>10}{loss if loss is not None else '-':>11}{gap:>12}")
     return record
 
 
