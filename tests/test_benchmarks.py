@@ -1062,4 +1062,6 @@ def test_bench_train_step_variants_and_tiny_cpu_run(tmp_path: Path) -> None:
                          "--out", str(out)])  # fmt: skip
     assert list(record["runs"]) == ["torch_fp32", "torch_fp32_tf32"]
     assert all(run["median_ms"] > 0 and math.isfinite(run["last_loss"]) for run in record["runs"].values())
+    first = [run["first_loss"] for run in record["runs"].values()]  # the initial weights: one loss on the CPU
+    assert first[0] == pytest.approx(first[1], rel=1e-5)
     assert json.loads(out.read_text())["shape"]["height"] == 64
