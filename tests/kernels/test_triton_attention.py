@@ -717,10 +717,33 @@ def test_import_problem_names_a_missing_package(monkeypatch):
 # --- the model end to end -------------------------------------------------------------------
 
 
+def poison_new_buffers(monkeypatch) -> None:
+    """``torch.empty``, ``empty_like`` and ``Tensor.new_empty`` return NaN (floats) or -2³⁰
+    (integers) instead of whatever memory held: a kernel that reads a buffer before writing it
+    then shows. On the CPU fresh memory is often zeros, so such a read could pass here and fail on
+    a GPU."""
+
+    def poisoned(make):
+        def wrapper(*args, **kwargs):
+            out = make(*args, **kwargs)
+            return out.fill_(float("nan") if out.is_floating_point() else -(2**30)) if out.numel() else out
+
+        return wrapper
+
+    monkeypatch.setattr(torch, "empty", poisoned(torch.empty))
+    monkeypatch.setattr(torch, "empty_like", poisoned(torch.empty_like))
+    monkeypatch.setattr(torch.Tensor, "new_empty", poisoned(torch.Tensor.new_empty))
+
+
+@pytest.mark.parametrize("poison", [False, True], ids=["", "poisoned_buffers"])
 @pytest.mark.parametrize("mode", ["target", "none", "candidates"])
-def test_transformer_end_to_end(mode, monkeypatch):
-    """Three layers against the reference; only the last one asks its kernel for the attention."""
+def test_transformer_end_to_end(mode, poison, monkeypatch):
+    """Three layers against the reference; only the last one asks its kernel for the attention.
+    ``poisoned_buffers``: with every new buffer NaN, no kernel reads one it has not written."""
     from depthformer.models.attention import EpipolarTransformer
+
+    if poison:
+        poison_new_buffers(monkeypatch)
 
     g = torch.Generator().manual_seed(12)
     B, C, H, D, h, w = 2, 16, 2, 5, 3, 4
