@@ -4,7 +4,7 @@ What a user's step costs: :meth:`Trainer.train_step` (the self-supervised object
 Adam) of the configured model on a batch of random frames, timed with ``do_bench`` (at least
 ``--reps`` calls) after ``--warmup`` untimed steps, which also compile. Every variant starts from
 the same initial weights, in one process, on one device, beside the torch fp32 reference.
-Variants are named ``{backend}_{precision}[_tf32][_compiled]``: ``backend`` is
+Variants are named ``{backend}_{precision}[_tf32][_compiled][@TAG]`` (``@TAG``: a repeat): ``backend`` is
 ``model.attention_backend`` (``torch`` or ``triton``), ``precision`` is ``train.precision``
 (``fp32`` or ``bf16``), ``_tf32`` sets ``train.tf32``, ``_compiled`` ``train.compile=transformer``.
 Memory is the step's peak ``max_memory_allocated`` above what was allocated before it (the
@@ -46,12 +46,14 @@ REFERENCE = "torch_fp32"
 
 
 def variant_overrides(name: str) -> list[str]:
-    """``"triton_bf16_tf32_compiled"`` → the config overrides of that variant.
+    """``"triton_bf16_tf32_compiled"`` → the config overrides of that variant. A suffix ``@TAG``
+    (``torch_fp32@2``) names a repeat of the same variant: how far two runs of one variant
+    drift apart is the yardstick for the gaps between variants.
 
     Raises:
-        ValueError: not ``{torch|triton}_{fp32|bf16}[_tf32][_compiled]``.
+        ValueError: not ``{torch|triton}_{fp32|bf16}[_tf32][_compiled][@TAG]``.
     """
-    match = VARIANT.match(name)
+    match = VARIANT.match(name.split("@", 1)[0])
     if match is None:
         raise ValueError(f"variant {name!r}: expected {{torch|triton}}_{{fp32|bf16}}[_tf32][_compiled]")
     backend, precision, tf32, compiled = match.groups()
@@ -138,7 +140,7 @@ def main(argv: list[str] | None = None) -> dict:
         args.out.write_text(json.dumps(record, indent=1))
     reference = record["runs"][REFERENCE].get("median_ms")
     first = record["runs"][REFERENCE].get("first_loss")
-    print(f"{'variant':<30}{'step ms':>10}{'vs ref':>8}{'peak MiB':>10}{'1st loss':>11}{'rel. to ref':>12}")
+    print(f"{'variant':<30}{'step ms':>10}{'vs ref':>8}{'peak MiB':>10}{'1st loss':>11}{'rel. to ref':>12}{'last loss':>11}")
     for name, run in record["runs"].items():
         if "median_ms" not in run:
             print(f"{name:<30}{run.get('error', 'failed')}")
@@ -147,7 +149,9 @@ def main(argv: list[str] | None = None) -> dict:
         mib = "-" if run.get("peak_mib") is None else f"{run['peak_mib']:.0f}"
         loss = run.get("first_loss")
         gap = f"{abs(loss - first) / abs(first):.1e}" if loss is not None and first else "-"
-        print(f"{name:<30}{run['median_ms']:>10.1f}{ratio:>8}{mib:>10}{loss if loss is not None else '-':>11}{gap:>12}")
+        last = run.get("last_loss")
+        print(f"{name:<30}{run['median_ms']:>10.1f}{ratio:>8}{mib:>10}{loss if loss is not None else '-':>11}{gap:>12}"
+              f"{last if last is not None else '-':>11}")
     return record
 
 

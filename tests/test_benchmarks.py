@@ -1057,6 +1057,7 @@ def test_bench_train_step_variants_and_tiny_cpu_run(tmp_path: Path) -> None:
     ]  # fmt: skip
     with pytest.raises(ValueError, match="expected"):
         bench.variant_overrides("triton_fp16")
+    assert bench.variant_overrides("torch_fp32@2") == bench.variant_overrides("torch_fp32")
     out = tmp_path / "step.json"
     record = bench.main(["--tiny", "--device", "cpu", "--variants", "torch_fp32_tf32", "--reps", "1", "--warmup", "1",
                          "--out", str(out)])  # fmt: skip
