@@ -39,12 +39,17 @@
 # Results: $OUT/json.tgz (records, metrics, logs) and a short table per run on stdout.
 #
 #   SHA=$(git rev-parse --short HEAD) MINUTES=6 VARIANTS="paper vt" bash benchmarks/device_volume_teacher_check.sh
+# MATCHER_JITTER_DEG=0.3 pre-trains the matcher with its rotation jittered (for the frozen and
+# vt_init variants).
 # EXTRA (device_synthetic_runs.sh) adds options to every run, e.g. EXTRA="--set model.pose_source=dataset"
 # for the variants with the true camera motion. A variant may name a training seed, NAME@SEED
 # (e.g. "vt_init_bins@0 vt_init_bins@1"): that run gets train.seed=SEED and is named NAME_sSEED.
 set -u
 MINUTES=${MINUTES:-6}; PRE_MINUTES=${PRE_MINUTES:-3}; VARIANTS=${VARIANTS:-paper vt}
 EVAL_SEEDS=${EVAL_SEEDS:-[1000]}; WORKERS=${WORKERS:-3}
+# MATCHER_JITTER_DEG: the pre-trained matcher's true rotation turned by N(0, σ) degrees
+# (train.matcher_rotation_jitter_deg; session 22: the pose network's rotation error costs most)
+MATCHER_JITTER_DEG=${MATCHER_JITTER_DEG:-0}
 base() { echo "${1%@*}"; }  # the variant of NAME[@SEED]
 run_name() { case $1 in *@*) echo "${1%@*}_s${1#*@}" ;; *) echo "$1" ;; esac; }
 seed_option() { case $1 in *@*) echo "--set train.seed=${1#*@}" ;; esac; }
@@ -62,7 +67,8 @@ echo "plan: ${pre} + ${MINUTES} minutes of training, then the evaluations (the c
 source benchmarks/device_synthetic_runs.sh
 prepare
 case " $VARIANTS " in *" vt_init"[\ @]*|*" vt_init_bins"[\ @]*|*" frozen"*)
-  train matcher "$PRE_MINUTES" --set train.objective=matching_supervised --set loss.matching_volume=1 ;;
+  train matcher "$PRE_MINUTES" --set train.objective=matching_supervised --set loss.matching_volume=1 \
+    --set train.matcher_rotation_jitter_deg="$MATCHER_JITTER_DEG" ;;
 esac
 M="$RUNS/matcher/checkpoints/last.pt"
 for v in $VARIANTS; do

@@ -194,6 +194,12 @@ class TrainConfig:
     # this run's; freeze_matcher keeps it fixed (training.matcher).
     matcher_init: str | None = None
     freeze_matcher: bool = False
+    # matching_supervised only: turn each sample's true rotation by a random angle ~ N(0, σ)
+    # (σ in degrees) about a random axis before the matcher builds its volume, so that a matcher
+    # pre-trained on the truth has seen the rotation errors of a pose network (session 22: 0.16-
+    # 0.29° cost most of the multi-frame depth's gap, docs/results.md); the depth target stays the
+    # truth. 0: the exact rotation (ours; not in the paper).
+    matcher_rotation_jitter_deg: float = 0.0
     precision: Literal["fp32", "bf16"] = "fp32"
     # CUDA only: let cuBLAS run fp32 matrix products (linear layers, batched products) on TF32
     # tensor cores: 10-bit-mantissa inputs, fp32 accumulation. This covers the fp32 dense parts

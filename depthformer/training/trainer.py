@@ -29,6 +29,7 @@ from depthformer.config import Config, dump_config
 from depthformer.data.batch import FrameBatch, collate_frames
 from depthformer.data.factory import build_dataset
 from depthformer.errors import InputError
+from depthformer.geometry.transforms import random_rotations
 from depthformer.losses.objective import LossTerms, LossWeights, compute_objective
 from depthformer.losses.supervised import SupervisedMatchingTerms, still_camera, supervised_matching_loss
 from depthformer.models.depthformer import DepthFormer
@@ -170,6 +171,11 @@ class Trainer:
                 f"dataset has {len(self.dataset)} samples: fewer than train.batch_size={t.batch_size} per process "
                 f"(x {self.dist.world_size} processes)"
             )
+        if not t.matcher_rotation_jitter_deg >= 0 or (t.matcher_rotation_jitter_deg and t.objective != "matching_supervised"):
+            raise InputError(
+                f"train.matcher_rotation_jitter_deg={t.matcher_rotation_jitter_deg}: a standard deviation >= 0 "
+                "in degrees, for train.objective=matching_supervised only"
+            )
         if t.objective == "matching_supervised" and (self.dist.enabled or t.val_every or t.freeze_matcher):
             raise InputError(
                 "train.objective=matching_supervised trains the matcher, in one process, without "
@@ -306,6 +312,10 @@ class Trainer:
                 f"(data.dataset={self.cfg.data.dataset}; synthetic data has both)"
             )
         T_true = batch.T_ctx_tgt_gt[:, batch.context_index(self.model.matching_offset)].to(batch.K.dtype)
+        if self.cfg.train.matcher_rotation_jitter_deg > 0:  # the step's seed draws the turns
+            turn = random_rotations(T_true.shape[0], math.radians(self.cfg.train.matcher_rotation_jitter_deg))
+            T_true = T_true.clone()
+            T_true[:, :3, :3] = turn.to(T_true) @ T_true[:, :3, :3]
         with self._autocast():
             matched, _, _ = self.model.matching_depths(batch, T_true)
         # A camera that did not move (the synthetic static stretches) gives a volume without depth.
