@@ -123,6 +123,9 @@ def main(argv: list[str] | None = None) -> dict:
         "overrides": args.overrides,
         "shape": _shape(base).as_dict(),
         "self_attention": base.model.self_attention,
+        # train.tf32 sets cuBLAS's flag only: the convolutions run as cuDNN's flag says (PyTorch's
+        # default: TF32 on), in every variant alike.
+        "cudnn_allow_tf32": torch.backends.cudnn.allow_tf32,
         "timing": "Trainer.train_step (objective, backward, Adam) on random frames; triton.testing.do_bench "
         "median on CUDA; memory: max_memory_allocated above the inputs, model and optimiser state",
         "runs": {},
