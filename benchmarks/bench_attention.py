@@ -784,6 +784,26 @@ def _plots(record: dict, json_path: Path) -> dict:
     return plots
 
 
+def replot(path: Path) -> dict:
+    """Draw the scaling plots of the record at ``path`` beside it and note them in it.
+
+    Raises:
+        SystemExit: no such record, no scaling sweep in it, or matplotlib missing.
+    """
+    if not path.is_file():
+        raise SystemExit(f"--replot: {path} not found")
+    record = json.loads(path.read_text())
+    if not record.get("scaling"):
+        raise SystemExit(f"--replot: {path} holds no scaling sweep (run with --sweep quick or full)")
+    plots = _plots(record, path)
+    if not any(isinstance(p, str) for p in plots.values()):
+        raise SystemExit(f"--replot: nothing drawn ({plots}); is matplotlib installed?")
+    record["plots"] = plots
+    _save(record, path)
+    print("wrote", ", ".join(p for p in plots.values() if isinstance(p, str)))
+    return record
+
+
 def _save(record: dict, path: Path) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(record, indent=2) + "\n")
@@ -813,6 +833,10 @@ def parse_args(argv):
     parser.add_argument(
         "--out", type=Path, default=None, help="JSON path (default: see the module docstring)"
     )
+    parser.add_argument(
+        "--replot", type=Path, default=None, metavar="JSON",
+        help="only draw the scaling plots of a record (made where matplotlib was missing, e.g. the GPU machine)",
+    )  # fmt: skip
     parser.add_argument(
         "--compile", nargs="+", default=[], choices=("default", "reduce-overhead"), metavar="MODE",
         help="also time the fused stack under torch.compile with these modes (default, reduce-overhead)",
@@ -865,6 +889,8 @@ def _section(record: dict, name: str, path: Path, fn) -> None:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    if args.replot is not None:  # no GPU needed: the numbers are in the record
+        return replot(args.replot)
     if not torch.cuda.is_available():
         raise SystemExit("bench_attention.py needs a CUDA GPU (the fused path is timed on the card)")
     device = torch.device("cuda")

@@ -190,6 +190,13 @@ def test_bench_attention_plot_survives_oom_and_empty_axes(tmp_path: Path) -> Non
         "layer": str(tmp_path / "attention_cpu.png")
     }
     assert "OOM" in bench.format_table(record)
+    saved = tmp_path / "sweep.json"  # --replot: the plots of a record made without matplotlib
+    saved.write_text(json.dumps({**record, "plots": {}}))
+    assert bench.main(["--replot", str(saved)])["plots"] == {"layer": str(tmp_path / "sweep.png")}
+    assert json.loads(saved.read_text())["plots"]["layer"].endswith("sweep.png")
+    saved.write_text(json.dumps({"environment": {"card": "cpu"}}))
+    with pytest.raises(SystemExit, match="no scaling sweep"):
+        bench.main(["--replot", str(saved)])
 
 
 def test_gpu_check_record_is_rewritten_atomically(tmp_path: Path) -> None:
