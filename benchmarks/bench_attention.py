@@ -785,7 +785,8 @@ def _plots(record: dict, json_path: Path) -> dict:
 
 
 def replot(path: Path) -> dict:
-    """Draw the scaling plots of the record at ``path`` beside it and note them in it.
+    """Draw the scaling plots of the record at ``path`` beside it and note them in it (with the
+    memory fit of the layer sweep where the record has none: a sweep cut off at its time limit).
 
     Raises:
         SystemExit: no such record, no scaling sweep in it, or matplotlib missing.
@@ -795,6 +796,8 @@ def replot(path: Path) -> dict:
     record = json.loads(path.read_text())
     if not record.get("scaling"):
         raise SystemExit(f"--replot: {path} holds no scaling sweep (run with --sweep quick or full)")
+    if record["scaling"].get("layer") and "memory_fit" not in record:  # a sweep cut off before its fit
+        record["memory_fit"] = memory_fit(record["scaling"]["layer"])
     plots = _plots(record, path)
     if not any(isinstance(p, str) for p in plots.values()):
         raise SystemExit(f"--replot: nothing drawn ({plots}); is matplotlib installed?")

@@ -192,7 +192,8 @@ def test_bench_attention_plot_survives_oom_and_empty_axes(tmp_path: Path) -> Non
     assert "OOM" in bench.format_table(record)
     saved = tmp_path / "sweep.json"  # --replot: the plots of a record made without matplotlib
     saved.write_text(json.dumps({**record, "plots": {}}))
-    assert bench.main(["--replot", str(saved)])["plots"] == {"layer": str(tmp_path / "sweep.png")}
+    replotted = bench.main(["--replot", str(saved)])
+    assert replotted["plots"] == {"layer": str(tmp_path / "sweep.png")} and "runs" in replotted["memory_fit"]
     assert json.loads(saved.read_text())["plots"]["layer"].endswith("sweep.png")
     saved.write_text(json.dumps({"environment": {"card": "cpu"}}))
     with pytest.raises(SystemExit, match="no scaling sweep"):
