@@ -19,13 +19,14 @@ that parallax it reports the mean absolute relative error of every output over t
 pixels (each image median-scaled over all its pixels, as the protocol does).
 
     python benchmarks/true_pose_eval.py RUN_DIR/checkpoints/last.pt [--scale predicted|metric]
-        [--split-motion] [--by-parallax] [--set key=value ...] [--out record.json] [--device cuda]
+        [--split-motion] [--turn-deg DEG] [--by-parallax] [--set key=value ...] [--out record.json] [--device cuda]
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import math
 import sys
 from pathlib import Path
 from typing import Self
@@ -44,6 +45,7 @@ from probe_common import add_probe_arguments, probe_inputs
 from depthformer.evaluation.evaluate import evaluate_model, predict_all_outputs
 from depthformer.evaluation.metrics import evaluation_mask
 from depthformer.geometry.camera import resize_intrinsics
+from depthformer.geometry.transforms import euler_to_matrix
 from depthformer.losses.supervised import STILL_TRANSLATION, still_camera
 from depthformer.viz.files import write_json
 
@@ -65,12 +67,13 @@ class TruePose:
     under ``STILL_TRANSLATION`` metres) stays still.
     """
 
-    def __init__(self, model, scale: str = "predicted", part: str = "motion") -> None:
+    def __init__(self, model, scale: str = "predicted", part: str = "motion", turn_deg: float = 0.0) -> None:
         if scale not in SCALES:
             raise ValueError(f"scale: expected one of {SCALES}, got {scale!r}")
         if part not in PARTS:
             raise ValueError(f"part: expected one of {PARTS}, got {part!r}")
         self.model, self.scale, self.part = model, scale, part
+        self.turn = math.radians(turn_deg)  # a yaw error put on the true rotation (--turn-deg)
         self._batch = None
         self._own = model.predict_poses
         self._hook = model.register_forward_pre_hook(self._remember)
@@ -89,6 +92,9 @@ class TruePose:
             true_length = T_true[..., :3, 3].norm(dim=-1, keepdim=True)
             moved = ~still_camera(T_true)[..., None]
             T_true[..., :3, 3] *= length / true_length.clamp_min(STILL_TRANSLATION) * moved
+        if self.turn:
+            yaw = euler_to_matrix(torch.tensor([0.0, self.turn, 0.0], dtype=torch.float64)).to(T_true)
+            T_true[..., :3, :3] = yaw @ T_true[..., :3, :3]
         if self.part == "rotation":
             T_true[..., :3, 3] = predicted[..., :3, 3]
         elif self.part == "translation":
@@ -189,6 +195,9 @@ def main(argv: list[str] | None = None) -> dict:
     add_probe_arguments(parser)
     parser.add_argument("--scale", choices=SCALES, default="predicted",
                         help="the true translation's length: the pose network's own (default) or metric")
+    parser.add_argument("--turn-deg", type=float, default=0.0,
+                        help="turn the true rotation by this yaw (degrees) in the true-motion rows: how "
+                             "the outputs degrade with a rotation error like a pose network's")
     parser.add_argument("--split-motion", action="store_true",
                         help="also the true rotation alone and the true translation alone (PARTS)")
     parser.add_argument("--by-parallax", action="store_true",
@@ -197,21 +206,23 @@ def main(argv: list[str] | None = None) -> dict:
     inputs = probe_inputs(args)
     loaded, model, loader, protocol, device = inputs.loaded, inputs.model, inputs.loader, inputs.protocol, inputs.device
     own = _summary(evaluate_model(model, loader, protocol, device))
-    with TruePose(model, args.scale):
+    with TruePose(model, args.scale, turn_deg=args.turn_deg):
         true = _summary(evaluate_model(model, loader, protocol, device))
         bands = by_parallax(model, loader, protocol, device) if args.by_parallax else None
     halves = {}
     for part in PARTS[1:] if args.split_motion else ():
-        with TruePose(model, args.scale, part):
+        with TruePose(model, args.scale, part, args.turn_deg):
             halves[part] = _summary(evaluate_model(model, loader, protocol, device))
     report = {"benchmark": "true_pose_eval", "checkpoint": str(args.checkpoint), "step": loaded.step,
-              "frames": inputs.frames, "true_pose_scale": args.scale, "own_pose": own, "true_pose": true}
+              "frames": inputs.frames, "true_pose_scale": args.scale, "true_pose_turn_deg": args.turn_deg,
+              "own_pose": own, "true_pose": true}
     if halves:
         report["true_rotation_only"], report["true_translation_only"] = halves["rotation"], halves["translation"]
     if bands is not None:
         report["true_pose_by_parallax"] = bands
 
-    print(f"step {loaded.step}, {inputs.frames} frames, true pose scaled: {args.scale}")
+    turned = f", turned {args.turn_deg:g} deg in yaw" if args.turn_deg else ""
+    print(f"step {loaded.step}, {inputs.frames} frames, true pose scaled: {args.scale}{turned}")
     extra = "".join(f"{f'true {part[:3]}.':>12s}" for part in halves)
     print(f"{'output':16s}{'own pose':>12s}{'true pose':>12s}{extra}{'scale':>10s}   (AbsRel; median-scaling factor)")
     for name in own:
