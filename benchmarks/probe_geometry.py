@@ -95,6 +95,14 @@ def _motion_agreement(T_pred: torch.Tensor, T_true: torch.Tensor) -> tuple[torch
     return cosine, ratio, angle, direction[moving].float()
 
 
+def _tail(values: torch.Tensor) -> dict | None:
+    """The 90th percentile and the maximum of per-pair errors (degrees): a median can hide the
+    few pairs whose volume a large error ruins, and the depth's mean error counts those frames."""
+    if not values.numel():
+        return None
+    return {"p90": round(float(values.quantile(0.9)), 3), "max": round(float(values.max()), 3)}
+
+
 def pose_agreement(model, loader, device: torch.device, source: str) -> dict:
     """The predicted camera motion against a true one (``T_ctx_tgt_gt``, e.g. KITTI's OXTS)
     over ``loader``'s batches, for data without dense true depth: direction cosine (mean),
@@ -116,6 +124,8 @@ def pose_agreement(model, loader, device: torch.device, source: str) -> dict:
         "translation_ratio_median": round(float(ratio.median()), 5) if n else None,
         "rotation_error_deg_median": round(float(angle.median()), 3) if n else None,
         "translation_direction_error_deg_median": round(float(direction.median()), 3) if n else None,
+        "rotation_error_deg_tail": _tail(angle),
+        "translation_direction_error_deg_tail": _tail(direction),
         "moving_pairs": n,
     }
 
@@ -162,6 +172,8 @@ def geometry_fit(model, loader, device: torch.device) -> dict:
         "translation_ratio_median": round(float(ratio.median()), 5) if ratio.numel() else None,
         "rotation_error_deg_median": round(float(angle.median()), 3) if angle.numel() else None,
         "translation_direction_error_deg_median": round(float(direction.median()), 3) if direction.numel() else None,
+        "rotation_error_deg_tail": _tail(angle),
+        "translation_direction_error_deg_tail": _tail(direction),
         "moving_pairs": int(cosine.numel()),
     }
 
@@ -249,8 +261,9 @@ def main(argv: list[str] | None = None) -> dict:
           f"teacher {e['teacher']:.4f}, decoded {e['decoded']:.4f}; parallax explained teacher {x['teacher']:.2f}, "
           f"decoded {x['decoded']:.2f}; translation cos {report['translation_cosine_mean']}, "
           f"length ratio {report['translation_ratio_median']}, "
-          f"rotation error {report['rotation_error_deg_median']} deg, "
-          f"translation direction error {report['translation_direction_error_deg_median']} deg")  # fmt: skip
+          f"rotation error {report['rotation_error_deg_median']} deg (p90/max {report['rotation_error_deg_tail']}), "
+          f"translation direction error {report['translation_direction_error_deg_median']} deg "
+          f"(p90/max {report['translation_direction_error_deg_tail']})")  # fmt: skip
     if args.by_parallax:
         bands = report["photometric_by_parallax"] = photometric_by_parallax(loaded.model, loader, device)
         heads = "".join(f"{lo:>5g}-{'' if hi is None else f'{hi:g}':<4s}" for lo, hi in bands["bands"])

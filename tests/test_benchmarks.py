@@ -679,6 +679,8 @@ def test_probe_geometry_scores_the_truth_one_and_a_turning_camera_zero() -> None
 
     veered = probe.geometry_fit(Veered(True), [batch], torch.device("cpu"))
     assert veered["translation_direction_error_deg_median"] == pytest.approx(3.0, abs=1e-2)
+    assert veered["translation_direction_error_deg_tail"]["max"] == pytest.approx(3.0, abs=1e-2)
+    assert turned["rotation_error_deg_tail"]["p90"] == pytest.approx(2.0, abs=1e-2)
     assert veered["rotation_error_deg_median"] == pytest.approx(0.0, abs=1e-2)
 
     # Per band of true parallax (the evaluation's one context, t-1; a second one that saw a
