@@ -19,7 +19,7 @@ that parallax it reports the mean absolute relative error of every output over t
 pixels (each image median-scaled over all its pixels, as the protocol does).
 
     python benchmarks/true_pose_eval.py RUN_DIR/checkpoints/last.pt [--scale predicted|metric]
-        [--split-motion] [--turn-deg DEG] [--by-parallax] [--set key=value ...] [--out record.json] [--device cuda]
+        [--split-motion] [--turn-deg DEG [--turn-axis x|y|z]] [--by-parallax] [--set key=value ...] [--out record.json] [--device cuda]
 """
 
 from __future__ import annotations
@@ -54,6 +54,7 @@ SCALES = ("predicted", "metric")
 # translation kept) or its translation alone (direction, at the length of --scale; the network's
 # rotation kept). The two halves say which part of the pose's error costs the depth (--split-motion).
 PARTS = ("motion", "rotation", "translation")
+TURN_AXES = ("x", "y", "z")  # the camera's: pitch, yaw, roll (--turn-axis)
 # Bands of true parallax on the matching grid, in grid pixels (lower edges; the last is open).
 PARALLAX_BANDS = (0.0, 0.5, 1.0, 2.0, 4.0)
 GRID = 4  # the matching grid is a quarter of the input
@@ -67,13 +68,20 @@ class TruePose:
     under ``STILL_TRANSLATION`` metres) stays still.
     """
 
-    def __init__(self, model, scale: str = "predicted", part: str = "motion", turn_deg: float = 0.0) -> None:
+    def __init__(
+        self, model, scale: str = "predicted", part: str = "motion", turn_deg: float = 0.0, turn_axis: str = "y"
+    ) -> None:
         if scale not in SCALES:
             raise ValueError(f"scale: expected one of {SCALES}, got {scale!r}")
         if part not in PARTS:
             raise ValueError(f"part: expected one of {PARTS}, got {part!r}")
         self.model, self.scale, self.part = model, scale, part
-        self.turn = math.radians(turn_deg)  # a yaw error put on the true rotation (--turn-deg)
+        if turn_axis not in TURN_AXES:
+            raise ValueError(f"turn_axis: expected one of {TURN_AXES}, got {turn_axis!r}")
+        # A rotation error put on the true rotation (--turn-deg), about the camera's x (pitch),
+        # y (yaw) or z (roll) axis.
+        self.turn = [0.0, 0.0, 0.0]
+        self.turn[TURN_AXES.index(turn_axis)] = math.radians(turn_deg)
         self._batch = None
         self._own = model.predict_poses
         self._hook = model.register_forward_pre_hook(self._remember)
@@ -92,9 +100,9 @@ class TruePose:
             true_length = T_true[..., :3, 3].norm(dim=-1, keepdim=True)
             moved = ~still_camera(T_true)[..., None]
             T_true[..., :3, 3] *= length / true_length.clamp_min(STILL_TRANSLATION) * moved
-        if self.turn:
-            yaw = euler_to_matrix(torch.tensor([0.0, self.turn, 0.0], dtype=torch.float64)).to(T_true)
-            T_true[..., :3, :3] = yaw @ T_true[..., :3, :3]
+        if any(self.turn):
+            turn = euler_to_matrix(torch.tensor(self.turn, dtype=torch.float64)).to(T_true)
+            T_true[..., :3, :3] = turn @ T_true[..., :3, :3]
         if self.part == "rotation":
             T_true[..., :3, 3] = predicted[..., :3, 3]
         elif self.part == "translation":
@@ -196,8 +204,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--scale", choices=SCALES, default="predicted",
                         help="the true translation's length: the pose network's own (default) or metric")
     parser.add_argument("--turn-deg", type=float, default=0.0,
-                        help="turn the true rotation by this yaw (degrees) in the true-motion rows: how "
+                        help="turn the true rotation by this angle (degrees) in the true-motion rows: how "
                              "the outputs degrade with a rotation error like a pose network's")
+    parser.add_argument("--turn-axis", choices=TURN_AXES, default="y",
+                        help="the camera axis of --turn-deg: x pitch, y yaw (default), z roll")
     parser.add_argument("--split-motion", action="store_true",
                         help="also the true rotation alone and the true translation alone (PARTS)")
     parser.add_argument("--by-parallax", action="store_true",
@@ -206,22 +216,23 @@ def main(argv: list[str] | None = None) -> dict:
     inputs = probe_inputs(args)
     loaded, model, loader, protocol, device = inputs.loaded, inputs.model, inputs.loader, inputs.protocol, inputs.device
     own = _summary(evaluate_model(model, loader, protocol, device))
-    with TruePose(model, args.scale, turn_deg=args.turn_deg):
+    with TruePose(model, args.scale, turn_deg=args.turn_deg, turn_axis=args.turn_axis):
         true = _summary(evaluate_model(model, loader, protocol, device))
         bands = by_parallax(model, loader, protocol, device) if args.by_parallax else None
     halves = {}
     for part in PARTS[1:] if args.split_motion else ():
-        with TruePose(model, args.scale, part, args.turn_deg):
+        with TruePose(model, args.scale, part, args.turn_deg, args.turn_axis):
             halves[part] = _summary(evaluate_model(model, loader, protocol, device))
     report = {"benchmark": "true_pose_eval", "checkpoint": str(args.checkpoint), "step": loaded.step,
               "frames": inputs.frames, "true_pose_scale": args.scale, "true_pose_turn_deg": args.turn_deg,
+              "true_pose_turn_axis": args.turn_axis,
               "own_pose": own, "true_pose": true}
     if halves:
         report["true_rotation_only"], report["true_translation_only"] = halves["rotation"], halves["translation"]
     if bands is not None:
         report["true_pose_by_parallax"] = bands
 
-    turned = f", turned {args.turn_deg:g} deg in yaw" if args.turn_deg else ""
+    turned = f", turned {args.turn_deg:g} deg about the camera's {args.turn_axis}" if args.turn_deg else ""
     print(f"step {loaded.step}, {inputs.frames} frames, true pose scaled: {args.scale}{turned}")
     extra = "".join(f"{f'true {part[:3]}.':>12s}" for part in halves)
     print(f"{'output':16s}{'own pose':>12s}{'true pose':>12s}{extra}{'scale':>10s}   (AbsRel; median-scaling factor)")

@@ -857,6 +857,13 @@ def test_true_pose_eval_swaps_in_the_true_pose_at_the_runs_scale(tmp_path: Path,
     turn = got[..., :3, :3] @ T_true[..., :3, :3].transpose(-1, -2)
     assert torch.allclose(turn[..., 0, 2], torch.full_like(turn[..., 0, 2], math.sin(math.radians(0.5))), atol=1e-6)
     assert torch.allclose(turn[..., 1, 1], torch.ones_like(turn[..., 1, 1]), atol=1e-6)  # about y
+    with script.TruePose(model, "metric", turn_deg=0.5, turn_axis="x") as swap:
+        model(batch)
+        got = swap.predict_poses(batch.target, batch.contexts, batch.context_offsets)
+    turn = got[..., :3, :3] @ T_true[..., :3, :3].transpose(-1, -2)
+    assert torch.allclose(turn[..., 0, 0], torch.ones_like(turn[..., 0, 0]), atol=1e-6)  # about x
+    with pytest.raises(ValueError, match="turn_axis"):
+        script.TruePose(model, "metric", turn_deg=1.0, turn_axis="w")
     assert model.predict_poses.__func__ is type(model).predict_poses  # restored
     assert not model._forward_pre_hooks
     path = save_checkpoint(tmp_path / "c.pt", Checkpoint(model.state_dict(), cfg, 2, 0, 0))
