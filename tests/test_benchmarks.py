@@ -1090,3 +1090,17 @@ def test_bench_train_step_variants_and_tiny_cpu_run(tmp_path: Path) -> None:
     first = [run["first_loss"] for run in record["runs"].values()]  # the initial weights: one loss on the CPU
     assert first[0] == pytest.approx(first[1], rel=1e-5)
     assert json.loads(out.read_text())["shape"]["height"] == 64
+
+
+def test_train_step_sensitivity_runs_exact_and_perturbed(tmp_path: Path) -> None:
+    script = load_script("train_step_sensitivity")
+    out = tmp_path / "s.json"
+    record = script.main(["--config", str(BENCHMARKS.parent / "configs" / "tiny.yaml"), "--steps", "2",
+                          "--eps", "1e-2", "--out", str(out)])  # fmt: skip
+    exact, perturbed = record["losses"]["exact"], record["losses"]["perturbed"]
+    assert len(exact) == len(perturbed) == 2
+    assert exact[0] != perturbed[0] and exact[0] == pytest.approx(perturbed[0], rel=1e-2)  # perturbed, slightly
+    import depthformer.ops.epipolar_attention as attention
+
+    assert attention.epipolar_cross_attention_reference.__name__ == "epipolar_cross_attention_reference"  # restored
+    assert json.loads(out.read_text())["eps"] == 1e-2
