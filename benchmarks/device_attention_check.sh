@@ -16,6 +16,12 @@
 # this checkout, stacks this checkout then baseline; with BASE_SHA naming it. Each checkout's
 # runs compile into caches of their own (TORCHINDUCTOR_CACHE_DIR, TRITON_CACHE_DIR under $R):
 # in session 19 the baseline's compiled stack failed beside this checkout's cached graphs.
+#   4. (only when named in STEPS) sweep: bench_attention.py's scaling sweep of one cross layer
+#      (P, D, batch; --sweep quick, up to 300 s) with its memory fit; draw its plots here with
+#      `bench_attention.py --replot` (the image has no matplotlib);
+#   5. (only when named) train: bench_train_step.py's default variants and a repeat of the
+#      reference (torch_fp32@2), up to 240 s;
+#   6. (only when named) tests: the kernel test suite on the card (tests/kernels), up to 300 s.
 # STEPS (default "check kernels stack") picks the steps, so that a comparison can take one call
 # for the parity check and the kernels and another for the two stacks (each stack up to 185 s).
 #
@@ -28,7 +34,8 @@ SHA=${SHA:-unknown}; R=${R:-/tmp/R}; OUT=${OUT:-out}; BASELINE=${BASELINE:-}; BA
 CASES=${CASES:-}; FULL=${FULL:-0}; RUNS=${RUNS:-}; STEPS=${STEPS:-check kernels stack}
 step() { [[ " $STEPS " == *" $1 "* ]]; }
 for s in $STEPS; do
-  case $s in check|kernels|stack) ;; *) echo "STEPS: unknown step '$s' (check kernels stack, space-separated)"; exit 2 ;; esac
+  case $s in check|kernels|stack|sweep|train|tests) ;;
+    *) echo "STEPS: unknown step '$s' (check kernels stack sweep train tests, space-separated)"; exit 2 ;; esac
 done
 mkdir -p "$R" "$OUT"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/gpu.txt"; cat "$R/gpu.txt"
@@ -73,6 +80,28 @@ if step stack; then
   # shellcheck disable=SC2086  # RUNS is a list of run names, split on purpose
   stack "$PWD" new "$SHA" ${RUNS:+--runs $RUNS}
   [ -n "$BASELINE" ] && [ -z "$RUNS" ] && stack "$BASELINE" baseline "$BASE_SHA"
+fi
+if step sweep; then
+  caches new
+  env "${vars[@]}" PYTHONPATH="$PWD" timeout 300 python benchmarks/bench_attention.py --skip headline profile kernels \
+    --sweep quick --commit "$SHA" --out "$R/sweep.json" > "$R/sweep.log" 2>&1
+  grep -E "^scaling|^== scaling" "$R/sweep.log" | tail -12
+  pack
+fi
+if step train; then
+  caches new
+  env "${vars[@]}" PYTHONPATH="$PWD" timeout 240 python benchmarks/bench_train_step.py --commit "$SHA" \
+    --variants torch_fp32@2 triton_fp32 triton_bf16_tf32 triton_bf16_tf32_compiled --out "$R/train_step.json" \
+    > "$R/train_step.log" 2>&1
+  tail -n 7 "$R/train_step.log"
+  pack
+fi
+if step tests; then
+  caches new
+  env "${vars[@]}" PYTHONPATH="$PWD" timeout 300 python -m pytest -q -p no:cacheprovider tests/kernels \
+    > "$R/kernel_tests.log" 2>&1
+  echo "kernel tests on the card: $(tail -n 1 "$R/kernel_tests.log")"
+  pack
 fi
 for f in "$R"/kernels_*.json; do
   [ -e "$f" ] || continue
