@@ -103,6 +103,58 @@ def _tail(values: torch.Tensor) -> dict | None:
     return {"p90": round(float(values.quantile(0.9)), 3), "max": round(float(values.max()), 3)}
 
 
+def _frame_abs_rel(depth: torch.Tensor, gt: torch.Tensor) -> list[float]:
+    """Per frame, the AbsRel of (B, 1, h, w) ``depth`` against (B, 1, H, W) true depth after the
+    protocol's per-image median scaling, over the pixels with truth in (1 mm, 80 m); NaN for a frame
+    without any."""
+    if depth.shape[-2:] != gt.shape[-2:]:
+        depth = F.interpolate(depth, size=gt.shape[-2:], mode="bilinear", align_corners=False)
+    out = []
+    for pred, true in zip(depth[:, 0].double(), gt[:, 0].double()):
+        mask = (true > 1e-3) & (true < 80.0)
+        if not mask.any():
+            out.append(float("nan"))
+            continue
+        p, t = pred[mask], true[mask]
+        p = (p * t.median() / p.median().clamp_min(1e-12)).clamp(1e-3, 80.0)
+        out.append(float(((p - t).abs() / t).mean()))
+    return out
+
+
+def _spearman(x: list[float], y: list[float]) -> float | None:
+    """Rank correlation of the finite pairs (None for fewer than 3)."""
+    pairs = [(a, b) for a, b in zip(x, y) if a == a and b == b]  # NaN != NaN
+    if len(pairs) < 3:
+        return None
+    ranks = [torch.tensor(v, dtype=torch.float64).argsort().argsort().double() for v in zip(*pairs)]
+    a, b = (r - r.mean() for r in ranks)
+    denominator = float(a.norm() * b.norm())
+    return round(float((a * b).sum()) / denominator, 3) if denominator else None
+
+
+def frames_report(frames: dict[str, list[float]]) -> dict:
+    """Per frame of the matching context: the rotation and direction errors and the decoded and
+    teacher AbsRel, with the rank correlation of the rotation error and the decoded depth's excess
+    over its teacher, and the decoded AbsRel of the tenth of frames with the largest rotation
+    errors against the rest: whether a few bad poses carry the mean."""
+    rotation, decoded, teacher = frames["rotation_error_deg"], frames["decoded_abs_rel"], frames["teacher_abs_rel"]
+    excess = [d - t for d, t in zip(decoded, teacher)]
+    order = sorted(range(len(rotation)), key=lambda i: -rotation[i] if rotation[i] == rotation[i] else 0.0)
+    top = order[: max(1, len(order) // 10)]
+    rest = [i for i in order if i not in top]
+
+    def mean(indices: list[int]) -> float | None:
+        values = [decoded[i] for i in indices if decoded[i] == decoded[i]]
+        return round(sum(values) / len(values), 4) if values else None
+
+    return {
+        **{k: [round(v, 4) for v in values] for k, values in frames.items()},
+        "spearman_rotation_vs_decoded_excess": _spearman(rotation, excess),
+        "decoded_abs_rel_worst_rotation_tenth": mean(top),
+        "decoded_abs_rel_other_frames": mean(rest),
+    }
+
+
 def pose_agreement(model, loader, device: torch.device, source: str) -> dict:
     """The predicted camera motion against a true one (``T_ctx_tgt_gt``, e.g. KITTI's OXTS)
     over ``loader``'s batches, for data without dense true depth: direction cosine (mean),
@@ -135,6 +187,8 @@ def geometry_fit(model, loader, device: torch.device) -> dict:
     ``T_ctx_tgt_gt``); returns the JSON-ready report described in the module docstring."""
     totals = {name: [0.0, 0.0] for name in WARPS}
     cosines, ratios, angles, directions = [], [], [], []
+    frames: dict[str, list[float]] = {k: [] for k in ("rotation_error_deg", "direction_error_deg",
+                                                       "decoded_abs_rel", "teacher_abs_rel")}  # fmt: skip
     model.eval()
     with torch.no_grad():
         for batch in loader:
@@ -150,6 +204,17 @@ def geometry_fit(model, loader, device: torch.device) -> dict:
             ).items():
                 totals[name][0] += float(s)
                 totals[name][1] += float(n)
+            m = batch.context_index(model.matching_offset)  # the frames' own errors, for the volume's context
+            r = T_pred[:, m, :3, :3].double().transpose(-1, -2) @ batch.T_ctx_tgt_gt[:, m, :3, :3].double()
+            cos = ((r.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
+            axis = torch.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], -1)
+            frames["rotation_error_deg"] += torch.rad2deg(torch.atan2(axis.norm(dim=-1) / 2, cos)).tolist()
+            tp, tt = T_pred[:, m, :3, 3].double(), batch.T_ctx_tgt_gt[:, m, :3, 3].double()
+            frames["direction_error_deg"] += torch.rad2deg(
+                torch.atan2(torch.linalg.cross(tp, tt).norm(dim=-1), (tp * tt).sum(-1))
+            ).tolist()
+            frames["decoded_abs_rel"] += _frame_abs_rel(out.depths[0].float(), batch.depth_gt.float())
+            frames["teacher_abs_rel"] += _frame_abs_rel(out.teacher_depths[0].float(), batch.depth_gt.float())
             cosine, ratio, angle, direction = _motion_agreement(T_pred, batch.T_ctx_tgt_gt.float())
             cosines.append(cosine)
             ratios.append(ratio)
@@ -175,6 +240,7 @@ def geometry_fit(model, loader, device: torch.device) -> dict:
         "rotation_error_deg_tail": _tail(angle),
         "translation_direction_error_deg_tail": _tail(direction),
         "moving_pairs": int(cosine.numel()),
+        "frames": frames_report(frames),
     }
 
 
@@ -264,6 +330,10 @@ def main(argv: list[str] | None = None) -> dict:
           f"rotation error {report['rotation_error_deg_median']} deg (p90/max {report['rotation_error_deg_tail']}), "
           f"translation direction error {report['translation_direction_error_deg_median']} deg "
           f"(p90/max {report['translation_direction_error_deg_tail']})")  # fmt: skip
+    f = report["frames"]
+    print(f"per frame: rank correlation of the rotation error and decoded-minus-teacher AbsRel "
+          f"{f['spearman_rotation_vs_decoded_excess']}; decoded AbsRel of the tenth with the largest rotation "
+          f"errors {f['decoded_abs_rel_worst_rotation_tenth']}, of the others {f['decoded_abs_rel_other_frames']}")
     if args.by_parallax:
         bands = report["photometric_by_parallax"] = photometric_by_parallax(loaded.model, loader, device)
         heads = "".join(f"{lo:>5g}-{'' if hi is None else f'{hi:g}':<4s}" for lo, hi in bands["bands"])

@@ -682,6 +682,16 @@ def test_probe_geometry_scores_the_truth_one_and_a_turning_camera_zero() -> None
     assert veered["translation_direction_error_deg_tail"]["max"] == pytest.approx(3.0, abs=1e-2)
     assert turned["rotation_error_deg_tail"]["p90"] == pytest.approx(2.0, abs=1e-2)
     assert veered["rotation_error_deg_median"] == pytest.approx(0.0, abs=1e-2)
+    frames = turned["frames"]  # per frame of the matching context
+    assert len(frames["rotation_error_deg"]) == len(frames["decoded_abs_rel"]) == batch.batch_size
+    assert all(v == pytest.approx(2.0, abs=1e-2) for v in frames["rotation_error_deg"])
+    assert all(v == pytest.approx(0.0, abs=1e-6) for v in good["frames"]["decoded_abs_rel"])  # the truth itself
+
+    assert probe._spearman([1.0, 2.0, 3.0, 4.0], [0.1, 0.2, 0.4, 0.3]) == pytest.approx(0.8)
+    assert probe._spearman([1.0, float("nan")], [1.0, 2.0]) is None
+    report = probe.frames_report({"rotation_error_deg": [float(i) for i in range(20)], "direction_error_deg": [0.0] * 20,
+                                   "decoded_abs_rel": [0.1] * 18 + [0.9, 0.9], "teacher_abs_rel": [0.1] * 20})  # fmt: skip
+    assert report["decoded_abs_rel_worst_rotation_tenth"] == 0.9 and report["decoded_abs_rel_other_frames"] == 0.1
 
     # Per band of true parallax (the evaluation's one context, t-1; a second one that saw a
     # paused camera would explain every pixel): the truth's own warp ties with itself, and beats
