@@ -67,6 +67,9 @@ class Case:
     all_invalid: int | None = None  # index of a sample with no valid candidate at all
     volume: bool = False  # a CandidateVolume (sampled, perturbed, some pixels all invalid)
     noncontiguous: bool = False  # t and the features with other strides (same values)
+    # False: the layer as every layer of a stack but the last runs it (need_attention=False): only
+    # t_out and the gradients exist, and the fused kernels neither compute nor keep α
+    need_attention: bool = True
 
     def as_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -80,6 +83,8 @@ CASES = [
     Case("batch3_poses", 3, 32, 4, 24, 9, 17, noncontiguous=True),
     Case("small_heads2", 2, 16, 2, 7, 5, 9),
     Case("volume", 2, 128, 8, 48, 10, 20, volume=True, noncontiguous=True),
+    Case("default_t_out_only", 1, 128, 8, 128, 48, 160, noncontiguous=True, need_attention=False),
+    Case("volume_t_out_only", 2, 128, 8, 48, 10, 20, volume=True, noncontiguous=True, need_attention=False),
 ]
 CASES_BY_NAME = {case.name: case for case in CASES}
 # The opcheck inputs: the smallest case, so its kernels are already compiled by the parity run.
@@ -175,8 +180,9 @@ def candidate_stats(source: EpipolarSource | CandidateVolume) -> dict:
     }
 
 
-def run_layer(backend, t, source, params, weights, dtype, noncontiguous=False):
-    """Outputs and gradients of ``Σ weights·(t_out, attn, logits)`` w.r.t. t, features, params.
+def run_layer(backend, t, source, params, weights, dtype, noncontiguous=False, need_attention=True):
+    """Outputs and gradients of ``Σ weights·(t_out, attn, logits)`` w.r.t. t, features, params
+    (with ``need_attention=False`` of ``weights·t_out`` alone: the layer returns no attention).
 
     Args:
         backend: ``"torch"`` or ``"triton"``.
@@ -207,10 +213,11 @@ def run_layer(backend, t, source, params, weights, dtype, noncontiguous=False):
         src = CandidateVolume(f_in, source.valid)
     else:
         src = EpipolarSource(f_in, source.K, source.T_ctx_tgt, source.depth_bins)
-    outs = epipolar_cross_attention(t_in, src, p_leaf, backend=backend, return_logits=True)
-    sum((o.float() * wt).sum() for o, wt in zip(outs, weights)).backward()
+    outs = epipolar_cross_attention(t_in, src, p_leaf, backend=backend, return_logits=True,
+                                    need_attention=need_attention)  # fmt: skip
+    sum((o.float() * wt).sum() for o, wt in zip(outs, weights) if o is not None).backward()
     grads = {"t": t_leaf.grad, "features": f_leaf.grad, **{n: getattr(p_leaf, n).grad for n in PARAM_NAMES}}
-    return dict(zip(OUTPUT_NAMES, outs)), grads
+    return {name: o for name, o in zip(OUTPUT_NAMES, outs) if o is not None}, grads
 
 
 def _rounded(source, params, t, dtype):
@@ -270,13 +277,17 @@ def parity(
     saved_tf32 = torch.backends.cuda.matmul.allow_tf32
     torch.backends.cuda.matmul.allow_tf32 = fused_tf32 or saved_tf32
     try:
-        got_out, got_grad = run_layer("triton", t, source, params, weights, dtype, case.noncontiguous)
+        got_out, got_grad = run_layer("triton", t, source, params, weights, dtype, case.noncontiguous,
+                                      case.need_attention)  # fmt: skip
     finally:
         torch.backends.cuda.matmul.allow_tf32 = saved_tf32
     if torch.device(device).type == "cuda":
         torch.cuda.synchronize()
     fused_s = time.perf_counter() - start
-    want_out, want_grad = run_layer("torch", *_rounded(source, params, t, dtype), weights, torch.float32)
+    want_out, want_grad = run_layer("torch", *_rounded(source, params, t, dtype), weights, torch.float32,
+                                    need_attention=case.need_attention)  # fmt: skip
+    if got_out.keys() != want_out.keys():
+        raise AssertionError(f"outputs: triton {sorted(got_out)}, reference {sorted(want_out)}")
     errors = {k: rel_err(got_out[k], want_out[k]) for k in want_out}
     errors.update({f"d_{k}": rel_err(got_grad[k], want_grad[k]) for k in want_grad})
     # k.bias only shifts each head's logits: its gradient vanishes in exact arithmetic (rounding
@@ -289,7 +300,7 @@ def parity(
     if case.all_invalid is not None:
         stats["all_invalid_sample"] = _all_invalid_checks(case, t, got_out, got_grad, stats, dtype)
     if dtype_name == "bf16" and reference_in_dtype:
-        ref_out, ref_grad = run_layer("torch", t, source, params, weights, dtype)
+        ref_out, ref_grad = run_layer("torch", t, source, params, weights, dtype, need_attention=case.need_attention)
         stats["reference_bf16_max_rel_err"] = {
             **{k: rel_err(ref_out[k], want_out[k]) for k in want_out},
             **{f"d_{k}": rel_err(ref_grad[k], want_grad[k]) for k in want_grad if k != "b_k"},

@@ -72,7 +72,7 @@ def test_cases_cover_the_edge_cases():
         if case.B > 1:  # a different pose per sample
             T = source.T_ctx_tgt
             assert all(not torch.equal(T[0], T[b]) for b in range(1, case.B)), case.name
-        if case.name != "default":  # behind the camera and in front but out of view, both present
+        if not case.name.startswith("default"):  # behind the camera and in front but out of view, both present
             assert stats["behind_camera_fraction"] > 0 and stats["out_of_view_fraction"] > 0, case.name
         for b, fraction in enumerate(stats["per_sample_valid_fraction"]):
             if b == case.all_invalid:
@@ -82,7 +82,20 @@ def test_cases_cover_the_edge_cases():
     assert any(c.all_invalid is not None for c in cases.CASES)
     assert any(c.noncontiguous for c in cases.CASES) and any(c.volume for c in cases.CASES)
     assert any(c.B == 3 and c.all_invalid is None for c in cases.CASES)
+    assert any(not c.need_attention and c.volume for c in cases.CASES) and any(not c.need_attention for c in cases.CASES if not c.volume)
 
+
+
+@pytest.mark.parametrize("volume", [False, True], ids=["source", "volume"])
+def test_parity_record_of_a_layer_without_attention(volume):
+    """The parity record of ``need_attention=False`` cases (a stack's every layer but the last):
+    only ``t_out`` and the gradients, compared on the device at hand (the interpreter on a CPU)."""
+    from dataclasses import replace
+
+    case = replace(cases.CASES_BY_NAME["small_heads2"], name="small_t_out_only", volume=volume, need_attention=False)
+    result = cases.parity(case, "fp32", "cuda" if torch.cuda.is_available() else "cpu")
+    assert result["ok"], result["max_rel_err"]
+    assert "attn" not in result["max_rel_err"] and "t_out" in result["max_rel_err"] and "d_features" in result["max_rel_err"]
 
 @pytest.mark.gpu
 @requires_gpu
