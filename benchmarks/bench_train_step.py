@@ -63,7 +63,8 @@ def variant_overrides(name: str) -> list[str]:
     ]  # fmt: skip
 
 
-def _shape(cfg: Config) -> Shape:
+def config_shape(cfg: Config) -> Shape:
+    """The benchmark shape of ``cfg``'s model and data (for random frames of its size)."""
     m = cfg.model
     return Shape(
         height=cfg.data.height, width=cfg.data.width, channels=m.matching_channels, bins=m.num_bins,
@@ -73,7 +74,7 @@ def _shape(cfg: Config) -> Shape:
 
 def time_variant(cfg: Config, device: torch.device, reps: int, warmup: int, seed: int) -> dict:
     """Median time and peak memory of one training step of ``cfg``'s model."""
-    shape = _shape(cfg)
+    shape = config_shape(cfg)
     with tempfile.TemporaryDirectory() as run_dir:  # the trainer writes nothing before it saves
         # The trainer's sampler only counts the dataset: the step gets its batch from here.
         trainer = Trainer(cfg, run_dir, device, dataset=[None] * cfg.train.batch_size)
@@ -121,7 +122,7 @@ def main(argv: list[str] | None = None) -> dict:
         "environment": environment(device, args.commit),
         "config": str(config_path.relative_to(REPO)) if config_path.is_relative_to(REPO) else str(config_path),
         "overrides": args.overrides,
-        "shape": _shape(base).as_dict(),
+        "shape": config_shape(base).as_dict(),
         "self_attention": base.model.self_attention,
         # train.tf32 sets cuBLAS's flag only: the convolutions run as cuDNN's flag says (PyTorch's
         # default: TF32 on), in every variant alike.

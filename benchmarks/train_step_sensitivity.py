@@ -29,7 +29,7 @@ for path in (str(REPO), str(BENCH)):
 
 import torch
 from bench_reference import random_frames
-from bench_train_step import _shape
+from bench_train_step import config_shape
 
 import depthformer.ops.epipolar_attention as attention
 from depthformer.config import load_config
@@ -52,7 +52,7 @@ def losses(config: Path, overrides: list[str], steps: int, eps: float, device: t
     try:
         with tempfile.TemporaryDirectory() as run_dir:
             trainer = Trainer(cfg, run_dir, device, dataset=[None] * cfg.train.batch_size)
-            batch = random_frames(_shape(cfg), device, 0)
+            batch = random_frames(config_shape(cfg), device, 0)
             return [trainer.train_step(batch)["total"] for _ in range(steps)]
     finally:
         attention.epipolar_cross_attention_reference = exact

@@ -210,7 +210,8 @@ class TrainConfig:
     # (Inductor, shapes specialised). Eager, its many small operators leave the fused stack bound
     # by the host: on H100s its bf16 forward+backward took 32-46 ms eager against 11-17 ms compiled
     # with CUDA graphs (benchmarks/results/attention_stack_{80cbc28,4210637}_nvidia_h100.json). The
-    # first steps compile (a minute or more). Not yet timed in a training step.
+    # first steps compile (a minute or more). A KITTI training step in bf16 + TF32 on an H100: 390 ms
+    # eager, 258 ms compiled (benchmarks/results/train_step_baaa352_nvidia_h100.json).
     compile: Literal["none", "transformer"] = "none"
     grad_clip: float | None = None
     seed: int = 0

@@ -864,7 +864,8 @@ def test_transformer_under_torch_compile_matches_eager():
 def test_import_probe_is_a_constant_under_torch_compile():
     """The probe's ``importlib`` calls are ones dynamo will not trace (torch 2.11 broke every
     layer's graph there): the compiled dispatch must take its answer as a constant, even when the
-    first probe of the process happens while tracing."""
+    first probe of the process happens while tracing. The CPU's torch 2.13 traces the probe either
+    way, so this test fails only on a torch like the GPU machine's (device_attention_check.sh runs it there)."""
     _dispatch.forget_triton_probe()
     try:
         compiled = torch.compile(lambda x: x + float(_dispatch.triton_import_problem() is None), fullgraph=True)
