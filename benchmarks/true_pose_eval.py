@@ -190,6 +190,34 @@ def by_parallax(model, loader, protocol, device: torch.device) -> dict:
     }
 
 
+FLOOR_MARGIN = 1.5  # a raw depth within this factor of the depth network's floor counts as at it
+
+
+@torch.no_grad()
+def floor_share(model, loader, device: torch.device, min_depth: float) -> dict:
+    """How much of every output's raw depth (before median scaling) sits at the depth floor.
+
+    A self-supervised run picks its own scale; one whose scale is far below the scene's
+    (median-scaling factors of 20–60) may press the nearest surfaces against the depth
+    network's ``min_depth``, where no gradient moves them and the bins cannot reach.
+
+    Returns:
+        name → ``{"at_floor": share of pixels with depth ≤ FLOOR_MARGIN · min_depth,
+        "p01": 1st percentile, "median": median}`` of the raw depth in metres over all pixels.
+    """
+    model.eval()
+    values: dict[str, list[np.ndarray]] = {}
+    for batch, _maps in loader:
+        for name, depth in predict_all_outputs(model, batch.to(device)).items():
+            values.setdefault(name, []).append(depth.float().flatten().cpu().numpy())
+    out = {}
+    for name, chunks in values.items():
+        depth = np.concatenate(chunks)
+        out[name] = {"at_floor": float(np.mean(depth <= FLOOR_MARGIN * min_depth)),
+                     "p01": float(np.percentile(depth, 1)), "median": float(np.median(depth))}
+    return out
+
+
 def _summary(result) -> dict:
     """AbsRel, δ<1.25 and the mean median-scaling factor (truth / prediction) per output: a
     factor far from 1 for a run with metric motion means its depth is stuck off the scene's scale."""
@@ -216,6 +244,8 @@ def main(argv: list[str] | None = None) -> dict:
     inputs = probe_inputs(args)
     loaded, model, loader, protocol, device = inputs.loaded, inputs.model, inputs.loader, inputs.protocol, inputs.device
     own = _summary(evaluate_model(model, loader, protocol, device))
+    min_depth = loaded.config.model.min_depth
+    floor = floor_share(model, loader, device, min_depth)
     with TruePose(model, args.scale, turn_deg=args.turn_deg, turn_axis=args.turn_axis):
         true = _summary(evaluate_model(model, loader, protocol, device))
         bands = by_parallax(model, loader, protocol, device) if args.by_parallax else None
@@ -226,7 +256,8 @@ def main(argv: list[str] | None = None) -> dict:
     report = {"benchmark": "true_pose_eval", "checkpoint": str(args.checkpoint), "step": loaded.step,
               "frames": inputs.frames, "true_pose_scale": args.scale, "true_pose_turn_deg": args.turn_deg,
               "true_pose_turn_axis": args.turn_axis,
-              "own_pose": own, "true_pose": true}
+              "own_pose": own, "true_pose": true,
+              "depth_floor": {"min_depth": min_depth, "margin": FLOOR_MARGIN, "own_pose": floor}}
     if halves:
         report["true_rotation_only"], report["true_translation_only"] = halves["rotation"], halves["translation"]
     if bands is not None:
@@ -241,6 +272,9 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{name:16s}{own[name]['abs_rel']:12.3f}{true[name]['abs_rel']:12.3f}"
               + "".join(f"{half[name]['abs_rel']:12.3f}" for half in halves.values())
               + (f"{scale:10.3g}" if scale is not None else f"{'-':>10s}"))
+    print(f"raw depth, own pose (floor {min_depth:g} m): share <= {FLOOR_MARGIN:g}x floor, 1st percentile, median")
+    for name, f in floor.items():
+        print(f"{name:16s}{f['at_floor']:12.3f}{f['p01']:12.3g}{f['median']:12.3g}")
     if bands is not None:
         heads = "".join(f"{f'{lo:g}-{hi:g} px' if hi else f'>={lo:g} px':>12s}" for lo, hi in bands["bands"])
         print(f"true pose, AbsRel by grid parallax\n{'output':16s}{heads}\n{'pixels':16s}"

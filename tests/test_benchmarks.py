@@ -889,7 +889,34 @@ def test_true_pose_eval_swaps_in_the_true_pose_at_the_runs_scale(tmp_path: Path,
     assert all(a + o <= 1.0 + 1e-9 for a, o in zip(bands["a1"]["decoded_s0"], bands["over_2x"]["decoded_s0"]))
     assert report["own_pose"]["teacher"] == report["true_pose"]["teacher"]  # the teacher sees no pose
     assert report["own_pose"]["teacher"]["median_scale"] > 0  # the protocol's truth / prediction factor
+    floor = report["depth_floor"]
+    assert floor["min_depth"] == cfg.model.min_depth and set(floor["own_pose"]) == set(report["own_pose"])
+    for f in floor["own_pose"].values():
+        assert 0.0 <= f["at_floor"] <= 1.0 and 0 < f["p01"] <= f["median"]
     assert "true pose" in capsys.readouterr().out
+
+
+def test_floor_share_counts_the_raw_depth_at_the_floor() -> None:
+    """Half the pixels at 0.12 m (within 1.5× of a 0.1 m floor), half at 10 m: a share of 0.5."""
+    script = load_script("true_pose_eval")
+    depth = torch.cat([torch.full((1, 1, 2, 4), 0.12), torch.full((1, 1, 2, 4), 10.0)], dim=2)
+
+    class Model(torch.nn.Module):
+        def eval(self):
+            return self
+
+    class Batch:
+        def to(self, device):
+            return self
+
+    original = script.predict_all_outputs
+    script.predict_all_outputs = lambda model, batch: {"teacher": depth}
+    try:
+        got = script.floor_share(Model(), [(Batch(), None)] * 2, torch.device("cpu"), 0.1)
+    finally:
+        script.predict_all_outputs = original
+    assert got["teacher"]["at_floor"] == 0.5 and got["teacher"]["median"] == pytest.approx(5.06)
+    assert got["teacher"]["p01"] == pytest.approx(0.12)
 
 
 def test_grid_parallax_is_the_depth_dependent_motion_in_grid_pixels() -> None:
