@@ -33,6 +33,9 @@
 #             pose network, whose scale is its own, so fixed metric bins would not match it (run without
 #             EXTRA's model.pose_source=dataset and model.initial_depth)
 #   frozen_adaptive_noratio  the same without hints
+#   frozen_adaptive_noratio_hints_d15  frozen_adaptive_noratio_hints with model.initial_depth=15: the
+#             depth networks start at 15 m instead of 0.2 m (session 22's runs ended with median-scaling
+#             factors of 21-52, the near road next to the 0.1 m floor; true_pose_eval's depth_floor)
 #   (The given-pose runs of given_pose_*_640x192_h200.json ran without model.initial_depth, so
 #   their depth networks probably started and stayed near 0.2 m: on the CPU that left them at
 #   1/100 of the truth, given_pose_fast_tiny_cpu.json. Add EXTRA="--set model.initial_depth=15".)
@@ -54,8 +57,8 @@ base() { echo "${1%@*}"; }  # the variant of NAME[@SEED]
 run_name() { case $1 in *@*) echo "${1%@*}_s${1#*@}" ;; *) echo "$1" ;; esac; }
 seed_option() { case $1 in *@*) echo "--set train.seed=${1#*@}" ;; esac; }
 for v in $VARIANTS; do
-  case $(base "$v") in paper|vt|vt_bins|vt_init|vt_init_bins|frozen|given|vt_given|am_off|noratio|vt_noratio|vt_noratio_hints|frozen_noratio|frozen_noratio_hints|frozen_adaptive_noratio|frozen_adaptive_noratio_hints) ;;
-    *) echo "unknown variant $v (paper vt vt_bins vt_init vt_init_bins frozen given vt_given am_off noratio vt_noratio vt_noratio_hints frozen_noratio frozen_noratio_hints frozen_adaptive_noratio frozen_adaptive_noratio_hints, each [@SEED])"; exit 2 ;; esac
+  case $(base "$v") in paper|vt|vt_bins|vt_init|vt_init_bins|frozen|given|vt_given|am_off|noratio|vt_noratio|vt_noratio_hints|frozen_noratio|frozen_noratio_hints|frozen_adaptive_noratio|frozen_adaptive_noratio_hints|frozen_adaptive_noratio_hints_d15) ;;
+    *) echo "unknown variant $v (paper vt vt_bins vt_init vt_init_bins frozen given vt_given am_off noratio vt_noratio vt_noratio_hints frozen_noratio frozen_noratio_hints frozen_adaptive_noratio frozen_adaptive_noratio_hints frozen_adaptive_noratio_hints_d15, each [@SEED])"; exit 2 ;; esac
   case $v in *@*) [[ ${v#*@} =~ ^[0-9]+$ ]] || { echo "variant $v: the seed after @ must be a number"; exit 2; } ;; esac
 done
 # The whole call must fit the device's 10 minutes per command: rendering, the pre-training (for the
@@ -94,6 +97,9 @@ for v in $VARIANTS; do
                                --set model.adaptive_bins=true --set loss.use_teacher_mask=false & ;;
     frozen_adaptive_noratio_hints) train "$n" "$MINUTES" "$@" --set train.matcher_init="$M" --set train.freeze_matcher=true \
                                      --set model.adaptive_bins=true --set loss.use_teacher_mask=false --set loss.volume_hints=1 & ;;
+    frozen_adaptive_noratio_hints_d15) train "$n" "$MINUTES" "$@" --set train.matcher_init="$M" --set train.freeze_matcher=true \
+                                     --set model.adaptive_bins=true --set loss.use_teacher_mask=false --set loss.volume_hints=1 \
+                                     --set model.initial_depth=15 & ;;
     noratio) train "$n" "$MINUTES" "$@" --set loss.use_teacher_mask=false & ;;
     vt_noratio) train "$n" "$MINUTES" "$@" --set loss.use_teacher_mask=false --set loss.volume_teacher=1 & ;;
     vt_noratio_hints) train "$n" "$MINUTES" "$@" --set loss.use_teacher_mask=false --set loss.volume_teacher=1 \
@@ -108,6 +114,8 @@ wait
 pack
 for v in $VARIANTS; do
   n=$(run_name "$v")
-  echo "== $n"; grep -v INFO "$R/${n}_eval.log" | head -12; grep -v INFO "$R/${n}_volume.log" | tail -7
+  echo "== $n"; grep -v INFO "$R/${n}_eval.log" | head -12
+  grep -A10 "^raw depth" "$R/${n}_eval.log" | grep -E "^raw depth|^decoded_s0|^context|^teacher"
+  grep -v INFO "$R/${n}_volume.log" | tail -7
   grep -v INFO "$R/${n}_geometry.log" | tail -2
 done
