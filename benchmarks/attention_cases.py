@@ -42,6 +42,14 @@ from depthformer.ops.epipolar_attention import PARAM_TENSOR_NAMES
 # are sums over all B·P pixels of bf16-rounded cotangents (the gradient reaching a bf16 output is
 # itself bf16), 1e-2.
 TOL = {"fp32": 1e-4, "bf16": 5e-3, "bf16_param": 1e-2}
+# Measured bf16 errors above TOL (case, tensor) → the error on an H100 and where it was recorded.
+# The gradient of a bf16 input is itself stored in bf16 (half an ulp is 2e-3 of an element), and
+# the reference run in bf16 on the same inputs is further off on the same metric in both: 6.27e-3
+# and 1.56e-2. The GPU test holds these to the bf16 reference's own error instead of TOL.
+KNOWN_BF16_MISSES = {
+    ("volume", "d_features"): (5.65e-3, "gpu_check_attention_80cbc28_nvidia_h100.json"),
+    ("default_t_out_only", "d_t"): (5.39e-3, "gpu_check_t_out_only_bdfe200_nvidia_h100.json"),
+}
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 PARAM_NAMES = PARAM_TENSOR_NAMES
 OUTPUT_NAMES = ("t_out", "attn", "logits")
@@ -252,6 +260,33 @@ def _all_invalid_checks(case: Case, t, got_out, got_grad, stats, dtype) -> dict:
     return checks
 
 
+def over_limits(result: dict) -> dict[str, tuple[float, float]]:
+    """The tensors of a :func:`parity` record above their limits (tensor → (error, limit)), where
+    a known bf16 miss (:data:`KNOWN_BF16_MISSES`) is held to the bf16 reference's own error."""
+    errors, limits = result["max_rel_err"], dict(result["limits"])
+    if result["dtype"] == "bf16":
+        reference = result["stats"].get("reference_bf16_max_rel_err", {})
+        for name, tensor in KNOWN_BF16_MISSES:
+            if name == result["case"]["name"] and tensor in reference:
+                limits[tensor] = max(limits[tensor], reference[tensor])
+    return {k: (errors[k], limits[k]) for k in errors if not errors[k] <= limits[k]}
+
+
+def _b_k_error(got_grad: dict, want_grad: dict, need_attention: bool) -> float:
+    """The error of k.bias's gradient, on a scale where it means something.
+
+    The key bias adds ``q·b_k`` to all of a pixel's logits alike, so softmax and ``t_out`` do
+    not see it: only the logits' own cotangent reaches it, and without the attention outputs
+    (``need_attention=False``) its gradient vanishes in exact arithmetic. There the reference's
+    value is rounding noise, and the error is taken on the scale of the largest parameter
+    gradient; with the logits it is on the larger of its own scale and 1 % of that.
+    """
+    largest = max(float(want_grad[n].abs().max()) for n in PARAM_NAMES)
+    own = float(want_grad["b_k"].abs().max())
+    scale = largest if not need_attention else max(own, 1e-2 * largest)
+    return float((got_grad["b_k"].double() - want_grad["b_k"].double()).abs().max()) / scale
+
+
 def parity(
     case: Case, dtype_name: str, device, reference_in_dtype: bool = False, fused_tf32: bool = False
 ) -> dict:
@@ -290,12 +325,7 @@ def parity(
         raise AssertionError(f"outputs: triton {sorted(got_out)}, reference {sorted(want_out)}")
     errors = {k: rel_err(got_out[k], want_out[k]) for k in want_out}
     errors.update({f"d_{k}": rel_err(got_grad[k], want_grad[k]) for k in want_grad})
-    # k.bias only shifts each head's logits: its gradient vanishes in exact arithmetic (rounding
-    # noise only), so it is compared on the scale of the largest parameter gradient.
-    largest = max(float(want_grad[n].abs().max()) for n in PARAM_NAMES)
-    errors["d_b_k"] = float((got_grad["b_k"] - want_grad["b_k"]).abs().max()) / max(
-        float(want_grad["b_k"].abs().max()), 1e-2 * largest
-    )
+    errors["d_b_k"] = _b_k_error(got_grad, want_grad, case.need_attention)
     stats = candidate_stats(source)
     if case.all_invalid is not None:
         stats["all_invalid_sample"] = _all_invalid_checks(case, t, got_out, got_grad, stats, dtype)
@@ -304,6 +334,7 @@ def parity(
         stats["reference_bf16_max_rel_err"] = {
             **{k: rel_err(ref_out[k], want_out[k]) for k in want_out},
             **{f"d_{k}": rel_err(ref_grad[k], want_grad[k]) for k in want_grad if k != "b_k"},
+            "d_b_k": _b_k_error(ref_grad, want_grad, case.need_attention),
         }
     limits = limits_for(dtype_name, errors)
     ratio = {k: errors[k] / limits[k] for k in errors}

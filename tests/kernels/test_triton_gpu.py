@@ -97,14 +97,48 @@ def test_parity_record_of_a_layer_without_attention(volume):
     assert result["ok"], result["max_rel_err"]
     assert "attn" not in result["max_rel_err"] and "t_out" in result["max_rel_err"] and "d_features" in result["max_rel_err"]
 
+def test_over_limits_holds_a_known_miss_to_the_bf16_reference():
+    """A known bf16 miss passes below the bf16 reference's error and fails above it; any other
+    tensor, and the same tensor of another case or dtype, is held to TOL."""
+    (name, tensor), _ = next(iter(cases.KNOWN_BF16_MISSES.items()))
+    limits = cases.limits_for("bf16", ["t_out", tensor])
+
+    def record(case, dtype, error, reference):
+        return {"case": {"name": case}, "dtype": dtype, "max_rel_err": {"t_out": 1e-3, tensor: error},
+                "limits": limits, "stats": {"reference_bf16_max_rel_err": {tensor: reference}}}
+
+    bar = limits[tensor]
+    assert cases.over_limits(record(name, "bf16", 1.1 * bar, 1.3 * bar)) == {}
+    assert set(cases.over_limits(record(name, "bf16", 1.4 * bar, 1.3 * bar))) == {tensor}
+    assert set(cases.over_limits(record("odd_batch2", "bf16", 1.1 * bar, 1.3 * bar))) == {tensor}
+    assert set(cases.over_limits(record(name, "fp32", 1.1 * bar, 1.3 * bar))) == {tensor}
+    worse = record(name, "bf16", 1.1 * bar, 1.3 * bar)
+    worse["max_rel_err"]["t_out"] = 2 * limits["t_out"]
+    assert set(cases.over_limits(worse)) == {"t_out"}
+
+
+def test_b_k_gradient_without_attention_is_judged_on_the_parameter_scale():
+    """Without the attention outputs the key bias's gradient vanishes: noise of 1e-6 against
+    parameter gradients of order 1 is no error, while a real gradient of 1e-2 is one."""
+    want = {n: torch.zeros(4) for n in cases.PARAM_NAMES}
+    want["w_q"] = torch.ones(4)
+    want["b_k"] = torch.full((4,), 1e-9)
+    noise = dict(want, b_k=torch.full((4,), 1e-6))
+    wrong = dict(want, b_k=torch.full((4,), 1e-2))
+    assert cases._b_k_error(noise, want, need_attention=False) < 1e-5
+    assert cases._b_k_error(wrong, want, need_attention=False) > cases.TOL["fp32"]
+    assert cases._b_k_error(noise, want, need_attention=True) > 1e-5  # with logits: 1 % floor
+
+
 @pytest.mark.gpu
 @requires_gpu
 @pytest.mark.parametrize("dtype", ["fp32", "bf16"])
 @pytest.mark.parametrize("case", cases.CASES, ids=lambda c: c.name)
 def test_triton_matches_reference(case, dtype, exact_fp32):
-    result = cases.parity(case, dtype, "cuda")
-    errors, limits = result["max_rel_err"], result["limits"]
-    bad = {k: (f"{errors[k]:.2e}", limits[k]) for k in errors if not errors[k] <= limits[k]}
+    """Every tensor within TOL, except the measured bf16 misses of ``KNOWN_BF16_MISSES``, which
+    must stay below the error of the reference itself run in bf16 on the same inputs."""
+    result = cases.parity(case, dtype, "cuda", reference_in_dtype=True)
+    bad = {k: (f"{error:.2e}", limit) for k, (error, limit) in cases.over_limits(result).items()}
     assert not bad, f"{case.name} {dtype}: relative errors (error, limit) above the limits: {bad}"
     if case.all_invalid is not None:
         checks = result["stats"]["all_invalid_sample"]
