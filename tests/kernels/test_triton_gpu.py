@@ -158,9 +158,8 @@ def test_fused_dots_backward_matches_reference(name, dtype, exact_fp32, monkeypa
     from depthformer.kernels import launch
 
     monkeypatch.setitem(launch.OVERRIDES, "fuse_dots", 1)
-    result = cases.parity(cases.CASES_BY_NAME[name], dtype, "cuda")
-    errors, limits = result["max_rel_err"], result["limits"]
-    bad = {k: (f"{errors[k]:.2e}", limits[k]) for k in errors if not errors[k] <= limits[k]}
+    result = cases.parity(cases.CASES_BY_NAME[name], dtype, "cuda", reference_in_dtype=True)
+    bad = {k: (f"{error:.2e}", limit) for k, (error, limit) in cases.over_limits(result).items()}
     assert not bad, f"fuse_dots {name} {dtype}: relative errors (error, limit) above the limits: {bad}"
 
 
