@@ -22,6 +22,11 @@ with the Eigen protocol (Garg crop, median scaling, 0.001–80 m):
 
     python benchmarks/oracle_cost_volume.py --kitti ../shared/data/kitti_raw_mini --out oracle_kitti.json
 
+With ``--by-parallax`` (synthetic frames) each setting also reports the AbsRel of every output
+per band of true parallax on the matching grid (``true_pose_eval.PARALLAX_BANDS``, each image
+median-scaled over all its pixels first): whether plain matching, like the learned volume in
+session 23's runs, fails where pixels move most.
+
 Writes JSON with the per-setting means and prints a table. CPU is enough (seconds per frame).
 """
 
@@ -35,8 +40,9 @@ from pathlib import Path
 
 BENCH = Path(__file__).resolve().parent
 REPO = BENCH.parent
-if str(REPO) not in sys.path:  # run as a script from a checkout
-    sys.path.insert(0, str(REPO))
+for path in (REPO, BENCH):  # run as a script from a checkout; true_pose_eval sits beside it
+    if str(path) not in sys.path:
+        sys.path.insert(0, str(path))
 
 import numpy as np
 import torch
@@ -93,7 +99,8 @@ def _frame_pairs(seeds: list[int], frames: int, spec: SyntheticSceneSpec) -> lis
             if float(T[0, :3, 3].norm()) < 1e-6:
                 continue  # static stretch: no parallax, nothing to match
             pairs.append({"context": _grid(seq.images[tgt - 1]), "target": _grid(seq.images[tgt]),
-                          "K": K, "T": T, "depth": seq.depths[tgt]})  # fmt: skip
+                          "K": K, "T": T, "depth": seq.depths[tgt],
+                          "K_full": torch.from_numpy(seq.K).double()})  # fmt: skip
     return pairs
 
 
@@ -111,12 +118,34 @@ def _kitti_pairs(root: Path, lines: Path, height: int, width: int) -> list[dict]
     return pairs
 
 
-def probe(pairs: list[dict], settings: list[dict], protocol: dict = PROTOCOL) -> list[dict]:
-    """The arg-min depths of both plane sweeps and the bin floor, per setting, over ``pairs``."""
+def _band_abs_rel(gt: np.ndarray, pred: torch.Tensor, band: np.ndarray, protocol: dict, bands: int):
+    """Sums of AbsRel and pixel counts per parallax band of one image, after the protocol's
+    per-image median scaling (``band``: (H, W) band index of every pixel, at ``gt``'s size)."""
+    mask = (gt > protocol["min_depth"]) & (gt < protocol["max_depth"])
+    pred = F.interpolate(pred[None, None].double(), size=gt.shape, mode="bilinear", align_corners=False)[0, 0]
+    g, d = gt[mask], pred.numpy()[mask]
+    if protocol["median_scaling"]:
+        d = d * np.median(g) / np.median(d)
+    d = np.clip(d, protocol["min_depth"], protocol["max_depth"])
+    sums = np.bincount(band[mask], weights=np.abs(d - g) / g, minlength=bands)
+    return sums, np.bincount(band[mask], minlength=bands)
+
+
+def probe(pairs: list[dict], settings: list[dict], protocol: dict = PROTOCOL, by_parallax: bool = False) -> list[dict]:
+    """The arg-min depths of both plane sweeps and the bin floor, per setting, over ``pairs``
+    (with ``by_parallax``, also their AbsRel per band of true grid parallax: module docstring)."""
+    if by_parallax:
+        from true_pose_eval import PARALLAX_BANDS, grid_parallax
+
+        for pair in pairs:
+            parallax = grid_parallax(torch.from_numpy(pair["depth"]).double(), pair["K_full"], pair["T"][0]).numpy()
+            pair["band"] = np.digitize(parallax, PARALLAX_BANDS[1:])
     results = []
     for setting in settings:
         scale = setting["scale"]
         scores: dict[str, list[DepthMetrics]] = {"sad": [], "ssim": [], "bin_floor": []}
+        band_sums = {name: np.zeros(len(PARALLAX_BANDS)) for name in scores} if by_parallax else None
+        band_counts = np.zeros(len(PARALLAX_BANDS)) if by_parallax else None
         for pair in pairs:
             T = pair["T"].clone()
             T[0, :3, 3] *= scale  # the model's units: depth and translation both × scale
@@ -132,8 +161,23 @@ def probe(pairs: list[dict], settings: list[dict], protocol: dict = PROTOCOL) ->
                 out = evaluate_image(gt, pred.float(), **protocol)  # median scaling undoes × scale
                 if out is not None:
                     scores[name].append(out[0])
+                if by_parallax:
+                    sums, counts = _band_abs_rel(gt, pred, pair["band"], protocol, len(PARALLAX_BANDS))
+                    band_sums[name] += sums
+                    if name == "sad":
+                        band_counts += counts
         row = {"setting": setting, "frames": len(scores["sad"])}
         row.update({name: DepthMetrics.mean(items).as_dict() for name, items in scores.items() if items})
+        if by_parallax:
+            edges = [*PARALLAX_BANDS, None]
+            row["by_parallax"] = {
+                "bands": [[lo, hi] for lo, hi in zip(edges[:-1], edges[1:])],
+                "pixels": band_counts.astype(int).tolist(),
+                "abs_rel": {name: (band_sums[name] / np.maximum(band_counts, 1)).tolist() for name in band_sums},
+            }
+            print("  AbsRel by grid parallax " + " ".join(f"{lo:g}+" for lo in PARALLAX_BANDS), flush=True)
+            for name, values in row["by_parallax"]["abs_rel"].items():
+                print(f"  {name:10s}" + "".join(f"{v:8.3f}" for v in values), flush=True)
         results.append(row)
         print(_line(row), flush=True)
     return results
@@ -172,6 +216,8 @@ def parse_args(argv):
     )
     p.add_argument("--kitti", type=Path, default=None, help="KITTI raw root: real frames instead of synthetic")
     p.add_argument("--kitti-lines", type=Path, default=None, help="split lines (default ROOT/test_files.txt)")
+    p.add_argument("--by-parallax", action="store_true",
+                   help="also the AbsRel per band of true grid parallax (synthetic frames only)")
     p.add_argument("--out", type=Path, default=None, help="JSON path")
     return p.parse_args(argv)
 
@@ -193,6 +239,8 @@ def main(argv=None) -> dict:
         "grid": "input / 4, area average; intrinsics rescaled to the pooled pixel centres",
     }
     if args.kitti is not None:
+        if args.by_parallax:
+            raise SystemExit("--by-parallax: synthetic frames only (it needs dense true depth)")
         lines = args.kitti_lines or args.kitti / "test_files.txt"
         pairs = _kitti_pairs(args.kitti, lines, args.height, args.width)
         record.update(data={"kitti_root": str(args.kitti), "lines": str(lines), "height": args.height,
@@ -203,7 +251,7 @@ def main(argv=None) -> dict:
     else:
         record.update(spec={"height": spec.height, "width": spec.width, "speed_range": list(spec.speed_range)},
                       seeds=args.seeds, protocol=PROTOCOL)  # fmt: skip
-        record["results"] = probe(_frame_pairs(args.seeds, args.frames, spec), settings)
+        record["results"] = probe(_frame_pairs(args.seeds, args.frames, spec), settings, by_parallax=args.by_parallax)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(record, indent=1) + "\n")

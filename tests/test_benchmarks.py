@@ -10,6 +10,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -411,6 +412,24 @@ def test_oracle_cost_volume_ranks_the_bin_floor_above_matching(tmp_path: Path, c
         # Snapping the truth to the bins scores better than any arg-min (the probe can tell).
         assert row["bin_floor"]["abs_rel"] < min(row["sad"]["abs_rel"], row["ssim"]["abs_rel"])
     assert "bin_floor AbsRel" in capsys.readouterr().out
+
+
+def test_oracle_cost_volume_by_parallax_bands_add_up_to_the_mean(tmp_path: Path) -> None:
+    """``--by-parallax``: the bands' pixels are every evaluated pixel, and their pixel-weighted
+    AbsRel of the bin floor is the per-pixel mean over the frames (one frame: the image's mean)."""
+    argv = ["--seeds", "1000", "--frames", "1", "--height", "64", "--width", "192", "--bins", "16",
+            "--scales", "1", "--by-parallax"]  # fmt: skip
+    record = load_script("oracle_cost_volume").main(argv)
+    for row in record["results"]:
+        bands = row["by_parallax"]
+        assert bands["bands"][-1][1] is None and len(bands["pixels"]) == len(bands["bands"])
+        pixels = np.array(bands["pixels"])
+        assert pixels.sum() > 0 and (pixels > 0).sum() >= 2  # the frame spans several bands
+        for name in ("sad", "ssim", "bin_floor"):
+            weighted = float((np.array(bands["abs_rel"][name]) * pixels).sum() / pixels.sum())
+            assert weighted == pytest.approx(row[name]["abs_rel"], rel=1e-4), name
+    with pytest.raises(SystemExit, match="synthetic"):
+        load_script("oracle_cost_volume").main(["--kitti", str(tmp_path), "--by-parallax"])
 
 
 def test_count_ops_sees_one_custom_op_per_layer(tmp_path: Path, capsys) -> None:
