@@ -121,7 +121,7 @@ wait
 pack
 for v in $VARIANTS; do
   n=$(run_name "$v")
-  echo "== $n"; grep -v INFO "$R/${n}_eval.log" | head -12
+  echo "== $n"; grep -v INFO "$R/${n}_eval.log" | head -11
   grep -A10 "^raw depth" "$R/${n}_eval.log" | grep -E "^raw depth|^decoded_s0|^context|^teacher"
   grep -v INFO "$R/${n}_volume.log" | tail -7
   grep -v INFO "$R/${n}_geometry.log" | tail -2
