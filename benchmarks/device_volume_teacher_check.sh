@@ -38,6 +38,8 @@
 #             true motion the decoded depth beat the teacher below 1 grid px of parallax and lost above
 #             2 px (0.83-0.88 against 0.56-0.71 at >= 4 px), where even the RGB SSIM plane sweep with
 #             the true pose is twice as far off as elsewhere (oracle_by_parallax_seed1000_640x192_cpu.json)
+#   frozen_adaptive_noratio_hints_far4  frozen_adaptive_noratio_hints with loss.max_match_parallax=4: the
+#             cells whose teacher depth moves more than 4 grid px go to the teacher (ours, session 23)
 #   frozen_adaptive_noratio_hints_d15  frozen_adaptive_noratio_hints with model.initial_depth=15: the
 #             depth networks start at 15 m instead of 0.2 m (session 22's runs ended with median-scaling
 #             factors of 21-52, the near road next to the 0.1 m floor; true_pose_eval's depth_floor)
@@ -62,8 +64,8 @@ base() { echo "${1%@*}"; }  # the variant of NAME[@SEED]
 run_name() { case $1 in *@*) echo "${1%@*}_s${1#*@}" ;; *) echo "$1" ;; esac; }
 seed_option() { case $1 in *@*) echo "--set train.seed=${1#*@}" ;; esac; }
 for v in $VARIANTS; do
-  case $(base "$v") in paper|vt|vt_bins|vt_init|vt_init_bins|frozen|given|vt_given|am_off|noratio|vt_noratio|vt_noratio_hints|frozen_noratio|frozen_noratio_hints|frozen_adaptive_noratio|frozen_adaptive_noratio_hints|frozen_adaptive_noratio_hints_d15|frozen_adaptive_hints) ;;
-    *) echo "unknown variant $v (paper vt vt_bins vt_init vt_init_bins frozen given vt_given am_off noratio vt_noratio vt_noratio_hints frozen_noratio frozen_noratio_hints frozen_adaptive_noratio frozen_adaptive_noratio_hints frozen_adaptive_noratio_hints_d15 frozen_adaptive_hints, each [@SEED])"; exit 2 ;; esac
+  case $(base "$v") in paper|vt|vt_bins|vt_init|vt_init_bins|frozen|given|vt_given|am_off|noratio|vt_noratio|vt_noratio_hints|frozen_noratio|frozen_noratio_hints|frozen_adaptive_noratio|frozen_adaptive_noratio_hints|frozen_adaptive_noratio_hints_d15|frozen_adaptive_hints|frozen_adaptive_noratio_hints_far4) ;;
+    *) echo "unknown variant $v (paper vt vt_bins vt_init vt_init_bins frozen given vt_given am_off noratio vt_noratio vt_noratio_hints frozen_noratio frozen_noratio_hints frozen_adaptive_noratio frozen_adaptive_noratio_hints frozen_adaptive_noratio_hints_d15 frozen_adaptive_hints frozen_adaptive_noratio_hints_far4, each [@SEED])"; exit 2 ;; esac
   case $v in *@*) [[ ${v#*@} =~ ^[0-9]+$ ]] || { echo "variant $v: the seed after @ must be a number"; exit 2; } ;; esac
 done
 # The whole call must fit the device's 10 minutes per command: rendering, the pre-training (for the
@@ -104,6 +106,9 @@ for v in $VARIANTS; do
                                      --set model.adaptive_bins=true --set loss.use_teacher_mask=false --set loss.volume_hints=1 & ;;
     frozen_adaptive_hints) train "$n" "$MINUTES" "$@" --set train.matcher_init="$M" --set train.freeze_matcher=true \
                              --set model.adaptive_bins=true --set loss.use_teacher_mask=true --set loss.volume_hints=1 & ;;
+    frozen_adaptive_noratio_hints_far4) train "$n" "$MINUTES" "$@" --set train.matcher_init="$M" --set train.freeze_matcher=true \
+                                     --set model.adaptive_bins=true --set loss.use_teacher_mask=false --set loss.volume_hints=1 \
+                                     --set loss.max_match_parallax=4 & ;;
     frozen_adaptive_noratio_hints_d15) train "$n" "$MINUTES" "$@" --set train.matcher_init="$M" --set train.freeze_matcher=true \
                                      --set model.adaptive_bins=true --set loss.use_teacher_mask=false --set loss.volume_hints=1 \
                                      --set model.initial_depth=15 & ;;

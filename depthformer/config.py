@@ -161,6 +161,11 @@ class LossConfig:
     # times more or less project closer than this in the matching context are unreliable too:
     # the volume cannot resolve depth there (losses.teacher.unresolved_matching_mask).
     min_match_parallax: float = 0.0
+    # Grid pixels (ours; 0 = off, the paper): cells whose teacher depth moves more than this
+    # between the views are unreliable too (losses.teacher.large_parallax_mask): at 640x192 even
+    # an RGB SSIM plane sweep with the true pose is twice as far off at >= 4 grid px, and the
+    # decoded depth lost to its teacher there while beating it below 1 px (issue 7, session 23).
+    max_match_parallax: float = 0.0
     # Weight of depth hints from the matcher's detached D̂_C for the decoded depths (ours; 0 =
     # the paper): Watson et al. 2019's hint loss |ln D − ln D̂_C| where D̂_C warps with the lower
     # photometric error and the two project hint_min_shift image pixels apart or more

@@ -62,6 +62,7 @@ from depthformer.losses.supervised import log_depth_on_grid, volume_cross_entrop
 from depthformer.losses.teacher import (
     CONSISTENCY_MEANS,
     l1_to_teacher,
+    large_parallax_mask,
     unreliable_matching_mask,
     unresolved_matching_mask,
 )
@@ -106,6 +107,9 @@ class LossWeights:
             depth and ``teacher_ratio`` times more or less project closer than this in the
             matching context are unreliable too
             (:func:`~depthformer.losses.teacher.unresolved_matching_mask`).
+        max_match_parallax: grid pixels (ours; 0: off, the paper). Cells whose teacher depth
+            moves more than this between the views (the nearest surfaces, where matching is
+            least reliable) are unreliable too (:func:`~depthformer.losses.teacher.large_parallax_mask`).
         volume_hints: ``λ_hint`` of the depth hints from ``D̂_C`` (module docstring; 0: off,
             the paper).
         hint_min_shift: image pixels by which ``D̂_C`` and a decoded depth must project apart
@@ -127,6 +131,7 @@ class LossWeights:
     consistency_mean: str = "image"
     automask_multi: bool = True
     min_match_parallax: float = 0.0
+    max_match_parallax: float = 0.0
     volume_hints: float = 0.0
     hint_min_shift: float = 1.0
 
@@ -145,8 +150,11 @@ class LossWeights:
             raise ValueError(f"volume_teacher: expected a weight >= 0, got {self.volume_teacher}")
         if self.consistency_mean not in CONSISTENCY_MEANS:
             raise ValueError(f"consistency_mean: expected one of {CONSISTENCY_MEANS}, got {self.consistency_mean!r}")
-        if self.min_match_parallax < 0.0:
-            raise ValueError(f"min_match_parallax: expected grid pixels >= 0, got {self.min_match_parallax}")
+        if self.min_match_parallax < 0.0 or self.max_match_parallax < 0.0:
+            raise ValueError(
+                "min_match_parallax, max_match_parallax: expected grid pixels >= 0, got "
+                f"{self.min_match_parallax}, {self.max_match_parallax}"
+            )
         if self.teacher_ratio <= 1.0:
             raise ValueError(f"teacher_ratio: expected a factor > 1, got {self.teacher_ratio}")
 
@@ -334,16 +342,19 @@ def _matching_masks(
         matching_valid, batch.matching_augmented, ratio,
         tested=confident_low if weights.teacher_mask_confident_only else None,
     )
-    if weights.min_match_parallax > 0:
+    if weights.min_match_parallax > 0 or weights.max_match_parallax > 0:
         h, w = matching_valid.shape[-2:]
         H, W = batch.target_photo.shape[-2:]
         teacher_low = F.interpolate(output.teacher_depths[0].detach(), size=(h, w), mode="area")
         T_match = output.T_ctx_tgt[:, batch.context_index(output.matching_offset)]
-        unresolved = unresolved_matching_mask(
-            teacher_low, scale_intrinsics(batch.K, w / W, h / H), T_match, weights.teacher_ratio,
-            weights.min_match_parallax,
-        )
-        unreliable = unreliable | (F.interpolate(unresolved.float(), size=size, mode="nearest") > 0.5)
+        K_low = scale_intrinsics(batch.K, w / W, h / H)
+        cells = torch.zeros_like(matching_valid)
+        if weights.min_match_parallax > 0:
+            cells |= unresolved_matching_mask(teacher_low, K_low, T_match, weights.teacher_ratio,
+                                              weights.min_match_parallax)  # fmt: skip
+        if weights.max_match_parallax > 0:
+            cells |= large_parallax_mask(teacher_low, K_low, T_match, weights.max_match_parallax)
+        unreliable = unreliable | (F.interpolate(cells.float(), size=size, mode="nearest") > 0.5)
     augmented = batch.matching_augmented.to(matching_valid.device)[:, None, None, None]
     matchable_low = matching_valid & ~augmented
     matchable = F.interpolate(matchable_low.float(), size=size, mode="nearest") > 0.5

@@ -113,6 +113,42 @@ def unresolved_matching_mask(
     return in_front & ((uv_near - uv_far).norm(dim=1, keepdim=True) < min_parallax)
 
 
+def large_parallax_mask(
+    teacher_depth: torch.Tensor, K: torch.Tensor, T_ctx_tgt: torch.Tensor, max_parallax: float
+) -> torch.Tensor:
+    """Cells whose teacher depth moves more than ``max_parallax`` grid pixels between the views (ours).
+
+    The parallax of a cell is the distance between where its point at the teacher's depth and
+    a point at infinite depth on the same ray land in the matching context: the depth-dependent
+    part of its motion. Where it is large (the nearest surfaces), matching itself is least
+    reliable: at 640×192 even an SSIM plane sweep of the RGB with the true pose is twice as far
+    off at ≥ 4 grid pixels as below (``benchmarks/results/oracle_by_parallax_seed1000_640x192_cpu.json``),
+    and the decoded depth lost to its teacher there while beating it below 1 pixel (issue 7).
+
+    Args:
+        teacher_depth: (B, 1, h, w) detached teacher z-depth in metres at the matching grid.
+        K: (B, 3, 3) intrinsics of that grid, in its pixels.
+        T_ctx_tgt: (B, 4, 4) target → matching-context transform (detached).
+        max_parallax: grid pixels (> 0).
+
+    Returns:
+        (B, 1, h, w) bool, True where the point is in front of the context camera and its
+        parallax exceeds ``max_parallax``; a point behind the camera is left to the validity masks.
+    """
+    if teacher_depth.dim() != 4 or teacher_depth.shape[1] != 1:
+        raise ValueError(f"teacher_depth: expected shape (B, 1, h, w), got {tuple(teacher_depth.shape)}")
+    if max_parallax <= 0.0:
+        raise ValueError(f"max_parallax: expected grid pixels > 0, got {max_parallax}")
+    depth = teacher_depth.detach()
+    T = T_ctx_tgt.detach()
+    turn = T.clone()
+    turn[:, :3, 3] = 0.0  # without the translation the projection is that of the point at infinity
+    uv, z = reproject(depth, K, T)
+    uv_far, z_far = reproject(depth, K, turn)
+    in_front = (z > MIN_PROJECTED_DEPTH) & (z_far > MIN_PROJECTED_DEPTH)
+    return in_front & ((uv - uv_far).norm(dim=1, keepdim=True) > max_parallax)
+
+
 def l1_to_teacher(
     depth: torch.Tensor, teacher_depth: torch.Tensor, mask: torch.Tensor, mean_over: str = "image"
 ) -> torch.Tensor:

@@ -65,7 +65,8 @@ def loss_weights(cfg: Config) -> LossWeights:
         confidence_threshold=cfg.model.confidence_threshold, use_teacher_mask=c.use_teacher_mask,
         teacher_mask_confident_only=c.teacher_mask_confident_only, photometric_resolution=c.photometric_resolution,
         volume_teacher=c.volume_teacher, consistency_mean=c.consistency_mean, automask_multi=c.automask_multi,
-        min_match_parallax=c.min_match_parallax, volume_hints=c.volume_hints, hint_min_shift=c.hint_min_shift,
+        min_match_parallax=c.min_match_parallax, max_match_parallax=c.max_match_parallax,
+        volume_hints=c.volume_hints, hint_min_shift=c.hint_min_shift,
     )
 
 

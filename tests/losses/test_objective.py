@@ -188,6 +188,17 @@ def test_min_match_parallax_adds_the_unresolved_cells_to_the_unreliable_ones(bat
         LossWeights(min_match_parallax=-1.0)
 
 
+def test_max_match_parallax_adds_the_large_parallax_cells_to_the_unreliable_ones(batch: FrameBatch) -> None:
+    output = _output(batch)
+    default = compute_objective(output, batch)
+    nothing = compute_objective(output, batch, LossWeights(max_match_parallax=1e9))
+    assert nothing.unreliable_fraction == pytest.approx(default.unreliable_fraction.item())
+    everything = compute_objective(output, batch, LossWeights(max_match_parallax=1e-9))
+    assert everything.unreliable_fraction > default.unreliable_fraction
+    with pytest.raises(ValueError, match="max_match_parallax"):
+        LossWeights(max_match_parallax=-1.0)
+
+
 def test_consistency_mean_scales_the_teacher_term_by_the_unreliable_fraction(batch: FrameBatch) -> None:
     output = _output(batch)
     image = compute_objective(output, batch, generator=torch.Generator().manual_seed(3))  # the default: ManyDepth's

@@ -269,6 +269,6 @@ def test_every_loss_option_reaches_the_objective_weights() -> None:
     numbers["ssim_alpha"] = "0.5"
     cfg = load_config(None, [f"loss.{k}={v}" for k, v in {**overrides, **numbers}.items()])
     weights, default = loss_weights(cfg), LossWeights()
-    assert {"volume_hints", "hint_min_shift", "min_match_parallax"} <= shared
+    assert {"volume_hints", "hint_min_shift", "min_match_parallax", "max_match_parallax"} <= shared
     for name in sorted(shared):
         assert getattr(weights, name) != getattr(default, name), name
