@@ -101,16 +101,27 @@ def unresolved_matching_mask(
         project closer than ``min_parallax``. A point behind the camera counts as resolved:
         its candidates are invalid, which the validity masks handle.
     """
-    if teacher_depth.dim() != 4 or teacher_depth.shape[1] != 1:
-        raise ValueError(f"teacher_depth: expected shape (B, 1, h, w), got {tuple(teacher_depth.shape)}")
+    _check_grid_depth(teacher_depth)
     if ratio <= 1.0:
         raise ValueError(f"ratio: expected a factor > 1, got {ratio}")
-    depth = teacher_depth.detach()
-    T = T_ctx_tgt.detach()
-    uv_near, z_near = reproject(depth / ratio, K, T)
-    uv_far, z_far = reproject(depth * ratio, K, T)
-    in_front = (z_near > MIN_PROJECTED_DEPTH) & (z_far > MIN_PROJECTED_DEPTH)
-    return in_front & ((uv_near - uv_far).norm(dim=1, keepdim=True) < min_parallax)
+    depth, T = teacher_depth.detach(), T_ctx_tgt.detach()
+    in_front, gap = _projection_gap(reproject(depth / ratio, K, T), reproject(depth * ratio, K, T))
+    return in_front & (gap < min_parallax)
+
+
+def _check_grid_depth(teacher_depth: torch.Tensor) -> None:
+    if teacher_depth.dim() != 4 or teacher_depth.shape[1] != 1:
+        raise ValueError(f"teacher_depth: expected shape (B, 1, h, w), got {tuple(teacher_depth.shape)}")
+
+
+def _projection_gap(
+    a: tuple[torch.Tensor, torch.Tensor], b: tuple[torch.Tensor, torch.Tensor]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two :func:`reproject` results ``(uv, z)``: (B, 1, h, w) bool, both in front of the
+    context camera, and (B, 1, h, w) the distance between their projections in pixels."""
+    (uv_a, z_a), (uv_b, z_b) = a, b
+    in_front = (z_a > MIN_PROJECTED_DEPTH) & (z_b > MIN_PROJECTED_DEPTH)
+    return in_front, (uv_a - uv_b).norm(dim=1, keepdim=True)
 
 
 def large_parallax_mask(
@@ -135,18 +146,14 @@ def large_parallax_mask(
         (B, 1, h, w) bool, True where the point is in front of the context camera and its
         parallax exceeds ``max_parallax``; a point behind the camera is left to the validity masks.
     """
-    if teacher_depth.dim() != 4 or teacher_depth.shape[1] != 1:
-        raise ValueError(f"teacher_depth: expected shape (B, 1, h, w), got {tuple(teacher_depth.shape)}")
+    _check_grid_depth(teacher_depth)
     if max_parallax <= 0.0:
         raise ValueError(f"max_parallax: expected grid pixels > 0, got {max_parallax}")
-    depth = teacher_depth.detach()
-    T = T_ctx_tgt.detach()
+    depth, T = teacher_depth.detach(), T_ctx_tgt.detach()
     turn = T.clone()
     turn[:, :3, 3] = 0.0  # without the translation the projection is that of the point at infinity
-    uv, z = reproject(depth, K, T)
-    uv_far, z_far = reproject(depth, K, turn)
-    in_front = (z > MIN_PROJECTED_DEPTH) & (z_far > MIN_PROJECTED_DEPTH)
-    return in_front & ((uv - uv_far).norm(dim=1, keepdim=True) > max_parallax)
+    in_front, gap = _projection_gap(reproject(depth, K, T), reproject(depth, K, turn))
+    return in_front & (gap > max_parallax)
 
 
 def l1_to_teacher(
