@@ -57,6 +57,12 @@
 set -u
 MINUTES=${MINUTES:-6}; PRE_MINUTES=${PRE_MINUTES:-3}; VARIANTS=${VARIANTS:-paper vt}
 EVAL_SEEDS=${EVAL_SEEDS:-[1000]}; WORKERS=${WORKERS:-3}
+# PROBES: which evaluations run on each checkpoint (session 24: the volume probe took 170 s of a
+# 10-minute call with nine evaluations side by side; PROBES="evaluate geometry" leaves it out)
+PROBES=${PROBES:-evaluate probe geometry}
+for p in $PROBES; do
+  case $p in evaluate|probe|geometry) ;; *) echo "unknown probe $p (evaluate probe geometry)"; exit 2 ;; esac
+done
 # MATCHER_JITTER_DEG: the pre-trained matcher's true rotation turned by N(0, σ) degrees
 # (train.matcher_rotation_jitter_deg; session 22: the pose network's rotation error costs most)
 MATCHER_JITTER_DEG=${MATCHER_JITTER_DEG:-0}
@@ -120,14 +126,17 @@ for v in $VARIANTS; do
 done
 wait
 for v in $VARIANTS; do  # the three probes of a run side by side (session 22: 110 s one after the other)
-  evaluate "$(run_name "$v")" & probe "$(run_name "$v")" & geometry "$(run_name "$v")" &
+  for p in $PROBES; do "$p" "$(run_name "$v")" & done
 done
 wait
 pack
 for v in $VARIANTS; do
   n=$(run_name "$v")
-  echo "== $n"; grep -v INFO "$R/${n}_eval.log" | head -11
-  grep -A10 "^raw depth" "$R/${n}_eval.log" | grep -E "^raw depth|^decoded_s0|^context|^teacher"
-  grep -v INFO "$R/${n}_volume.log" | tail -7
-  grep -v INFO "$R/${n}_geometry.log" | tail -2
+  echo "== $n"
+  if [ -f "$R/${n}_eval.log" ]; then
+    grep -v INFO "$R/${n}_eval.log" | head -11
+    grep -A10 "^raw depth" "$R/${n}_eval.log" | grep -E "^raw depth|^decoded_s0|^context|^teacher"
+  fi
+  [ -f "$R/${n}_volume.log" ] && grep -v INFO "$R/${n}_volume.log" | tail -7
+  [ -f "$R/${n}_geometry.log" ] && grep -v INFO "$R/${n}_geometry.log" | tail -2
 done
