@@ -1160,3 +1160,34 @@ def test_train_step_sensitivity_runs_exact_and_perturbed(tmp_path: Path) -> None
 
     assert attention.epipolar_cross_attention_reference.__name__ == "epipolar_cross_attention_reference"  # restored
     assert json.loads(out.read_text())["eps"] == 1e-2
+
+
+def test_summarise_true_pose_counts_wins_level_runs_and_losses(tmp_path: Path, capsys) -> None:
+    script = load_script("summarise_true_pose")
+
+    def record(decoded: float, teacher: float) -> dict:
+        outputs = ("decoded_s0", "teacher", "high_response", "context", "sad_argmin", "ssim_argmin")
+        own = {o: {"abs_rel": 1.0, "a1": 0.5} for o in outputs}
+        own["decoded_s0"], own["teacher"] = {"abs_rel": decoded, "a1": 0.6}, {"abs_rel": teacher, "a1": 0.5}
+        bands = {"bands": [[0.0, 4.0], [4.0, None]], "pixels": [3, 1],
+                 "abs_rel": {"decoded_s0": [0.1, decoded], "teacher": [0.2, teacher]}}
+        return {"benchmark": "true_pose_eval", "step": 10, "frames": 2, "own_pose": own,
+                "true_pose": {"decoded_s0": {"abs_rel": 0.25}}, "true_pose_by_parallax": bands}
+
+    paths = []
+    for name, (decoded, teacher) in {"win": (0.3, 0.4), "level": (0.399, 0.4), "loss": (0.5, 0.4)}.items():
+        paths.append(tmp_path / f"{name}_s0_true_pose.json")
+        paths[-1].write_text(json.dumps(record(decoded, teacher)))
+    summary = script.main([*map(str, paths), "--out", str(tmp_path / "s.json")])
+    total = summary["overall"]
+    assert (total["beat_teacher"], total["level_with_teacher"], total["behind_teacher"]) == (1, 1, 1)
+    assert [r["name"] for r in summary["rows"]] == ["win_s0", "level_s0", "loss_s0"]
+    assert summary["rows"][0]["gain"] == pytest.approx(-0.25)
+    assert summary["rows"][0]["largest_band"]["pixel_share"] == pytest.approx(0.25)
+    assert json.loads((tmp_path / "s.json").read_text())["overall"] == total
+    out = capsys.readouterr().out
+    assert "| win_s0 | 10 | 0.300 / 0.600 | 0.400 / 0.500 | -25 % |" in out and "≥ 4 grid px" in out
+    wrong = tmp_path / "other.json"
+    wrong.write_text(json.dumps({"benchmark": "synthetic_depth"}))
+    with pytest.raises(SystemExit):
+        script.main([str(wrong)])
