@@ -60,6 +60,10 @@ EVAL_SEEDS=${EVAL_SEEDS:-[1000]}; WORKERS=${WORKERS:-3}
 # PROBES: which evaluations run on each checkpoint (session 24: the volume probe took 170 s of a
 # 10-minute call with nine evaluations side by side; PROBES="evaluate geometry" leaves it out)
 PROBES=${PROBES:-evaluate probe geometry}
+# STEPS: a budget in steps for the runs after the matcher (train.max_steps); MINUTES stays the cap
+# (session 24's runs had MINUTES alone: 915-998 steps in 4.5-5 minutes, two or three side by side)
+STEPS=${STEPS:-}
+[[ -z $STEPS || $STEPS =~ ^[0-9]+$ ]] || { echo "STEPS=$STEPS: a number of steps"; exit 2; }
 for p in $PROBES; do
   case $p in evaluate|probe|geometry) ;; *) echo "unknown probe $p (evaluate probe geometry)"; exit 2 ;; esac
 done
@@ -78,7 +82,7 @@ done
 # frozen and vt_init variants), the runs side by side, then ~1-2 minutes of evaluations. Session 21's
 # PRE_MINUTES=2 MINUTES=6 did not, and was cut off before its evaluations.
 case " $VARIANTS " in *" vt_init"*|*" frozen"*) pre=$PRE_MINUTES ;; *) pre=0 ;; esac
-echo "plan: ${pre} + ${MINUTES} minutes of training, then the evaluations (the call's limit is 10 minutes)"
+echo "plan: ${pre} + ${MINUTES} minutes${STEPS:+ (or $STEPS steps)} of training, then the evaluations (the call's limit is 10 minutes)"
 # shellcheck source=benchmarks/device_synthetic_runs.sh
 source benchmarks/device_synthetic_runs.sh
 prepare
@@ -89,8 +93,8 @@ esac
 M="$RUNS/matcher/checkpoints/last.pt"
 for v in $VARIANTS; do
   n=$(run_name "$v")
-  # shellcheck disable=SC2046  # seed_option is empty or one "--set key=value" pair, split on purpose
-  set -- $(seed_option "$v")
+  # shellcheck disable=SC2046,SC2086  # empty or "--set key=value" pairs, split on purpose
+  set -- $(seed_option "$v") ${STEPS:+--set train.max_steps=$STEPS}
   case $(base "$v") in
     paper) train "$n" "$MINUTES" "$@" & ;;
     vt) train "$n" "$MINUTES" "$@" --set loss.volume_teacher=1 & ;;

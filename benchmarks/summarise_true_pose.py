@@ -1,12 +1,13 @@
 """One markdown table (and a JSON summary) of ``true_pose_eval.py`` records: multi-frame against single-frame.
 
 One row per record (a run's last checkpoint evaluated on the same test frames): the steps it
-trained, the decoded depth's and its own teacher's AbsRel / δ<1.25 with the pose network's own
-motion, the decoded depth's relative gain over the teacher (negative: multi-frame is better),
-the decoded depth with the true motion, the cost-volume outputs (``D̂_H``, ``D̂_C``, SAD and SSIM
-arg-min, own motion) and, where the record has ``--by-parallax`` bands, decoded and teacher on
-the largest band of true grid parallax. Below the table: the mean gain and how many runs beat
-their teacher, are level with it (within ``LEVEL``, 1 % of its AbsRel) or trail it.
+trained; the decoded depth's and its own teacher's AbsRel / δ<1.25 with the pose network's own
+motion; the decoded depth's relative gain over the teacher (negative: multi-frame is better); the
+decoded depth with the true motion; the paper's other Table 2 outputs (the decoded depth at 1/2,
+1/4 and 1/8 resolution, ``D̂_H``, ``D̂_C``, SAD and SSIM arg-min; AbsRel, own motion); and, where
+the record has ``--by-parallax`` bands, decoded and teacher on the largest band of true grid
+parallax. Below the table: the mean gain, and how many runs beat their teacher, are level with
+it (within ``LEVEL``, 1 % of its AbsRel) or trail it.
 
     python benchmarks/summarise_true_pose.py RECORD.json [RECORD2.json ...] [--names a b ...]
         [--markdown FILE] [--out SUMMARY.json]
@@ -21,9 +22,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-VOLUME_OUTPUTS = ("high_response", "context", "sad_argmin", "ssim_argmin")
+# the paper's Table 2 rows besides the full-resolution decoded depth and the teacher
+OTHER_OUTPUTS = ("decoded_s1", "decoded_s2", "decoded_s3",
+                 "high_response", "context", "sad_argmin", "ssim_argmin")  # fmt: skip
 LEVEL = 0.01  # a decoded AbsRel within 1 % of the teacher's is level with it
-VOLUME_LABELS = {"high_response": "D̂_H", "context": "D̂_C", "sad_argmin": "SAD", "ssim_argmin": "SSIM"}
+OTHER_LABELS = {"decoded_s1": "decoded 1/2", "decoded_s2": "decoded 1/4", "decoded_s3": "decoded 1/8",
+                "high_response": "D̂_H", "context": "D̂_C", "sad_argmin": "SAD", "ssim_argmin": "SSIM"}
 
 
 def run_name(path: Path) -> str:
@@ -32,7 +36,7 @@ def run_name(path: Path) -> str:
 
 
 def summarise(record: dict[str, Any], name: str) -> dict[str, Any]:
-    """One run's row: own-motion decoded and teacher, the relative gain, true motion, volume outputs.
+    """One run's row: own-motion decoded and teacher, the relative gain, true motion, the other outputs.
 
     Raises:
         ValueError: ``record`` is not a ``true_pose_eval`` record.
@@ -46,7 +50,7 @@ def summarise(record: dict[str, Any], name: str) -> dict[str, Any]:
            "teacher": {"abs_rel": teacher["abs_rel"], "a1": teacher["a1"]},
            "gain": decoded["abs_rel"] / teacher["abs_rel"] - 1.0,
            "decoded_true_pose": true["decoded_s0"]["abs_rel"],
-           "volume": {o: own[o]["abs_rel"] for o in VOLUME_OUTPUTS if o in own}}
+           "outputs": {o: own[o]["abs_rel"] for o in OTHER_OUTPUTS if o in own}}
     bands = record.get("true_pose_by_parallax")
     if bands is not None:
         lo, hi = bands["bands"][-1]
@@ -73,16 +77,16 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     band = next((r["largest_band"] for r in rows if "largest_band" in r), None)
     header = ["run", "steps", "decoded AbsRel / δ<1.25", "teacher", "decoded vs teacher",
               "decoded, true motion"]
-    header += [VOLUME_LABELS[o] for o in VOLUME_OUTPUTS]
+    header += [OTHER_LABELS[o] for o in OTHER_OUTPUTS]
     if band is not None:
         lo, hi = band["band_px"]
         header.append(f"{f'{lo:g}-{hi:g}' if hi else f'≥ {lo:g}'} grid px, true motion: decoded / teacher")
     lines = ["| " + " | ".join(header) + " |", "| " + " | ".join(["---"] * len(header)) + " |"]
     for r in rows:
         cells = [r["name"], str(r["step"]), f"{r['decoded']['abs_rel']:.3f} / {r['decoded']['a1']:.3f}",
-                 f"{r['teacher']['abs_rel']:.3f} / {r['teacher']['a1']:.3f}", f"{100 * r['gain']:+.0f} %",
+                 f"{r['teacher']['abs_rel']:.3f} / {r['teacher']['a1']:.3f}", f"{100 * r['gain']:+.1f} %",
                  f"{r['decoded_true_pose']:.3f}"]
-        cells += [f"{r['volume'][o]:.3f}" if o in r["volume"] else "–" for o in VOLUME_OUTPUTS]
+        cells += [f"{r['outputs'][o]:.3f}" if o in r["outputs"] else "–" for o in OTHER_OUTPUTS]
         if band is not None:
             b = r.get("largest_band")
             cells.append(f"{b['decoded']:.3f} / {b['teacher']:.3f}" if b else "–")

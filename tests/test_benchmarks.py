@@ -1186,7 +1186,7 @@ def test_summarise_true_pose_counts_wins_level_runs_and_losses(tmp_path: Path, c
     assert summary["rows"][0]["largest_band"]["pixel_share"] == pytest.approx(0.25)
     assert json.loads((tmp_path / "s.json").read_text())["overall"] == total
     out = capsys.readouterr().out
-    assert "| win_s0 | 10 | 0.300 / 0.600 | 0.400 / 0.500 | -25 % |" in out and "≥ 4 grid px" in out
+    assert "| win_s0 | 10 | 0.300 / 0.600 | 0.400 / 0.500 | -25.0 % |" in out and "≥ 4 grid px" in out
     wrong = tmp_path / "other.json"
     wrong.write_text(json.dumps({"benchmark": "synthetic_depth"}))
     with pytest.raises(SystemExit):
