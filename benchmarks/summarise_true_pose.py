@@ -61,15 +61,17 @@ def summarise(record: dict[str, Any], name: str) -> dict[str, Any]:
 
 
 def overall(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """The mean relative gain, the mean AbsRels, and how many decoded depths beat, are level with or
-    trail their teacher."""
+    """The mean of the runs' relative gains, the mean AbsRels and their relative gain, and how many
+    decoded depths beat, are level with or trail their teacher."""
     n = len(rows)
+    decoded = sum(r["decoded"]["abs_rel"] for r in rows) / n
+    teacher = sum(r["teacher"]["abs_rel"] for r in rows) / n
     return {"runs": n, "level": LEVEL, "beat_teacher": sum(r["gain"] < -LEVEL for r in rows),
             "level_with_teacher": sum(abs(r["gain"]) <= LEVEL for r in rows),
             "behind_teacher": sum(r["gain"] > LEVEL for r in rows),
             "mean_gain": sum(r["gain"] for r in rows) / n,
-            "mean_decoded_abs_rel": sum(r["decoded"]["abs_rel"] for r in rows) / n,
-            "mean_teacher_abs_rel": sum(r["teacher"]["abs_rel"] for r in rows) / n}
+            "mean_decoded_abs_rel": decoded, "mean_teacher_abs_rel": teacher,
+            "gain_of_means": decoded / teacher - 1}
 
 
 def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
@@ -97,8 +99,9 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     counts = (f"beats its own teacher in {total['beat_teacher']}, is {level} in "
               f"{total['level_with_teacher']} and trails it in {total['behind_teacher']}")
     lines.append(f"- of {total['runs']} runs the decoded depth {counts}; mean AbsRel "
-                 f"{total['mean_decoded_abs_rel']:.3f} against {total['mean_teacher_abs_rel']:.3f}, "
-                 f"mean relative gain {100 * total['mean_gain']:+.1f} %")
+                 f"{total['mean_decoded_abs_rel']:.3f} against {total['mean_teacher_abs_rel']:.3f} "
+                 f"({100 * total['gain_of_means']:+.1f} %), mean of the runs' relative gains "
+                 f"{100 * total['mean_gain']:+.1f} %")
     return "\n".join(lines) + "\n"
 
 

@@ -1183,6 +1183,7 @@ def test_summarise_true_pose_counts_wins_level_runs_and_losses(tmp_path: Path, c
     assert (total["beat_teacher"], total["level_with_teacher"], total["behind_teacher"]) == (1, 1, 1)
     assert [r["name"] for r in summary["rows"]] == ["win_s0", "level_s0", "loss_s0"]
     assert summary["rows"][0]["gain"] == pytest.approx(-0.25)
+    assert total["gain_of_means"] == pytest.approx(1.199 / 1.2 - 1)
     assert summary["rows"][0]["largest_band"]["pixel_share"] == pytest.approx(0.25)
     assert json.loads((tmp_path / "s.json").read_text())["overall"] == total
     out = capsys.readouterr().out
