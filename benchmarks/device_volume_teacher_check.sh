@@ -46,7 +46,9 @@
 #   (The given-pose runs of given_pose_*_640x192_h200.json ran without model.initial_depth, so
 #   their depth networks probably started and stayed near 0.2 m: on the CPU that left them at
 #   1/100 of the truth, given_pose_fast_tiny_cpu.json. Add EXTRA="--set model.initial_depth=15".)
-# Results: $OUT/json.tgz (records, metrics, logs) and a short table per run on stdout.
+# Results: $OUT/json.tgz (records, metrics, logs, and summary.{md,json}: the runs' decoded depth
+# against their teachers, benchmarks/summarise_true_pose.py), a short table per run and the summary
+# table on stdout.
 #
 #   SHA=$(git rev-parse --short HEAD) MINUTES=6 VARIANTS="paper vt" bash benchmarks/device_volume_teacher_check.sh
 # MATCHER_JITTER_DEG=0.3 pre-trains the matcher with its rotation jittered (for the frozen and
@@ -133,6 +135,10 @@ for v in $VARIANTS; do  # the three probes of a run side by side (session 22: 11
   for p in $PROBES; do "$p" "$(run_name "$v")" & done
 done
 wait
+records=()  # this call's runs side by side: decoded against teacher (summarise_true_pose.py)
+for v in $VARIANTS; do [ -f "$R/$(run_name "$v")_true_pose.json" ] && records+=("$R/$(run_name "$v")_true_pose.json"); done
+[ ${#records[@]} -gt 0 ] && python benchmarks/summarise_true_pose.py "${records[@]}" --markdown "$R/summary.md" \
+  --out "$R/summary.json" > /dev/null
 pack
 for v in $VARIANTS; do
   n=$(run_name "$v")
@@ -144,3 +150,4 @@ for v in $VARIANTS; do
   [ -f "$R/${n}_volume.log" ] && grep -v INFO "$R/${n}_volume.log" | tail -7
   [ -f "$R/${n}_geometry.log" ] && grep -v INFO "$R/${n}_geometry.log" | tail -2
 done
+[ -f "$R/summary.md" ] && cat "$R/summary.md"  # last: the call fails when no run was evaluated
