@@ -33,10 +33,16 @@ START_S=$SECONDS
 # and of a log that large its last 2000 lines travel as NAME.log.tail.
 pack() {
   local tmp="$OUT/.json.tgz.$BASHPID" list="/tmp/pack_list.$BASHPID"
-  local big; while IFS= read -r big; do tail -n 2000 "$big" > "$big.tail"; done < <(find "$R" -name '*.log' -size +2M)
-  (cd "$R" && find . -type f -size -2M > "$list" && find . -type f -size +2M -printf "left out of json.tgz: %p (%s bytes)\n" >&2)
+  # find counts -size in bytes here: "-size -2M" rounds up to whole MiB and would drop the files of
+  # 1-2 MiB silently (the depth panels of kitti_mini.py, 1.4 MB each)
+  local max=2097152 big
+  while IFS= read -r big; do tail -n 2000 "$big" > "$big.tail"; done < <(find "$R" -name '*.log' -size +$((max - 1))c)
+  (cd "$R" && find . -type f -size -${max}c > "$list" \
+     && find . -type f -size +$((max - 1))c -printf "left out of json.tgz: %p (%s bytes)\n" >&2)
   tar czf "$tmp" -C "$R" -T "$list" 2>/dev/null; rm -f "$list"  # tar exits 1 when a log grows meanwhile
   mv -f "$tmp" "$OUT/json.tgz"
+  local size; size=$(stat -c %s "$OUT/json.tgz")
+  [ "$size" -le 16777216 ] || echo "json.tgz is $size bytes, over the 16 MiB the device returns: it will not come back" >&2
 }
 done_step() { echo "[$((SECONDS - START_S)) s] $*"; pack; }
 prepare() {
