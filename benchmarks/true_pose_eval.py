@@ -45,6 +45,7 @@ from probe_common import add_probe_arguments, probe_inputs
 from depthformer.evaluation.evaluate import evaluate_model, predict_all_outputs
 from depthformer.evaluation.metrics import evaluation_mask
 from depthformer.geometry.camera import resize_intrinsics
+from depthformer.geometry.projection import infinity_parallax
 from depthformer.geometry.transforms import euler_to_matrix
 from depthformer.losses.supervised import STILL_TRANSLATION, still_camera
 from depthformer.viz.files import write_json
@@ -130,15 +131,9 @@ def grid_parallax(depth: torch.Tensor, K: torch.Tensor, T_ctx_tgt: torch.Tensor)
         (H, W) distance between the pixel's projection into the context with its depth and with
         infinite depth, divided by :data:`GRID`; inf where the point falls behind the context camera.
     """
-    H, W = depth.shape
-    v, u = torch.meshgrid(torch.arange(H, dtype=K.dtype), torch.arange(W, dtype=K.dtype), indexing="ij")
-    rays = torch.linalg.inv(K) @ torch.stack([u, v, torch.ones_like(u)]).reshape(3, -1)  # (3, HW)
-    R, t = T_ctx_tgt[:3, :3], T_ctx_tgt[:3, 3:]
-    near = K @ (R @ (rays * depth.reshape(1, -1).to(K.dtype)) + t)
-    far = K @ (R @ rays)
-    moved = (near[:2] / near[2:]) - (far[:2] / far[2:])
-    parallax = moved.norm(dim=0) / GRID
-    return torch.where(near[2] > 0, parallax, torch.full_like(parallax, float("inf"))).reshape(H, W)
+    in_front, parallax = infinity_parallax(depth[None, None].to(K.dtype), K[None], T_ctx_tgt[None])
+    parallax = parallax[0, 0] / GRID
+    return torch.where(in_front[0, 0], parallax, torch.full_like(parallax, float("inf")))
 
 
 @torch.no_grad()

@@ -110,6 +110,32 @@ def reproject(depth: torch.Tensor, K: torch.Tensor, T_ctx_tgt: torch.Tensor) -> 
     return project(transform_points(T_ctx_tgt, backproject(depth, K)), K)
 
 
+def infinity_parallax(
+    depth: torch.Tensor, K: torch.Tensor, T_ctx_tgt: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The depth-dependent part of every target pixel's motion into a context view.
+
+    The distance between where the pixel lands at its depth and where the point at infinite
+    depth on its ray lands (the same motion without its translation): how far along the
+    epipolar line depth moves it, what a plane sweep can resolve. A pure rotation gives 0.
+
+    Args:
+        depth: (B, 1, H, W) target z-depth in metres.
+        K: (B, 3, 3) intrinsics in pixels at H×W, shared by both views.
+        T_ctx_tgt: (B, 4, 4) target camera frame → context camera frame.
+
+    Returns:
+        in_front: (B, 1, H, W) bool, the point at its depth lands in front of the context camera
+            (``z > MIN_PROJECTED_DEPTH``); elsewhere the parallax means nothing.
+        parallax: (B, 1, H, W) that distance in pixels of K.
+    """
+    turn = T_ctx_tgt.clone()
+    turn[..., :3, 3] = 0.0
+    uv, z = reproject(depth, K, T_ctx_tgt)
+    uv_infinity, _ = reproject(depth, K, turn)
+    return z > MIN_PROJECTED_DEPTH, (uv - uv_infinity).norm(dim=1, keepdim=True)
+
+
 def in_view_mask(uv: torch.Tensor, z: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Validity of projections: ``0 ≤ u ≤ W − 1``, ``0 ≤ v ≤ H − 1`` and ``z > MIN_PROJECTED_DEPTH``.
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from depthformer.geometry.projection import MIN_PROJECTED_DEPTH, reproject
+from depthformer.geometry.projection import MIN_PROJECTED_DEPTH, infinity_parallax, reproject
 from depthformer.losses.photometric import masked_mean, upsample_depth
 
 # How the L1-to-teacher term is averaged (l1_to_teacher).
@@ -105,23 +105,15 @@ def unresolved_matching_mask(
     if ratio <= 1.0:
         raise ValueError(f"ratio: expected a factor > 1, got {ratio}")
     depth, T = teacher_depth.detach(), T_ctx_tgt.detach()
-    in_front, gap = _projection_gap(reproject(depth / ratio, K, T), reproject(depth * ratio, K, T))
-    return in_front & (gap < min_parallax)
+    uv_near, z_near = reproject(depth / ratio, K, T)
+    uv_far, z_far = reproject(depth * ratio, K, T)
+    in_front = (z_near > MIN_PROJECTED_DEPTH) & (z_far > MIN_PROJECTED_DEPTH)
+    return in_front & ((uv_near - uv_far).norm(dim=1, keepdim=True) < min_parallax)
 
 
 def _check_grid_depth(teacher_depth: torch.Tensor) -> None:
     if teacher_depth.dim() != 4 or teacher_depth.shape[1] != 1:
         raise ValueError(f"teacher_depth: expected shape (B, 1, h, w), got {tuple(teacher_depth.shape)}")
-
-
-def _projection_gap(
-    a: tuple[torch.Tensor, torch.Tensor], b: tuple[torch.Tensor, torch.Tensor]
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Two :func:`reproject` results ``(uv, z)``: (B, 1, h, w) bool, both in front of the
-    context camera, and (B, 1, h, w) the distance between their projections in pixels."""
-    (uv_a, z_a), (uv_b, z_b) = a, b
-    in_front = (z_a > MIN_PROJECTED_DEPTH) & (z_b > MIN_PROJECTED_DEPTH)
-    return in_front, (uv_a - uv_b).norm(dim=1, keepdim=True)
 
 
 def large_parallax_mask(
@@ -149,11 +141,8 @@ def large_parallax_mask(
     _check_grid_depth(teacher_depth)
     if max_parallax <= 0.0:
         raise ValueError(f"max_parallax: expected grid pixels > 0, got {max_parallax}")
-    depth, T = teacher_depth.detach(), T_ctx_tgt.detach()
-    turn = T.clone()
-    turn[:, :3, 3] = 0.0  # without the translation the projection is that of the point at infinity
-    in_front, gap = _projection_gap(reproject(depth, K, T), reproject(depth, K, turn))
-    return in_front & (gap > max_parallax)
+    in_front, parallax = infinity_parallax(teacher_depth.detach(), K, T_ctx_tgt.detach())
+    return in_front & (parallax > max_parallax)
 
 
 def l1_to_teacher(

@@ -16,6 +16,7 @@ from depthformer.geometry import (
     euler_to_matrix,
     flip_intrinsics,
     in_view_mask,
+    infinity_parallax,
     inverse_warp,
     invert_se3,
     matrix_to_axis_angle,
@@ -269,3 +270,22 @@ def test_reproject_moves_each_pixel_by_its_parallax() -> None:
     assert torch.allclose(shift[0, 0], torch.full((4, 6), 100 * 0.2 / 5.0), atol=1e-5)
     assert torch.allclose(shift[1, 0], torch.full((4, 6), 100 * 0.2 / 20.0), atol=1e-5)
     assert torch.allclose(shift[:, 1], torch.zeros(2, 4, 6), atol=1e-5)
+
+
+def test_infinity_parallax_is_the_motion_that_depends_on_depth() -> None:
+    K = make_K(2)
+    depth = torch.full((2, 1, 4, 6), 5.0, dtype=torch.float64)
+    depth[:, :, 0, 0] = 50.0
+    T = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
+    T[:, 0, 3] = 0.2  # sideways: a pixel at depth z moves f·t/z, the point at infinity not at all
+    T[1, :3, :3] = euler_to_matrix(torch.tensor([[0.0, 0.1, 0.0]], dtype=torch.float64))[0]
+    in_front, parallax = infinity_parallax(depth, K, T)
+    assert in_front.all() and parallax.shape == depth.shape
+    want = 50.0 * 0.2 / depth[0, 0]
+    assert torch.allclose(parallax[0, 0], want)
+    assert parallax[1, 0, 0, 0] < parallax[1, 0, 1, 1]  # turned as well: nearer still moves more
+    turn = T.clone()
+    turn[:, :3, 3] = 0.0
+    assert torch.allclose(infinity_parallax(depth, K, turn)[1], torch.zeros_like(depth), atol=1e-9)
+    T[:, 2, 3] = -10.0  # backwards past every point
+    assert not infinity_parallax(depth, K, T)[0][:, :, 1:].any()
