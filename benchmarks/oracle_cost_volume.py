@@ -51,7 +51,7 @@ import torch.nn.functional as F
 from depthformer.data.kitti import KittiRawDataset
 from depthformer.data.synthetic import SyntheticSceneSpec, generate_sequence
 from depthformer.evaluation.export_gt import velodyne_depth
-from depthformer.evaluation.metrics import DepthMetrics, evaluate_image
+from depthformer.evaluation.metrics import DepthMetrics, evaluate_image, protocol_pixels
 from depthformer.geometry import scale_intrinsics
 from depthformer.geometry.bins import depth_bins
 from depthformer.models.plane_sweep import sad_argmin_depth, ssim_argmin_depth
@@ -119,14 +119,12 @@ def _kitti_pairs(root: Path, lines: Path, height: int, width: int) -> list[dict]
 
 
 def _band_abs_rel(gt: np.ndarray, pred: torch.Tensor, band: np.ndarray, protocol: dict, bands: int):
-    """Sums of AbsRel and pixel counts per parallax band of one image, after the protocol's
-    per-image median scaling (``band``: (H, W) band index of every pixel, at ``gt``'s size)."""
-    mask = (gt > protocol["min_depth"]) & (gt < protocol["max_depth"])
-    pred = F.interpolate(pred[None, None].double(), size=gt.shape, mode="bilinear", align_corners=False)[0, 0]
-    g, d = gt[mask], pred.numpy()[mask]
-    if protocol["median_scaling"]:
-        d = d * np.median(g) / np.median(d)
-    d = np.clip(d, protocol["min_depth"], protocol["max_depth"])
+    """Sums of AbsRel and pixel counts per parallax band of one image, scored as the protocol
+    scores it (``band``: (H, W) band index of every pixel, at ``gt``'s size)."""
+    pixels = protocol_pixels(gt, pred.float(), **protocol)
+    if pixels is None:
+        return np.zeros(bands), np.zeros(bands)
+    mask, g, d, _scale = pixels
     sums = np.bincount(band[mask], weights=np.abs(d - g) / g, minlength=bands)
     return sums, np.bincount(band[mask], minlength=bands)
 

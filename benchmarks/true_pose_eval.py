@@ -39,11 +39,10 @@ for path in (REPO, BENCH):  # run as a script from a checkout; the shared probe 
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from probe_common import add_probe_arguments, probe_inputs
 
 from depthformer.evaluation.evaluate import evaluate_model, predict_all_outputs
-from depthformer.evaluation.metrics import evaluation_mask
+from depthformer.evaluation.metrics import evaluation_mask, protocol_pixels
 from depthformer.geometry.camera import resize_intrinsics
 from depthformer.geometry.projection import infinity_parallax
 from depthformer.geometry.transforms import euler_to_matrix
@@ -158,17 +157,15 @@ def by_parallax(model, loader, protocol, device: torch.device) -> dict:
         for i, gt in enumerate(maps):
             gt_t = torch.as_tensor(gt, dtype=torch.float64)
             mask = evaluation_mask(gt, protocol.min_depth, protocol.max_depth, protocol.garg_crop)
+            if not mask.any():
+                continue
             K = resize_intrinsics(batch.K[i : i + 1].double(), tuple(batch.target.shape[-2:]), gt.shape)[0]
             parallax = grid_parallax(gt_t, K, batch.T_ctx_tgt_gt[i, m].double()).numpy()
             band = np.digitize(parallax[mask], edges[1:-1])
             counts += np.bincount(band, minlength=len(PARALLAX_BANDS))
-            g = gt[mask]
             for name, depth in depths.items():
-                pred = F.interpolate(depth[i : i + 1].float().cpu(), size=gt.shape, mode="bilinear", align_corners=False)
-                pred = pred[0, 0].numpy()[mask]
-                if protocol.median_scaling:
-                    pred = pred * np.median(g) / np.median(pred)
-                pred = np.clip(pred, protocol.min_depth, protocol.max_depth)
+                _mask, g, pred, _scale = protocol_pixels(gt, depth[i, 0].float().cpu(), protocol.min_depth,
+                                                         protocol.max_depth, protocol.garg_crop, protocol.median_scaling)
                 ratio = np.maximum(pred / g, g / pred)
                 for totals, values in ((sums, np.abs(pred - g) / g), (within, ratio < 1.25), (gross, ratio > 2.0)):
                     totals.setdefault(name, np.zeros(len(PARALLAX_BANDS)))

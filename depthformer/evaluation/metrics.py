@@ -77,6 +77,35 @@ def evaluation_mask(gt: np.ndarray, min_depth: float, max_depth: float, garg_cro
     return mask
 
 
+def protocol_pixels(
+    gt: np.ndarray,
+    pred: np.ndarray | torch.Tensor,
+    min_depth: float = 1e-3,
+    max_depth: float = 80.0,
+    garg_crop: bool = True,
+    median_scaling: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
+    """The pixels the protocol scores in one image, and the prediction it scores there.
+
+    Args: as :func:`evaluate_image`.
+
+    Returns:
+        ``(mask, g, p, scale)``: the (H, W) bool mask of :func:`evaluation_mask`, the truth and
+        the prediction at its pixels (1-D, metres; the prediction resized bilinearly to H×W,
+        times ``scale`` and clamped to ``[min_depth, max_depth]``) and the median-scaling factor
+        (1 without median scaling); None when the image has no valid ground truth.
+    """
+    pred_t = torch.as_tensor(pred, dtype=torch.float32)
+    if pred_t.shape != gt.shape:
+        pred_t = F.interpolate(pred_t[None, None], size=gt.shape, mode="bilinear", align_corners=False)[0, 0]
+    mask = evaluation_mask(gt, min_depth, max_depth, garg_crop)
+    if not mask.any():
+        return None
+    g, p = gt[mask], pred_t.numpy()[mask]
+    scale = float(np.median(g) / np.median(p)) if median_scaling else 1.0
+    return mask, g, np.clip(p * scale, min_depth, max_depth), scale
+
+
 def evaluate_image(
     gt: np.ndarray,
     pred: np.ndarray | torch.Tensor,
@@ -97,14 +126,8 @@ def evaluate_image(
     Returns:
         (metrics, scale) or None when the image has no valid ground truth.
     """
-    pred_t = torch.as_tensor(pred, dtype=torch.float32)
-    if pred_t.shape != gt.shape:
-        pred_t = F.interpolate(pred_t[None, None], size=gt.shape, mode="bilinear", align_corners=False)[0, 0]
-    pred_np = pred_t.numpy()
-    mask = evaluation_mask(gt, min_depth, max_depth, garg_crop)
-    if not mask.any():
+    pixels = protocol_pixels(gt, pred, min_depth, max_depth, garg_crop, median_scaling)
+    if pixels is None:
         return None
-    g, p = gt[mask], pred_np[mask]
-    scale = float(np.median(g) / np.median(p)) if median_scaling else 1.0
-    p = np.clip(p * scale, min_depth, max_depth)
+    _mask, g, p, scale = pixels
     return compute_metrics(g, p), scale

@@ -7,7 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from depthformer.evaluation.metrics import DepthMetrics, compute_metrics, evaluate_image, evaluation_mask
+from depthformer.evaluation.metrics import (
+    DepthMetrics,
+    compute_metrics,
+    evaluate_image,
+    evaluation_mask,
+    protocol_pixels,
+)
 
 
 def test_metrics_hand_computed():
@@ -51,3 +57,17 @@ def test_garg_crop_and_empty():
     assert evaluate_image(np.zeros((4, 4)), np.ones((4, 4))) is None
     with pytest.raises(ValueError):
         DepthMetrics.mean([])
+
+
+def test_protocol_pixels_are_the_scaled_clamped_prediction_at_the_valid_truth() -> None:
+    gt = np.full((4, 6), 10.0)
+    gt[0, 0] = 0.0  # no truth there
+    pred = np.full((2, 3), 5.0, dtype=np.float32)  # half the truth, at half the resolution
+    pred[0, 0] = 500.0
+    mask, g, p, scale = protocol_pixels(gt, pred, garg_crop=False, max_depth=80.0)
+    assert mask.sum() == 23 and not mask[0, 0] and g.shape == p.shape == (23,)
+    assert scale == pytest.approx(2.0)
+    assert p.max() == pytest.approx(80.0) and np.median(p) == pytest.approx(10.0)  # × 2, capped
+    _mask, _g, raw, one = protocol_pixels(gt, pred, garg_crop=False, median_scaling=False)
+    assert one == 1.0 and np.median(raw) == pytest.approx(5.0)
+    assert protocol_pixels(np.zeros((4, 4)), np.ones((4, 4))) is None
