@@ -163,8 +163,9 @@ class LossConfig:
     min_match_parallax: float = 0.0
     # Grid pixels (ours; 0 = off, the paper): cells whose teacher depth moves more than this
     # between the views are unreliable too (losses.teacher.large_parallax_mask): at 640x192 even
-    # an RGB SSIM plane sweep with the true pose is twice as far off at >= 4 grid px, and the
-    # decoded depth lost to its teacher there while beating it below 1 px (issue 7, session 23).
+    # an RGB SSIM plane sweep with the true pose is twice as far off at >= 4 grid px. Run once
+    # (session 24, P = 4, no ratio test): decoded AbsRel 0.462 against 0.541 without it, but no better
+    # at >= 4 px, and far behind ManyDepth's ratio test, which handles those pixels.
     max_match_parallax: float = 0.0
     # Weight of depth hints from the matcher's detached D̂_C for the decoded depths (ours; 0 =
     # the paper): Watson et al. 2019's hint loss |ln D − ln D̂_C| where D̂_C warps with the lower

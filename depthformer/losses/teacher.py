@@ -125,8 +125,9 @@ def large_parallax_mask(
     a point at infinite depth on the same ray land in the matching context: the depth-dependent
     part of its motion. Where it is large (the nearest surfaces), matching itself is least
     reliable: at 640×192 even an SSIM plane sweep of the RGB with the true pose is twice as far
-    off at ≥ 4 grid pixels as below (``benchmarks/results/oracle_by_parallax_seed1000_640x192_cpu.json``),
-    and the decoded depth lost to its teacher there while beating it below 1 pixel (issue 7).
+    off at ≥ 4 grid pixels as below (``benchmarks/results/oracle_by_parallax_seed1000_640x192_cpu.json``).
+    In the one GPU run with it (issue 7, session 24, without the ratio test) it did not help at
+    those pixels; the ratio test did.
 
     Args:
         teacher_depth: (B, 1, h, w) detached teacher z-depth in metres at the matching grid.
