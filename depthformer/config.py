@@ -174,6 +174,10 @@ class LossConfig:
     # gradient cannot reach the truth but the matcher's search does (issue 7).
     volume_hints: float = 0.0
     hint_min_shift: float = 1.0
+    # Weight of the cost volume's expected photometric error (losses.volume; ours, 0 = the
+    # paper's literal objective): L_p at every depth bin weighted by the attention, which reaches
+    # every bin where D̂_H's photometric loss reaches only the window around its arg-max.
+    volume_photometric: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -56,9 +56,15 @@ import torch.nn.functional as F
 from depthformer.data.batch import FrameBatch
 from depthformer.geometry.camera import resize_intrinsics, scale_intrinsics
 from depthformer.losses.hints import hint_error_map, hint_loss, hint_mask
-from depthformer.losses.photometric import identity_reprojection_error, reprojection_losses, upsample_depth
+from depthformer.losses.photometric import (
+    OUT_OF_VIEW_ERROR,
+    identity_reprojection_error,
+    reprojection_losses,
+    upsample_depth,
+)
 from depthformer.losses.smoothness import edge_aware_smoothness
 from depthformer.losses.supervised import log_depth_on_grid, volume_cross_entropy
+from depthformer.losses.volume import expected_photometric_error, photometric_volume
 from depthformer.losses.teacher import (
     CONSISTENCY_MEANS,
     l1_to_teacher,
@@ -114,6 +120,8 @@ class LossWeights:
             the paper).
         hint_min_shift: image pixels by which ``D̂_C`` and a decoded depth must project apart
             in the matching context for the photometric comparison to pick one.
+        volume_photometric: ``λ_V`` of the cost volume's expected photometric error
+            (:mod:`depthformer.losses.volume`; 0: off, the paper's literal objective).
     """
 
     ssim_alpha: float = 0.85
@@ -134,6 +142,7 @@ class LossWeights:
     max_match_parallax: float = 0.0
     volume_hints: float = 0.0
     hint_min_shift: float = 1.0
+    volume_photometric: float = 0.0
 
     def __post_init__(self) -> None:
         if self.photometric_resolution not in PHOTOMETRIC_RESOLUTIONS:
@@ -146,6 +155,8 @@ class LossWeights:
             raise ValueError(
                 f"volume_hints, hint_min_shift: expected values >= 0, got {self.volume_hints}, {self.hint_min_shift}"
             )
+        if self.volume_photometric < 0.0:
+            raise ValueError(f"volume_photometric: expected a weight >= 0, got {self.volume_photometric}")
         if self.volume_teacher < 0.0:
             raise ValueError(f"volume_teacher: expected a weight >= 0, got {self.volume_teacher}")
         if self.consistency_mean not in CONSISTENCY_MEANS:
@@ -186,6 +197,8 @@ class LossTerms:
             when its weight is 0).
         volume_hints: ``Σ_i 2^{−i}`` of the hint terms (unweighted by ``λ_hint``; 0 when off).
         hint_fraction: fraction of pixels the finest decoded depth is hinted at (0 when off).
+        volume_photometric: the cost volume's expected excess photometric error (unweighted;
+            None when its weight is 0).
     """
 
     total: torch.Tensor
@@ -202,6 +215,7 @@ class LossTerms:
     volume_teacher: torch.Tensor
     volume_hints: torch.Tensor
     hint_fraction: torch.Tensor
+    volume_photometric: torch.Tensor | None = None
 
     def as_floats(self) -> dict[str, float]:
         """Every term as a Python float, keyed ``"total"``, ``"multi_scale/0"`` (finest), …"""
@@ -221,6 +235,8 @@ class LossTerms:
             "hint_fraction": self.hint_fraction,
         }
         values.update({f"multi_scale/{i}": term for i, term in enumerate(self.multi_scale)})
+        if self.volume_photometric is not None:
+            values["volume_photometric"] = self.volume_photometric
         return {name: float(value.detach()) for name, value in values.items()}
 
 
@@ -419,6 +435,9 @@ def compute_objective(
     if weights.volume_teacher > 0:
         volume = _volume_teacher_term(output, batch)
         terms = replace(terms, total=terms.total + weights.volume_teacher * volume, volume_teacher=volume)
+    if weights.volume_photometric > 0:
+        volume = _volume_photometric_term(output, batch, weights, identity)
+        terms = replace(terms, total=terms.total + weights.volume_photometric * volume, volume_photometric=volume)
     if weights.volume_hints > 0:
         hints, fraction = _hint_terms(output, batch, weights, matchable, ctx, multi)
         terms = replace(terms, total=terms.total + weights.volume_hints * hints, volume_hints=hints,
@@ -464,6 +483,26 @@ def _hint_terms(
         if i == 0:
             fraction = mask.float().mean()
     return total, fraction
+
+
+def _volume_photometric_term(
+    output: DepthFormerOutput, batch: FrameBatch, weights: LossWeights, identity: torch.Tensor | None
+) -> torch.Tensor:
+    """:func:`~depthformer.losses.volume.expected_photometric_error` of the cost volume on the
+    matchable cells that the auto-mask keeps (``identity``: (B, N, H, W), or None without it)."""
+    attention, valid = output.cost_volume.attention, output.cost_volume.valid  # (B, D, h, w)
+    grid = tuple(attention.shape[-2:])
+    error = photometric_volume(
+        batch.target_photo, batch.contexts_photo, batch.K, output.T_ctx_tgt.detach(), output.depth_bins.detach(),
+        grid, weights.ssim_alpha,
+    )  # fmt: skip
+    augmented = batch.matching_augmented.to(valid.device)[:, None, None, None]
+    keep = ~augmented
+    if identity is not None and weights.automask:
+        still = F.adaptive_avg_pool2d(identity.min(dim=1, keepdim=True).values, grid)  # (B, 1, h, w)
+        best = error.masked_fill(~valid, OUT_OF_VIEW_ERROR).min(dim=1, keepdim=True).values
+        keep = keep & (still > best)
+    return expected_photometric_error(attention, error, valid, keep)
 
 
 def _volume_teacher_term(output: DepthFormerOutput, batch: FrameBatch) -> torch.Tensor:

@@ -35,6 +35,7 @@ from depthformer.losses.supervised import SupervisedMatchingTerms, still_camera,
 from depthformer.models.depthformer import DepthFormer
 from depthformer.models.factory import build_model
 from depthformer.training.checkpoint import Checkpoint, git_commit, load_checkpoint, save_checkpoint
+from depthformer.training.diagnostics import StepProbe, gradient_rms, matching_parallax, module_groups
 from depthformer.training.distributed import DistInfo, barrier, init_distributed, shutdown
 from depthformer.training.logging import RunLogger
 from depthformer.training.matcher import load_matcher, matcher_parameters
@@ -66,7 +67,7 @@ def loss_weights(cfg: Config) -> LossWeights:
         teacher_mask_confident_only=c.teacher_mask_confident_only, photometric_resolution=c.photometric_resolution,
         volume_teacher=c.volume_teacher, consistency_mean=c.consistency_mean, automask_multi=c.automask_multi,
         min_match_parallax=c.min_match_parallax, max_match_parallax=c.max_match_parallax,
-        volume_hints=c.volume_hints, hint_min_shift=c.hint_min_shift,
+        volume_hints=c.volume_hints, hint_min_shift=c.hint_min_shift, volume_photometric=c.volume_photometric,
     )
 
 
@@ -200,6 +201,8 @@ class Trainer:
         total = t.epochs * self.steps_per_epoch
         self.total_steps = min(total, t.max_steps) if t.max_steps is not None else total
         self.step, self.epoch, self.epoch_batch = 0, 0, 0
+        # Diagnostics of the current step's forward pass, merged into its logs.
+        self._step_stats: dict[str, float] = {}
 
     # ------------------------------------------------------------------ state
 
@@ -280,11 +283,25 @@ class Trainer:
             p.grad = None
         if t.grad_clip is not None:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
+        probe = None
+        if self._logs_step(self.step + 1):  # gradient flow of the steps that are logged
+            groups = module_groups(self.model)
+            grad_rms, probe = gradient_rms(groups), StepProbe(groups)
         self.optimizer.step()
         logs = terms.as_floats()
+        logs.update(self._step_stats)
+        self._step_stats = {}
+        if probe is not None:
+            ratios = probe.ratios(self.optimizer.param_groups[0]["lr"])
+            logs.update({f"grad_rms/{name}": value for name, value in grad_rms.items()})
+            logs.update({f"step_ratio/{name}": value for name, value in ratios.items()})
         if not math.isfinite(logs["total"]):
             raise FloatingPointError(f"non-finite loss at step {self.step}: {logs}")
         return logs
+
+    def _logs_step(self, step: int) -> bool:
+        """Whether step number ``step`` (1-based) writes a ``metrics.jsonl`` record."""
+        return step % self.cfg.train.log_every == 0 or step == self.total_steps
 
     def _autocast(self):
         """bf16 autocast under ``train.precision=bf16``, else nothing."""
@@ -302,6 +319,11 @@ class Trainer:
         weights = replace(weights, confidence_threshold=threshold)
         with self._autocast():
             output = self.net(batch)
+        if self._logs_step(self.step + 1):
+            T_match = output.T_ctx_tgt[:, batch.context_index(self.model.matching_offset)]
+            self._step_stats["matching_parallax_px"] = matching_parallax(
+                output.teacher_depths[0], batch.K, T_match, tuple(output.confidence.shape[-2:])
+            )
         # The loss runs in float32 outside autocast (its warps and SSIM statistics need it).
         return compute_objective(output.float32(), batch, weights)
 
@@ -399,7 +421,7 @@ class Trainer:
         peak = torch.cuda.max_memory_allocated(self.device) / 2**30 if self.device.type == "cuda" else 0.0
         bar.update(1)
         bar.set_postfix(loss=f"{logs['total']:.4f}", img_s=f"{rate:.1f}", **({"mem_GiB": f"{peak:.2f}"} if peak else {}))
-        if self.step % self.cfg.train.log_every == 0 or self.step == self.total_steps:
+        if self._logs_step(self.step):
             record = {"epoch": self.epoch, "lr": self.optimizer.param_groups[0]["lr"],
                       "samples_per_s": rate, "peak_mem_gib": peak, "world_size": self.dist.world_size, **logs}
             run_log.write(self.step, record)

@@ -1,0 +1,106 @@
+"""Gradient-flow diagnostics: known answers for the RMS, the step ratio, the volume statistics
+and the matching parallax, and their records in a training run's metrics.jsonl."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+from depthformer.config import load_config
+from depthformer.training.diagnostics import (
+    StepProbe,
+    gradient_rms,
+    matching_parallax,
+    module_groups,
+    volume_statistics,
+)
+from depthformer.training.trainer import train
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+
+
+class _Two(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.matching = nn.Linear(2, 2)
+        self.pose_net = nn.Linear(3, 1, bias=False)
+
+
+def test_gradient_rms_counts_every_element():
+    model = _Two()
+    for p in model.matching.parameters():
+        p.grad = torch.full_like(p, 2.0)
+    model.pose_net.weight.grad = None
+    rms = gradient_rms(module_groups(model))
+    assert math.isclose(rms["matching"], 2.0, rel_tol=1e-6)
+    assert rms["pose_net"] == 0.0
+    model.matching.bias.grad = None  # 4 of 6 elements at 2: RMS 2·sqrt(4/6)
+    assert math.isclose(gradient_rms(module_groups(model))["matching"], 2 * math.sqrt(4 / 6), rel_tol=1e-6)
+
+
+def test_step_ratio_of_sgd_and_adam_on_a_tiny_gradient():
+    model = _Two()
+    groups = module_groups(model)
+    for p in model.parameters():
+        p.grad = torch.ones_like(p)
+    sgd = torch.optim.SGD(model.parameters(), lr=0.5)
+    probe = StepProbe(groups)
+    sgd.step()
+    assert probe.ratios(0.5) == pytest.approx({"matching": 1.0, "pose_net": 1.0})
+    # Adam's first step is lr·g/(|g| + eps): a gradient 100x below eps moves it by ~1 %.
+    adam = torch.optim.Adam(model.parameters(), lr=1e-3, eps=1e-8)
+    for p in model.parameters():
+        p.grad = torch.full_like(p, 1e-10)
+    model.pose_net.weight.grad = None  # not reached by the loss: left out, reported as 0
+    probe = StepProbe(groups)
+    adam.step()
+    ratios = probe.ratios(1e-3)
+    assert ratios["matching"] == pytest.approx(1e-10 / (1e-10 + 1e-8), rel=1e-3)
+    assert ratios["pose_net"] == 0.0
+
+
+def test_volume_statistics_of_a_uniform_and_a_peaked_volume():
+    D = 8
+    valid = torch.ones(1, D, 2, 2, dtype=torch.bool)
+    uniform = torch.full((1, D, 2, 2), 1 / D)
+    stats = volume_statistics(uniform, torch.zeros(1, D, 2, 2), valid, threshold=0.2)
+    assert stats.confidence_max == pytest.approx(1 / D) and stats.confident_fraction == 0.0
+    assert stats.logit_spread == 0.0 and stats.uniform_confidence == 1 / D
+    peaked = uniform.clone()
+    peaked[0, :, 0, 0] = torch.eye(D)[3]
+    logits = torch.zeros(1, D, 2, 2)
+    logits[0, :, :, :] = torch.arange(D, dtype=torch.float)[:, None, None]  # std over bins sqrt(21/4)
+    stats = volume_statistics(peaked, logits, valid, threshold=0.2)
+    assert stats.confidence_max == 1.0 and stats.confident_fraction == 0.25
+    assert stats.logit_spread == pytest.approx(math.sqrt((D * D - 1) / 12), rel=1e-5)
+
+
+def test_matching_parallax_is_zero_without_translation_and_f_b_over_d_with_it():
+    H, W, f = 16, 32, 40.0
+    K = torch.tensor([[f, 0.0, W / 2 - 0.5], [0.0, f, H / 2 - 0.5], [0.0, 0.0, 1.0]])[None]
+    depth = torch.full((1, 1, H, W), 5.0)
+    T = torch.eye(4)[None].clone()
+    assert matching_parallax(depth, K, T, (4, 8)) == pytest.approx(0.0, abs=1e-6)
+    T[0, 0, 3] = 0.5  # a 0.5 m sideways baseline: f·b/d = 4 image px = 1 grid px at 1/4 scale
+    assert matching_parallax(depth, K, T, (4, 8)) == pytest.approx(f * 0.5 / 5.0 / 4, rel=1e-4)
+
+
+def test_training_logs_gradient_flow(tmp_path):
+    cfg = load_config(CONFIGS / "tiny.yaml", [
+        "data.synthetic.train_seeds=[0]", "data.synthetic.frames_per_sequence=4", "data.synthetic.num_boxes=2",
+        "train.log_every=2", "train.max_steps=2", "loss.volume_photometric=1",
+    ])  # fmt: skip
+    train(cfg, tmp_path, device="cpu")
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [2]
+    record = records[0]
+    for name in ("matching", "transformer", "context_adjustment", "depth_net", "teacher", "pose_net"):
+        assert record[f"grad_rms/{name}"] > 0.0, name
+        assert 0.0 < record[f"step_ratio/{name}"] < 2.0, name
+    assert record["matching_parallax_px"] >= 0.0
+    assert record["volume_photometric"] >= 0.0
