@@ -1,8 +1,8 @@
-"""Cases and helpers of the GPU parity checks of the Triton attention backend (issue 6, DESIGN §5).
+"""Cases and helpers of the GPU parity checks of the Triton attention backend (docs/design.md, "The fused op").
 
 One definition of the inputs, the comparison and the tolerances, used by
 
-* ``benchmarks/gpu_check_attention.py``: the acceptance run that writes a JSON record;
+* ``benchmarks/tools/gpu_check_attention.py``: the acceptance run that writes a JSON record;
 * ``tests/kernels/test_triton_gpu.py``: the same checks as pytest tests (skipped without a GPU).
 
 Relative error = ``max |got − want| / max |want|`` over a tensor. The bf16 comparison runs the
@@ -38,7 +38,7 @@ from depthformer.ops import (
 )
 from depthformer.ops.epipolar_attention import PARAM_TENSOR_NAMES
 
-# Tolerances (one table). bf16: outputs and input gradients 5e-3 (issue 6); parameter gradients
+# Tolerances (one table). bf16: outputs and input gradients 5e-3 (the project's bar); parameter gradients
 # are sums over all B·P pixels of bf16-rounded cotangents (the gradient reaching a bf16 output is
 # itself bf16), 1e-2.
 TOL = {"fp32": 1e-4, "bf16": 5e-3, "bf16_param": 1e-2}
@@ -84,7 +84,7 @@ class Case:
 
 
 CASES = [
-    Case("default", 1, 128, 8, 128, 48, 160, noncontiguous=True),  # DESIGN §5's default shape
+    Case("default", 1, 128, 8, 128, 48, 160, noncontiguous=True),  # the paper's default shape
     Case("odd_batch2", 2, 64, 4, 37, 13, 29, noncontiguous=True),
     Case("odd_batch3_all_invalid", 3, 96, 6, 100, 7, 11, all_invalid=2),
     # three different poses, each with valid bins

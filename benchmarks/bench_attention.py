@@ -1,4 +1,4 @@
-"""The fused Triton attention against the reference (issue 6, "Speed and memory").
+"""The fused Triton attention against the reference: time and memory of one layer and of the 6-layer stack.
 
 Measures, in one process on one card (fp32 with TF32 off):
 
@@ -20,7 +20,7 @@ Measures, in one process on one card (fp32 with TF32 off):
   t_out and attn); ``full``: also the 6-layer stack; ``none``: skipped. A run that runs out of
   memory is recorded as ``{"error": "out of memory"}``;
 * **memory_fit**: the fused layer's measured peak against the two memory models
-  ``B·P·(H·C + H·D)·bytes`` (per-pixel state, DESIGN §5) and ``B·P·D·C·bytes`` (a candidate
+  ``B·P·(H·C + H·D)·bytes`` (per-pixel state, docs/design.md) and ``B·P·D·C·bytes`` (a candidate
   volume): per-point ratios, a least-squares factor through the origin with its relative RMS
   residual, and the log-log exponent of the peak along D next to each model's own exponent.
 
@@ -32,12 +32,12 @@ versions and commit (helpers shared with ``bench_reference.py``). The JSON is re
 
 Usage::
 
-    python benchmarks/bench_attention.py                     # headline, profile, kernels, layer sweep
-    python benchmarks/bench_attention.py --sweep none        # no scaling sweep
-    python benchmarks/bench_attention.py --sweep full        # also the 6-layer stack sweep (minutes more)
-    python benchmarks/bench_attention.py --launch-sweep      # also time a few launch configurations
-    python benchmarks/bench_attention.py --skip headline profile --sweep none --launch-sweep pixels
-    python benchmarks/bench_attention.py --launch pixels_fwd=2 pixels_bwd=2  # the headline with overrides
+    python -m benchmarks.bench_attention                     # headline, profile, kernels, layer sweep
+    python -m benchmarks.bench_attention --sweep none        # no scaling sweep
+    python -m benchmarks.bench_attention --sweep full        # also the 6-layer stack sweep (minutes more)
+    python -m benchmarks.bench_attention --launch-sweep      # also time a few launch configurations
+    python -m benchmarks.bench_attention --skip headline profile --sweep none --launch-sweep pixels
+    python -m benchmarks.bench_attention --launch pixels_fwd=2 pixels_bwd=2  # the headline with overrides
 
 Writes ``benchmarks/results/attention_<card>.json`` (or ``$OUT/attention_<card>.json`` when the
 environment variable ``OUT`` is set, or ``--out``), ``attention_<card>.png`` (the layer sweep)
@@ -52,25 +52,20 @@ import datetime
 import json
 import math
 import os
-import sys
 import time
 import traceback
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
-BENCH = Path(__file__).resolve().parent
-REPO = BENCH.parent
-for path in (str(REPO), str(BENCH)):
-    if path not in sys.path:  # run as a script from a checkout
-        sys.path.insert(0, path)
-
 import torch
-from attention_cases import PARAM_NAMES, random_params
-from bench_reference import FULL, Shape, _free, card_slug, environment, measure, transformer_inputs
 
+from benchmarks.attention_cases import PARAM_NAMES, random_params
+from benchmarks.bench_reference import FULL, Shape, _free, card_slug, environment, measure, transformer_inputs
 from depthformer.models.attention import EpipolarTransformer
 from depthformer.ops import EpipolarSource, epipolar_cross_attention
+
+REPO = Path(__file__).resolve().parents[1]
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 HEADLINE = replace(FULL, layers=6)
@@ -239,7 +234,7 @@ def headline(
         if mode is not None:
             # Each compiled run starts afresh: the runs share the layers' code, and their dtypes, grad
             # modes, TF32 flag and the layers' need_attention add up past dynamo's recompile limit
-            # (8), after which it runs the frames eagerly (session 19: the TF32 runs at eager speed).
+            # (8), after which it runs the frames eagerly (the TF32 runs were once timed at eager speed this way).
             torch._dynamo.reset()
             torch._dynamo.utils.counters.clear()
         try:
@@ -364,7 +359,7 @@ def memory_fit(entries: list[dict]) -> dict:
 
     For each fused run and measure over every scaling point that ran: the per-point ratios, a
     fit through the origin per model, and the log-log exponent of the peak along the D axis next
-    to each model's (the claim of DESIGN §5: the peak follows the first, not the second). The
+    to each model's (the claim of docs/design.md: the peak follows the first, not the second). The
     reference fp32 is fitted too, as the control that does hold a candidate volume.
     """
     out = {"models": MEMORY_MODELS, "runs": {}}

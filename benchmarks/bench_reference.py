@@ -1,4 +1,4 @@
-"""Baselines of the reference path (issue 3, "Memory"): parameters, peak memory and time.
+"""Baselines of the reference path: parameters, peak memory and time.
 
 Measures, in one process on one device:
 
@@ -14,7 +14,7 @@ Measures, in one process on one device:
   - ``inference``: forward under ``torch.no_grad()``;
 
 * optionally (``--train-step``), one full training step of the default model: forward, the
-  objective of DESIGN §3 and backward (no optimiser step), batch 1 at 640×192.
+  objective (paper §3.4) and backward (no optimiser step), batch 1 at 640×192.
 
 Peak memory is ``torch.cuda.max_memory_allocated()`` after ``reset_peak_memory_stats()``,
 minus what was allocated before the call (model, inputs): the memory the call itself needs.
@@ -30,9 +30,9 @@ m, forward driving), so every candidate is in front of the context camera and in
 
 Usage (see ``benchmarks/README.md``)::
 
-    python benchmarks/bench_reference.py                  # the full run, on the GPU
-    python benchmarks/bench_reference.py --train-step     # plus one full training step
-    python benchmarks/bench_reference.py --tiny --device cpu   # a seconds-long smoke run
+    python -m benchmarks.bench_reference                  # the full run, on the GPU
+    python -m benchmarks.bench_reference --train-step     # plus one full training step
+    python -m benchmarks.bench_reference --tiny --device cpu   # a seconds-long smoke run
 
 The JSON record goes to ``--out`` (default ``benchmarks/results/reference_<card>.json``,
 ``reference_<card>_tiny.json`` with ``--tiny``); a table is printed last.
@@ -48,28 +48,25 @@ import platform
 import re
 import statistics
 import subprocess
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+import torch
+
+from depthformer import __version__ as depthformer_version
+from depthformer.config import ModelConfig, load_config
+from depthformer.data.batch import FrameBatch
+from depthformer.geometry import depth_bins
+from depthformer.losses.objective import compute_objective
+from depthformer.models.attention import SELF_ATTENTION_MODES, EpipolarTransformer
+from depthformer.models.depthformer import DepthFormer
+from depthformer.models.factory import build_model, count_parameters
+from depthformer.ops import EpipolarSource, epipolar_coordinates
+from depthformer.training.checkpoint import git_commit
+
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as a script from a checkout without an installed package
-    sys.path.insert(0, str(REPO))
-
-import torch  # noqa: E402
-
-from depthformer import __version__ as depthformer_version  # noqa: E402
-from depthformer.config import ModelConfig, load_config  # noqa: E402
-from depthformer.data.batch import FrameBatch  # noqa: E402
-from depthformer.geometry import depth_bins  # noqa: E402
-from depthformer.losses.objective import compute_objective  # noqa: E402
-from depthformer.models.attention import SELF_ATTENTION_MODES, EpipolarTransformer  # noqa: E402
-from depthformer.models.depthformer import DepthFormer  # noqa: E402
-from depthformer.models.factory import build_model, count_parameters  # noqa: E402
-from depthformer.ops import EpipolarSource, epipolar_coordinates  # noqa: E402
-from depthformer.training.checkpoint import git_commit  # noqa: E402
 
 MEASURES = ("forward", "forward_backward", "inference")
 MIB = 2**20

@@ -1,4 +1,4 @@
-"""One training step of the whole model per backend, precision and compile option (issue 6).
+"""One training step of the whole model per backend, precision and compile option.
 
 What a user's step costs: :meth:`Trainer.train_step` (the self-supervised objective, backward,
 Adam) of the configured model on a batch of random frames, timed with ``do_bench`` (at least
@@ -11,9 +11,9 @@ Memory is the step's peak ``max_memory_allocated`` above what was allocated befo
 model, the optimiser's state after the warm-up, the batch); for compiled variants too (no CUDA
 graphs here).
 
-    python benchmarks/bench_train_step.py [--config configs/kitti.yaml] [--set KEY=VALUE ...] \\
+    python -m benchmarks.bench_train_step [--config configs/kitti.yaml] [--set KEY=VALUE ...] \\
         [--variants torch_fp32 triton_bf16_tf32 triton_bf16_tf32_compiled] [--out step.json]
-    python benchmarks/bench_train_step.py --tiny --device cpu --variants torch_fp32 torch_bf16   # CPU smoke
+    python -m benchmarks.bench_train_step --tiny --device cpu --variants torch_fp32 torch_bf16   # CPU smoke
 """
 
 from __future__ import annotations
@@ -22,23 +22,18 @@ import argparse
 import datetime
 import json
 import re
-import sys
 import tempfile
 import time
 import traceback
 from pathlib import Path
 
-BENCH = Path(__file__).resolve().parent
-REPO = BENCH.parent
-for path in (str(REPO), str(BENCH)):
-    if path not in sys.path:  # run as a script from a checkout
-        sys.path.insert(0, path)
-
 import torch
-from bench_reference import Shape, _free, environment, measure, random_frames
 
+from benchmarks.bench_reference import Shape, _free, environment, measure, random_frames
 from depthformer.config import Config, load_config
 from depthformer.training.trainer import Trainer
+
+REPO = Path(__file__).resolve().parents[1]
 
 VARIANT = re.compile(r"^(torch|triton)_(fp32|bf16)(_tf32)?(_compiled)?$")
 DEFAULT_VARIANTS = ("torch_fp32", "triton_fp32", "triton_bf16_tf32", "triton_bf16_tf32_compiled")

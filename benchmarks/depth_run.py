@@ -1,4 +1,4 @@
-"""Shared by ``synthetic_depth.py`` and ``kitti_mini.py`` (issue 7, "Show that it learns").
+"""Shared by ``synthetic_depth.py`` and ``kitti_mini.py``: train for a budget, evaluate every output, write one record.
 
 One benchmark run: train DepthFormer for a fixed number of steps (``train(cfg, run_dir)``, with
 the trainer's ``train.max_minutes`` as a safety stop), evaluate **every** output with the
@@ -26,35 +26,31 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-BENCH = Path(__file__).resolve().parent
-REPO = BENCH.parent
-for _path in (str(REPO), str(BENCH)):
-    if _path not in sys.path:  # run as a script from a checkout without an installed package
-        sys.path.insert(0, _path)
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Subset
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from bench_reference import environment  # noqa: E402
-from probe_geometry import geometry_fit, pose_agreement  # noqa: E402
-from probe_volume_use import volume_use  # noqa: E402
-from torch.utils.data import DataLoader, Subset  # noqa: E402
-from train_curve import summarise  # noqa: E402
-
-from depthformer.config import Config, EvalConfig, config_to_dict, load_config  # noqa: E402
-from depthformer.data.batch import collate_frames  # noqa: E402
-from depthformer.data.kitti import KittiRawDataset  # noqa: E402
-from depthformer.demo import write_depth_images  # noqa: E402
-from depthformer.errors import DepthFormerError  # noqa: E402
-from depthformer.evaluation.evaluate import (  # noqa: E402
+from benchmarks.bench_reference import environment
+from benchmarks.tools.probe_geometry import geometry_fit, pose_agreement
+from benchmarks.tools.probe_volume_use import volume_use
+from benchmarks.train_curve import summarise
+from depthformer.config import Config, EvalConfig, config_to_dict, load_config
+from depthformer.data.batch import collate_frames
+from depthformer.data.kitti import KittiRawDataset
+from depthformer.demo import write_depth_images
+from depthformer.errors import DepthFormerError
+from depthformer.evaluation.evaluate import (
     EvaluationResult,
     collate_evaluation,
     evaluation_dataset,
     run_evaluation,
 )
-from depthformer.evaluation.loading import load_model  # noqa: E402
-from depthformer.models.factory import build_model, count_parameters  # noqa: E402
-from depthformer.training.trainer import TrainResult, resolve_device, train  # noqa: E402
-from depthformer.viz.files import write_json  # noqa: E402
+from depthformer.evaluation.loading import load_model
+from depthformer.models.factory import build_model, count_parameters
+from depthformer.training.trainer import TrainResult, resolve_device, train
+from depthformer.viz.files import write_json
+
+REPO = Path(__file__).resolve().parents[1]
 
 # Rows of the depth panels: image, ground truth, then these outputs.
 PANEL_OUTPUTS = ("decoded_s0", "high_response", "ssim_argmin", "teacher")

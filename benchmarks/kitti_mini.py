@@ -1,4 +1,4 @@
-"""Issue 7, "Show that it learns", on real frames: self-supervised training on a KITTI raw snippet.
+"""Depth on real frames: self-supervised training on a KITTI raw snippet.
 
 A **tiny, same-drive setting**: ``--data`` (default ``../shared/data/kitti_raw_mini``, see
 ``../shared/data/README.md``) holds 48 consecutive frames (96–143) of one drive,
@@ -23,7 +23,7 @@ input; D = 64; C = 64 in 4 heads of 16; 6 layers; batch 2; 500 steps, i.e. about
 13 passes over the 74 training samples of the default data; constant learning rate; reference
 backend), for the same shared-GPU budget (see that script's docstring).
 
-    python benchmarks/kitti_mini.py --data DIR --steps 500 --max-minutes 6 --out OUT [--name NAME]
+    python -m benchmarks.kitti_mini --data DIR --steps 500 --max-minutes 6 --out OUT [--name NAME]
         [--set key=value ...] [--workers 2] [--device cuda] [--commit SHA]
 
 Writes ``OUT/NAME.json``, ``OUT/NAME/depth/depth_*.png`` (panels at the raw image size, the
@@ -34,7 +34,6 @@ prints the table last.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from collections.abc import Sequence
@@ -42,11 +41,7 @@ from collections.abc import Set as AbstractSet
 from pathlib import Path
 from typing import Any
 
-BENCH = Path(__file__).resolve().parent
-if str(BENCH) not in sys.path:  # run as a script: the shared run code sits beside this file
-    sys.path.insert(0, str(BENCH))
-
-from depth_run import (  # noqa: E402
+from benchmarks.depth_run import (
     REPO,
     add_run_arguments,
     build_record,
@@ -60,10 +55,9 @@ from depth_run import (  # noqa: E402
     train_for_budget,
     write_and_print,
 )
-
-from depthformer.data.kitti import IMAGE_EXTS, KittiSampleInfo, read_split  # noqa: E402
-from depthformer.errors import InputError  # noqa: E402
-from depthformer.evaluation.export_gt import export_ground_truth, save_ground_truth  # noqa: E402
+from depthformer.data.kitti import IMAGE_EXTS, KittiSampleInfo, read_split
+from depthformer.errors import InputError
+from depthformer.evaluation.export_gt import export_ground_truth, save_ground_truth
 
 DEFAULT_CONFIG = REPO / "configs" / "kitti_mini.yaml"
 DEFAULT_OUT = REPO / "benchmarks" / "results" / "kitti_mini"
@@ -163,7 +157,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     evaluation = evaluate_run(training.result.checkpoint, "eigen", device, folder / "depth", args.images,
                               folder / "evaluation.json", eval_overrides(overrides), data_root=root, gt_path=gt_path,
                               split_file=test_list)
-    command = ["python", os.path.relpath(__file__, REPO), *(sys.argv[1:] if argv is None else argv)]
+    command = ["python", "-m", "benchmarks.kitti_mini", *(sys.argv[1:] if argv is None else argv)]
     record = build_record("kitti_mini", setting(data), args, command, cfg, overrides, data, training, evaluation,
                           device, prepare_seconds, time.perf_counter() - start)
     write_and_print(record, args.out, f"DepthFormer on KITTI raw frames: {record['setting']}.")

@@ -6,7 +6,7 @@ chosen metrics. Runs stopped early by ``--max-minutes`` are marked: they did few
 asked, so their budget is not equal to the others'. Below the table: the cards, commits and
 evaluation protocols the records name.
 
-    python benchmarks/summarise_depth.py OUT [OUT2 ...] [--outputs decoded_s0 high_response ...]
+    python -m benchmarks.summarise_depth OUT [OUT2 ...] [--outputs decoded_s0 high_response ...]
         [--metrics abs_rel a1] [--markdown FILE]
 """
 

@@ -1,8 +1,8 @@
-"""Issue 7, "Show that it learns": train on synthetic sequences, evaluate every output on unseen ones.
+"""Depth on synthetic scenes: train on synthetic sequences, evaluate every output on unseen ones.
 
 Training sequences are rendered from ``data.synthetic.train_seeds`` and test sequences from
 ``data.synthetic.val_seeds``, which must be disjoint: the test streets, vehicles, textures and
-trajectories were never seen in training. DepthFormer trains self-supervised (DESIGN §3: the
+trajectories were never seen in training. DepthFormer trains self-supervised (paper §3.4: the
 photometric objective only; the exact depth is never used) for ``--steps`` steps, then every
 output — decoded depth at 4 scales, high-response, context-adjusted, SAD and SSIM arg-min, the
 single-frame teacher — is evaluated against the exact rendered depth with the ``synthetic``
@@ -11,10 +11,10 @@ backdrop, ~250 m away, falls outside), no Garg crop (it removes KITTI's rows wit
 synthetic depth is dense; ``--set eval.garg_crop=true`` adds it).
 
 Defaults (``configs/synthetic_benchmark.yaml``) are sized for a few minutes of one GPU shared by
-about five concurrent runs (the main run and the ablations of ``synthetic_ablation.py``):
+about five concurrent runs:
 
 * the paper's 640×192 input (matching grid 48×160): at half that size the true median parallax
-  on the grid is 1.1 px, against 2.1 px here (``benchmarks/synthetic_parallax.py``), and at the
+  on the grid is 1.1 px, against 2.1 px here (``benchmarks/results/synthetic_parallax.json``), and at the
   tiny config's 64×192 it is 0.65 px, where no cost volume resolved depth on the CPU;
 * D = 64 SID bins over 0.1–100 m (each bin 11.6 % deeper than the last, against 5.6 % with the
   paper's 128) and C = 64 matching channels in 4 heads of 16 (the paper's head width), all 6
@@ -30,7 +30,7 @@ about five concurrent runs (the main run and the ablations of ``synthetic_ablati
 Frames are rendered on the CPU (tens of ms each) once per ``--cache`` folder, shared safely by
 concurrent runs (``depthformer.data.synthetic_cache``); training then reads them from memory.
 
-    python benchmarks/synthetic_depth.py --steps 500 --max-minutes 6 --out OUT [--name NAME]
+    python -m benchmarks.synthetic_depth --steps 500 --max-minutes 6 --out OUT [--name NAME]
         [--set model.num_bins=128 ...] [--cache DIR] [--workers 2] [--device cuda] [--commit SHA]
 
 Writes ``OUT/NAME.json`` and ``OUT/NAME/depth/depth_*.png``; prints the table last.
@@ -46,11 +46,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-BENCH = Path(__file__).resolve().parent
-if str(BENCH) not in sys.path:  # run as a script: the shared run code sits beside this file
-    sys.path.insert(0, str(BENCH))
-
-from depth_run import (  # noqa: E402
+from benchmarks.depth_run import (
     REPO,
     add_run_arguments,
     build_record,
@@ -64,12 +60,11 @@ from depth_run import (  # noqa: E402
     train_for_budget,
     write_and_print,
 )
-
-from depthformer.config import Config  # noqa: E402
-from depthformer.data.factory import synthetic_sequences, synthetic_spec  # noqa: E402
-from depthformer.data.sequence import SequenceDataset  # noqa: E402
-from depthformer.data.synthetic_cache import fill_cache  # noqa: E402
-from depthformer.errors import InputError  # noqa: E402
+from depthformer.config import Config
+from depthformer.data.factory import synthetic_sequences, synthetic_spec
+from depthformer.data.sequence import SequenceDataset
+from depthformer.data.synthetic_cache import fill_cache
+from depthformer.errors import InputError
 
 DEFAULT_CONFIG = REPO / "configs" / "synthetic_benchmark.yaml"
 DEFAULT_OUT = REPO / "benchmarks" / "results" / "synthetic_depth"
@@ -147,7 +142,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any] | None:
     folder = run_folder(args)
     evaluation = evaluate_run(training.result.checkpoint, "synthetic", device, folder / "depth", args.images,
                               folder / "evaluation.json", eval_overrides(overrides))
-    command = ["python", os.path.relpath(__file__, REPO), *(sys.argv[1:] if argv is None else argv)]
+    command = ["python", "-m", "benchmarks.synthetic_depth", *(sys.argv[1:] if argv is None else argv)]
     record = build_record("synthetic_depth", SETTING, args, command, cfg, overrides, data, training, evaluation,
                           device, prepare_seconds, time.perf_counter() - start)
     write_and_print(record, args.out, f"DepthFormer on synthetic scenes: {SETTING}.")

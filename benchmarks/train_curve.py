@@ -1,11 +1,11 @@
 """Train DepthFormer on synthetic sequences for a fixed budget and record the learning curve.
 
-Issue 4's check on a GPU: the photometric loss falls and the high-response confidence (fraction
+A check on a GPU that training progresses: the photometric loss falls and the high-response confidence (fraction
 of pixels above λ_min) rises. Writes ``train_curve.json`` (card, versions, commit, config
 differences, per-logged-step losses, windowed summaries, step time and peak memory) next to
 the run's ``metrics.jsonl``.
 
-    python benchmarks/train_curve.py --steps 600 --out OUT_DIR [--set key=value ...]
+    python -m benchmarks.train_curve --steps 600 --out OUT_DIR [--set key=value ...]
 
 A run stopped from outside (a device call's time limit) leaves its ``metrics.jsonl`` but no
 record; ``--from-metrics FILE --card NAME --note TEXT`` (with the run's ``--set`` options)

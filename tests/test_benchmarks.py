@@ -1,9 +1,10 @@
-"""Smoke test of the benchmark scripts: tiny sizes on CPU, the JSON record's fields."""
+"""Smoke test of the benchmark scripts (``benchmarks`` and ``benchmarks.tools``): tiny sizes on CPU,
+the JSON record's fields."""
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import importlib
 import json
 import math
 import sys
@@ -18,11 +19,8 @@ BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 def load_script(name: str):
-    spec = importlib.util.spec_from_file_location(f"benchmarks_{name}", BENCHMARKS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+    """``benchmarks.NAME`` (``tools.NAME`` for a diagnostic), imported from the checkout."""
+    return importlib.import_module(f"benchmarks.{name}")
 
 
 def test_bench_reference_tiny_on_cpu_writes_the_record(tmp_path: Path, capsys) -> None:
@@ -58,20 +56,6 @@ def test_bench_reference_tiny_on_cpu_writes_the_record(tmp_path: Path, capsys) -
     printed = capsys.readouterr().out.strip().splitlines()
     assert printed[0] == f"wrote {out}"
     assert printed[-1].startswith("parameters: ") and any(line.startswith("candidates") for line in printed)
-
-
-def test_bench_candidate_attention_tiny_on_cpu(tmp_path: Path, capsys) -> None:
-    bench = load_script("bench_candidate_attention")
-    out = tmp_path / "candidate.json"
-    bench.main(["--tiny", "--device", "cpu", "--reps", "1", "--warmup", "0", "--out", str(out), "--commit", "abc"])
-    record = json.loads(out.read_text())
-    assert record["card"] == "cpu" and record["commit"] == "abc"
-    assert 0 < record["shape"]["invalid_fraction"] < 0.05  # a real key mask, mostly valid
-    combos = {(e["chunk_size"], e["precision"], e["kernel"]) for e in record["results"]}
-    assert combos == {(c, "fp32", k) for c in bench.CHUNKS for k in ("default", "math")}
-    for entry in record["results"]:
-        assert entry["forward_backward"]["median_ms"] > 0 and entry["forward"]["median_ms"] > 0
-    assert "record: " in capsys.readouterr().out
 
 
 def test_bench_reference_records_out_of_memory(monkeypatch) -> None:
@@ -202,7 +186,7 @@ def test_bench_attention_plot_survives_oom_and_empty_axes(tmp_path: Path) -> Non
 
 
 def test_gpu_check_record_is_rewritten_atomically(tmp_path: Path) -> None:
-    check = load_script("gpu_check_attention")
+    check = load_script("tools.gpu_check_attention")
     path = tmp_path / "sub" / "gpu_check_attention.json"
     record = check.Record(path, {"complete": False, "parity": []})
     record.save()
@@ -215,7 +199,7 @@ def test_gpu_check_record_is_rewritten_atomically(tmp_path: Path) -> None:
     assert "test_aot_dispatch_dynamic" not in check.OPCHECK_UTILS
 
 
-# --------------------------------------------------------------------------- issue 7: depth benchmarks
+# --------------------------------------------------------------------------- depth benchmarks
 
 TINY_CONFIG = BENCHMARKS.parent / "configs" / "tiny.yaml"
 OUTPUTS = {"decoded_s0", "decoded_s1", "decoded_s2", "decoded_s3", "high_response", "context", "sad_argmin",
@@ -331,20 +315,6 @@ def test_kitti_mini_tiny_on_cpu_writes_the_record(tmp_path: Path, capsys, shared
     assert any(line.startswith("predicted motion against OXTS") for line in printed)
 
 
-def test_synthetic_ablation_lists_equal_budget_runs(tmp_path: Path, capsys) -> None:
-    driver = load_script("synthetic_ablation")
-    assert driver.main(["--dry-run", "--steps", "7", "--max-minutes", "3", "--out", str(tmp_path),
-                        "--run-root", str(tmp_path / "runs"), "--commit", "abc123"]) == 0
-    commands = capsys.readouterr().out.strip().splitlines()
-    assert "--prepare-only" in commands[0] and len(commands) == 1 + len(driver.RUNS)
-    for name, command in zip(driver.RUNS, commands[1:]):
-        assert f"--name {name} " in command and "--steps 7 " in command and "--max-minutes 3.0" in command
-        assert f"--run-dir {tmp_path / 'runs' / name}" in command
-    assert "model.self_attention=target" in commands[2] and "model.num_bins=128" in commands[5]
-    no_volume = commands[1 + list(driver.RUNS).index("no_volume")]
-    assert "--set model.volume_mask=all" in no_volume and "--set loss.use_teacher_mask=false" in no_volume
-
-
 def test_summary_marks_runs_stopped_early() -> None:
     summarise = load_script("summarise_depth")
     metrics = {name: {"abs_rel": 0.25, "a1": 0.5} for name in ("decoded_s0", "teacher")}
@@ -360,49 +330,10 @@ def test_summary_marks_runs_stopped_early() -> None:
     assert "stopped early" in table
 
 
-def test_synthetic_parallax_grows_with_resolution():
-    import numpy as np
-
-    parallax = load_script("synthetic_parallax")
-    small = parallax.grid_parallax(64, 192, frames=8)  # the sequence starts with a static stretch
-    large = parallax.grid_parallax(192, 640, frames=8)
-    assert small.size > 0 and (small >= 0).all()
-    # Same scene and motion on a 3.3x larger grid: the parallax scales with the grid.
-    assert 2.0 < float(np.percentile(large, 90)) / float(np.percentile(small, 90)) < 4.5
-
-
-def test_probe_bins_reports_where_a_checkpoint_puts_its_depths(tmp_path: Path, capsys) -> None:
-    from depthformer.config import load_config
-    from depthformer.models.factory import build_model
-    from depthformer.training.checkpoint import Checkpoint, save_checkpoint
-
-    cfg = load_config(BENCHMARKS.parent / "configs" / "tiny.yaml",
-                      ["data.synthetic.frames_per_sequence=6", "data.synthetic.num_boxes=2"])
-    torch.manual_seed(0)
-    model = build_model(cfg.model)
-    path = save_checkpoint(tmp_path / "ckpt.pt", Checkpoint(model.state_dict(), cfg, step=7, epoch=0, epoch_batch=0))
-    report = load_script("probe_bins").main([str(path), "--frames", "2"])
-    assert report["step"] == 7 and len(report["bins_m"]) == cfg.model.num_bins
-    h, w = cfg.data.height // 4, cfg.data.width // 4
-    assert sum(report["argmax_bin_counts"]) == 2 * h * w  # every pixel of both frames peaks somewhere
-    q05, q50, q95 = report["teacher_q05_q50_q95_m"]
-    assert cfg.model.min_depth <= q05 <= q50 <= q95 <= cfg.model.max_depth
-    assert 0.0 <= report["confident_fraction"] <= 1.0
-    assert "argmax_bin_counts: " in capsys.readouterr().out
-    # Synthetic frames carry their truth: one positive ratio per moving frame.
-    assert len(report["translation_over_truth"]) == len(report["teacher_median_over_truth"]) >= 1
-    assert all(r > 0 for r in report["translation_over_truth"] + report["teacher_median_over_truth"])
-    g05, g50, g95 = report["gt_q05_q50_q95_m"]
-    assert 0 < g05 <= g50 <= g95 < 80
-    assert len(report["photometric_best_teacher_scale"]) == 2  # one scale factor per frame
-    assert set(report["photometric_best_teacher_scale"]) <= {round(k, 3) for k in load_script("probe_bins").SCALE_GRID}
-    assert len(report["photometric_error_by_scale"]) == len(load_script("probe_bins").SCALE_GRID)
-
-
 def test_oracle_cost_volume_ranks_the_bin_floor_above_matching(tmp_path: Path, capsys) -> None:
     argv = ["--seeds", "1000", "--frames", "2", "--height", "64", "--width", "192", "--bins", "16",
             "--scales", "1", "0.01", "--out", str(tmp_path / "oracle.json")]  # fmt: skip
-    record = load_script("oracle_cost_volume").main(argv)
+    record = load_script("tools.oracle_cost_volume").main(argv)
     written = json.loads((tmp_path / "oracle.json").read_text())["results"]
     assert written == json.loads(json.dumps(record["results"]))
     rows = {(str(r["setting"]["range"]), r["setting"]["scale"]): r for r in written}
@@ -419,7 +350,7 @@ def test_oracle_cost_volume_by_parallax_bands_add_up_to_the_mean(tmp_path: Path)
     AbsRel of the bin floor is the per-pixel mean over the frames (one frame: the image's mean)."""
     argv = ["--seeds", "1000", "--frames", "1", "--height", "64", "--width", "192", "--bins", "16",
             "--scales", "1", "--by-parallax"]  # fmt: skip
-    record = load_script("oracle_cost_volume").main(argv)
+    record = load_script("tools.oracle_cost_volume").main(argv)
     for row in record["results"]:
         bands = row["by_parallax"]
         assert bands["bands"][-1][1] is None and len(bands["pixels"]) == len(bands["bands"])
@@ -429,19 +360,7 @@ def test_oracle_cost_volume_by_parallax_bands_add_up_to_the_mean(tmp_path: Path)
             weighted = float((np.array(bands["abs_rel"][name]) * pixels).sum() / pixels.sum())
             assert weighted == pytest.approx(row[name]["abs_rel"], rel=1e-4), name
     with pytest.raises(SystemExit, match="synthetic"):
-        load_script("oracle_cost_volume").main(["--kitti", str(tmp_path), "--by-parallax"])
-
-
-def test_count_ops_sees_one_custom_op_per_layer(tmp_path: Path, capsys) -> None:
-    record = load_script("count_ops").main(["--layers", "2", "--out", str(tmp_path / "ops.json")])
-    assert json.loads((tmp_path / "ops.json").read_text())["counts"] == record["counts"]
-    fp32, bf16 = record["counts"]["fp32"], record["counts"]["bf16"]
-    for c in (fp32, bf16):
-        assert c["custom_ops"] == 2 == c["by_op"]["depthformer.epipolar_source_attention_fwd"]
-        assert c["total"] == c["view_like"] + c["custom_ops"] + c["kernel_launching_aten"]
-    # bf16 storage adds the casts of the fp32 dense parts: more launching calls than fp32.
-    assert bf16["kernel_launching_aten"] > fp32["kernel_launching_aten"] > 0
-    assert "custom ops" in capsys.readouterr().out
+        load_script("tools.oracle_cost_volume").main(["--kitti", str(tmp_path), "--by-parallax"])
 
 
 def test_bench_attention_ratios_without_a_peak_keep_the_speedup() -> None:
@@ -487,7 +406,7 @@ def test_gpu_check_launch_options_reach_the_ops_launch_module(monkeypatch) -> No
     pytest.importorskip("triton")
     from depthformer.kernels import launch
 
-    check = load_script("gpu_check_attention")
+    check = load_script("tools.gpu_check_attention")
     monkeypatch.setattr(launch, "OVERRIDES", {})
     args = check.parse_args(["--dot-precision", "ieee", "--override", "fuse_dots=1"])
     assert check.apply_launch_options(args) is launch
@@ -500,7 +419,7 @@ def test_gpu_check_launch_options_reach_the_ops_launch_module(monkeypatch) -> No
 
 
 def test_kernel_resources_occupancy_arithmetic() -> None:
-    resources = load_script("kernel_resources")
+    resources = load_script("tools.kernel_resources")
     # 255 registers a thread: ceil(255·32 / 256)·256 = 8192 a warp, so 65536 / (8192·4) = 2 programs.
     limits = resources.programs_per_sm(255, 48 * 1024, 4)
     assert limits["registers"] == 2 and limits["shared"] == 4 and limits["resident"] == 2
@@ -509,7 +428,7 @@ def test_kernel_resources_occupancy_arithmetic() -> None:
 
 
 def test_kernel_resources_deterministic_variant_is_the_fixed_point_pass() -> None:
-    resources = load_script("kernel_resources")
+    resources = load_script("tools.kernel_resources")
     shape = {"heads": 8, "P": 7680, "D": 128, "C": 128, "h": 48, "w": 160}
     assert any(v.overrides == (("deterministic", 1),) for v in resources.variants(sweep=True))
     for overrides, scatter, buffer in (((("deterministic", 1),), 2, "*i64"), ((), 0, "*fp32")):
@@ -520,7 +439,7 @@ def test_kernel_resources_deterministic_variant_is_the_fixed_point_pass() -> Non
 
 
 def test_kernel_resources_counts_the_instructions_of_each_loop() -> None:
-    resources = load_script("kernel_resources")
+    resources = load_script("tools.kernel_resources")
     sass = """
         /*0000*/                   MOV R1, c[0x0][0x28] ;
         /*0010*/                   IMAD R2, R3, R4, RZ ;
@@ -544,9 +463,9 @@ def test_kernel_resources_compiles_the_backward_for_hopper(tmp_path: Path) -> No
     out = tmp_path / "resources.json"
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
     subprocess.run(
-        [sys.executable, str(BENCHMARKS / "kernel_resources.py"), "--only", "bwd", "--dtypes", "bfloat16",
+        [sys.executable, "-m", "benchmarks.tools.kernel_resources", "--only", "bwd", "--dtypes", "bfloat16",
          "--D", "32", "--C", "32", "--heads", "2", "--grid", "5", "16", "--out", str(out), "--commit", "abc"],
-        check=True, env=env, capture_output=True, text=True, timeout=600,
+        check=True, env=env, capture_output=True, text=True, timeout=600, cwd=BENCHMARKS.parent,
     )  # fmt: skip
     record = json.loads(out.read_text())
     assert record["arch"] == "sm_90" and record["commit"] == "abc"
@@ -562,35 +481,6 @@ def test_kernel_resources_compiles_the_backward_for_hopper(tmp_path: Path) -> No
     assert row["loop_instructions"] and all(n > 0 for n in row["loop_instructions"])  # the bin loop(s)
 
 
-def test_learning_record_from_a_log_and_an_evaluation(tmp_path: Path) -> None:
-    script = load_script("learning_record")
-    lines = [{"step": s, "kind": "train", "unreliable_fraction": s / 1000, "confident_fraction": 0.5,
-              "multi_scale/0": 0.1} for s in range(10, 410, 10)]  # fmt: skip
-    lines.insert(20, {"step": 200, "kind": "val", "decoded_s0/abs_rel": 0.5, "decoded_s0/a1": 0.3,
-                      "teacher/abs_rel": 0.6, "teacher/a1": 0.2})  # fmt: skip
-    log = tmp_path / "metrics.jsonl"
-    log.write_text("".join(json.dumps(x) + "\n" for x in lines))
-    evaluation = tmp_path / "eval.json"
-    evaluation.write_text(json.dumps({
-        "step": 400, "protocol": {"median_scaling": True},
-        "metrics": {"decoded_s0": {"abs_rel": 0.41234, "a1": 0.4, "rmse": 3.0}, "teacher": {"abs_rel": 0.5, "a1": 0.3}},
-        "median_scale_mean": {"decoded_s0": 74.123},
-    }))  # fmt: skip
-    out = tmp_path / "record.json"
-    script.main([str(log), str(evaluation), "--benchmark", "b", "--device", "cpu", "--commit", "abc",
-                 "--command", "c", "--torch", "2.x", "--out", str(out)])  # fmt: skip
-    record = json.loads(out.read_text())
-    assert record["steps_done"] == 400 and record["commit"] == "abc" and record["torch"] == "2.x"
-    assert [v["step"] for v in record["validation"]] == [200, 400]
-    assert record["validation"][0]["decoded_s0"] == {"abs_rel": 0.5, "a1": 0.3}
-    assert record["validation"][1]["decoded_s0"] == {"abs_rel": 0.4123, "a1": 0.4}
-    means = record["unreliable_fraction_mean"]
-    assert list(means) == ["steps_1_100", "steps_201_300", "steps_301_400"]
-    assert means["steps_1_100"] == pytest.approx(0.055)  # steps 10..100
-    assert means["steps_301_400"] == pytest.approx(0.355)
-    assert record["median_scale_mean"] == {"decoded_s0": 74.12}
-
-
 def test_probe_volume_use_tells_an_ignored_volume_from_a_used_one(tmp_path: Path, capsys) -> None:
     from depthformer.config import load_config
     from depthformer.models.factory import build_model
@@ -602,7 +492,7 @@ def test_probe_volume_use_tells_an_ignored_volume_from_a_used_one(tmp_path: Path
     torch.manual_seed(0)
     model = build_model(cfg.model)
     conv = model.depth_net.fusion[0]
-    probe = load_script("probe_volume_use")
+    probe = load_script("tools.probe_volume_use")
     reports = {}
     for gain in (0.0, 30.0):  # the fusion conv's weights on the volume channels, zeroed or large
         with torch.no_grad():
@@ -626,7 +516,7 @@ def test_probe_volume_use_batches_the_frames_out_of_time_order() -> None:
     frame, whose volume is nearly the same; the probe's fixed random order pairs distant ones."""
     from torch.utils.data import DataLoader
 
-    probe = load_script("probe_volume_use")
+    probe = load_script("tools.probe_volume_use")
     loader = DataLoader(list(range(40)), batch_size=4)
     order = [i for batch in probe.shuffled_loader(loader) for i in batch.tolist()]
     assert sorted(order) == list(range(40)) and order != list(range(40))
@@ -642,7 +532,7 @@ def test_probe_geometry_scores_the_truth_one_and_a_turning_camera_zero() -> None
     from depthformer.data.batch import collate_frames
     from depthformer.data.factory import build_dataset
 
-    probe = load_script("probe_geometry")
+    probe = load_script("tools.probe_geometry")
     cfg = load_config(BENCHMARKS.parent / "configs" / "tiny.yaml",
                       ["data.synthetic.frames_per_sequence=5", "data.synthetic.num_boxes=2"])  # fmt: skip
     batch = collate_frames([build_dataset(cfg.data, "train")[i] for i in (1, 2)])
@@ -728,116 +618,6 @@ def test_probe_geometry_scores_the_truth_one_and_a_turning_camera_zero() -> None
     assert all(bad["error"]["decoded"][i] > bad["error"]["truth"][i] for i in moving)
 
 
-def test_oracle_volume_is_one_hot_at_the_scaled_true_depth() -> None:
-    oracle = load_script("oracle_volume_run")
-    bins = torch.tensor([1.0, 2.0, 4.0, 8.0])
-    depth = torch.tensor([[[[10.0, 0.0], [40.0, 150.0]]]])  # (1, 1, 2, 2) metres, one unknown pixel
-    volume = oracle.oracle_volume(depth, torch.tensor([0.1]), bins, (2, 2))  # 1, -, 4, 15 run units
-    assert volume.shape == (1, 4, 2, 2)
-    assert volume[0, :, 0, 1].sum() == 0  # no ground truth: a zero column
-    assert volume[0, :, 0, 0].argmax() == 0 and volume[0, :, 1, 0].argmax() == 2
-    assert volume[0, :, 1, 1].argmax() == 3  # beyond the last bin: the last bin
-    assert volume.sum(dim=1).tolist() == [[[1.0, 0.0], [1.0, 1.0]]]
-
-
-def test_scale_invariant_log_loss_is_blind_to_scale_only() -> None:
-    oracle = load_script("oracle_volume_run")
-    gt = torch.tensor([[[[2.0, 0.0], [4.0, 8.0]]]])  # one unknown pixel
-    proportional = [0.3 * gt.clamp_min(1.0), 0.3 * gt.clamp_min(1.0)]  # the unknown pixel's value is ignored
-    assert oracle.scale_invariant_log_loss(proportional, gt).abs() < 1e-6
-    wrong = torch.tensor([[[[2.0, 5.0], [8.0, 4.0]]]])
-    assert oracle.scale_invariant_log_loss([wrong], gt) > 0.1
-
-
-def test_supervised_objective_adds_the_weighted_depth_loss_to_the_total() -> None:
-    from dataclasses import dataclass
-    from types import SimpleNamespace
-
-    oracle = load_script("oracle_volume_run")
-
-    @dataclass
-    class Terms:
-        total: torch.Tensor
-
-    gt = torch.tensor([[[[2.0, 3.0], [4.0, 8.0]]]])
-    wrong = torch.tensor([[[[2.0, 5.0], [8.0, 4.0]]]])
-    output, batch = SimpleNamespace(depths=[wrong]), SimpleNamespace(depth_gt=gt)
-    wrapped = oracle.supervised_objective(lambda o, b, w: Terms(torch.tensor(0.5)), 3.0)
-    expected = 0.5 + 3.0 * oracle.scale_invariant_log_loss([wrong], gt)
-    assert torch.allclose(wrapped(output, batch, None).total, expected) and expected > 0.8
-    with pytest.raises(RuntimeError, match="no true depth"):
-        wrapped(output, SimpleNamespace(depth_gt=None), None)
-
-
-def test_oracle_teacher_scale_is_the_teachers_median_over_the_truths() -> None:
-    from depthformer.config import load_config
-    from depthformer.data.batch import collate_frames
-    from depthformer.data.factory import build_dataset
-    from depthformer.models.factory import build_model
-
-    cfg = load_config(BENCHMARKS.parent / "configs" / "tiny.yaml",
-                      ["data.synthetic.frames_per_sequence=5", "data.synthetic.num_boxes=2"])  # fmt: skip
-    torch.manual_seed(0)
-    model = build_model(cfg.model).train()
-    hooks = load_script("oracle_volume_run").OracleHooks(model, "oracle", "teacher")
-    batch = collate_frames([build_dataset(cfg.data, "train")[i] for i in (0, 1)])
-    scale = hooks._teacher_scale(batch.target, batch.depth_gt)
-    assert model.teacher.training  # the extra forward ran in eval mode and left the mode as it was
-    with torch.no_grad():
-        teacher = model.teacher.eval()(batch.target)[0]
-    for n in range(2):
-        gt = batch.depth_gt[n]
-        want = teacher[n][gt > 0].median() / gt[gt > 0].median()  # same size here: no resampling
-        assert scale[n] == pytest.approx(float(want), rel=1e-5)
-    with pytest.raises(ValueError, match="scale_from"):
-        load_script("oracle_volume_run").OracleHooks(model, "oracle", "truth")
-
-
-def test_oracle_volume_run_trains_and_evaluates_tiny_on_cpu(tmp_path: Path, capsys) -> None:
-    argv = ["--config", str(BENCHMARKS.parent / "configs" / "tiny.yaml"), "--run-dir", str(tmp_path / "run"),
-            "--supervised-weight", "1.0", "--scale-from", "teacher", "--set", "train.max_steps=2", "--set", "data.synthetic.frames_per_sequence=5",
-            "--set", "data.synthetic.num_boxes=2", "--set", "data.synthetic.val_seeds=[7]",
-            "--out", str(tmp_path / "oracle.json")]  # fmt: skip
-    oracle = load_script("oracle_volume_run")
-    swaps, swap = [], oracle.OracleHooks._swap
-
-    def counting(self, module, args):
-        swaps.append(self.mode)
-        return swap(self, module, args)
-
-    oracle.OracleHooks._swap = counting  # a fresh module object per load_script: no leak
-    record = oracle.main(argv)
-    assert swaps[:2] == ["oracle", "oracle"]  # the two training steps ran on the oracle volume
-    assert record["step"] == 2 and set(record["evaluation"]) == {"oracle", "uniform", "matcher"}
-    assert record["supervised_weight"] == 1.0 and record["scale_from"] == "teacher"
-    shares = record["evaluation"]["oracle"]
-    assert 0.0 <= shares["oracle_first_bin_share"] + shares["oracle_last_bin_share"] <= 1.0
-    assert json.loads((tmp_path / "oracle.json").read_text())["evaluation"]["oracle"]["decoded_s0"]["abs_rel"] > 0
-    assert "volume oracle" in capsys.readouterr().out
-
-
-def test_oracle_hooks_give_a_sample_without_true_motion_zero_columns() -> None:
-    from depthformer.config import load_config
-    from depthformer.data.batch import collate_frames
-    from depthformer.data.factory import build_dataset
-    from depthformer.models.factory import build_model
-
-    cfg = load_config(BENCHMARKS.parent / "configs" / "tiny.yaml",
-                      ["data.synthetic.frames_per_sequence=5", "data.synthetic.num_boxes=2"])  # fmt: skip
-    torch.manual_seed(0)
-    model = build_model(cfg.model).eval()
-    hooks = load_script("oracle_volume_run").OracleHooks(model, "oracle")
-    batch = collate_frames([build_dataset(cfg.data, "train")[i] for i in (0, 1)])
-    batch.T_ctx_tgt_gt[1, :, :3, 3] = 0.0  # the second sample's camera paused
-    seen = {}
-    model.depth_net.register_forward_pre_hook(lambda _m, a: seen.update(volume=a[1]))  # after the oracle's
-    with torch.no_grad():
-        model(batch)
-    assert hooks.batch is batch and hooks.poses is not None
-    columns = seen["volume"].sum(dim=1)  # (B, h, w)
-    assert columns[1].abs().max() == 0 and columns[0].max() == 1
-
-
 def test_true_pose_eval_swaps_in_the_true_pose_at_the_runs_scale(tmp_path: Path, capsys) -> None:
     from depthformer.config import load_config
     from depthformer.data.batch import collate_frames
@@ -845,7 +625,7 @@ def test_true_pose_eval_swaps_in_the_true_pose_at_the_runs_scale(tmp_path: Path,
     from depthformer.models.factory import build_model
     from depthformer.training.checkpoint import Checkpoint, save_checkpoint
 
-    script = load_script("true_pose_eval")
+    script = load_script("tools.true_pose_eval")
     cfg = load_config(BENCHMARKS.parent / "configs" / "tiny.yaml",
                       ["data.synthetic.frames_per_sequence=5", "data.synthetic.num_boxes=2",
                        "data.synthetic.val_seeds=[7]"])  # fmt: skip
@@ -917,7 +697,7 @@ def test_true_pose_eval_swaps_in_the_true_pose_at_the_runs_scale(tmp_path: Path,
 
 def test_floor_share_counts_the_raw_depth_at_the_floor() -> None:
     """Half the pixels at 0.12 m (within 1.5× of a 0.1 m floor), half at 10 m: a share of 0.5."""
-    script = load_script("true_pose_eval")
+    script = load_script("tools.true_pose_eval")
     depth = torch.cat([torch.full((1, 1, 2, 4), 0.12), torch.full((1, 1, 2, 4), 10.0)], dim=2)
 
     class Model(torch.nn.Module):
@@ -939,7 +719,7 @@ def test_floor_share_counts_the_raw_depth_at_the_floor() -> None:
 
 
 def test_grid_parallax_is_the_depth_dependent_motion_in_grid_pixels() -> None:
-    script = load_script("true_pose_eval")
+    script = load_script("tools.true_pose_eval")
     K = torch.tensor([[100.0, 0.0, 10.0], [0.0, 100.0, 5.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
     depth = torch.full((10, 20), 5.0, dtype=torch.float64)
     depth[0, 0] = 50.0
@@ -957,7 +737,7 @@ def test_grid_parallax_is_the_depth_dependent_motion_in_grid_pixels() -> None:
 
 
 def test_ncu_attention_variants_and_raw_page() -> None:
-    ncu = load_script("ncu_attention")
+    ncu = load_script("tools.ncu_attention")
     v = ncu.Variant.parse("bwd:bf16:pixels_bwd=2:precision=ieee")
     assert (v.kernel, v.dtype, v.overrides) == ("bwd", "bf16", (("pixels_bwd", 2), ("precision", "ieee")))
     assert ncu.Variant.parse(v.name) == v
@@ -991,21 +771,6 @@ def test_ncu_attention_variants_and_raw_page() -> None:
         ncu.parse_args(["--variants", "fwd:bf16:nope=1"])
 
 
-def test_gather_reuse_counts_distinct_taps_per_program() -> None:
-    gr = load_script("gather_reuse")
-    taps = torch.tensor([[[0, 1, 1, -1], [1, 2, 3, 3]]])  # (B=1, P=2, 4 taps)
-    one, two = gr.reuse(taps, 1), gr.reuse(taps, 2)
-    assert (one["tap_loads"], one["distinct"], two["distinct"]) == (7, 5, 4)
-    assert two["distinct_per_target_pixel"] == 2.0
-    both = gr.reuse(torch.tensor([[[0, 1, 2, 3]], [[0, 1, 2, 3]]]), 2)  # one program over two samples
-    assert both["distinct"] == 8  # the same pixel index of two samples' maps is two rows
-    record = gr.run(gr.FULL.__class__(64, 160, 1, 9, 1, 1, 1), (1, 3))
-    assert record["shape"] == {"h": 16, "w": 40, "bins": 9, "batch": 1}
-    small, grouped = record["rows"]
-    assert small["tap_loads"] == grouped["tap_loads"] <= 16 * 40 * 9 * 4
-    assert grouped["distinct"] < small["distinct"]  # neighbouring pixels share taps
-
-
 def test_oracle_cost_volume_on_real_kitti_frames(tmp_path: Path, shared_data: Path) -> None:
     """``--kitti``: real frames, OXTS motion, Velodyne truth, Eigen protocol; one test line."""
     root = shared_data / "kitti_raw_mini"
@@ -1013,7 +778,7 @@ def test_oracle_cost_volume_on_real_kitti_frames(tmp_path: Path, shared_data: Pa
     lines.write_text((root / "test_files.txt").read_text().splitlines()[0] + "\n")
     argv = ["--kitti", str(root), "--kitti-lines", str(lines), "--height", "96", "--width", "320", "--bins", "16",
             "--scales", "1", "--out", str(tmp_path / "oracle.json")]  # fmt: skip
-    record = load_script("oracle_cost_volume").main(argv)
+    record = load_script("tools.oracle_cost_volume").main(argv)
     assert record["protocol"]["garg_crop"] and "OXTS" in record["data"]["pose"]
     for row in record["results"]:
         assert row["frames"] == 1
@@ -1022,7 +787,7 @@ def test_oracle_cost_volume_on_real_kitti_frames(tmp_path: Path, shared_data: Pa
 
 def test_ncu_attention_profile_runs_the_child_under_ncu(tmp_path: Path) -> None:
     """``profile`` with a stand-in for ncu that checks its command line and prints a raw page."""
-    ncu = load_script("ncu_attention")
+    ncu = load_script("tools.ncu_attention")
     fake = tmp_path / "ncu"
     fake.write_text(
         "#!/bin/bash\n"
@@ -1060,7 +825,7 @@ def _register_record(fwd: dict[int, float], bwd: dict[int, tuple[float, float]])
 
 
 def test_summarise_sweep_picks_only_overrides_that_beat_both_default_rows(tmp_path: Path, capsys) -> None:
-    summarise = load_script("summarise_sweep")
+    summarise = load_script("tools.summarise_sweep")
     # forward: 168 beats the better default (0.60) by 10 %; backward: 128 wins on 5 plain + 1 dattn
     record = _register_record({168: 0.54, 128: 0.70}, {168: (1.59, 1.89), 128: (1.40, 1.80)})
     picked, why = summarise.pick(record, "bf16", 0.03)
@@ -1090,19 +855,6 @@ def test_summarise_sweep_picks_only_overrides_that_beat_both_default_rows(tmp_pa
     runs.insert(1, {"overrides": {"block_d_fwd": 32, "maxnreg_bwd": 128}, "forward": {"median_ms": 0.1}})
     runs.insert(1, {"overrides": {"num_stages": 2}, "backward": {"median_ms": 0.1}, "backward_with_dattn": {"median_ms": 0.1}})
     assert summarise.pick(record, "bf16", 0.03)[0] == ["num_warps_bwd=8", "maxnreg_bwd=128"]
-
-
-def test_host_overhead_times_both_backends_and_restores_the_kernels(tmp_path: Path) -> None:
-    import depthformer
-    from depthformer.kernels import launch
-
-    before = launch.epipolar_attention_fwd_kernel
-    code = str(Path(depthformer.__file__).resolve().parents[1])
-    record = load_script("host_overhead").main(["--layers", "1", "--reps", "2", "--code", code, "--out", str(tmp_path / "h.json")])
-    assert set(record["forward_backward"]) == {"triton_fp32", "torch_fp32", "triton_bf16", "torch_bf16"}
-    assert all(row["median_ms"] > 0 for row in record["forward_backward"].values())
-    assert json.loads((tmp_path / "h.json").read_text())["shape"]["layers"] == 1
-    assert launch.epipolar_attention_fwd_kernel is before
 
 
 def test_bench_attention_compile_stats_count_graph_breaks() -> None:
@@ -1148,22 +900,8 @@ def test_bench_train_step_variants_and_tiny_cpu_run(tmp_path: Path) -> None:
     assert json.loads(out.read_text())["shape"]["height"] == 64
 
 
-def test_train_step_sensitivity_runs_exact_and_perturbed(tmp_path: Path) -> None:
-    script = load_script("train_step_sensitivity")
-    out = tmp_path / "s.json"
-    record = script.main(["--config", str(BENCHMARKS.parent / "configs" / "tiny.yaml"), "--steps", "2",
-                          "--eps", "1e-2", "--out", str(out)])  # fmt: skip
-    exact, perturbed = record["losses"]["exact"], record["losses"]["perturbed"]
-    assert len(exact) == len(perturbed) == 2
-    assert exact[0] != perturbed[0] and exact[0] == pytest.approx(perturbed[0], rel=1e-2)  # perturbed, slightly
-    import depthformer.ops.epipolar_attention as attention
-
-    assert attention.epipolar_cross_attention_reference.__name__ == "epipolar_cross_attention_reference"  # restored
-    assert json.loads(out.read_text())["eps"] == 1e-2
-
-
 def test_summarise_true_pose_counts_wins_level_runs_and_losses(tmp_path: Path, capsys) -> None:
-    script = load_script("summarise_true_pose")
+    script = load_script("tools.summarise_true_pose")
 
     def record(decoded: float, teacher: float) -> dict:
         outputs = ("decoded_s0", "teacher", "high_response", "context", "sad_argmin", "ssim_argmin")

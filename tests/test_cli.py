@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -39,17 +38,18 @@ def test_train_pretrained_weights_must_exist(capsys, tmp_path):
     assert str(missing) in err and "not found" in err and "Traceback" not in err
 
 
-def test_benchmark_lists_and_runs_the_scripts(capsys, tmp_path):
+def test_benchmark_lists_and_runs_the_scripts(capfd, tmp_path):
     assert main(["benchmark"]) == 0
-    listed = capsys.readouterr().out
-    assert "synthetic_depth" in listed and "Show that it learns" in listed
-    assert "probe_common" not in listed  # a helper module, no entry point
-    out = tmp_path / "reuse.json"
-    assert main(["benchmark", "gather-reuse", "--pixels", "1", "2", "--bins", "8", "--out", str(out)]) == 0
-    assert [r["pixels_per_program"] for r in json.loads(out.read_text())["rows"]] == [1, 2]
-    assert main(["benchmark", "gather_reuse", "--pixels", "zero"]) == 2  # the script's own argparse error
+    listed = capfd.readouterr().out
+    assert "synthetic_depth" in listed and "Depth on synthetic scenes" in listed
+    assert "tools.true_pose_eval" in listed  # the diagnostics of benchmarks/tools/ too
+    assert "probe_common" not in listed and "depth_run" not in listed  # helper modules, no entry point
+    record = tmp_path / "missing.json"
+    assert main(["benchmark", "tools/summarise-sweep", str(record)]) == 1  # the script's own exit status
+    assert "no record" in capfd.readouterr().err
+    assert main(["benchmark", "summarise_depth", "--no-such-option"]) == 2  # the script's argparse error
     assert main(["benchmark", "no_such_script"]) == EXIT_INPUT_ERROR
-    assert "available: " in capsys.readouterr().err
+    assert "available: " in capfd.readouterr().err
 
 
 def test_benchmark_without_a_checkout_says_where_to_look(capsys, tmp_path, monkeypatch):

@@ -1,6 +1,6 @@
 """Every output of a checkpoint on the synthetic test split, with its own pose and with the true one.
 
-Separates the two halves of the multi-frame problem (issue 7): with the **true** relative pose
+Separates the two halves of the multi-frame problem: with the **true** relative pose
 in place of the pose network's (scaled to the run's own depth scale, so the bins mean what
 they did in training), ``D̂_H``, SAD and SSIM arg-min show how well the matcher can match, and
 the decoded depth what the depth network makes of a volume built from exact geometry. The
@@ -18,7 +18,7 @@ point at infinite depth would land (the part of the motion that depends on depth
 that parallax it reports the mean absolute relative error of every output over the band's
 pixels (each image median-scaled over all its pixels, as the protocol does).
 
-    python benchmarks/true_pose_eval.py RUN_DIR/checkpoints/last.pt [--scale predicted|metric]
+    python -m benchmarks.tools.true_pose_eval RUN_DIR/checkpoints/last.pt [--scale predicted|metric]
         [--split-motion] [--turn-deg DEG [--turn-axis x|y|z]] [--by-parallax] [--set key=value ...] [--out record.json] [--device cuda]
 """
 
@@ -27,20 +27,12 @@ from __future__ import annotations
 import argparse
 import itertools
 import math
-import sys
-from pathlib import Path
 from typing import Self
-
-BENCH = Path(__file__).resolve().parent
-REPO = BENCH.parent
-for path in (REPO, BENCH):  # run as a script from a checkout; the shared probe code sits beside it
-    if str(path) not in sys.path:
-        sys.path.insert(0, str(path))
 
 import numpy as np
 import torch
-from probe_common import add_probe_arguments, probe_inputs
 
+from benchmarks.tools.probe_common import add_probe_arguments, probe_inputs
 from depthformer.evaluation.evaluate import evaluate_model, predict_all_outputs
 from depthformer.evaluation.metrics import evaluation_mask, protocol_pixels
 from depthformer.geometry.camera import resize_intrinsics

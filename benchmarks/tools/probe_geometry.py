@@ -1,4 +1,4 @@
-"""Did the self-supervised geometry learn? (issue 7 diagnosis; synthetic data, which has the truth)
+"""Did the self-supervised geometry learn? (synthetic data, which has the truth)
 
 A cost volume can only find depth along epipolar lines drawn with the predicted pose, and the
 photometric objective only teaches depth where predicted depth and pose explain the motion
@@ -11,7 +11,7 @@ explains: on the synthetic test frames it warps the context frames into the targ
 * ``teacher`` / ``decoded``: the checkpoint's single-frame and multi-frame depth with its
   predicted poses,
 
-and reports the mean photometric error of each (DESIGN §3's ``L_p``, minimum over the contexts,
+and reports the mean photometric error of each (the paper's photometric error ``L_p``, §3.4, minimum over the contexts,
 no auto-masking, over the pixels some context sees), the share of the parallax explained,
 ``(rotation_only − teacher) / (rotation_only − truth)`` (1: as good as the truth; ≤ 0: no better
 than a camera that only turns), and the predicted motion against the true one for samples whose
@@ -24,32 +24,25 @@ depth that every warp sees, the context-adjusted depth ``D̂_C`` warped as well,
 the truth's error is below the teacher's and the decoded depth's. Where the objective prefers
 a wrong depth to the truth, no network trained on it alone can learn the truth there.
 
-    python benchmarks/probe_geometry.py RUN_DIR/checkpoints/last.pt [--by-parallax] [--set key=value ...] [--out probe.json] [--device cuda]
+    python -m benchmarks.tools.probe_geometry RUN_DIR/checkpoints/last.pt [--by-parallax] [--set key=value ...] [--out probe.json] [--device cuda]
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
-import sys
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-BENCH = Path(__file__).resolve().parent
-for path in (BENCH.parent, BENCH):  # the package, and true_pose_eval beside this file
-    if str(path) not in sys.path:
-        sys.path.insert(0, str(path))
-
-from true_pose_eval import PARALLAX_BANDS, grid_parallax  # noqa: E402
-
-from depthformer.data.batch import FrameBatch, collate_frames  # noqa: E402
-from depthformer.evaluation.evaluate import evaluation_dataset  # noqa: E402
-from depthformer.evaluation.loading import load_model  # noqa: E402
-from depthformer.losses.photometric import reprojection_losses  # noqa: E402
-from depthformer.viz.files import write_json  # noqa: E402
+from benchmarks.tools.true_pose_eval import PARALLAX_BANDS, grid_parallax
+from depthformer.data.batch import FrameBatch, collate_frames
+from depthformer.evaluation.evaluate import evaluation_dataset
+from depthformer.evaluation.loading import load_model
+from depthformer.losses.photometric import reprojection_losses
+from depthformer.viz.files import write_json
 
 FAR_M = 1e4  # the rotation-only warp's depth
 MOVING_M = 1e-3  # true translations below this are a pause of the synthetic camera

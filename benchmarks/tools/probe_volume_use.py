@@ -1,4 +1,4 @@
-"""How much the multi-frame depth network uses its cost volume (issue 7 diagnosis).
+"""How much the multi-frame depth network uses its cost volume.
 
 Evaluates a checkpoint's decoded depth on the synthetic test split five times, changing only
 the masked cost volume the depth network receives: as computed, all zero (every column
@@ -13,29 +13,22 @@ it says about each pixel. It also splits the fusion conv (``layer1`` features ‚ä
 standard deviation of each part's output over the test frames: the volume's share of what
 reaches ``layer2``.
 
-    python benchmarks/probe_volume_use.py RUN_DIR/checkpoints/last.pt [--set key=value ...]
+    python -m benchmarks.tools.probe_volume_use RUN_DIR/checkpoints/last.pt [--set key=value ...]
         [--out probe.json] [--device cuda]
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Callable
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-BENCH = Path(__file__).resolve().parent
-if str(BENCH) not in sys.path:  # the shared probe code sits beside this file
-    sys.path.insert(0, str(BENCH))
-
-from probe_common import add_probe_arguments, probe_inputs  # noqa: E402
-
-from depthformer.evaluation.evaluate import evaluate_model  # noqa: E402
-from depthformer.viz.files import write_json  # noqa: E402
+from benchmarks.tools.probe_common import add_probe_arguments, probe_inputs
+from depthformer.evaluation.evaluate import evaluate_model
+from depthformer.viz.files import write_json
 
 VolumeEdit = Callable[[torch.Tensor], torch.Tensor]
 

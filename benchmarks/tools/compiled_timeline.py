@@ -1,4 +1,4 @@
-"""Is the compiled fused stack bound by the GPU or by the host? (issue 6)
+"""Is the compiled fused stack bound by the GPU or by the host?
 
 The headline's compiled bf16 stack took 4.68 ms forward with autograd recording but 2.87 ms
 without (``attention_stack_80cbc28_nvidia_h100.json``, CUDA graphs, TF32 dense parts), while in
@@ -24,7 +24,7 @@ bf16 forward took 4.2 ms of host time for 2.8 ms of kernels, forward+backward 11
 (``graph_breaks_4210637_nvidia_h100.log``). So the compiled headline was host-bound and moved
 with the host: 10.7 to 17.1 ms forward+backward for the same code on two machines.
 
-    python benchmarks/compiled_timeline.py [--explain] [--dtype bf16] [--tf32] [--reps 20] [--out timeline.json]
+    python -m benchmarks.tools.compiled_timeline [--explain] [--dtype bf16] [--tf32] [--reps 20] [--out timeline.json]
 """
 
 from __future__ import annotations
@@ -37,14 +37,10 @@ import sys
 import time
 from pathlib import Path
 
-BENCH = Path(__file__).resolve().parent
-for path in (str(BENCH.parent), str(BENCH)):
-    if path not in sys.path:  # run as a script from a checkout
-        sys.path.insert(0, path)
-
 import torch
-from bench_attention import DTYPES, HEADLINE, stack_fns
-from bench_reference import _events_median, environment
+
+from benchmarks.bench_attention import DTYPES, HEADLINE, stack_fns
+from benchmarks.bench_reference import _events_median, environment
 
 CALLS = ("forward", "forward_backward", "inference")
 

@@ -9,7 +9,7 @@ the record has ``--by-parallax`` bands, decoded and teacher on the largest band 
 parallax. Below the table: the mean gain, and how many runs beat their teacher, are level with
 it (within ``LEVEL``, 1 % of its AbsRel) or trail it.
 
-    python benchmarks/summarise_true_pose.py RECORD.json [RECORD2.json ...] [--names a b ...]
+    python -m benchmarks.tools.summarise_true_pose RECORD.json [RECORD2.json ...] [--names a b ...]
         [--markdown FILE] [--out SUMMARY.json]
 """
 

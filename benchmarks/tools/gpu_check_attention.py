@@ -1,4 +1,4 @@
-"""GPU acceptance check of the Triton backend (issue 6): parity with the reference and opcheck.
+"""GPU acceptance check of the Triton backend: parity with the reference and opcheck.
 
 On a CUDA machine, runs
 
@@ -22,7 +22,7 @@ Prints a progress line with timings per case and rewrites ``gpu_check_attention.
 atomically after every case, so a run cut short keeps what it finished (``"complete": false``
 until the end). Exit status 1 when a check fails::
 
-    OUT=out python benchmarks/gpu_check_attention.py [--skip-opcheck] [--opcheck-aot] [--cases default volume]
+    OUT=out python -m benchmarks.tools.gpu_check_attention [--skip-opcheck] [--opcheck-aot] [--cases default volume]
         [--dot-precision ieee]
 
 ``--dot-precision`` forces the kernels' ``tl.dot`` input precision for every storage dtype
@@ -42,14 +42,9 @@ import time
 import traceback
 from pathlib import Path
 
-BENCH = Path(__file__).resolve().parent
-REPO = BENCH.parent
-for path in (str(REPO), str(BENCH)):
-    if path not in sys.path:  # run as a script from a checkout
-        sys.path.insert(0, path)
-
 import torch
-from attention_cases import (
+
+from benchmarks.attention_cases import (
     CASES,
     CASES_BY_NAME,
     OPCHECK_CASE,
@@ -61,7 +56,7 @@ from attention_cases import (
     over_limits,
     run_layer,
 )
-from attention_cases import parity as parity_case
+from benchmarks.attention_cases import parity as parity_case
 
 DEVICE = "cuda"
 MAIN_ERRORS = ("t_out", "attn", "logits", "d_t", "d_features")
@@ -215,7 +210,7 @@ def apply_launch_options(args):
 
     It must be ``depthformer.kernels.launch``: with the checkout on ``PYTHONPATH``,
     ``import kernels.launch`` loads a second copy of the file whose ``OVERRIDES`` the ops never
-    read. From efc389d until this was fixed in session 6 the script imported that copy, so its
+    read. From efc389d until this was fixed the script imported that copy, so its
     ``--dot-precision`` had no effect: ``gpu_check_attention_ieee_nvidia_h100.json`` ran with the
     default precisions (TF32 products with bf16 storage), not exact fp32 ones.
     """

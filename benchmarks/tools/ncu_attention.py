@@ -1,4 +1,4 @@
-"""Hardware counters of the fused attention kernels under Nsight Compute (issue 6: what limits them).
+"""Hardware counters of the fused attention kernels under Nsight Compute: what limits them.
 
 Each variant (kernel × storage dtype × launch overrides) runs in a child process of this script
 under ``ncu``: the child builds one cross layer's operands at the headline shape (640×192 → 48×160
@@ -15,8 +15,8 @@ per issued instruction), which name the limiter.
 
 Needs a CUDA GPU and ``ncu`` on the PATH (or ``--ncu PATH``); without them it says so and exits.
 
-    PYTHONPATH=$PWD python benchmarks/ncu_attention.py --out $OUT/ncu_attention.json --commit SHA
-    PYTHONPATH=$PWD python benchmarks/ncu_attention.py --variants fwd:bf16 fwd:bf16:pixels_fwd=2
+    python -m benchmarks.tools.ncu_attention --out $OUT/ncu_attention.json --commit SHA
+    python -m benchmarks.tools.ncu_attention --variants fwd:bf16 fwd:bf16:pixels_fwd=2
 """
 
 from __future__ import annotations
@@ -33,11 +33,6 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-
-BENCH = Path(__file__).resolve().parent
-for path in (str(BENCH.parent), str(BENCH)):
-    if path not in sys.path:
-        sys.path.insert(0, path)
 
 SECTIONS = (
     "SpeedOfLight", "Occupancy", "LaunchStats", "WarpStateStats", "SchedulerStats",
@@ -103,8 +98,9 @@ class Variant:
 def child(variant: Variant) -> None:
     """Launch the variant's op twice on the GPU (run under ncu by :func:`profile`)."""
     import torch
-    from bench_attention import DTYPES, kernel_calls
     from depthformer.kernels import launch
+
+    from benchmarks.bench_attention import DTYPES, kernel_calls
 
     launch.OVERRIDES.update(dict(variant.overrides))
     fwd, bwd = kernel_calls(DTYPES[variant.dtype], torch.device("cuda"))
@@ -175,13 +171,14 @@ def profile(variant: Variant, ncu: str, timeout: float) -> dict:
     command = [
         ncu, "--clock-control", "none", "--csv", "--page", "raw", "--kernel-name", f"regex:{name}",
         *(arg for section in SECTIONS for arg in ("--section", section)),
-        sys.executable, str(Path(__file__).resolve()), "--child", variant.name,
+        sys.executable, "-m", "benchmarks.tools.ncu_attention",
+        "--child", variant.name,
     ]  # fmt: skip
+    env = os.environ.copy()  # the child imports this module from the checkout
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(Path(__file__).resolve().parents[2]), env.get("PYTHONPATH")) if p)
     start = time.perf_counter()
     try:
-        done = subprocess.run(
-            command, capture_output=True, text=True, timeout=timeout, env=os.environ.copy(), check=False
-        )
+        done = subprocess.run(command, capture_output=True, text=True, timeout=timeout, env=env, check=False)
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout:.0f} s"}
     launches = parse_raw_csv(done.stdout)
@@ -258,7 +255,7 @@ def main(argv: list[str] | None = None) -> dict | None:
         raise SystemExit("ncu_attention.py needs a CUDA GPU")
     if ncu is None:
         raise SystemExit("ncu_attention.py needs Nsight Compute: no ncu on the PATH (give --ncu PATH)")
-    from bench_reference import environment
+    from benchmarks.bench_reference import environment
 
     out = args.out or Path(os.environ.get("OUT", "/tmp")) / "ncu_attention.json"
     record = {

@@ -1,4 +1,4 @@
-"""Registers, spills, shared memory and instruction mix of the fused kernels, without a GPU (issue 6).
+"""Registers, spills, shared memory and instruction mix of the fused kernels, without a GPU.
 
 Compiles the forward and backward kernels of :mod:`depthformer.kernels` ahead of time for a
 chosen NVIDIA architecture (``sm_90a``: H100 / H200) with the installed Triton and its bundled
@@ -22,7 +22,7 @@ chosen NVIDIA architecture (``sm_90a``: H100 / H200) with the installed Triton a
 These are static facts of the compiled code, not timings: the timings are ``bench_attention.py``'s.
 The numbers depend on the Triton version (record it; the GPU image has 3.6).
 
-    python benchmarks/kernel_resources.py [--arch 90] [--D 128 --C 128 --heads 8] [--sweep]
+    python -m benchmarks.tools.kernel_resources [--arch 90] [--D 128 --C 128 --heads 8] [--sweep]
         [--out benchmarks/results/kernel_resources_sm90.json] [--commit SHA]
 
 Runs on the CPU (do not set ``TRITON_INTERPRET``: the interpreter has no compiler); a sweep of
@@ -44,10 +44,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-BENCH = Path(__file__).resolve().parent
-if str(BENCH.parent) not in sys.path:
-    sys.path.insert(0, str(BENCH.parent))
-
 import triton
 from depthformer.kernels import launch
 from depthformer.kernels.attention_bwd import SCATTER_FIXED, SCATTER_FLOAT, epipolar_attention_bwd_kernel
@@ -56,6 +52,8 @@ from triton.backends.compiler import GPUTarget
 from triton.compiler import ASTSource
 from triton.compiler.errors import CompilationError
 from triton.errors import TritonError
+
+REPO = Path(__file__).resolve().parents[2]
 
 # Per-SM limits of compute capability 9.0 (CUDA programming guide, "Technical Specifications").
 REGISTERS_PER_SM = 65536
@@ -74,7 +72,7 @@ _POINTERS = {
     "x_ptr": "s", "valid_ptr": "u8",
     "qt_ptr": "fp32", "c_ptr": "fp32", "s_ptr": "fp32", "lse_ptr": "fp32", "attn_ptr": "s", "logits_ptr": "s",
     "ds_ptr": "fp32", "dattn_ptr": "s", "dlogits_ptr": "s", "dctx_ptr": "fp32", "dx_ptr": "s",
-    "alpha_ptr": "fp32", "adot_ptr": "fp32",  # the per-head attention and Σα·dattn, since session 19
+    "alpha_ptr": "fp32", "adot_ptr": "fp32",  # the per-head attention and Σα·dattn
     "dqt_ptr": "fp32", "dc_ptr": "fp32", "dmax_ptr": "fp32", "scale_ptr": "fp32",
 }  # fmt: skip
 _FLOATS = {"eps", "min_depth", "lo", "u_hi", "v_hi"}
@@ -280,7 +278,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
 def _git_commit() -> str | None:
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              check=True, cwd=BENCH.parent).stdout.strip()  # fmt: skip
+                              check=True, cwd=REPO).stdout.strip()  # fmt: skip
     except (OSError, subprocess.CalledProcessError):
         return None
 

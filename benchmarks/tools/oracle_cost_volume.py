@@ -1,4 +1,4 @@
-"""How well can plain matching resolve depth with the true pose? (issue 7; synthetic or real KITTI frames)
+"""How well can plain matching resolve depth with the true pose? (synthetic or real KITTI frames)
 
 The learned cost volume can only beat the single-frame teacher where matching itself carries
 depth. This probe removes learning: on test sequences of the synthetic generator it builds the
@@ -12,7 +12,7 @@ Settings, for each ``--bins`` D: SID bins over each frame's true depth range, an
 0.1–100 m bins with the true translation (and depth) multiplied by each of ``--scales`` — what a
 self-supervised model whose scale is that fraction of the truth sees against fixed bins:
 
-    python benchmarks/oracle_cost_volume.py --seeds 1000 1001 --frames 6 --out oracle.json
+    python -m benchmarks.tools.oracle_cost_volume --seeds 1000 1001 --frames 6 --out oracle.json
 
 On real frames, ``--kitti ROOT`` takes the test lines of ``--kitti-lines`` (default
 ``ROOT/test_files.txt``: the 9 Eigen test frames of ``kitti_raw_mini``), each with its previous
@@ -20,12 +20,12 @@ frame, the motion of the rectified camera from the drive's OXTS packets
 (:mod:`depthformer.data.kitti_oxts`) and the projected Velodyne scan as ground truth, evaluated
 with the Eigen protocol (Garg crop, median scaling, 0.001–80 m):
 
-    python benchmarks/oracle_cost_volume.py --kitti ../shared/data/kitti_raw_mini --out oracle_kitti.json
+    python -m benchmarks.tools.oracle_cost_volume --kitti ../shared/data/kitti_raw_mini --out oracle_kitti.json
 
 With ``--by-parallax`` (synthetic frames) each setting also reports the AbsRel of every output
 per band of true parallax on the matching grid (``true_pose_eval.PARALLAX_BANDS``, each image
-median-scaled over all its pixels first): whether plain matching, like the learned volume in
-session 23's runs, fails where pixels move most.
+median-scaled over all its pixels first): whether plain matching, like the learned volume
+of the frozen-matcher runs (docs/results.md), fails where pixels move most.
 
 Writes JSON with the per-setting means and prints a table. CPU is enough (seconds per frame).
 """
@@ -35,14 +35,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import sys
 from pathlib import Path
-
-BENCH = Path(__file__).resolve().parent
-REPO = BENCH.parent
-for path in (REPO, BENCH):  # run as a script from a checkout; true_pose_eval sits beside it
-    if str(path) not in sys.path:
-        sys.path.insert(0, str(path))
 
 import numpy as np
 import torch
@@ -133,7 +126,7 @@ def probe(pairs: list[dict], settings: list[dict], protocol: dict = PROTOCOL, by
     """The arg-min depths of both plane sweeps and the bin floor, per setting, over ``pairs``
     (with ``by_parallax``, also their AbsRel per band of true grid parallax: module docstring)."""
     if by_parallax:
-        from true_pose_eval import PARALLAX_BANDS, grid_parallax
+        from benchmarks.tools.true_pose_eval import PARALLAX_BANDS, grid_parallax
 
         for pair in pairs:
             parallax = grid_parallax(torch.from_numpy(pair["depth"]).double(), pair["K_full"], pair["T"][0]).numpy()
@@ -230,7 +223,7 @@ def main(argv=None) -> dict:
         settings.append({"bins": D, "range": "gt", "scale": 1.0})
         settings.extend({"bins": D, "range": (0.1, 100.0), "scale": s} for s in args.scales)
     record = {
-        "benchmark": "benchmarks/oracle_cost_volume.py (plane sweeps of RGB with the true pose, issue 7)",
+        "benchmark": "benchmarks/tools/oracle_cost_volume.py (plane sweeps of RGB with the true pose)",
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "commit": git_commit(),
         "torch": torch.__version__,

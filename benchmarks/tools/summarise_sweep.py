@@ -10,7 +10,7 @@ is picked per kernel: among the rows that override only forward keys (``*_fwd``)
 time; among those that override only backward keys, on the backward with ``dattn`` and without,
 summed in the proportion a 6-layer stack has them (one layer with ``dattn``, five without).
 
-    python benchmarks/summarise_sweep.py RECORD.json [--pick bf16] [--margin 0.03]
+    python -m benchmarks.tools.summarise_sweep RECORD.json [--pick bf16] [--margin 0.03]
 """
 
 from __future__ import annotations
