@@ -28,7 +28,7 @@ matching context ``t−1`` one metre behind the target (``T_ctx_tgt`` translatio
 m, forward driving), so every candidate is in front of the context camera and in view; SID bins
 0.1–100 m.
 
-Usage (see ``benchmarks/README.md``)::
+Usage::
 
     python -m benchmarks.bench_reference                  # the full run, on the GPU
     python -m benchmarks.bench_reference --train-step     # plus one full training step

@@ -59,7 +59,7 @@ UNLIMITED_EPOCHS = 1_000_000
 
 
 def add_run_arguments(parser: argparse.ArgumentParser, config: Path, out: Path) -> None:
-    """The options both scripts share (see ``benchmarks/README.md``)."""
+    """The options both scripts share (each with its help text)."""
     parser.add_argument("--config", type=Path, default=config,
                         help=f"YAML differences from the defaults (default: {config.relative_to(REPO)})")
     parser.add_argument("--steps", type=int, default=500, help="training steps (the budget; default 500)")
@@ -250,7 +250,7 @@ def build_record(
     overrides: Sequence[str], data: dict[str, Any], training: Training, evaluation: Evaluation,
     device: torch.device, prepare_seconds: float, total_seconds: float,
 ) -> dict[str, Any]:
-    """The JSON record of one run (fields listed in ``benchmarks/README.md``)."""
+    """The JSON record of one run: environment, command and config, steps and times, evaluation."""
     result = training.result
     report = {k: v for k, v in evaluation.report.items() if k not in ("config", "commit", "torch", "device")}
     return {
