@@ -210,9 +210,7 @@ def apply_launch_options(args):
 
     It must be ``depthformer.kernels.launch``: with the checkout on ``PYTHONPATH``,
     ``import kernels.launch`` loads a second copy of the file whose ``OVERRIDES`` the ops never
-    read. From efc389d until this was fixed the script imported that copy, so its
-    ``--dot-precision`` had no effect: ``gpu_check_attention_ieee_nvidia_h100.json`` ran with the
-    default precisions (TF32 products with bf16 storage), not exact fp32 ones.
+    read, and ``--dot-precision`` would have no effect.
     """
     from depthformer.kernels import launch
 
