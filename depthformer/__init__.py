@@ -1,8 +1,8 @@
 """DepthFormer: multi-frame self-supervised monocular depth with epipolar transformers.
 
 A pure-PyTorch reference of every network (the specification) and fused Triton/CUDA kernels for
-the epipolar cross-attention cost volume, selected by a backend flag. See ``DESIGN.md`` in the
-repository's shared folder for the maths, and the README for the CLI.
+the epipolar cross-attention cost volume, selected by a backend flag. See ``docs/design.md``
+for the maths and the README for the CLI.
 """
 
 from pathlib import Path as _Path

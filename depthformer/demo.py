@@ -21,11 +21,13 @@ from torch.utils.data import DataLoader
 from depthformer.config import Config, load_config
 from depthformer.data.batch import collate_frames
 from depthformer.data.factory import build_dataset
+from depthformer.device import resolve_device
 from depthformer.evaluation.evaluate import EvaluationResult, evaluate_model, predict_all_outputs
 from depthformer.evaluation.protocol import eval_preset
 from depthformer.models.depthformer import DepthFormer
+from depthformer.models.factory import build_model
 from depthformer.training.checkpoint import git_commit
-from depthformer.training.trainer import resolve_device, train
+from depthformer.training.trainer import train
 from depthformer.viz.colormap import colorize_depth, write_png
 
 logger = logging.getLogger(__name__)
@@ -114,8 +116,6 @@ def run_demo(
     t_train = time.perf_counter() - t0
 
     model_state = torch.load(result.checkpoint, map_location=dev, weights_only=True)["model"]
-    from depthformer.models.factory import build_model
-
     model = build_model(cfg.model).to(dev)
     model.load_state_dict(model_state)
     test_set = build_dataset(cfg.data, "val")

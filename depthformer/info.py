@@ -8,6 +8,10 @@ import platform
 
 import torch
 
+from depthformer import __version__
+from depthformer.ops._dispatch import describe_backends
+from depthformer.ops._extension import extension_status
+
 
 def _version(module: str) -> str:
     try:
@@ -34,10 +38,6 @@ def _device_line() -> str:
 
 def environment_report() -> str:
     """A human-readable multi-line report of the environment."""
-    from depthformer import __version__
-    from depthformer.ops._dispatch import describe_backends
-    from depthformer.ops._extension import extension_status
-
     ext = extension_status()
     lines = [
         f"depthformer   {__version__}",

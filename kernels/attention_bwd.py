@@ -1,7 +1,7 @@
 """Backward kernel of the fused epipolar cross-attention layer (paper §3.2, DESIGN §5).
 
 Reference: the autograd of
-:func:`depthformer.ops.epipolar_attention.epipolar_cross_attention_reference` restricted to the
+:func:`depthformer.ops.reference.epipolar_cross_attention_reference` restricted to the
 attention core of :mod:`depthformer.kernels.attention_fwd`; the host differentiates the dense
 projections around it.
 """

@@ -1,6 +1,6 @@
 """Forward kernel of the fused epipolar cross-attention layer (paper §3.2, DESIGN §5).
 
-Reference: :func:`depthformer.ops.epipolar_attention.epipolar_cross_attention_reference`; this
+Reference: :func:`depthformer.ops.reference.epipolar_cross_attention_reference`; this
 kernel computes its attention core, the host (:mod:`depthformer.ops.triton_backend`) the dense
 projections around it.
 """

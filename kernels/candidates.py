@@ -13,7 +13,7 @@ layout of the products (the bf16 forward's loop body: about 3100 SASS instructio
 
 References (the PyTorch specification these helpers reproduce, fp32):
 
-* :func:`project_bins` ↔ :func:`depthformer.ops.epipolar_attention.epipolar_coordinates`
+* :func:`project_bins` ↔ :func:`depthformer.ops.reference.epipolar_coordinates`
   (``backproject`` → ``transform_points`` → ``project`` → ``in_view_mask``), evaluated in the
   same order: ``ray = K⁻¹ [u, v, 1]ᵀ``, ``X = ray · d``, ``X' = R X + t``, ``x' = K X'``,
   ``(u', v') = x'[:2] / max(x'[2], 1e-3)`` with a correctly rounded division; validity

@@ -1,4 +1,4 @@
-"""KITTI raw sequences in the official folder layout, with the standard split lists (DESIGN §3).
+"""KITTI raw sequences in the official folder layout, with the standard split lists (paper §4.1).
 
 Layout under ``root``::
 
@@ -33,15 +33,29 @@ import torch
 
 from depthformer.data._frames import FileFrameDataset, load_frames, log_skipped
 from depthformer.data.batch import FrameSample
+from depthformer.data.kitti_calib import CAMERA_INDEX, calibrated_intrinsics, read_calibration
+from depthformer.data.kitti_oxts import camera_motion
 from depthformer.data.transforms import Augmentation
 from depthformer.errors import InputError
 from depthformer.geometry import resize_intrinsics
+
+__all__ = [
+    "KittiRawDataset",
+    "KittiSampleInfo",
+    "PrecomputedDepths",
+    "available_splits",
+    "calibrated_intrinsics",
+    "kitti_average_intrinsics",
+    "read_calibration",
+    "read_depth_png",
+    "read_split",
+    "split_path",
+]
 
 logger = logging.getLogger(__name__)
 
 SPLITS_DIR = Path(__file__).resolve().with_name("splits")
 IMAGE_EXTS = (".jpg", ".png")
-_CAMERA = {"l": "02", "r": "03"}
 # Monodepth2's KITTI intrinsics normalised by the image width (row 0) and height (row 1).
 KITTI_AVERAGE_NORMALISED = np.array([[0.58, 0.0, 0.5], [0.0, 1.92, 0.5], [0.0, 0.0, 1.0]])
 
@@ -70,7 +84,7 @@ class KittiSampleInfo:
     @property
     def camera(self) -> str:
         """Image folder of the side, ``"image_02"`` or ``"image_03"``."""
-        return f"image_{_CAMERA[self.side]}"
+        return f"image_{CAMERA_INDEX[self.side]}"
 
 
 DepthFn = Callable[[KittiSampleInfo], np.ndarray]
@@ -170,56 +184,6 @@ def kitti_average_intrinsics(height: int, width: int) -> np.ndarray:
     return K
 
 
-def read_calibration(path: str | Path) -> dict[str, np.ndarray]:
-    """Parse a KITTI ``key: v1 v2 …`` calibration file into float64 arrays (non-numeric
-    entries such as ``calib_time`` are left out).
-
-    Raises:
-        InputError: the file is missing.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"calibration file not found: {path}")
-    values = {}
-    for line in path.read_text().splitlines():
-        key, sep, rest = line.partition(":")
-        if not sep:
-            continue
-        try:
-            values[key.strip()] = np.array([float(x) for x in rest.split()])
-        except ValueError:
-            continue
-    return values
-
-
-def calibrated_intrinsics(path: str | Path, side: str) -> tuple[np.ndarray, tuple[int, int]]:
-    """K of a colour camera from ``calib_cam_to_cam.txt``.
-
-    Args:
-        path: the day's ``calib_cam_to_cam.txt``.
-        side: ``"l"`` (``P_rect_02``) or ``"r"`` (``P_rect_03``).
-
-    Returns:
-        (3, 3) float64 K in pixels of the rectified image, and that image's (height, width)
-        from ``S_rect_0X``.
-
-    Raises:
-        InputError: missing file or key, or a key of the wrong length (names file and key).
-    """
-    calib = read_calibration(path)
-    cam = _CAMERA[side]
-    for key, length in ((f"P_rect_{cam}", 12), (f"S_rect_{cam}", 2)):
-        if key not in calib:
-            raise InputError(f"calibration file {path} has no key {key}")
-        if calib[key].size != length:
-            raise InputError(
-                f"calibration file {path}: {key} has {calib[key].size} values, expected {length}"
-            )
-    K = calib[f"P_rect_{cam}"].reshape(3, 4)[:, :3].copy()
-    width, height = (round(float(v)) for v in calib[f"S_rect_{cam}"])
-    return K, (height, width)
-
-
 def read_split(
     split_file_or_lines: str | Path | Sequence[str], side_default: str = "l"
 ) -> list[KittiSampleInfo]:
@@ -242,7 +206,7 @@ def read_split(
         if not fields:
             continue
         side = fields[2] if len(fields) > 2 else side_default
-        if len(fields) not in (2, 3) or not fields[1].isdigit() or side not in _CAMERA:
+        if len(fields) not in (2, 3) or not fields[1].isdigit() or side not in CAMERA_INDEX:
             raise InputError(f"{source}:{number}: expected 'folder frame [l|r]', got {line.strip()!r}")
         infos.append(KittiSampleInfo(fields[0].strip("/"), int(fields[1]), side, len(infos)))
     return infos
@@ -430,8 +394,6 @@ class KittiRawDataset(FileFrameDataset):
                 raise InputError(f"annotated ground-truth depth not found: {depth_path}")
         poses = None
         if self.load_poses:
-            from depthformer.data.kitti_oxts import camera_motion  # kitti_oxts reads calibration here
-
             camera = int(info.camera[-1])
             poses = np.stack([camera_motion(drive, drive.parent, info.frame, info.frame + o, camera)
                               for o in self.context_offsets])  # fmt: skip

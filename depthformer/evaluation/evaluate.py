@@ -27,6 +27,7 @@ from depthformer.data.batch import FrameBatch, FrameSample, collate_frames
 from depthformer.data.factory import build_dataset, build_eval_dataset
 from depthformer.data.kitti import read_split, split_path
 from depthformer.data.transforms import flip_frames
+from depthformer.device import resolve_device
 from depthformer.errors import InputError
 from depthformer.evaluation.export_gt import load_ground_truth
 from depthformer.evaluation.loading import load_model
@@ -35,7 +36,6 @@ from depthformer.evaluation.protocol import eval_preset, post_process_depths
 from depthformer.models.depthformer import DepthFormer
 from depthformer.models.outputs import DepthFormerOutput
 from depthformer.training.checkpoint import git_commit
-from depthformer.training.trainer import resolve_device
 from depthformer.viz.files import write_json
 
 logger = logging.getLogger(__name__)

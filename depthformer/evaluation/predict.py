@@ -34,11 +34,11 @@ from tqdm import tqdm
 from depthformer.data.batch import FrameBatch
 from depthformer.data.folder import FolderFrames, load_intrinsics, read_frames
 from depthformer.data.transforms import resize_frames
+from depthformer.device import resolve_device
 from depthformer.errors import InputError
 from depthformer.geometry import resize_intrinsics
 from depthformer.evaluation.loading import load_model
 from depthformer.models.depthformer import DepthFormer
-from depthformer.training.trainer import resolve_device
 from depthformer.viz.colormap import colorize_depth, write_png
 from depthformer.viz.files import temporary_name, write_json, write_npy
 from depthformer.viz.ply import depth_to_points, write_ply

@@ -1,16 +1,17 @@
-"""Backend registry for the epipolar cross-attention op (DESIGN §5, STYLE "Kernels").
+"""Backend registry for the epipolar cross-attention op (docs/design.md, "The fused op and its backends").
 
 Every backend computes the same function as the PyTorch reference
-(:func:`depthformer.ops.epipolar_attention.epipolar_cross_attention_reference`). A backend is a
+(:func:`depthformer.ops.reference.epipolar_cross_attention_reference`). A backend is a
 ``check`` that lists the reasons it cannot run given inputs (empty list: it can) and a ``load``
-that returns its implementation, imported lazily so a missing toolchain costs nothing until the
-backend is asked for.
+that returns its implementation; the Triton backend is imported only when loaded, so a missing
+toolchain costs nothing until it is asked for. Backends import only
+:mod:`depthformer.ops.common`, never this module.
 
-Resolution order (STYLE "Kernels"): the explicit ``backend=`` argument, then the model
-config's value (the caller passes it in as the same argument; ``None`` means unset), then the
-environment variable ``DEPTHFORMER_BACKEND``, then ``"auto"``: the first of ``cuda``,
-``triton``, ``torch`` whose check passes. A named backend that cannot run raises
-:class:`BackendUnavailableError` with its reasons; there is no silent fallback.
+Resolution order: the explicit ``backend=`` argument, then the model config's value (the caller
+passes it in as the same argument; ``None`` means unset), then the environment variable
+``DEPTHFORMER_BACKEND``, then ``"auto"``: the first of ``cuda``, ``triton``, ``torch`` whose
+check passes. A named backend that cannot run raises :class:`BackendUnavailableError` with its
+reasons; there is no silent fallback.
 """
 
 from __future__ import annotations
@@ -20,21 +21,20 @@ import logging
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Union
 
 import torch
 
-if TYPE_CHECKING:
-    from depthformer.ops.epipolar_attention import AttentionParams, CandidateVolume, EpipolarSource
-
-    Source = Union[EpipolarSource, CandidateVolume]
-    # (t, source, params, need_attention) → (t_out, attn, logits); attn and logits are None when
-    # need_attention is False (a backend may then skip them)
-    Implementation = Callable[
-        [torch.Tensor, Source, AttentionParams, bool],
-        tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None],
-    ]
-    Check = Callable[[torch.Tensor, Source, AttentionParams], list[str]]
+from depthformer.ops import reference
+from depthformer.ops._extension import extension_status
+from depthformer.ops.common import (
+    PARAM_TENSOR_NAMES,
+    AttentionParams,
+    BackendUnavailableError,
+    Check,
+    EpipolarSource,
+    Implementation,
+    Source,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -44,23 +44,8 @@ AUTO_ORDER = ("cuda", "triton", "torch")  # fastest first
 
 # Remove the matching line from the check once the kernel lands and ``load`` returns it.
 NOT_IMPLEMENTED = {
-    "cuda": "not implemented yet (issue: fused CUDA kernels in csrc/)",
+    "cuda": "not implemented yet (the fused CUDA kernels in csrc/)",
 }
-
-
-class BackendUnavailableError(RuntimeError):
-    """A named backend cannot run the given inputs.
-
-    Attributes:
-        backend: the backend that was asked for (``"auto"`` when none could run).
-        reasons: why it refused, one human-readable line each.
-    """
-
-    def __init__(self, backend: str, reasons: list[str]) -> None:
-        self.backend = backend
-        self.reasons = list(reasons)
-        lines = "\n".join(f"  - {reason}" for reason in self.reasons)
-        super().__init__(f"backend {backend!r} cannot run these inputs:\n{lines}")
 
 
 @dataclass(frozen=True)
@@ -159,8 +144,6 @@ def describe_backends(device: torch.device | str | None = None) -> dict[str, lis
     Returns:
         backend name → reasons it cannot run (empty list: available).
     """
-    from depthformer.ops.epipolar_attention import AttentionParams, EpipolarSource
-
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     B, C, h, w, D, heads = 1, 16, 2, 2, 4, 2
@@ -185,13 +168,11 @@ def _torch_check(t: torch.Tensor, source: Source, params: AttentionParams) -> li
 
 
 def _torch_load() -> Implementation:
-    from depthformer.ops.epipolar_attention import epipolar_cross_attention_reference
-
-    def reference(t: torch.Tensor, source: Source, params: AttentionParams, need_attention: bool = True):
-        t_out, attn, logits = epipolar_cross_attention_reference(t, source, params)  # t_out needs attn
+    def run(t: torch.Tensor, source: Source, params: AttentionParams, need_attention: bool = True):
+        t_out, attn, logits = reference.epipolar_cross_attention_reference(t, source, params)  # t_out needs attn
         return (t_out, attn, logits) if need_attention else (t_out, None, None)
 
-    return reference
+    return run
 
 
 TRITON_DTYPES = (torch.float32, torch.bfloat16)
@@ -222,7 +203,7 @@ def triton_import_problem() -> str | None:
 
     Probed once per process (:func:`forget_triton_probe` forgets the answer). Under
     ``torch.compile`` the answer is a trace-time constant: dynamo will not trace the probe's
-    ``importlib`` calls, and on torch 2.11 it broke the graph there once per layer (session 22).
+    ``importlib`` calls, and on torch 2.11 it broke the graph there once per layer.
     """
     if "problem" not in _TRITON_PROBE:
         _TRITON_PROBE["problem"] = _probe_triton()
@@ -240,8 +221,6 @@ def triton_interpreted() -> bool:
 
 
 def _triton_check(t: torch.Tensor, source: Source, params: AttentionParams) -> list[str]:
-    from depthformer.ops.epipolar_attention import PARAM_TENSOR_NAMES, EpipolarSource
-
     reasons = []
     problem = triton_import_problem()
     if problem is not None:
@@ -280,6 +259,8 @@ def _triton_auto_check(t: torch.Tensor, source: Source, params: AttentionParams)
 
 
 def _triton_load() -> Implementation:
+    # Imported here, not at the top: it imports the Triton kernels (and so triton itself), which
+    # only a run on this backend needs.
     from depthformer.ops.triton_backend import epipolar_cross_attention_triton
 
     return epipolar_cross_attention_triton
@@ -291,9 +272,7 @@ def _cuda_check(t: torch.Tensor, source: Source, params: AttentionParams) -> lis
         reasons.append("no CUDA device (torch.cuda.is_available() is False)")
     if t.device.type != "cuda":
         reasons.append(f"inputs are on {t.device}, not on a CUDA device")
-    from depthformer.ops._extension import extension_status  # cached after the first call
-
-    status = extension_status()
+    status = extension_status()  # cached after the first call
     if status.module is None:
         reasons.append(f"CUDA extension {status.state}: {status.detail}")
     reasons.append(NOT_IMPLEMENTED["cuda"])

@@ -1,14 +1,16 @@
-"""The ``"triton"`` backend of the epipolar cross-attention layer (DESIGN §5, paper §3.2).
+"""The ``"triton"`` backend of the epipolar cross-attention layer (paper §3.2).
 
-Same function as :func:`~depthformer.ops.epipolar_attention.epipolar_cross_attention_reference`,
+See docs/design.md, "The fused op and its backends".
+
+Same function as :func:`~depthformer.ops.reference.epipolar_cross_attention_reference`,
 split into dense parts in PyTorch (differentiated by autograd) and a fused attention core in
 Triton (:mod:`depthformer.kernels`), registered as ``torch.library`` custom ops with fake
 kernels and ``register_autograd``:
 
 * ``depthformer::epipolar_source_attention_fwd`` / ``_bwd``: candidates sampled on the fly from
-  an :class:`~depthformer.ops.epipolar_attention.EpipolarSource`;
+  an :class:`~depthformer.ops.common.EpipolarSource`;
 * ``depthformer::candidate_volume_attention_fwd`` / ``_bwd``: a given
-  :class:`~depthformer.ops.epipolar_attention.CandidateVolume`.
+  :class:`~depthformer.ops.common.CandidateVolume`.
 
 Folding (LayerNorm ``LN_x(X) = γ ⊙ x̂ + β`` is affine in ``x̂``): with ``W̃_k = W_k diag(γ) / √C_h``
 and ``b̃_k = (W_k β + b_k) / √C_h``, the logit ``q_h·k_{h,i} / √C_h = q̃_h·x̂_i + c_h`` where
@@ -39,7 +41,7 @@ import torch.nn.functional as F
 from depthformer import kernels
 from depthformer.geometry.precision import full_precision
 from depthformer.geometry.projection import MIN_PROJECTED_DEPTH, VALIDITY_TOLERANCE_PX
-from depthformer.ops.epipolar_attention import (
+from depthformer.ops.common import (
     PARAM_TENSOR_NAMES,
     AttentionParams,
     CandidateVolume,
@@ -382,7 +384,7 @@ def epipolar_cross_attention_triton(
     Returns:
         t_out: (B, P, C); attn: (B, P, D) head-mean of ``α``; logits: (B, P, D) head-summed
         logits, 0 at invalid candidates. See
-        :func:`~depthformer.ops.epipolar_attention.epipolar_cross_attention_reference`.
+        :func:`~depthformer.ops.reference.epipolar_cross_attention_reference`.
     """
     # Under autocast (mixed-precision training) the dense parts would run in bf16 and hand the
     # kernels bf16 queries beside fp32 candidates: they are computed here in fp32 by hand.

@@ -28,7 +28,10 @@ from tqdm import tqdm
 from depthformer.config import Config, dump_config
 from depthformer.data.batch import FrameBatch, collate_frames
 from depthformer.data.factory import build_dataset
+from depthformer.device import resolve_device
 from depthformer.errors import InputError
+from depthformer.evaluation.evaluate import evaluate_model
+from depthformer.evaluation.protocol import eval_preset
 from depthformer.geometry.transforms import random_rotations
 from depthformer.losses.objective import LossTerms, LossWeights, compute_objective
 from depthformer.losses.supervised import SupervisedMatchingTerms, still_camera, supervised_matching_loss
@@ -68,16 +71,6 @@ def loss_weights(cfg: Config) -> LossWeights:
         min_match_parallax=c.min_match_parallax, max_match_parallax=c.max_match_parallax,
         volume_hints=c.volume_hints, hint_min_shift=c.hint_min_shift,
     )
-
-
-def resolve_device(device: str | None) -> torch.device:
-    """``None`` → cuda if available else cpu; a CUDA device without a GPU is an input error."""
-    if device is None:
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise InputError(f"--device {device}: no CUDA GPU is available")
-    return dev
 
 
 def ignore_stop_signals(worker_id: int = 0) -> None:
@@ -409,9 +402,6 @@ class Trainer:
         if run_log is None:
             barrier(self.dist)
             return {}
-        from depthformer.evaluation.evaluate import evaluate_model
-        from depthformer.evaluation.protocol import eval_preset
-
         # cfg.eval holds the KITTI protocol; other datasets validate with their own preset.
         protocol = self.cfg.eval if self.cfg.data.dataset == "kitti" else eval_preset(self.cfg.data.dataset)
         if self._val_loader is None:
