@@ -111,7 +111,13 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """Weights of the training objective (DESIGN §3)."""
+    """The training objective's weights and switches (paper §3.4; docs/design.md, "Losses and training").
+
+    Every field that :class:`~depthformer.losses.objective.LossWeights` has is copied to it by
+    name (:func:`depthformer.losses.factory.build_loss_weights`), and its meaning is documented
+    there once. The fields of :data:`depthformer.losses.factory.TRAINER_OPTIONS` are read by the
+    trainer itself (a supervised weight and two warm-up schedules), documented here.
+    """
 
     ssim_alpha: float = 0.85
     smoothness: float = 1e-4
@@ -119,7 +125,7 @@ class LossConfig:
     context: float = 0.5
     teacher: float = 1.0
     # train.objective=matching_supervised only: weight of the cost volume's cross-entropy at the
-    # true depth's bins (losses.supervised; 0 = DESIGN's smooth L1 of D̂_H and D̂_C alone).
+    # true depth's bins (losses.supervised; 0: the smooth L1 of D̂_H and D̂_C alone).
     matching_volume: float = 0.0
     # Self-supervised: weight of the cost volume's cross-entropy at the detached teacher depth's
     # bins (losses.objective; ours, 0 = the paper). D̂_H's photometric loss reaches only the
@@ -129,49 +135,20 @@ class LossConfig:
     # Steps at the start of training without auto-masking (0 = the paper). From scratch (no
     # ImageNet weights) auto-masking rewards the first, sideways pose guesses: pixels a wrong
     # motion makes worse drop out of the loss, so the pose locks into a near-identity warp for
-    # ~1000 steps; a few dozen unmasked steps point it forward first (issue 7 diagnosis).
+    # ~1000 steps; a few dozen unmasked steps point it forward first.
     automask_warmup_steps: int = 0
     # Steps over which λ_min (model.confidence_threshold) ramps linearly from 0 to its value, in
     # both of its uses: D̂_H's photometric mask and, under model.volume_mask=confidence, the
     # zeroing of the decoder's cost-volume columns (0 = the paper). From scratch the attention
-    # starts near uniform (max ≈ 1/D): at D = 64 only 0.01 % of pixels reach λ_min = 0.1 (H100
-    # runs of issue 7), so the decoder sees an all-zero volume and D̂_H gets no photometric
-    # signal until the matcher is already peaked.
+    # starts near uniform (max ≈ 1/D): at D = 64 only 0.01 % of pixels reach λ_min = 0.1 on the
+    # H100 runs, so the decoder sees an all-zero volume and D̂_H gets no photometric signal
+    # until the matcher is already peaked.
     confidence_warmup_steps: int = 0
     teacher_ratio: float = 2.0
     use_teacher_mask: bool = True
-    # Apply the ratio test only where the matcher is confident (c ≥ λ_min); see LossWeights.
     teacher_mask_confident_only: bool = False
-    # Where each depth is warped: "full" (DESIGN §3, Monodepth2: upsampled to the image size) or
-    # "native" (each scale at its own size against area-downsampled images), whose coarse scales
-    # see a large motion as a few pixels. From scratch on the tiny fast-motion runs (2.1 / 6.5
-    # matching-grid pixels median / 90th percentile, about 4x that on the 64x192 image:
-    # benchmarks/results/synthetic_parallax_fast.json) the full-size loss left the pose at
-    # 0.2-4 % of the true translation (benchmarks/results/probe_geometry_tiny_cpu.json).
-    photometric_resolution: Literal["full", "native"] = "full"
-    # The L1-to-teacher term at unreliable pixels: "image" (ManyDepth) averages the masked error
-    # over all pixels, so each unreliable pixel weighs what its photometric term would; "mask"
-    # (before session 16) over the unreliable pixels only, a term of constant weight: at 0.6 %
-    # unreliable pixels each got 170x the weight, in metres, and it dominated the loss (issue 7).
     consistency_mean: Literal["image", "mask"] = "image"
-    # Auto-mask the multi-frame decoded depths too (our earlier reading); ManyDepth auto-masks
-    # only the teacher and trains the multi-frame network on every reliable pixel.
     automask_multi: bool = True
-    # Grid pixels (ours; 0 = off, the paper): cells where the teacher's depth and teacher_ratio
-    # times more or less project closer than this in the matching context are unreliable too:
-    # the volume cannot resolve depth there (losses.teacher.unresolved_matching_mask).
-    min_match_parallax: float = 0.0
-    # Grid pixels (ours; 0 = off, the paper): cells whose teacher depth moves more than this
-    # between the views are unreliable too (losses.teacher.large_parallax_mask): at 640x192 even
-    # an RGB SSIM plane sweep with the true pose is twice as far off at >= 4 grid px. Run once
-    # (session 24, P = 4, no ratio test): decoded AbsRel 0.462 against 0.541 without it, but no better
-    # at >= 4 px, and far behind ManyDepth's ratio test, which handles those pixels.
-    max_match_parallax: float = 0.0
-    # Weight of depth hints from the matcher's detached D̂_C for the decoded depths (ours; 0 =
-    # the paper): Watson et al. 2019's hint loss |ln D − ln D̂_C| where D̂_C warps with the lower
-    # photometric error and the two project hint_min_shift image pixels apart or more
-    # (losses.hints). Near points' single-frame depth can be grossly wrong where the photometric
-    # gradient cannot reach the truth but the matcher's search does (issue 7).
     volume_hints: float = 0.0
     hint_min_shift: float = 1.0
 
@@ -200,12 +177,6 @@ class TrainConfig:
     # this run's; freeze_matcher keeps it fixed (training.matcher).
     matcher_init: str | None = None
     freeze_matcher: bool = False
-    # matching_supervised only: turn each sample's true rotation by a random angle ~ N(0, σ)
-    # (σ in degrees) about a random axis before the matcher builds its volume, so that a matcher
-    # pre-trained on the truth has seen the rotation errors of a pose network (session 22: 0.16-
-    # 0.29° cost most of the multi-frame depth's gap, docs/results.md); the depth target stays the
-    # truth. 0: the exact rotation (ours; not in the paper).
-    matcher_rotation_jitter_deg: float = 0.0
     precision: Literal["fp32", "bf16"] = "fp32"
     # CUDA only: let cuBLAS run fp32 matrix products (linear layers, batched products) on TF32
     # tensor cores: 10-bit-mantissa inputs, fp32 accumulation. This covers the fp32 dense parts

@@ -130,26 +130,6 @@ def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
     return axis * scale[..., None]
 
 
-def random_rotations(
-    count: int, sigma: float, generator: torch.Generator | None = None, dtype: torch.dtype = torch.float32
-) -> torch.Tensor:
-    """Small random rotations: a uniform random axis, an angle ~ N(0, ``sigma``).
-
-    Args:
-        count: how many; sigma: the angle's standard deviation in radians (>= 0; 0 gives identities).
-        generator: for the axes and angles (CPU); None uses torch's global generator.
-
-    Returns:
-        (count, 3, 3) rotation matrices on the CPU.
-    """
-    if sigma < 0:
-        raise ValueError(f"sigma: expected a standard deviation >= 0, got {sigma}")
-    axis = torch.randn(count, 3, generator=generator, dtype=torch.float64)
-    axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    angle = torch.randn(count, 1, generator=generator, dtype=torch.float64) * sigma
-    return axis_angle_to_matrix(axis * angle).to(dtype)
-
-
 @full_precision
 def pose_vector_to_matrix(vec: torch.Tensor, rotation: str = "euler") -> torch.Tensor:
     """Rigid transforms from 6-DoF vectors.

@@ -54,21 +54,12 @@ import torch
 import torch.nn.functional as F
 
 from depthformer.data.batch import FrameBatch
-from depthformer.geometry.camera import resize_intrinsics, scale_intrinsics
 from depthformer.losses.hints import hint_error_map, hint_loss, hint_mask
 from depthformer.losses.photometric import identity_reprojection_error, reprojection_losses, upsample_depth
 from depthformer.losses.smoothness import edge_aware_smoothness
 from depthformer.losses.supervised import log_depth_on_grid, volume_cross_entropy
-from depthformer.losses.teacher import (
-    CONSISTENCY_MEANS,
-    l1_to_teacher,
-    large_parallax_mask,
-    unreliable_matching_mask,
-    unresolved_matching_mask,
-)
+from depthformer.losses.teacher import CONSISTENCY_MEANS, l1_to_teacher, unreliable_matching_mask
 from depthformer.models.outputs import DepthFormerOutput
-
-PHOTOMETRIC_RESOLUTIONS = ("full", "native")
 
 
 @dataclass(frozen=True)
@@ -92,10 +83,6 @@ class LossWeights:
             (``c ≥ λ_min``), where a disagreement means matching is confidently wrong (moving
             objects, ManyDepth's intent); unconfident pixels stay photometric. From scratch the
             plain test sends most pixels to the teacher for a long time (issue 7).
-        photometric_resolution: ``"full"`` (DESIGN §3, Monodepth2): every depth is upsampled to
-            the image size H×W and warped there; ``"native"`` (Monodepth, SfMLearner): a depth
-            of h×w is warped at h×w against the images area-downsampled to it (intrinsics
-            scaled), so its coarse scales see motions of many full-resolution pixels as a few.
         volume_teacher: ``λ_V`` of the volume's cross-entropy at the detached teacher depth
             (module docstring; 0: off, the paper).
         consistency_mean: how the L1-to-teacher term is averaged
@@ -103,13 +90,6 @@ class LossWeights:
             pixels, ``"mask"`` over the unreliable pixels only (before session 16).
         automask_multi: auto-mask the multi-frame decoded depths as well (True, our earlier
             reading of DESIGN §3); ManyDepth auto-masks only its single-frame teacher.
-        min_match_parallax: grid pixels (ours; 0: off, the paper). Cells where the teacher's
-            depth and ``teacher_ratio`` times more or less project closer than this in the
-            matching context are unreliable too
-            (:func:`~depthformer.losses.teacher.unresolved_matching_mask`).
-        max_match_parallax: grid pixels (ours; 0: off, the paper). Cells whose teacher depth
-            moves more than this between the views (the nearest surfaces, where matching is
-            least reliable) are unreliable too (:func:`~depthformer.losses.teacher.large_parallax_mask`).
         volume_hints: ``λ_hint`` of the depth hints from ``D̂_C`` (module docstring; 0: off,
             the paper).
         hint_min_shift: image pixels by which ``D̂_C`` and a decoded depth must project apart
@@ -126,20 +106,13 @@ class LossWeights:
     confidence_threshold: float = 0.1
     use_teacher_mask: bool = True
     teacher_mask_confident_only: bool = False
-    photometric_resolution: str = "full"
     volume_teacher: float = 0.0
     consistency_mean: str = "image"
     automask_multi: bool = True
-    min_match_parallax: float = 0.0
-    max_match_parallax: float = 0.0
     volume_hints: float = 0.0
     hint_min_shift: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.photometric_resolution not in PHOTOMETRIC_RESOLUTIONS:
-            raise ValueError(
-                f"photometric_resolution: expected one of {PHOTOMETRIC_RESOLUTIONS}, got {self.photometric_resolution!r}"
-            )
         if not 0.0 <= self.ssim_alpha <= 1.0:
             raise ValueError(f"ssim_alpha: expected a value in [0, 1], got {self.ssim_alpha}")
         if self.volume_hints < 0.0 or self.hint_min_shift < 0.0:
@@ -150,11 +123,6 @@ class LossWeights:
             raise ValueError(f"volume_teacher: expected a weight >= 0, got {self.volume_teacher}")
         if self.consistency_mean not in CONSISTENCY_MEANS:
             raise ValueError(f"consistency_mean: expected one of {CONSISTENCY_MEANS}, got {self.consistency_mean!r}")
-        if self.min_match_parallax < 0.0 or self.max_match_parallax < 0.0:
-            raise ValueError(
-                "min_match_parallax, max_match_parallax: expected grid pixels >= 0, got "
-                f"{self.min_match_parallax}, {self.max_match_parallax}"
-            )
         if self.teacher_ratio <= 1.0:
             raise ValueError(f"teacher_ratio: expected a factor > 1, got {self.teacher_ratio}")
 
@@ -239,21 +207,6 @@ class _Views:
     T_ctx_tgt: torch.Tensor  # (B, N, 4, 4)
     identity_error: torch.Tensor | None  # (B, N, H, W), or None without auto-masking
 
-    def resized(self, size: tuple[int, int], weights: LossWeights, generator: torch.Generator | None) -> _Views:
-        """The same views at ``size`` (h, w): images area-downsampled, intrinsics scaled, the
-        identity error of auto-masking recomputed there."""
-        B, N, C, H, W = self.contexts_photo.shape
-        if (H, W) == tuple(size):
-            return self
-        target = F.interpolate(self.target_photo, size=size, mode="area")
-        contexts = F.interpolate(self.contexts_photo.reshape(B * N, C, H, W), size=size, mode="area")
-        contexts = contexts.reshape(B, N, C, *size)
-        identity = None
-        if self.identity_error is not None:
-            identity = identity_reprojection_error(target, contexts, weights.ssim_alpha, generator=generator)
-        K = resize_intrinsics(self.K, (H, W), tuple(size))
-        return _Views(target, contexts, K, self.T_ctx_tgt, identity)
-
 
 @dataclass
 class _DepthTerm:
@@ -282,10 +235,9 @@ def _depth_term(
 
     Args:
         depth: (B, 1, h, w) z-depth in metres, target view.
-        views: images, intrinsics and poses at H×W, or at h×w (native photometric resolution).
+        views: images, intrinsics and poses at H×W.
         weights: loss weights.
-        photo_mask: (B, 1, H, W) bool, extra restriction of the photometric term (area-reduced
-            to the views' size when they are smaller).
+        photo_mask: (B, 1, H, W) bool, extra restriction of the photometric term.
         teacher_depth: (B, 1, H, W) detached teacher depth for the L1 term, or None.
         teacher_mask: (B, 1, H, W) bool, pixels that get the L1 term.
     """
@@ -293,9 +245,6 @@ def _depth_term(
         views.target_photo, views.contexts_photo, depth, views.K, views.T_ctx_tgt,
         automask=weights.automask, alpha=weights.ssim_alpha, identity_error=views.identity_error,
     )
-    if photo_mask is not None and photo_mask.shape[-2:] != result.mask.shape[-2:]:
-        # Native resolution: a pixel of the coarse grid counts where most of its block does.
-        photo_mask = F.interpolate(photo_mask.float(), size=result.mask.shape[-2:], mode="area") >= 0.5
     photometric = result.masked_mean(photo_mask)
     smoothness = edge_aware_smoothness(depth, views.target_photo)
     if teacher_depth is None or teacher_mask is None:
@@ -342,19 +291,6 @@ def _matching_masks(
         matching_valid, batch.matching_augmented, ratio,
         tested=confident_low if weights.teacher_mask_confident_only else None,
     )
-    if weights.min_match_parallax > 0 or weights.max_match_parallax > 0:
-        h, w = matching_valid.shape[-2:]
-        H, W = batch.target_photo.shape[-2:]
-        teacher_low = F.interpolate(output.teacher_depths[0].detach(), size=(h, w), mode="area")
-        T_match = output.T_ctx_tgt[:, batch.context_index(output.matching_offset)]
-        K_low = scale_intrinsics(batch.K, w / W, h / H)
-        cells = torch.zeros_like(matching_valid)
-        if weights.min_match_parallax > 0:
-            cells |= unresolved_matching_mask(teacher_low, K_low, T_match, weights.teacher_ratio,
-                                              weights.min_match_parallax)  # fmt: skip
-        if weights.max_match_parallax > 0:
-            cells |= large_parallax_mask(teacher_low, K_low, T_match, weights.max_match_parallax)
-        unreliable = unreliable | (F.interpolate(cells.float(), size=size, mode="nearest") > 0.5)
     augmented = batch.matching_augmented.to(matching_valid.device)[:, None, None, None]
     matchable_low = matching_valid & ~augmented
     matchable = F.interpolate(matchable_low.float(), size=size, mode="nearest") > 0.5
@@ -387,16 +323,7 @@ def compute_objective(
         identity = identity_reprojection_error(
             batch.target_photo, batch.contexts_photo, weights.ssim_alpha, generator=generator
         )
-    full = _Views(batch.target_photo, batch.contexts_photo, batch.K, output.T_ctx_tgt, identity)
-    resized: dict[tuple[int, int], _Views] = {}
-
-    def views_for(depth: torch.Tensor) -> _Views:
-        if weights.photometric_resolution == "full":
-            return full
-        key = tuple(depth.shape[-2:])
-        if key not in resized:
-            resized[key] = full.resized(key, weights, generator)
-        return resized[key]
+    views = _Views(batch.target_photo, batch.contexts_photo, batch.K, output.T_ctx_tgt, identity)
 
     unreliable, matchable, confident, confident_low = _matching_masks(output, batch, weights, size)
     reliable = ~unreliable
@@ -405,16 +332,16 @@ def compute_objective(
 
     def student(depth: torch.Tensor) -> _DepthTerm:
         teacher = _teacher_for(depth, output.teacher_depths, size)
-        return _depth_term(depth, views_for(depth), student_weights, reliable, teacher, unreliable)
+        return _depth_term(depth, views, student_weights, reliable, teacher, unreliable)
 
     # D̂_H and D̂_C are the matcher's own outputs: they learn from the photometric loss wherever
     # matching is confident (D̂_H) or possible at all (D̂_C: a valid candidate, and not a
     # matching-augmented sample, whose cost volume is meaningless by construction). Teacher-masking them would starve the
     # matcher, since at initialisation D̂_H disagrees with the teacher nearly everywhere.
-    high = _depth_term(output.high_response_depth, views_for(output.high_response_depth), weights, confident)
-    ctx = _depth_term(output.context_depth, views_for(output.context_depth), weights, matchable)
+    high = _depth_term(output.high_response_depth, views, weights, confident)
+    ctx = _depth_term(output.context_depth, views, weights, matchable)
     multi = [student(depth) for depth in output.depths]
-    teach = [_depth_term(depth, views_for(depth), weights) for depth in output.teacher_depths]
+    teach = [_depth_term(depth, views, weights) for depth in output.teacher_depths]
     terms = _combine(high, ctx, multi, teach, weights, unreliable.float().mean(), confident_low.float().mean())
     if weights.volume_teacher > 0:
         volume = _volume_teacher_term(output, batch)
@@ -438,8 +365,8 @@ def _hint_terms(
     the fraction of pixels the finest scale is hinted at (:mod:`depthformer.losses.hints`).
 
     ``ctx`` and ``multi``, the photometric terms of ``D̂_C`` and of the decoded depths, lend their
-    per-pixel error maps where those are at H×W (``loss.photometric_resolution=full``), so the
-    comparison warps nothing again; otherwise the maps are computed here at H×W.
+    per-pixel error maps at H×W, so the comparison warps nothing again; without them the maps are
+    computed here.
     """
     size = tuple(batch.target_photo.shape[-2:])
     hint = upsample_depth(output.context_depth.detach(), size)

@@ -1,4 +1,4 @@
-"""Teacher–student consistency of ManyDepth (DESIGN §3; ManyDepth, Watson et al. CVPR 2021 §3.3).
+"""Teacher–student consistency of ManyDepth (paper §3.4; ManyDepth, Watson et al. CVPR 2021 §3.3).
 
 Multi-frame matching fails on moving objects, at pixels without any valid candidate and when
 the matching context was replaced by the target (static-frame augmentation). At such pixels the
@@ -13,7 +13,6 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from depthformer.geometry.projection import MIN_PROJECTED_DEPTH, infinity_parallax, reproject
 from depthformer.losses.photometric import masked_mean, upsample_depth
 
 # How the L1-to-teacher term is averaged (l1_to_teacher).
@@ -75,75 +74,6 @@ def unreliable_matching_mask(
         disagrees &= F.interpolate(tested.float(), size=(H, W), mode="nearest") > 0.5
     augmented = matching_augmented.to(teacher.device).view(B, 1, 1, 1)
     return disagrees | ~has_candidate | augmented
-
-
-def unresolved_matching_mask(
-    teacher_depth: torch.Tensor, K: torch.Tensor, T_ctx_tgt: torch.Tensor, ratio: float, min_parallax: float
-) -> torch.Tensor:
-    """Cells whose match cannot tell the teacher's depth from ``ratio`` times more or less (ours).
-
-    The points at ``teacher / ratio`` and ``teacher · ratio`` on a cell's ray are projected into
-    the matching context; where they land within ``min_parallax`` pixels of each other, the cost
-    volume cannot resolve depth to the ratio test's precision (near the epipole, far away, or a
-    small motion), so the ratio test cannot vouch for the cell either. The untrained matcher's
-    answer there is noise that the photometric loss cannot correct (the decoded depth's worst
-    band in ``benchmarks/results/consistency_mean_tiny_cpu.json``).
-
-    Args:
-        teacher_depth: (B, 1, h, w) detached teacher z-depth in metres at the matching grid.
-        K: (B, 3, 3) intrinsics of that grid, in its pixels.
-        T_ctx_tgt: (B, 4, 4) target → matching-context transform (detached).
-        ratio: the ratio test's factor (> 1).
-        min_parallax: grid pixels.
-
-    Returns:
-        (B, 1, h, w) bool, True where both points are in front of the context camera and
-        project closer than ``min_parallax``. A point behind the camera counts as resolved:
-        its candidates are invalid, which the validity masks handle.
-    """
-    _check_grid_depth(teacher_depth)
-    if ratio <= 1.0:
-        raise ValueError(f"ratio: expected a factor > 1, got {ratio}")
-    depth, T = teacher_depth.detach(), T_ctx_tgt.detach()
-    uv_near, z_near = reproject(depth / ratio, K, T)
-    uv_far, z_far = reproject(depth * ratio, K, T)
-    in_front = (z_near > MIN_PROJECTED_DEPTH) & (z_far > MIN_PROJECTED_DEPTH)
-    return in_front & ((uv_near - uv_far).norm(dim=1, keepdim=True) < min_parallax)
-
-
-def _check_grid_depth(teacher_depth: torch.Tensor) -> None:
-    if teacher_depth.dim() != 4 or teacher_depth.shape[1] != 1:
-        raise ValueError(f"teacher_depth: expected shape (B, 1, h, w), got {tuple(teacher_depth.shape)}")
-
-
-def large_parallax_mask(
-    teacher_depth: torch.Tensor, K: torch.Tensor, T_ctx_tgt: torch.Tensor, max_parallax: float
-) -> torch.Tensor:
-    """Cells whose teacher depth moves more than ``max_parallax`` grid pixels between the views (ours).
-
-    The parallax of a cell is the distance between where its point at the teacher's depth and
-    a point at infinite depth on the same ray land in the matching context: the depth-dependent
-    part of its motion. Where it is large (the nearest surfaces), matching itself is least
-    reliable: at 640×192 even an SSIM plane sweep of the RGB with the true pose is twice as far
-    off at ≥ 4 grid pixels as below (``benchmarks/results/oracle_by_parallax_seed1000_640x192_cpu.json``).
-    In the one GPU run with it (issue 7, session 24, without the ratio test) it did not help at
-    those pixels; the ratio test did.
-
-    Args:
-        teacher_depth: (B, 1, h, w) detached teacher z-depth in metres at the matching grid.
-        K: (B, 3, 3) intrinsics of that grid, in its pixels.
-        T_ctx_tgt: (B, 4, 4) target → matching-context transform (detached).
-        max_parallax: grid pixels (> 0).
-
-    Returns:
-        (B, 1, h, w) bool, True where the point is in front of the context camera and its
-        parallax exceeds ``max_parallax``; a point behind the camera is left to the validity masks.
-    """
-    _check_grid_depth(teacher_depth)
-    if max_parallax <= 0.0:
-        raise ValueError(f"max_parallax: expected grid pixels > 0, got {max_parallax}")
-    in_front, parallax = infinity_parallax(teacher_depth.detach(), K, T_ctx_tgt.detach())
-    return in_front & (parallax > max_parallax)
 
 
 def l1_to_teacher(

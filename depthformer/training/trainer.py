@@ -32,8 +32,8 @@ from depthformer.device import resolve_device
 from depthformer.errors import InputError
 from depthformer.evaluation.evaluate import evaluate_model
 from depthformer.evaluation.protocol import eval_preset
-from depthformer.geometry.transforms import random_rotations
-from depthformer.losses.objective import LossTerms, LossWeights, compute_objective
+from depthformer.losses.factory import build_loss_weights
+from depthformer.losses.objective import LossTerms, compute_objective
 from depthformer.losses.supervised import SupervisedMatchingTerms, still_camera, supervised_matching_loss
 from depthformer.models.depthformer import DepthFormer
 from depthformer.models.factory import build_model
@@ -57,20 +57,6 @@ class TrainResult:
     interrupted: bool
     last_losses: dict[str, float]
     out_of_time: bool = False
-
-
-def loss_weights(cfg: Config) -> LossWeights:
-    """The objective's weights from the loss and model config."""
-    c = cfg.loss
-    return LossWeights(
-        ssim_alpha=c.ssim_alpha, smoothness=c.smoothness, high_response=c.high_response, context=c.context,
-        teacher=c.teacher, automask=c.automask, teacher_ratio=c.teacher_ratio,
-        confidence_threshold=cfg.model.confidence_threshold, use_teacher_mask=c.use_teacher_mask,
-        teacher_mask_confident_only=c.teacher_mask_confident_only, photometric_resolution=c.photometric_resolution,
-        volume_teacher=c.volume_teacher, consistency_mean=c.consistency_mean, automask_multi=c.automask_multi,
-        min_match_parallax=c.min_match_parallax, max_match_parallax=c.max_match_parallax,
-        volume_hints=c.volume_hints, hint_min_shift=c.hint_min_shift,
-    )
 
 
 def ignore_stop_signals(worker_id: int = 0) -> None:
@@ -165,11 +151,6 @@ class Trainer:
                 f"dataset has {len(self.dataset)} samples: fewer than train.batch_size={t.batch_size} per process "
                 f"(x {self.dist.world_size} processes)"
             )
-        if not t.matcher_rotation_jitter_deg >= 0 or (t.matcher_rotation_jitter_deg and t.objective != "matching_supervised"):
-            raise InputError(
-                f"train.matcher_rotation_jitter_deg={t.matcher_rotation_jitter_deg}: a standard deviation >= 0 "
-                "in degrees, for train.objective=matching_supervised only"
-            )
         if t.objective == "matching_supervised" and (self.dist.enabled or t.val_every or t.freeze_matcher):
             raise InputError(
                 "train.objective=matching_supervised trains the matcher, in one process, without "
@@ -188,7 +169,7 @@ class Trainer:
             self.net = DistributedDataParallel(self.model, device_ids=ids, find_unused_parameters=True)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=t.learning_rate, betas=t.betas)
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=t.lr_step_epochs, gamma=t.lr_gamma)
-        self.weights = loss_weights(cfg)
+        self.weights = build_loss_weights(cfg.loss, cfg.model.confidence_threshold)
         self._val_loader: DataLoader | None = None
         total = t.epochs * self.steps_per_epoch
         self.total_steps = min(total, t.max_steps) if t.max_steps is not None else total
@@ -306,10 +287,6 @@ class Trainer:
                 f"(data.dataset={self.cfg.data.dataset}; synthetic data has both)"
             )
         T_true = batch.T_ctx_tgt_gt[:, batch.context_index(self.model.matching_offset)].to(batch.K.dtype)
-        if self.cfg.train.matcher_rotation_jitter_deg > 0:  # the step's seed draws the turns
-            turn = random_rotations(T_true.shape[0], math.radians(self.cfg.train.matcher_rotation_jitter_deg))
-            T_true = T_true.clone()
-            T_true[:, :3, :3] = turn.to(T_true) @ T_true[:, :3, :3]
         with self._autocast():
             matched, _, _ = self.model.matching_depths(batch, T_true)
         # A camera that did not move (the synthetic static stretches) gives a volume without depth.

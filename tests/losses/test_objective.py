@@ -1,4 +1,4 @@
-"""Tests of the full training objective (DESIGN §3) on a fabricated network output."""
+"""Tests of the full training objective (paper §3.4, eq. 8) on a fabricated network output."""
 
 from __future__ import annotations
 
@@ -177,28 +177,6 @@ def test_switches_change_the_masks(batch: FrameBatch) -> None:
     assert teacher_only.multi_scale[0] != both.multi_scale[0]
 
 
-def test_min_match_parallax_adds_the_unresolved_cells_to_the_unreliable_ones(batch: FrameBatch) -> None:
-    output = _output(batch)
-    default = compute_objective(output, batch)
-    assert compute_objective(output, batch, LossWeights(min_match_parallax=1e-9)).unreliable_fraction == pytest.approx(
-        default.unreliable_fraction.item())
-    everything = compute_objective(output, batch, LossWeights(min_match_parallax=1e9))
-    assert everything.unreliable_fraction == 1 > default.unreliable_fraction
-    with pytest.raises(ValueError, match="min_match_parallax"):
-        LossWeights(min_match_parallax=-1.0)
-
-
-def test_max_match_parallax_adds_the_large_parallax_cells_to_the_unreliable_ones(batch: FrameBatch) -> None:
-    output = _output(batch)
-    default = compute_objective(output, batch)
-    nothing = compute_objective(output, batch, LossWeights(max_match_parallax=1e9))
-    assert nothing.unreliable_fraction == pytest.approx(default.unreliable_fraction.item())
-    everything = compute_objective(output, batch, LossWeights(max_match_parallax=1e-9))
-    assert everything.unreliable_fraction > default.unreliable_fraction
-    with pytest.raises(ValueError, match="max_match_parallax"):
-        LossWeights(max_match_parallax=-1.0)
-
-
 def test_consistency_mean_scales_the_teacher_term_by_the_unreliable_fraction(batch: FrameBatch) -> None:
     output = _output(batch)
     image = compute_objective(output, batch, generator=torch.Generator().manual_seed(3))  # the default: ManyDepth's
@@ -220,34 +198,6 @@ def test_as_floats_and_shape_errors(batch: FrameBatch) -> None:
         compute_objective(replace(output, T_ctx_tgt=output.T_ctx_tgt[:, :1]), batch)
     with pytest.raises(ValueError, match="ssim_alpha"):
         LossWeights(ssim_alpha=1.5)
-
-
-def test_native_photometric_resolution_warps_each_scale_at_its_size(batch: FrameBatch) -> None:
-    """``photometric_resolution="native"``: the full-size scale is unchanged, a coarse scale is
-    warped against area-downsampled images with scaled intrinsics (so the true geometry fits
-    there far better than a camera that only turns), and gradients still reach every depth."""
-    output = _output(batch)
-    full = compute_objective(output, batch, LossWeights(automask=False))
-    native = compute_objective(output, batch, LossWeights(automask=False, photometric_resolution="native"))
-    assert torch.allclose(native.multi_scale[0], full.multi_scale[0])
-    assert not torch.allclose(native.multi_scale[3], full.multi_scale[3])
-    native.total.backward()
-    assert all(d.grad is not None for d in [*output.depths, *output.teacher_depths, output.context_depth])
-
-    seq = generate_sequence(1, SyntheticSceneSpec(height=H, width=W, num_frames=5, static_frames=0))
-    size = (H // 4, W // 4)  # at 1/8 the parallax is below a pixel: true and turning warps tie
-    true_depth = torch.nn.functional.interpolate(
-        torch.from_numpy(seq.depths[[2, 3]]).float()[:, None], size=size, mode="area"
-    )
-
-    def coarse_error(depth: torch.Tensor) -> float:
-        geometry = replace(output, teacher_depths=[depth] * 4, T_ctx_tgt=batch.T_ctx_tgt_gt)
-        terms = compute_objective(geometry, batch, LossWeights(automask=False, photometric_resolution="native"))
-        return float(terms.teacher.detach())
-
-    assert coarse_error(true_depth) < 0.5 * coarse_error(torch.full_like(true_depth, 1e4))
-    with pytest.raises(ValueError, match="photometric_resolution"):
-        LossWeights(photometric_resolution="half")
 
 
 def test_volume_teacher_term_pulls_the_volume_towards_the_teachers_bins(batch: FrameBatch) -> None:
@@ -276,9 +226,8 @@ def test_volume_teacher_term_pulls_the_volume_towards_the_teachers_bins(batch: F
 
 
 def test_hints_reuse_the_photometric_error_maps_at_full_resolution(batch: FrameBatch, monkeypatch) -> None:
-    """At full photometric resolution the hints take D̂_C's and the decoded depths' per-pixel
-    errors from their photometric terms (no warp again) and get what a fresh warp gives; at
-    native resolution the maps of the coarser depths are at the wrong size and are computed afresh."""
+    """The hints take D̂_C's and the decoded depths' per-pixel errors from their photometric
+    terms (no warp again) and get what a fresh warp gives."""
     from depthformer.losses import hints, objective
 
     output = _output(batch)
@@ -306,11 +255,6 @@ def test_hints_reuse_the_photometric_error_maps_at_full_resolution(batch: FrameB
     # Without hints no term keeps a map (nothing extra on the training path).
     assert objective._depth_term(output.context_depth, _views(batch, output), LossWeights()).error_map is None
     assert reused.volume_hints.item() > 0
-    fresh_calls.clear()
-    native = compute_objective(output, batch, replace(weights, photometric_resolution="native"))
-    size = batch.target_photo.shape[-2:]
-    coarse = [d for d in (output.context_depth, *output.depths) if d.shape[-2:] != size]
-    assert 0 < len(fresh_calls) == len(coarse) and native.volume_hints.item() >= 0
 
 
 def _views(batch: FrameBatch, output: DepthFormerOutput):

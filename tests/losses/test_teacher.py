@@ -1,18 +1,12 @@
-"""Tests of the ManyDepth teacher–student terms (DESIGN §3)."""
+"""Tests of the ManyDepth teacher–student terms (paper §3.4)."""
 
 from __future__ import annotations
 
-import math
 
 import pytest
 import torch
 
-from depthformer.losses.teacher import (
-    l1_to_teacher,
-    large_parallax_mask,
-    unreliable_matching_mask,
-    unresolved_matching_mask,
-)
+from depthformer.losses.teacher import l1_to_teacher, unreliable_matching_mask
 
 B, h, w, H, W = 2, 4, 6, 16, 24
 
@@ -116,46 +110,3 @@ def test_l1_to_teacher_is_zero_for_empty_mask() -> None:
     depth = torch.rand(B, 1, H, W, requires_grad=True)
     loss = l1_to_teacher(depth, torch.rand(B, 1, H, W), torch.zeros(B, 1, H, W, dtype=torch.bool))
     assert loss == 0 and loss.requires_grad
-
-
-def test_unresolved_cells_are_those_whose_ratio_interval_projects_within_min_parallax() -> None:
-    K = torch.tensor([[100.0, 0.0, 10.0], [0.0, 100.0, 5.0], [0.0, 0.0, 1.0]]).expand(2, 3, 3)
-    depth = torch.full((2, 1, 6, 8), 5.0)
-    depth[:, :, 0, 0] = 100.0  # far: its interval [50, 200] m moves 0.4 − 0.1 = 0.3 px
-    T = torch.eye(4).repeat(2, 1, 1)
-    T[:, 0, 3] = 0.2  # sideways: a point at z moves 100 · 0.2 / z grid pixels
-    # near: [2.5, 10] m moves 8 − 2 = 6 px: resolved at min_parallax 1, unresolved at 6.5
-    got = unresolved_matching_mask(depth, K, T, ratio=2.0, min_parallax=1.0)
-    assert got[:, :, 0, 0].all() and got.sum() == 2
-    assert unresolved_matching_mask(depth, K, T, 2.0, 6.5).all()
-    still = torch.eye(4).repeat(2, 1, 1)  # no motion: nothing can be matched
-    assert unresolved_matching_mask(depth, K, still, 2.0, 1e-3).all()
-    # The second camera moves 20 m back: the 5 m points fall behind it (resolved, left to the
-    # validity masks), the far one stays in front.
-    T[1, 2, 3] = -20.0
-    back = unresolved_matching_mask(depth, K, T, 2.0, 1e6)[1]
-    assert back[0, 0, 0] and back.sum() == 1
-    with pytest.raises(ValueError, match="ratio"):
-        unresolved_matching_mask(depth, K, T, 1.0, 1.0)
-
-
-def test_large_parallax_cells_are_those_moving_more_than_max_parallax_from_infinity() -> None:
-    K = torch.tensor([[100.0, 0.0, 10.0], [0.0, 100.0, 5.0], [0.0, 0.0, 1.0]]).expand(2, 3, 3)
-    depth = torch.full((2, 1, 6, 8), 5.0)
-    depth[:, :, 0, 0] = 50.0
-    T = torch.eye(4).repeat(2, 1, 1)
-    T[:, 0, 3] = 0.2  # sideways: a point at z moves 100 · 0.2 / z grid pixels: 4 px at 5 m, 0.4 at 50
-    got = large_parallax_mask(depth, K, T, max_parallax=1.0)
-    assert not got[:, :, 0, 0].any() and got.sum() == 2 * (6 * 8 - 1)
-    assert not large_parallax_mask(depth, K, T, 4.5).any()
-    c, s = math.cos(0.1), math.sin(0.1)  # a turn alone moves every pixel but shows no depth
-    turn = torch.eye(4).repeat(2, 1, 1)
-    turn[:, :3, :3] = torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-    assert not large_parallax_mask(depth, K, turn, 1e-3).any()
-    turn[:, 0, 3] = 0.2  # the turn with the sideways step: the step's parallax is still seen
-    assert large_parallax_mask(depth, K, turn, 1.0)[:, :, 1:].all()
-    T[1, 2, 3] = -20.0  # the second camera 20 m back: the 5 m points behind it are not masked
-    back = large_parallax_mask(depth, K, T, 1e-6)[1]
-    assert back[0, 0, 0] and back.sum() == 1
-    with pytest.raises(ValueError, match="max_parallax"):
-        large_parallax_mask(depth, K, T, 0.0)

@@ -4,23 +4,19 @@ train.freeze_matcher): what each trains, what it copies, and what it refuses."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 import torch
 
-from depthformer.config import load_config
 from depthformer.errors import InputError
 from depthformer.models.factory import build_model
+from depthformer.testing import short_synthetic, tiny_config
 from depthformer.training.checkpoint import load_checkpoint
 from depthformer.training.matcher import MATCHER_MODULES, load_matcher
 from depthformer.training.trainer import Trainer
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 SMALL = [
-    "data.synthetic.train_seeds=[0]",
-    "data.synthetic.frames_per_sequence=6",
-    "data.synthetic.num_boxes=2",
+    *short_synthetic(6),
     "data.synthetic.speed_range=[1.0,1.5]",
     "train.checkpoint_every=100",
     "train.log_every=1",
@@ -28,7 +24,7 @@ SMALL = [
 
 
 def _config(steps: int, *extra: str):
-    return load_config(CONFIGS / "tiny.yaml", [*SMALL, f"train.max_steps={steps}", *extra])
+    return tiny_config(*SMALL, f"train.max_steps={steps}", *extra)
 
 
 def _changed(before: dict, after: dict, prefix: str) -> bool:
@@ -120,40 +116,3 @@ def test_the_volume_cross_entropies_reach_the_trainers_logs(tmp_path):
     assert last_log("pre", "train.objective=matching_supervised", "loss.matching_volume=1")["volume"] > 0
     assert last_log("self", "loss.volume_teacher=1")["volume_teacher"] > 0
     assert last_log("paper")["volume_teacher"] == 0.0
-
-
-def test_rotation_jitter_turns_the_true_rotation_only_and_is_refused_elsewhere(tmp_path, monkeypatch):
-    """``train.matcher_rotation_jitter_deg``: the matcher sees the true motion turned by a small
-    random rotation (the translation and the depth target stay the truth's); the photometric
-    objective and a negative σ refuse it."""
-    for bad in (["train.matcher_rotation_jitter_deg=0.3"], ["train.objective=matching_supervised",
-                                                             "train.matcher_rotation_jitter_deg=-1"]):
-        with pytest.raises(InputError, match="matcher_rotation_jitter_deg"):
-            Trainer(_config(1, *bad), tmp_path, torch.device("cpu"))
-    trainer = Trainer(_config(1, "train.objective=matching_supervised", "train.matcher_rotation_jitter_deg=0.3"),
-                      tmp_path, torch.device("cpu"))  # fmt: skip
-    seen = []
-    real = trainer.model.matching_depths
-    monkeypatch.setattr(trainer.model, "matching_depths", lambda batch, T: seen.append(T) or real(batch, T))
-    batch = next(iter(trainer._loader(0)))
-    trainer._supervised_matching_terms(batch)
-    T_true = batch.T_ctx_tgt_gt[:, batch.context_index(trainer.model.matching_offset)]
-    (T,) = seen
-    assert torch.equal(T[:, :3, 3], T_true[:, :3, 3])
-    turn = T[:, :3, :3] @ T_true[:, :3, :3].transpose(1, 2)
-    angle = torch.rad2deg(torch.arccos(((turn.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)))
-    assert (angle > 1e-3).all() and (angle < 3.0).all()  # turned, by about σ = 0.3 degrees
-
-
-def test_random_rotations_are_rotations_of_the_asked_spread():
-    from depthformer.geometry.transforms import matrix_to_axis_angle, random_rotations
-
-    g = torch.Generator().manual_seed(0)
-    R = random_rotations(4000, 0.01, g)
-    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3).expand(4000, 3, 3), atol=1e-6)
-    assert torch.allclose(torch.linalg.det(R), torch.ones(4000), atol=1e-6)
-    angles = matrix_to_axis_angle(R.double()).norm(dim=-1)  # |N(0, σ)|: mean σ·sqrt(2/π)
-    assert float(angles.mean()) == pytest.approx(0.01 * (2 / torch.pi) ** 0.5, rel=0.05)
-    assert torch.equal(random_rotations(3, 0.0), torch.eye(3).expand(3, 3, 3))
-    with pytest.raises(ValueError, match="sigma"):
-        random_rotations(1, -0.1)

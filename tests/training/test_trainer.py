@@ -5,23 +5,18 @@ from __future__ import annotations
 import math
 import os
 import signal
-from pathlib import Path
 
 import pytest
 import torch
 
-from depthformer.config import load_config
 from depthformer.errors import InputError
+from depthformer.testing import short_synthetic, tiny_config
 from depthformer.training.checkpoint import load_checkpoint
 from depthformer.training.trainer import train
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-
 # 1 sequence of 6 frames → 4 samples → 2 steps per epoch at batch 2: 4 steps cross an epoch.
 SMALL = [
-    "data.synthetic.train_seeds=[0]",
-    "data.synthetic.frames_per_sequence=6",
-    "data.synthetic.num_boxes=2",
+    *short_synthetic(6),
     "train.checkpoint_every=2",
     "train.log_every=1",
     "train.lr_step_epochs=1",
@@ -30,7 +25,7 @@ SMALL = [
 
 
 def small_config(steps: int, *extra: str):
-    return load_config(CONFIGS / "tiny.yaml", [*SMALL, f"train.max_steps={steps}", *extra])
+    return tiny_config(*SMALL, f"train.max_steps={steps}", *extra)
 
 
 @pytest.fixture(scope="module")
@@ -250,25 +245,3 @@ def test_dataset_pose_source_trains_without_the_pose_network(tmp_path):
     assert pose and all(torch.equal(trained[k], initial[k]) for k in pose)
     teacher = [k for k in trained if k.startswith("teacher.") and k.endswith(".weight")]
     assert any(not torch.equal(trained[k], initial[k]) for k in teacher)
-
-
-def test_every_loss_option_reaches_the_objective_weights() -> None:
-    """Each ``loss.*`` option the objective shares by name is passed through, not left at its
-    default (a new option that the trainer forgot to map would be silently ignored)."""
-    from dataclasses import fields
-
-    from depthformer.losses.objective import LossWeights
-    from depthformer.training.trainer import loss_weights
-
-    shared = {f.name for f in fields(LossWeights)} & {f.name for f in fields(load_config(None).loss)}
-    overrides = {
-        "automask": "false", "use_teacher_mask": "false", "teacher_mask_confident_only": "true",
-        "automask_multi": "false", "photometric_resolution": "native", "consistency_mean": "mask",
-    }  # fmt: skip
-    numbers = {name: "3" for name in shared if name not in overrides}
-    numbers["ssim_alpha"] = "0.5"
-    cfg = load_config(None, [f"loss.{k}={v}" for k, v in {**overrides, **numbers}.items()])
-    weights, default = loss_weights(cfg), LossWeights()
-    assert {"volume_hints", "hint_min_shift", "min_match_parallax", "max_match_parallax"} <= shared
-    for name in sorted(shared):
-        assert getattr(weights, name) != getattr(default, name), name
