@@ -8,19 +8,14 @@ import cv2
 import numpy as np
 import pytest
 
-from depthformer.config import load_config
 from depthformer.data.synthetic import SyntheticSceneSpec, generate_sequence
+from depthformer.testing import short_synthetic, tiny_config
 from depthformer.training.checkpoint import load_checkpoint, save_checkpoint
 from depthformer.training.trainer import train
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-
 # 2 training steps on one 5-frame sequence; the test set is another 5-frame sequence (seed 7).
 TINY = [
-    "data.synthetic.train_seeds=[0]",
-    "data.synthetic.val_seeds=[7]",
-    "data.synthetic.frames_per_sequence=5",
-    "data.synthetic.num_boxes=2",
+    *short_synthetic(5, val_seed=7),
     "train.max_steps=2",
     "train.checkpoint_every=2",
     "train.log_every=1",
@@ -34,7 +29,7 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
     Saved again without the optimiser state, as a model for inference: a third of the size,
     so each of the many loads below is faster; the full checkpoint is deleted.
     """
-    cfg = load_config(CONFIGS / "tiny.yaml", TINY)
+    cfg = tiny_config(*TINY)
     result = train(cfg, tmp_path_factory.mktemp("tiny_run"), device="cpu")
     ckpt = load_checkpoint(result.checkpoint)
     ckpt.optimizer = ckpt.scheduler = None

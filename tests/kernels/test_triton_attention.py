@@ -1,4 +1,6 @@
-"""The Triton backend of the epipolar cross-attention against the reference (DESIGN §5).
+"""The Triton backend of the epipolar cross-attention against the reference.
+
+See docs/design.md: backends.
 
 Runs on the CPU interpreter (``TRITON_INTERPRET=1``, set by ``tests/conftest.py``) at tiny odd
 shapes (and on a GPU when there is one); ``test_triton_gpu.py`` covers the full default shape
@@ -16,6 +18,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_flatten
 
+from depthformer import testing
 from depthformer.ops import (
     AttentionParams,
     BackendUnavailableError,
@@ -27,6 +30,7 @@ from depthformer.ops import (
     epipolar_sample,
 )
 from depthformer.ops.epipolar_attention import PARAM_TENSOR_NAMES
+from depthformer.testing import rel_err
 
 triton = pytest.importorskip("triton")
 launch = pytest.importorskip("depthformer.kernels.launch")
@@ -48,21 +52,8 @@ DEVICE = "cuda" if CUDA else "cpu"
 PARAM_NAMES = PARAM_TENSOR_NAMES
 
 
-def rel_err(got: torch.Tensor, want: torch.Tensor) -> float:
-    scale = want.detach().double().abs().max().clamp_min(1e-30)
-    return float((got.detach().double() - want.detach().double()).abs().max() / scale)
-
-
 def random_params(C: int, heads: int, g: torch.Generator, dtype=F32, device=DEVICE) -> AttentionParams:
-    def r(*shape: int, scale: float = 1.0, shift: float = 0.0) -> torch.Tensor:
-        return (torch.randn(*shape, generator=g) * scale + shift).to(device=device, dtype=dtype)
-
-    return AttentionParams(
-        r(C, scale=0.2, shift=1.0), r(C, scale=0.2), r(C, scale=0.2, shift=1.0), r(C, scale=0.2),
-        r(C, C, scale=2 * C**-0.5), r(C, C, scale=2 * C**-0.5), r(C, C, scale=C**-0.5), r(C, C, scale=C**-0.5),
-        r(C, scale=0.2), r(C, scale=0.2), r(C, scale=0.2), r(C, scale=0.2),
-        heads=heads,
-    )  # fmt: skip
+    return testing.random_params(C, heads, g, device, dtype)
 
 
 def make_source(B: int, C: int, h: int, w: int, D: int, g: torch.Generator, all_invalid: int | None = None):

@@ -1,42 +1,27 @@
-"""The Triton backend against the reference on a CUDA GPU (issue 6, DESIGN §5).
+"""The Triton backend against the reference on a CUDA GPU (docs/design.md: backends).
 
-The cases, the comparison and the tolerances are those of ``benchmarks/gpu_check_attention.py``,
-defined once in ``benchmarks/attention_cases.py``: the full default shape (B=1, C=128, 8 heads,
-D=128, 48×160), batch 2 and 3 with a different pose per sample, out-of-view and behind-camera
+The cases, the comparison and the tolerances are those of the GPU acceptance benchmark, defined
+once in :mod:`depthformer.testing`: the full default shape (B=1, C=128, 8 heads, D=128,
+48×160), batch 2 and 3 with a different pose per sample, out-of-view and behind-camera
 candidates, a sample with no valid candidate (its tokens must pass through exactly),
 non-contiguous inputs, a ``CandidateVolume``; forward and every gradient, fp32 (TF32 off, 1e-4)
 and bf16 (against the fp32 reference on the same bf16-rounded inputs, 5e-3; parameter
 gradients 1e-2); and ``torch.library.opcheck`` on the four custom ops at a small shape.
 
 Skipped without a CUDA GPU, and under ``TRITON_INTERPRET`` (the CPU interpreter would take
-hours at these shapes; ``test_triton_attention.py`` covers it at tiny ones). Only
-:func:`test_cases_cover_the_edge_cases` (geometry, no kernel) runs everywhere.
+hours at these shapes; ``test_triton_attention.py`` covers it at tiny ones). The tests of the
+cases' geometry and of the comparison's bookkeeping run everywhere.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import os
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
-_CASES_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "attention_cases.py"
-
-
-def _load_cases():
-    """``benchmarks/attention_cases.py`` (a script folder, not a package), loaded once."""
-    if "attention_cases" not in sys.modules:
-        spec = importlib.util.spec_from_file_location("attention_cases", _CASES_PATH)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = module  # dataclasses look their module up there
-        spec.loader.exec_module(module)
-    return sys.modules["attention_cases"]
-
-
-cases = _load_cases()
+from depthformer import testing as cases
 
 INTERPRETED = os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
 _SKIP = (

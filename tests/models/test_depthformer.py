@@ -1,4 +1,4 @@
-"""The assembled DepthFormer (DESIGN §2, issue 3): shapes, gradient paths, batching, state, weights.
+"""The assembled DepthFormer (docs/design.md: model): shapes, gradient paths, batching, state, weights.
 
 Most checks run the tiny config (``configs/tiny.yaml``: 64×192, C=16, D=16, L=2) on synthetic
 frames. The default-config shape test runs the paper's architecture at 640×192 (C=128, D=128,
@@ -18,7 +18,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from depthformer.config import ModelConfig, load_config
+from depthformer import testing
+from depthformer.config import ModelConfig
 from depthformer.data.batch import FrameBatch, collate_frames
 from depthformer.data.factory import build_dataset
 from depthformer.errors import InputError
@@ -31,9 +32,8 @@ from depthformer.models.pose_net import POSE_SCALE
 from depthformer.models.resnet import ResNetEncoder
 from depthformer.ops import EpipolarSource
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 TINY_DATA = [
-    "model.attention_backend=torch",  # the reference path (issue 3), whatever "auto" would pick
+    "model.attention_backend=torch",  # the reference path, whatever "auto" would pick
     "data.synthetic.val_seeds=[0]",
     "data.synthetic.frames_per_sequence=5",  # 3 samples with contexts (-1, +1)
     "data.synthetic.num_boxes=2",
@@ -41,12 +41,11 @@ TINY_DATA = [
 
 
 def tiny_config(*overrides: str):
-    return load_config(CONFIGS / "tiny.yaml", [*TINY_DATA, *overrides])
+    return testing.tiny_config(*TINY_DATA, *overrides)
 
 
 def tiny_model(seed: int = 0, *overrides: str) -> DepthFormer:
-    torch.manual_seed(seed)
-    return build_model(tiny_config(*overrides).model)
+    return testing.tiny_model(seed, *TINY_DATA, *overrides)
 
 
 def randomise_batch_norm_stats(model: torch.nn.Module, seed: int) -> None:
@@ -203,7 +202,7 @@ def test_every_parameter_gets_a_gradient_from_the_objective(samples, mode: str) 
     Exception: the last cross-attention layer's ``v`` and ``out`` projections feed only the
     refined target tokens after the last layer (``cost_volume.tokens``), which nothing
     downstream uses — the cost volume is that layer's softmax, a function of q and k alone
-    (DESIGN §2.2 "output"). They get no gradient (None).
+    (paper §3.2 "output"). They get no gradient (None).
     """
     model = tiny_model(0, f"model.self_attention={mode}").train()
     batch = collate_frames(samples[:2])
@@ -242,7 +241,7 @@ def test_volume_mask_decides_whether_the_decoder_trains_the_matcher(samples, vol
 
 
 def test_matching_pose_is_detached_and_the_objective_trains_the_pose(samples) -> None:
-    """No output but ``T_ctx_tgt`` reaches the pose network (DESIGN §2.7: the matching pose is detached)."""
+    """No output but ``T_ctx_tgt`` reaches the pose network (the matching pose is detached)."""
     model = tiny_model().train()
     batch = collate_frames(samples[:2])
     out = model(batch)

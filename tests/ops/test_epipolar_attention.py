@@ -1,4 +1,4 @@
-"""Tests of depthformer.ops.epipolar_attention and the backend dispatcher (DESIGN §1, §2.2, §5)."""
+"""Tests of the epipolar cross-attention op and its backend dispatcher (paper §3.2; docs/design.md: backends)."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import os
 import pytest
 import torch
 
+from depthformer import testing
 from depthformer.ops import (
     AttentionParams,
     BackendUnavailableError,
@@ -47,15 +48,7 @@ def pose(B: int, R: torch.Tensor | None = None, t: tuple[float, float, float] = 
 
 
 def random_params(C: int, heads: int, generator: torch.Generator) -> AttentionParams:
-    def r(*shape: int, scale: float = 1.0) -> torch.Tensor:
-        return torch.randn(*shape, generator=generator, dtype=F64) * scale
-
-    return AttentionParams(
-        1 + r(C, scale=0.1), r(C, scale=0.1), 1 + r(C, scale=0.1), r(C, scale=0.1),
-        r(C, C, scale=C**-0.5), r(C, C, scale=C**-0.5), r(C, C, scale=C**-0.5), r(C, C, scale=C**-0.5),
-        r(C, scale=0.1), r(C, scale=0.1), r(C, scale=0.1), r(C, scale=0.1),
-        heads=heads,
-    )  # fmt: skip
+    return testing.random_params(C, heads, generator, dtype=F64)
 
 
 # --- geometry of the candidates -------------------------------------------------------------
@@ -175,7 +168,7 @@ def test_source_validation_names_the_field():
 
 
 def naive_layer(t: torch.Tensor, x: torch.Tensor, valid: torch.Tensor, p: AttentionParams):
-    """Per-pixel, per-head loop written straight from DESIGN §2.2."""
+    """Per-pixel, per-head loop written straight from paper §3.2."""
     B, P, C = t.shape
     D, H = x.shape[2], p.heads
     Ch = C // H

@@ -9,13 +9,10 @@ from pathlib import Path
 import torch
 import torch.multiprocessing as mp
 
-from depthformer.config import load_config
+from depthformer.testing import short_synthetic, tiny_config
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 OVERRIDES = [
-    "data.synthetic.train_seeds=[0]",
-    "data.synthetic.frames_per_sequence=6",
-    "data.synthetic.num_boxes=2",
+    *short_synthetic(6),
     "train.max_steps=2",
     "train.checkpoint_every=100",
     "train.log_every=1",
@@ -35,7 +32,7 @@ def _worker(rank: int, world_size: int, port: int, out: str) -> None:
     from depthformer.training.distributed import shutdown
     from depthformer.training.trainer import Trainer
 
-    cfg = load_config(CONFIGS / "tiny.yaml", OVERRIDES)
+    cfg = tiny_config(*OVERRIDES)
     trainer = Trainer(cfg, Path(out) / "run", torch.device("cpu"))
     initial = {k: v.clone() for k, v in trainer.model.state_dict().items()}
     result = trainer.run()

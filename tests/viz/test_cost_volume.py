@@ -2,18 +2,17 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import torch
 
-from depthformer.config import load_config
 from depthformer.data.batch import collate_frames
 from depthformer.data.sequence import FrameSequence, SequenceDataset
 from depthformer.data.synthetic import SyntheticSceneSpec, generate_sequence
 from depthformer.models.factory import build_model
+from depthformer.testing import tiny_config
 from depthformer.viz.cost_volume import (
     colorize_confidence,
     matching_curves,
@@ -23,14 +22,13 @@ from depthformer.viz.cost_volume import (
 )
 from depthformer.viz.cost_volume import _matching_source
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 PIXELS = [(10, 50), (100, 40), (180, 20)]
 
 
 @pytest.fixture(scope="module")
 def model_and_batch():
     torch.manual_seed(0)
-    cfg = load_config(CONFIGS / "tiny.yaml")  # 192×64 input, 16 bins; untrained weights suffice here
+    cfg = tiny_config()  # 192×64 input, 16 bins; untrained weights suffice here
     model = build_model(cfg.model).eval()
     seq = generate_sequence(11, SyntheticSceneSpec(height=64, width=192, num_frames=3, num_boxes=2))
     dataset = SequenceDataset([FrameSequence(seq.images, seq.K, seq.depths, seq.T_world_cam)], 64, 192, (-1,))
