@@ -22,21 +22,29 @@ if not torch.cuda.is_available():
 # than it gains (a float64 gradcheck ran 40x slower with 2 threads on the 2-core CI machine).
 torch.set_num_threads(1)
 
-# The shared data folder sits beside the checkout (../shared/data); DEPTHFORMER_SHARED_DATA
-# points elsewhere, e.g. for a clone in another directory.
-_CANDIDATES = [
-    Path(p) for p in (os.environ.get("DEPTHFORMER_SHARED_DATA"),) if p
-] + [Path(__file__).resolve().parents[1].parent / "shared" / "data", Path("/work/shared/data")]
-SHARED_DATA = next((p for p in _CANDIDATES if p.is_dir()), _CANDIDATES[0])
+FIXTURES = Path(__file__).resolve().parent / "data" / "fixtures"
+# The project's larger data folder (more KITTI frames, a DDAD scene, the split lists) sits beside
+# the checkout as ../shared/data; DEPTHFORMER_SHARED_DATA points elsewhere. Only the tests of the
+# benchmarks and of DDAD need it; they skip without it.
+SHARED_DATA = Path(
+    os.environ.get("DEPTHFORMER_SHARED_DATA") or Path(__file__).resolve().parents[1].parent / "shared" / "data"
+)
+
+
+@pytest.fixture(scope="session")
+def kitti_fixture() -> Path:
+    """A KITTI raw root in the original layout: drive 2011_09_26_drive_0013_sync, left frames
+    99–101, right frame 100, the Velodyne scan of frame 100, OXTS packets of frames 96–143, the
+    day's calibration and a one-line ``test_files.txt`` (``tests/data/fixtures/kitti/README.md``)."""
+    return FIXTURES / "kitti"
 
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
-    """The project's shared data folder (real KITTI frames, a DDAD scene, split lists)."""
+    """The project's larger data folder (benchmarks and DDAD tests only)."""
     if not SHARED_DATA.is_dir():
-        pytest.skip(f"shared data folder not found (looked in {', '.join(map(str, _CANDIDATES))})")
+        pytest.skip(f"shared data folder not found at {SHARED_DATA} (set DEPTHFORMER_SHARED_DATA)")
     return SHARED_DATA
-
 
 
 # Free disk where the tests write, lowest after any test (training tests write ~0.5 GB of

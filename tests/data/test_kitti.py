@@ -32,8 +32,8 @@ FX, CX, FY, CY, RAW_W, RAW_H = 7.215377e02, 6.095593e02, 7.215377e02, 1.728540e0
 
 
 @pytest.fixture(scope="module")
-def kitti_root(shared_data: Path) -> Path:
-    return shared_data / "kitti_raw_mini"
+def kitti_root(kitti_fixture: Path) -> Path:
+    return kitti_fixture
 
 
 def _lines(*frames: int, side: str = "l") -> list[str]:
@@ -58,40 +58,44 @@ def test_real_intrinsics_are_rescaled_from_p_rect_02(kitti_root):
 
 def test_real_test_split_samples_with_contexts(kitti_root):
     ds = KittiRawDataset(kitti_root, kitti_root / "test_files.txt")
-    assert len(ds) == 9 and ds.num_without_neighbours == 0
-    assert [s.frame for s in ds.samples] == list(range(100, 141, 5))
-    sample = ds[3]
-    assert sample.name == f"{DRIVE} 0000000115 l"
+    assert len(ds) == 1 and ds.num_without_neighbours == 0
+    assert [s.frame for s in ds.samples] == [100]
+    sample = ds[0]
+    assert sample.name == f"{DRIVE} 0000000100 l"
     assert sample.target.shape == (3, 192, 640) and sample.contexts.shape == (2, 3, 192, 640)
     assert sample.context_offsets == (-1, 1) and sample.depth_gt is None
     data = kitti_root / DRIVE / "image_02" / "data"
-    for frame, image in ((115, sample.target), (114, sample.contexts[0]), (116, sample.contexts[1])):
+    for frame, image in ((100, sample.target), (99, sample.contexts[0]), (101, sample.contexts[1])):
         torch.testing.assert_close(
             image, _resized_file(data / f"{frame:010d}.jpg", (192, 640)), atol=1e-6, rtol=0
         )
     assert torch.equal(sample.target_photo, sample.target)
-    batch = collate_frames([ds[0], ds[1]])
-    assert batch.contexts.shape == (2, 2, 3, 192, 640) and batch.names[1].endswith("0000000105 l")
+    batch = collate_frames([ds[0], ds[0]])
+    assert batch.contexts.shape == (2, 2, 3, 192, 640) and batch.names[1].endswith("0000000100 l")
 
 
 def test_right_side_uses_p_rect_03_and_image_03(kitti_root, tmp_path):
     # A root whose P_rect_03 differs from P_rect_02, sharing the real drive folder.
-    (tmp_path / "2011_09_26").mkdir()
-    (tmp_path / DRIVE).symlink_to(kitti_root / DRIVE)
+    # The fixture has only frame 100 of image_03: its neighbours are stood in for by the left ones.
+    (tmp_path / DRIVE / "image_03" / "data").mkdir(parents=True)
+    (tmp_path / DRIVE / "image_02").symlink_to(kitti_root / DRIVE / "image_02")
+    for frame, camera in ((99, "image_02"), (100, "image_03"), (101, "image_02")):
+        name = f"{frame:010d}.jpg"
+        (tmp_path / DRIVE / "image_03" / "data" / name).symlink_to(kitti_root / DRIVE / camera / "data" / name)
     calib = (kitti_root / "2011_09_26" / "calib_cam_to_cam.txt").read_text()
     calib = calib.replace(
         "P_rect_03: 7.215377e+02 0.000000e+00 6.095593e+02",
         "P_rect_03: 7.000000e+02 0.000000e+00 6.000000e+02",
     )
     (tmp_path / "2011_09_26" / "calib_cam_to_cam.txt").write_text(calib)
-    right = KittiRawDataset(tmp_path, _lines(120, side="r"), height=96, width=320)
-    left = KittiRawDataset(tmp_path, _lines(120, side="l"), height=96, width=320)
+    right = KittiRawDataset(tmp_path, _lines(100, side="r"), height=96, width=320)
+    left = KittiRawDataset(tmp_path, _lines(100, side="l"), height=96, width=320)
     s = 320 / RAW_W
     assert right[0].K[0, 0].item() == pytest.approx(700.0 * s) and right[0].K[0, 2].item() == pytest.approx(
         600.5 * s - 0.5
     )
     assert left[0].K[0, 0].item() == pytest.approx(FX * s)
-    image_03 = kitti_root / DRIVE / "image_03" / "data" / "0000000120.jpg"
+    image_03 = kitti_root / DRIVE / "image_03" / "data" / "0000000100.jpg"
     torch.testing.assert_close(right[0].target, _resized_file(image_03, (96, 320)), atol=1e-6, rtol=0)
     assert (right[0].target - left[0].target).abs().mean() > 0.01
     assert right[0].name.endswith(" r")
@@ -99,11 +103,11 @@ def test_right_side_uses_p_rect_03_and_image_03(kitti_root, tmp_path):
 
 def test_edge_frames_are_skipped_and_counted_in_one_line(kitti_root, caplog):
     with caplog.at_level(logging.INFO, logger="depthformer.data.kitti"):
-        ds = KittiRawDataset(kitti_root, _lines(96, 100, 143, 97))
-    assert [s.frame for s in ds.samples] == [100, 97]
+        ds = KittiRawDataset(kitti_root, _lines(99, 100, 101, 100))
+    assert [s.frame for s in ds.samples] == [100, 100]
     assert ds.num_without_neighbours == 2
     lines = [r.getMessage() for r in caplog.records if "skipped" in r.getMessage()]
-    assert len(lines) == 1 and "skipped 2 samples" in lines[0] and "0000000096" in lines[0]
+    assert len(lines) == 1 and "skipped 2 samples" in lines[0] and "0000000099" in lines[0]
 
 
 def test_kitti_average_intrinsics_pixel_centre_reading(kitti_root):
@@ -113,13 +117,15 @@ def test_kitti_average_intrinsics_pixel_centre_reading(kitti_root):
     torch.testing.assert_close(ds[0].K, torch.from_numpy(K).float())
 
 
-def test_split_path_resolves_packaged_splits(shared_data, tmp_path):
+def test_split_path_resolves_packaged_splits(kitti_root, tmp_path):
     assert available_splits()["eigen_zhou"] == ("train", "val")
     assert len(read_split(split_path("eigen_zhou", "train"))) == 39810
     assert len(read_split(split_path("eigen_zhou", "val"))) == 4424
-    for name in ("eigen", "eigen_benchmark"):
-        packaged = split_path(name, "test").read_text()
-        assert packaged == (shared_data / "splits" / name / "test_files.txt").read_text()
+    # The standard lists: 697 Eigen test frames (the fixture's among them), 652 with annotated
+    # ground truth.
+    for name, count in (("eigen", 697), ("eigen_benchmark", 652)):
+        assert len(split_path(name, "test").read_text().splitlines()) == count, name
+    assert (kitti_root / "test_files.txt").read_text().strip() in split_path("eigen", "test").read_text().splitlines()
     with pytest.raises(InputError, match="has no 'train' part"):
         split_path("eigen", "train")
     with pytest.raises(InputError, match="not a split file"):
@@ -273,8 +279,8 @@ def test_corrupt_jpeg_raises_naming_file_or_is_skipped(kitti_root, tmp_path, cap
     data = tmp_path / DRIVE / "image_02" / "data"
     data.mkdir(parents=True)
     shutil.copy(kitti_root / "2011_09_26" / "calib_cam_to_cam.txt", tmp_path / "2011_09_26")
-    for frame in range(96, 102):
-        shutil.copy(kitti_root / DRIVE / "image_02" / "data" / f"{frame:010d}.jpg", data)
+    for frame in range(96, 102):  # real JPEGs: the fixture's three frames, each under two names
+        shutil.copy(kitti_root / DRIVE / "image_02" / "data" / f"{99 + frame % 3:010d}.jpg", data / f"{frame:010d}.jpg")
     corrupt = data / "0000000097.jpg"
     corrupt.write_bytes(b"\xff\xd8\xff\xe0 this is not a JPEG" * 10)
     lines = _lines(97, 98, 99, 100)
@@ -310,7 +316,7 @@ def test_factory_builds_kitti_from_config(kitti_root, synthetic, tmp_path):
         dataset="kitti", root=str(kitti_root), split=str(kitti_root / "test_files.txt"), height=96, width=320
     )
     train = build_dataset(cfg, "train", seed=1)
-    assert isinstance(train, KittiRawDataset) and len(train) == 9 and train.augmentation is not None
+    assert isinstance(train, KittiRawDataset) and len(train) == 1 and train.augmentation is not None
     assert train[0].target.shape == (3, 96, 320) and build_dataset(cfg, "val").augmentation is None
     with pytest.raises(InputError, match=r"data\.root"):
         build_dataset(DataConfig(dataset="kitti"), "train")

@@ -1,4 +1,4 @@
-"""Tests of the OXTS camera motion (depthformer/data/kitti_oxts.py) on the real drive of kitti_raw_mini."""
+"""Tests of the OXTS camera motion (depthformer/data/kitti_oxts.py) on the real drive of the KITTI fixture."""
 
 from __future__ import annotations
 
@@ -18,8 +18,8 @@ DRIVE = f"{DAY}/{DAY}_drive_0013_sync"
 
 
 @pytest.fixture(scope="module")
-def root(shared_data: Path) -> Path:
-    return shared_data / "kitti_raw_mini"
+def root(kitti_fixture: Path) -> Path:
+    return kitti_fixture
 
 
 def _seconds(stamp: str) -> float:
@@ -129,14 +129,23 @@ def test_motion_warps_the_context_onto_the_target(root: Path) -> None:
     assert moved < 0.6 * error(np.eye(4)) and moved < 0.6 * error(np.linalg.inv(T))
 
 
-def test_kitti_dataset_loads_the_oxts_motion(root: Path) -> None:
+def test_kitti_dataset_loads_the_oxts_motion(root: Path, tmp_path: Path) -> None:
     from depthformer.data.batch import collate_frames
     from depthformer.data.kitti import KittiRawDataset
     from depthformer.data.transforms import flip_frames
 
-    lines = [f"{DRIVE} 100 l", f"{DRIVE} 105 r"]
+    # The right camera's motion comes from the calibration, not the pixels: the fixture's left
+    # frames stand in for the right ones it does not have.
+    stand_in = tmp_path / "kitti"
+    (stand_in / DRIVE).mkdir(parents=True)
+    for name in ("calib_cam_to_cam.txt", "calib_imu_to_velo.txt", "calib_velo_to_cam.txt"):
+        (stand_in / DAY / name).symlink_to(root / DAY / name)
+    for folder, source in (("image_02", "image_02"), ("image_03", "image_02"), ("oxts", "oxts")):
+        (stand_in / DRIVE / folder).symlink_to(root / DRIVE / source)
+    root = stand_in
+    lines = [f"{DRIVE} 100 l", f"{DRIVE} 100 r"]
     posed = KittiRawDataset(root, lines, 96, 320, context_offsets=(-1, 1), load_poses=True)
-    for sample, (frame, camera) in zip((posed[0], posed[1]), ((100, 2), (105, 3))):
+    for sample, (frame, camera) in zip((posed[0], posed[1]), ((100, 2), (100, 3))):
         want = np.stack([camera_motion(root / DRIVE, root / DAY, frame, frame + o, camera) for o in (-1, 1)])
         assert sample.T_ctx_tgt_gt.shape == (2, 4, 4)
         assert np.allclose(sample.T_ctx_tgt_gt.numpy(), want, atol=1e-5)

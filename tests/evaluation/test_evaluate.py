@@ -66,23 +66,24 @@ def test_table_post_processing_and_flags(synthetic_report, tiny_checkpoint, tmp_
     assert any(report["metrics"][k]["abs_rel"] != plain[k]["abs_rel"] for k in OUTPUTS)
 
 
-def test_real_kitti_frames_with_exported_velodyne_ground_truth(shared_data, tiny_checkpoint, tmp_path, capsys):
-    root = shared_data / "kitti_raw_mini"
-    lines = tmp_path / "two.txt"
-    lines.write_text("".join(root.joinpath("test_files.txt").read_text().splitlines(keepends=True)[:2]))
+def test_real_kitti_frames_with_exported_velodyne_ground_truth(kitti_fixture, tiny_checkpoint, tmp_path, capsys):
+    root = kitti_fixture
+    lines = root / "test_files.txt"  # one frame with its Velodyne scan
     gt = save_ground_truth(export_ground_truth(root, "eigen", lines), tmp_path / "gt.npz")
     out = tmp_path / "kitti.json"
     argv = ["evaluate", "--checkpoint", str(tiny_checkpoint), "--split", "eigen", "--data", str(root),
             "--split-file", str(lines), "--out", str(out), "--device", "cpu"]
     assert main([*argv, "--gt", str(gt)]) == 0
     report = json.loads(out.read_text())
-    assert report["num_images"] == 2 and report["protocol"]["garg_crop"] and set(report["metrics"]) == set(OUTPUTS)
+    assert report["num_images"] == 1 and report["protocol"]["garg_crop"] and set(report["metrics"]) == set(OUTPUTS)
     capsys.readouterr()
     # Without --gt the eigen split says how to make it; a file of another split is refused.
     assert main(argv) == EXIT_INPUT_ERROR and "export-gt" in _error_line(capsys)
-    other = save_ground_truth(export_ground_truth(root, "eigen", root / "test_files.txt"), tmp_path / "nine.npz")
+    twice = tmp_path / "twice.txt"
+    twice.write_text(lines.read_text() * 2)
+    other = save_ground_truth(export_ground_truth(root, "eigen", twice), tmp_path / "twice.npz")
     assert main([*argv, "--gt", str(other)]) == EXIT_INPUT_ERROR
-    assert "nine.npz" in _error_line(capsys)
+    assert "twice.npz" in _error_line(capsys)
 
 
 def _retargeted(checkpoint, tmp_path, **model_changes):

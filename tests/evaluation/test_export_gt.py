@@ -27,8 +27,8 @@ DRIVE = "2011_09_26/2011_09_26_drive_0013_sync"
 
 
 @pytest.fixture(scope="module")
-def kitti_mini(shared_data) -> Path:
-    return shared_data / "kitti_raw_mini"
+def kitti_mini(kitti_fixture) -> Path:
+    return kitti_fixture
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +75,7 @@ def _published_depth_map(calib_dir: Path, velo_path: Path) -> np.ndarray:
 
 
 def test_real_scans_project_thousands_of_points(eigen_mini):
-    assert len(eigen_mini) == 9 and eigen_mini.source == "velodyne"
+    assert len(eigen_mini) == 1 and eigen_mini.source == "velodyne"
     assert eigen_mini.lines[0] == f"{DRIVE} 0000000100 l"
     for depth in eigen_mini.depths:
         assert depth.shape == (375, 1242) and depth.dtype == np.float32
@@ -165,8 +165,8 @@ def test_cli_export_gt(kitti_mini, tmp_path, capsys):
     code = main(["export-gt", "--data", str(kitti_mini), "--split", "eigen",
                  "--split-file", str(kitti_mini / "test_files.txt"), "--out", str(out)])
     assert code == 0
-    assert "wrote 9 velodyne ground-truth maps" in capsys.readouterr().out
-    assert len(load_ground_truth(out)) == 9
+    assert "wrote 1 velodyne ground-truth maps" in capsys.readouterr().out
+    assert len(load_ground_truth(out)) == 1
     # The packaged 697-frame list needs scans this folder does not have: one line, exit code 2.
     assert main(["export-gt", "--data", str(kitti_mini), "--out", str(tmp_path / "all.npz")]) == EXIT_INPUT_ERROR
     err = capsys.readouterr().err.strip().splitlines()
