@@ -16,7 +16,7 @@ model:
   # sat at 0.13-1.2 m (true median 15.9 m), so only 5 of 16 fixed 0.1-100 m bins fell inside the
   # scene. The ManyDepth range (EMA of the teacher's min/max) follows the network's scale.
   adaptive_bins: true
-  # From scratch, the released code's decoder mask (all candidates valid) rather than DESIGN's
+  # From scratch, the released code's decoder mask (all candidates valid) rather than the paper's
   # λ_min one: with it the decoder's loss reaches the matcher, and in the 2200-step tiny CPU pair
   # every output learnt (decoded 0.44, D_C 0.47, SAD arg-min 1.21) where the λ_min mask left
   # them at 0.60 / 2.48 / 1.76 (benchmarks/results/tiny_cpu_long_adaptive_*.json).

@@ -16,6 +16,10 @@ from collections.abc import Sequence
 
 from depthformer.errors import DepthFormerError
 
+# Each subcommand imports the library modules it runs inside its handler (no cycle to dodge:
+# nothing in the library imports the CLI), so that ``--help`` and argument errors answer
+# without importing torch and the training stack.
+
 logger = logging.getLogger("depthformer")
 
 EXIT_INPUT_ERROR = 2
@@ -116,7 +120,7 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
 
 
 def _add_evaluation_commands(sub: argparse._SubParsersAction, skip_help: str) -> None:
-    """The ``evaluate``, ``predict`` and ``export-gt`` subcommands (DESIGN §4, issue 5)."""
+    """The ``evaluate``, ``predict`` and ``export-gt`` subcommands (docs/design.md: evaluation)."""
     p = sub.add_parser("evaluate", help="evaluate every output of a checkpoint (KITTI/DDAD protocol)")
     _add_common(p)
     p.add_argument("--checkpoint", required=True, metavar="CKPT")

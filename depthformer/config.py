@@ -1,9 +1,10 @@
-"""Experiment configuration: a tree of frozen dataclasses (STYLE "Config").
+"""Experiment configuration: a tree of frozen dataclasses.
 
-The defaults are the paper's KITTI setting (DESIGN §2–3). YAML files hold only differences from
-them; ``--set a.b=c`` overrides one value on top. An unknown key or a value of the wrong type is a
-:class:`ConfigError` naming the dotted path. Only ``models/factory.py`` and the training code turn
-these records into constructor arguments.
+The defaults are the paper's KITTI setting (paper §3–4; docs/design.md: model, losses). YAML
+files hold only differences from them; ``--set a.b=c`` overrides one value on top. An unknown
+key or a value of the wrong type is a :class:`ConfigError` naming the dotted path. Only the
+factories (``models/factory.py``, ``losses/factory.py``) and the training code turn these records
+into constructor arguments.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ class SyntheticDataConfig:
 
 @dataclass(frozen=True)
 class DataConfig:
-    """Datasets and augmentation (DESIGN §3)."""
+    """Datasets and augmentation (docs/design.md: losses)."""
 
     dataset: Literal["kitti", "ddad", "folder", "synthetic"] = "kitti"
     root: str = ""
@@ -66,7 +67,7 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Architecture of DESIGN §2."""
+    """Architecture (paper §3; docs/design.md: model)."""
 
     matching_channels: int = 128
     attention_heads: int = 8
@@ -82,7 +83,7 @@ class ModelConfig:
     high_response_radius: int = 1
     confidence_threshold: float = 0.1
     # The decoder's cost-volume mask (models.decoding.mask_cost_volume): "confidence" zeroes
-    # columns below λ_min (DESIGN §2.3), "valid" those with an invalid candidate (released code),
+    # columns below λ_min (paper §3.3.1), "valid" those with an invalid candidate (released code),
     # "all" every column (an ablation: the depth network sees the image alone).
     volume_mask: Literal["confidence", "valid", "none", "all"] = "confidence"
     # The volume fed to the depth network: "probability" (attention as is, 1/D per bin when
@@ -93,11 +94,11 @@ class ModelConfig:
     num_scales: int = 4
     resnet_layers: int = 18
     pose_rotation: Literal["euler", "axis_angle"] = "euler"
-    # Scale of the pose network's translation outputs (DESIGN §2.7: ×0.01, like the rotation).
+    # Scale of the pose network's translation outputs (×0.01, like the rotation; docs/design.md: model).
     # 1 helped at fast motion and made the pose overshoot at normal speed (README, Results).
     pose_translation_scale: float = 0.01
     # Where the camera motion of every warp and of the cost volume comes from: "network" (the
-    # pose network, DESIGN §2.7) or "dataset" (the batch's T_ctx_tgt_gt: synthetic and DDAD
+    # pose network, docs/design.md: model) or "dataset" (the batch's T_ctx_tgt_gt: synthetic and DDAD
     # frames carry it, KITTI with data.load_poses from its OXTS packets; ours). With a known
     # metric motion the depths are metric and the pose network is not used.
     pose_source: Literal["network", "dataset"] = "network"
@@ -111,7 +112,7 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """The training objective's weights and switches (paper §3.4; docs/design.md, "Losses and training").
+    """The training objective's weights and switches (paper §3.4; docs/design.md: losses).
 
     Every field that :class:`~depthformer.losses.objective.LossWeights` has is copied to it by
     name (:func:`depthformer.losses.factory.build_loss_weights`), and its meaning is documented
@@ -155,7 +156,7 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation schedule and run bookkeeping (DESIGN §3)."""
+    """Optimisation schedule and run bookkeeping (docs/design.md: losses)."""
 
     batch_size: int = 1
     learning_rate: float = 2e-4
@@ -169,9 +170,9 @@ class TrainConfig:
     max_minutes: float | None = None
     freeze_last_epochs: int = 5
     matching_augmentation: float = 0.0
-    # "photometric": the self-supervised objective (DESIGN §3). "matching_supervised": the
-    # matching module alone, with the true pose, regressed onto the true depth (DESIGN §3 last
-    # bullet, paper §4.5; losses.supervised); needs data with true depth and poses.
+    # "photometric": the self-supervised objective (paper §3.4). "matching_supervised": the
+    # matching module alone, with the true pose, regressed onto the true depth (paper §4.5;
+    # losses.supervised); needs data with true depth and poses.
     objective: Literal["photometric", "matching_supervised"] = "photometric"
     # A checkpoint whose matching module (features, transformer, context adjustment) initialises
     # this run's; freeze_matcher keeps it fixed (training.matcher).
@@ -202,7 +203,7 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Evaluation protocol (DESIGN §4)."""
+    """Evaluation protocol (docs/design.md: evaluation)."""
 
     min_depth: float = 1e-3
     max_depth: float = 80.0

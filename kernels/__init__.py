@@ -1,4 +1,6 @@
-"""Triton kernels of the fused epipolar cross-attention (DESIGN §5), installed as ``depthformer.kernels``.
+"""Triton kernels of the fused epipolar cross-attention, installed as ``depthformer.kernels``.
+
+See docs/design.md: backends.
 
 Leaf package: only :mod:`depthformer.ops.triton_backend` imports it. Importing it imports
 Triton and defines the ``@triton.jit`` kernels, so ``TRITON_INTERPRET=1`` (CPU interpreter)

@@ -1,4 +1,4 @@
-"""Backward kernel of the fused epipolar cross-attention layer (paper §3.2, DESIGN §5).
+"""Backward kernel of the fused epipolar cross-attention layer (paper §3.2; docs/design.md: backends).
 
 Reference: the autograd of
 :func:`depthformer.ops.reference.epipolar_cross_attention_reference` restricted to the

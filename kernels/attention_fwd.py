@@ -1,4 +1,4 @@
-"""Forward kernel of the fused epipolar cross-attention layer (paper §3.2, DESIGN §5).
+"""Forward kernel of the fused epipolar cross-attention layer (paper §3.2; docs/design.md: backends).
 
 Reference: :func:`depthformer.ops.reference.epipolar_cross_attention_reference`; this
 kernel computes its attention core, the host (:mod:`depthformer.ops.triton_backend`) the dense

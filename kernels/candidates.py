@@ -1,4 +1,4 @@
-"""Triton helpers that produce one tile of epipolar candidates (DESIGN §1, §2.2).
+"""Triton helpers that produce one tile of epipolar candidates (paper §3.2).
 
 Shared by the forward and the backward kernel of :mod:`depthformer.kernels.attention_fwd` and
 :mod:`depthformer.kernels.attention_bwd`. A *tile* is ``BLOCK_D`` depth bins ``d_offs`` of one

@@ -1,4 +1,4 @@
-"""Host launchers of the fused epipolar attention kernels (DESIGN §5).
+"""Host launchers of the fused epipolar attention kernels (docs/design.md: backends).
 
 These allocate the outputs, pick the tile sizes and launch
 :func:`~depthformer.kernels.attention_fwd.epipolar_attention_fwd_kernel` and
@@ -36,8 +36,8 @@ MERGE_TAPS_DEFAULT = False
 # layer) and without (H200, commit 3caf09a, ``kernel_sweep_nvidia_h200.json``: 2.76 against
 # 3.93 ms; at the old 32-bin tiles it spilled and took 30.8 ms). In bf16 it was level or slower
 # (H200: 1.89 vs 1.76 ms; with ``dattn`` 2.45 vs 2.25).
-# These timings, and the register caps below, predate session 19, when ``bwd_dattn`` still swept the
-# bins twice; its defaults follow ``bwd``'s until they are timed again.
+# These timings, and the register caps below, were taken when ``bwd_dattn`` still swept the bins
+# twice; its defaults follow ``bwd``'s until they are timed again.
 FUSE_DOTS_DEFAULT = frozenset({("bwd", torch.float32), ("bwd_dattn", torch.float32)})
 # Where the tap table's rows are read one tile ahead (``prefetch_taps``): nowhere. On an H100
 # (commit 5aa8782, ``kernel_taps_sweep_nvidia_h100.json``) it gained nothing: bf16 forward 0.725
@@ -152,8 +152,8 @@ def launch_config(kernel: str, D: int, C: int, H: int, storage: torch.dtype = to
     """Tile sizes of ``kernel`` for D bins, C channels, H heads.
 
     ``kernel``: ``"fwd"``, ``"bwd"`` or ``"bwd_dattn"`` (the backward that also takes the
-    attention's own gradient, which only the last layer gets; until session 19 it swept the bins
-    twice, and the timings below that name ``dattn`` are of that version).
+    attention's own gradient, which only the last layer gets; the timings below that name
+    ``dattn`` are of an earlier version that swept the bins twice).
 
     Defaults from sweeps of the headline shape (C = 128, H = 8, D = 128, P = 7680) with Triton
     3.6 (benchmarks/results/): 4 warps everywhere (8 were slower in every kernel but the fp32

@@ -215,7 +215,7 @@ def test_gpu_check_record_is_rewritten_atomically(tmp_path: Path) -> None:
     assert "test_aot_dispatch_dynamic" not in check.OPCHECK_UTILS
 
 
-# --------------------------------------------------------------------------- issue 7: depth benchmarks
+# --------------------------------------------------------------------------- depth benchmarks
 
 TINY_CONFIG = BENCHMARKS.parent / "configs" / "tiny.yaml"
 OUTPUTS = {"decoded_s0", "decoded_s1", "decoded_s2", "decoded_s3", "high_response", "context", "sad_argmin",

@@ -8,7 +8,7 @@ intrinsics of a resized frame are ``resize_intrinsics(K, raw_hw, size)``.
 
 :class:`FileFrameDataset` holds what the datasets share: the per-sample augmentation draws
 (reproducible from ``seed``, sample index and :meth:`~FileFrameDataset.set_epoch`) and the
-handling of samples that fail to load (DESIGN §3, issue "bad input").
+handling of samples that fail to load.
 """
 
 from __future__ import annotations

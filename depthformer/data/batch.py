@@ -1,7 +1,7 @@
 """The sample and batch records that cross from the data loaders into the models and losses.
 
-A sample is one target frame with its context frames (DESIGN §3: ``t−1`` builds the cost volume,
-``t−1`` and ``t+1`` feed the photometric loss). Images are float RGB in ``[0, 1]``. Two copies
+A sample is one target frame with its context frames: ``t−1`` builds the cost volume, ``t−1``
+and ``t+1`` feed the photometric loss (docs/design.md: losses). Images are float RGB in ``[0, 1]``. Two copies
 travel: the colour-augmented network inputs and the un-augmented images for the loss.
 """
 
@@ -26,7 +26,7 @@ class FrameSample:
         depth_gt: (1, H_gt, W_gt) ground-truth z-depth in metres (0 = invalid), or None.
         T_ctx_tgt_gt: (N, 4, 4) ground-truth target → context transforms, or None.
         matching_augmented: the context used for matching was replaced by the target itself
-            (static-frame augmentation, DESIGN §3); matching must then be ignored by the loss.
+            (static-frame augmentation, docs/design.md: losses); matching must then be ignored by the loss.
         name: an identifier of the sample (e.g. ``"2011_09_26/..._sync 0000000100 l"``).
     """
 

@@ -151,8 +151,8 @@ def build_eval_dataset(
 ) -> Dataset:
     """The test set of ``cfg.dataset``, with ground-truth depth and no augmentation.
 
-    Only ``t − 1`` is loaded by default: the cost volume needs no more (DESIGN §3), and asking
-    for ``t + 1`` would drop test frames at the end of drives.
+    Only ``t − 1`` is loaded by default: the cost volume needs no more, and asking for ``t + 1``
+    would drop test frames at the end of drives.
 
     Args:
         cfg: the data config (root, size, intrinsics, image_ext, skip_bad_samples).

@@ -2,14 +2,14 @@
 
 What most users bring: a dash-cam video or a folder of frames. :func:`read_frames` lists the
 frames, :func:`load_intrinsics` reads K from a file or ``"fx,fy,cx,cy"``, :class:`FolderDataset`
-trains on the frames (DESIGN §3 samples ``(t, t + offsets)``), and :func:`iter_frame_pairs`
-streams (previous, current) pairs for ``depthformer predict``.
+trains on the frames (samples ``(t, t + offsets)``), and :func:`iter_frame_pairs` streams
+(previous, current) pairs for ``depthformer predict``.
 
 Intrinsics in *normalised* form (``fx, cx`` divided by the width, ``fy, cy`` by the height, as
 in Monodepth2's KITTI K) are recognised by a principal point inside the unit square
 (``cx, cy <= 2``; in pixels that would be an image of at most 4 pixels) and converted with the
 continuous image spanning ``[0, 1]``: ``fx·W``, ``fy·H``, ``cx·W − 0.5``, ``cy·H − 0.5`` (pixel
-centres at integer coordinates, DESIGN §1).
+centres at integer coordinates, docs/design.md: geometry).
 """
 
 from __future__ import annotations

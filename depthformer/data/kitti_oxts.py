@@ -8,8 +8,8 @@ whose scale is fixed by the drive's first latitude, and the rotation ``R_z(yaw) 
 R_x(roll)``. This module does the same and moves the poses into a rectified colour camera
 through the day's calibration (``calib_imu_to_velo.txt``, ``calib_velo_to_cam.txt``,
 ``calib_cam_to_cam.txt``), so that ``camera_motion`` returns ``T_ctx_tgt`` in the convention of
-docs/design.md ("Geometry conventions"): it maps points of the target camera's frame into the
-context camera's frame, in metres. The OXTS poses are good to a few centimetres between
+docs/design.md (geometry): it maps points of the target camera's frame into the context
+camera's frame, in metres. The OXTS poses are good to a few centimetres between
 neighbouring frames; they are the reference motion of the real frames (the pose network is
 trained without them).
 """

@@ -1,7 +1,7 @@
 """A dataset of target frames with their neighbours, over in-memory frame sequences.
 
 Shared by every source that can hold its frames in memory (synthetic scenes, small folders of
-frames). A sample is frame ``t`` with the contexts ``t + offset`` for each offset (DESIGN §3:
+frames). A sample is frame ``t`` with the contexts ``t + offset`` for each offset (by default
 ``(-1, 1)``); frames without all neighbours are not samples.
 """
 

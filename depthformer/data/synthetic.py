@@ -6,9 +6,9 @@ sidewalks, building facades with gaps, parked and moving vehicles, crates, a far
 sky and hills) by vectorised analytic ray casting in numpy. Textures are world-anchored and
 mip-mapped and shading is fixed per surface, so brightness constancy holds exactly between
 frames except on moving objects: a network can learn depth and pose from it with the
-photometric objective of DESIGN §3, and the geometry is exact (DESIGN §1 conventions: pixel
-centres at integer coordinates, z-depth in metres, ``T_ctx_tgt`` maps target-camera points to
-the context camera).
+photometric objective (paper §3.4), and the geometry is exact in the conventions of
+docs/design.md (geometry): pixel centres at integer coordinates, z-depth in metres,
+``T_ctx_tgt`` maps target-camera points to the context camera.
 
 ``write_kitti_layout`` stores a sequence in the KITTI raw layout (images, calibration text
 files, KITTI-depth-style 16-bit ground-truth PNGs and poses) so the KITTI loader can read it.

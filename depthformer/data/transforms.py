@@ -1,4 +1,4 @@
-"""Training-time augmentation and resizing of samples (DESIGN §3).
+"""Training-time augmentation and resizing of samples (docs/design.md: losses).
 
 Colour jitter (brightness, contrast, saturation 0.2, hue 0.05) is drawn once per sample and
 applied identically to the target and its context frames, and only to the network inputs: the
@@ -115,7 +115,7 @@ def augment_sample(sample: FrameSample, rng: np.random.Generator, aug: Augmentat
 
 
 def resize_frames(images: torch.Tensor, K: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Resize frames and rescale their intrinsics with the pixel-centre convention (DESIGN §1).
+    """Resize frames and rescale their intrinsics with the pixel-centre convention (docs/design.md: geometry).
 
     Args:
         images: (N, 3, H, W) float images.

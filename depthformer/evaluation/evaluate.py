@@ -1,4 +1,4 @@
-"""Evaluate every output of a model on a dataset with ground truth (DESIGN §4, paper Table 2).
+"""Evaluate every output of a model on a dataset with ground truth (paper §4.3, Table 2).
 
 Each output — the decoded depth at every scale, high-response ``D̂_H``, context-adjusted
 ``D̂_C``, the SAD and SSIM arg-min depths, and the single-frame teacher — goes through the same

@@ -1,4 +1,4 @@
-"""Ground-truth depth of the KITTI test splits (DESIGN §4): Velodyne projection and annotated maps.
+"""Ground-truth depth of the KITTI test splits (paper §4.3): Velodyne projection and annotated maps.
 
 ``eigen`` (697 frames): each raw Velodyne scan ``<folder>/velodyne_points/data/<frame>.bin``
 (float32 ``x, y, z, reflectance``; x forward, y left, z up) is projected into the rectified
@@ -13,7 +13,7 @@ al., Monodepth2 ``export_gt_depth.py``), so that numbers stay comparable:
   **then shifted by −1 pixel**: the published code treats the calibration as 1-based
   (MATLAB heritage of the devkit), so a point projecting to ``(u, v) = (10.4, 20.6)`` lands in
   column 9, row 20 of the 0-based array. We keep the shift for comparability even though our
-  own geometry (DESIGN §1) puts pixel centres at integer 0-based coordinates;
+  own geometry (docs/design.md: geometry) puts pixel centres at integer 0-based coordinates;
 * the depth stored is the third homogeneous coordinate after ``P_rect``, i.e. the z-depth in
   metres in the frame of the chosen rectified camera (the ``P_rect`` baseline term included);
 * where several points land on one pixel the nearest (smallest depth) wins;

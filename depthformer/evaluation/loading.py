@@ -1,7 +1,7 @@
-"""Trained models for inference: a checkpoint's model rebuilt from its own config (issue 5).
+"""Trained models for inference: a checkpoint's model rebuilt from its own config.
 
 Shared by ``depthformer evaluate`` and ``depthformer predict``. The model is built from the
-config saved in the checkpoint (STYLE "Config": the resolved config travels with every
+config saved in the checkpoint (the resolved config travels with every
 checkpoint), optionally with differences on top (a YAML file, ``--set KEY=VALUE``), and its
 weights must fit exactly: a checkpoint of another config or version is an
 :class:`~depthformer.errors.InputError` naming the file, never a silently partial load.

@@ -1,4 +1,4 @@
-"""Depth metrics and the per-image evaluation protocol (DESIGN §4, paper Tables 1–3).
+"""Depth metrics and the per-image evaluation protocol (paper §4.3, Tables 1–3).
 
 Per image: resize the prediction to the ground-truth size (bilinear), keep pixels with
 ``min_depth < gt < max_depth`` (inside the Garg crop for KITTI), scale the prediction by

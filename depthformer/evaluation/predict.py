@@ -1,9 +1,9 @@
-"""``depthformer predict``: depth for every frame of a folder of images or a video (issue 5).
+"""``depthformer predict``: depth for every frame of a folder of images or a video.
 
 Frame ``t`` is predicted from itself and its previous frame ``t − 1`` (the cost volume's
-context, DESIGN §2): the output is the decoded multi-frame depth at full network resolution
-(``depths[0]``), bilinearly resized to the input frame size. The first frame has no previous
-frame; it gets the single-frame teacher's depth (DESIGN §2.6), which the log, the printed
+context; docs/design.md: model): the output is the decoded multi-frame depth at full network
+resolution (``depths[0]``), bilinearly resized to the input frame size. The first frame has no previous
+frame; it gets the single-frame teacher's depth (docs/design.md: model), which the log, the printed
 summary and ``predictions.json`` say.
 
 Per frame ``NNNNNN`` (the frame's index in the source) the output folder receives
@@ -221,7 +221,7 @@ def check_intrinsics(K: np.ndarray, frame_hw: tuple[int, int], spec: str | Path)
 
 
 def _to_input_size(depth: torch.Tensor, size: tuple[int, int]) -> np.ndarray:
-    """(B, 1, h, w) → (B, H, W) float32 numpy, bilinear (align_corners=False, DESIGN §1)."""
+    """(B, 1, h, w) → (B, H, W) float32 numpy, bilinear (align_corners=False, docs/design.md: geometry)."""
     if tuple(depth.shape[-2:]) != tuple(size):
         depth = F.interpolate(depth.float(), size=size, mode="bilinear", align_corners=False)
     return depth[:, 0].float().cpu().numpy()

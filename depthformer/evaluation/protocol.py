@@ -1,4 +1,4 @@
-"""Evaluation presets per dataset and flip post-processing (DESIGN §4, paper §4.3).
+"""Evaluation presets per dataset and flip post-processing (paper §4.3).
 
 Presets (``EvalConfig`` values; the per-image protocol itself is
 :func:`~depthformer.evaluation.metrics.evaluate_image`):

@@ -1,4 +1,4 @@
-"""Camera geometry shared by every part of the library (DESIGN §1).
+"""Camera geometry shared by every part of the library (docs/design.md: geometry).
 
 Conventions, fixed here once:
 

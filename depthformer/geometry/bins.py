@@ -1,4 +1,4 @@
-"""Depth discretisations for the epipolar cost volume (DESIGN §1, paper §3.2).
+"""Depth discretisations for the epipolar cost volume (paper §3.2; docs/design.md: geometry).
 
 SID (spacing-increasing discretisation) is the paper's choice:
 ``d_i = exp(ln d_min + ln(d_max / d_min) · i / (D − 1))`` for ``i = 0 … D − 1``, both ends

@@ -1,4 +1,4 @@
-"""Pinhole intrinsics and their rescaling (DESIGN §1).
+"""Pinhole intrinsics and their rescaling (docs/design.md: geometry).
 
 Rescaling an image by ``s`` maps ``f → s·f`` and ``c → s·(c + 0.5) − 0.5``: pixel centres are at
 integer coordinates, so the continuous image edge is at ``−0.5``, which is the convention of

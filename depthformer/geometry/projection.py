@@ -1,4 +1,4 @@
-"""Backprojection, rigid transformation and projection of pixels (DESIGN §1).
+"""Backprojection, rigid transformation and projection of pixels (docs/design.md: geometry).
 
 Target pixel ``p = (u, v)`` at z-depth ``d``: ``X = d · K⁻¹ [u, v, 1]ᵀ``; in the context frame
 ``X' = R X + t``; ``x' = K X'``, ``(u', v') = x'[:2] / x'[2]``. A projection whose depth
@@ -139,8 +139,9 @@ def infinity_parallax(
 def in_view_mask(uv: torch.Tensor, z: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Validity of projections: ``0 ≤ u ≤ W − 1``, ``0 ≤ v ≤ H − 1`` and ``z > MIN_PROJECTED_DEPTH``.
 
-    The image bounds are widened by ``VALIDITY_TOLERANCE_PX`` to absorb rounding (DESIGN §1 states
-    them exactly; every backend uses the same tolerance).
+    The image bounds are widened by ``VALIDITY_TOLERANCE_PX`` to absorb rounding (the
+    conventions of docs/design.md, geometry, state them exactly; every backend uses the same
+    tolerance).
 
     Args:
         uv: (B, 2, *S) pixel coordinates.

@@ -4,7 +4,7 @@ Angles are radians about the camera axes (x right, y down, z forward). The Euler
 ``R = Rx(rx) · Ry(ry) · Rz(rz)`` for a vector ``(rx, ry, rz)``: ``rx`` is pitch, ``ry`` yaw and
 ``rz`` roll of a forward-looking camera. The pose network's 6-vectors are
 ``(tx, ty, tz, r1, r2, r3)`` with the rotation part in one of the two parameterisations
-(DESIGN §2.7); :func:`pose_vector_to_matrix` turns them into ``[R | t]``.
+(docs/design.md: model); :func:`pose_vector_to_matrix` turns them into ``[R | t]``.
 """
 
 from __future__ import annotations

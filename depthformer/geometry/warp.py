@@ -35,7 +35,7 @@ def inverse_warp(
     Returns:
         warped: (B, C, H, W) context image resampled into the target view.
         valid: (B, 1, H, W) bool, the projection lands inside the context image in front of
-            the camera (DESIGN §1).
+            the camera (docs/design.md: geometry).
     """
     if image_ctx.shape[-2:] != depth_tgt.shape[-2:]:
         raise ValueError(

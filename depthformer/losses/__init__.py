@@ -1,4 +1,4 @@
-"""Self-supervised training losses (DESIGN §3, paper §3.4): photometric reprojection with
+"""Self-supervised training losses (paper §3.4): photometric reprojection with
 auto-masking, edge-aware smoothness, the ManyDepth teacher–student terms and the full objective.
 """
 

@@ -6,7 +6,7 @@ explains the images better than the prediction does: where the photometric error
 with the hint is below the prediction's. Here the hint is the matcher's context-adjusted depth
 ``D̂_C``, detached, and it teaches the multi-frame decoded depths.
 
-Why (issue 7, ``benchmarks/results/photometric_by_parallax_tiny_cpu.json``): where pixels move
+Why (``benchmarks/results/photometric_by_parallax_tiny_cpu.json``): where pixels move
 far between frames (near points), the single-frame cues of the teacher and of the decoded
 depth are off by more than 2× at about 4 % of the pixels, while the matcher (taught on the truth),
 which searches the whole epipolar line, is at 0.5 %. The photometric loss prefers the truth there,

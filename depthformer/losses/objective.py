@@ -1,4 +1,4 @@
-"""The DepthFormer training objective (DESIGN §3, paper §3.4 eq. 8, ManyDepth teacher–student).
+"""The DepthFormer training objective (paper §3.4, eq. 8; ManyDepth teacher–student).
 
 ``L = λ_H L_H + λ_C L_C + Σ_{i=1..4} 2^{−i} L_{M_i} + L_teacher``, each ``L_x = L_p + λ_s L_s``
 for the depth ``x``:
@@ -21,22 +21,22 @@ Teacher–student (ManyDepth): at pixels where matching is unreliable
 depths drop the photometric term and get ``|D − T.detach()|`` instead. As in ManyDepth, this L1
 term is added **once per decoded scale, with that scale's weight**, and each scale is pulled
 towards the teacher depth of its own resolution, both upsampled to H×W. ``D̂_H`` and ``D̂_C``
-are not teacher-masked (our reading of DESIGN §3's "multi-frame outputs"): they are the
-matcher's own supervision, and masking them where ``D̂_H`` disagrees with the teacher would
-remove the matcher's training signal exactly where it is still wrong; an L1 term in metres on
-them would also dwarf the photometric terms (``D̂_H`` spans 0.1–100 m). The L1 term is averaged
-over all pixels, as ManyDepth does (``consistency_mean="image"``), so an unreliable pixel weighs
-what its photometric term would have; until session 16 it was averaged over the unreliable
-pixels only (``"mask"``), whose constant total weight, in metres, dominated the loss when few
-pixels were unreliable. ManyDepth drops auto-masking for its multi-frame network; by default we
-keep it on every output (DESIGN §3 lists it as standard practice for ``L_p``), and
-``automask_multi=False`` is ManyDepth's choice.
+are not teacher-masked (our reading of the paper's "multi-frame outputs"; docs/design.md:
+losses): they are the matcher's own supervision, and masking them where ``D̂_H`` disagrees with
+the teacher would remove the matcher's training signal exactly where it is still wrong; an L1
+term in metres on them would also dwarf the photometric terms (``D̂_H`` spans 0.1–100 m). The L1
+term is averaged over all pixels, as ManyDepth does (``consistency_mean="image"``), so an
+unreliable pixel weighs what its photometric term would have; averaged over the unreliable
+pixels only (``"mask"``), its constant total weight, in metres, dominates the loss when few
+pixels are unreliable. ManyDepth drops auto-masking for its multi-frame network; by default we
+keep it on every output (standard practice for ``L_p``), and ``automask_multi=False`` is
+ManyDepth's choice.
 
 Optional, ours (``volume_teacher > 0``; not the paper's): ``λ_V`` times the cross-entropy of the
 cost volume at the bins of the detached teacher depth
 (:func:`~depthformer.losses.supervised.volume_cross_entropy`) on the matchable h×w pixels. The
 photometric ``L_H`` reaches the volume only through the ``2s + 1`` bins around its arg-max; the
-cross-entropy reaches every bin, as it did for the depth-supervised matcher (issue 7).
+cross-entropy reaches every bin, as it did for the depth-supervised matcher.
 
 Optional, ours (``volume_hints > 0``; not the paper's): depth hints (Watson et al. 2019) from
 the matcher's detached ``D̂_C`` for the decoded depths, ``λ_hint Σ_i 2^{−i} mean(|ln D_i − ln
@@ -82,14 +82,14 @@ class LossWeights:
         teacher_mask_confident_only: apply the ratio test only where the matcher is confident
             (``c ≥ λ_min``), where a disagreement means matching is confidently wrong (moving
             objects, ManyDepth's intent); unconfident pixels stay photometric. From scratch the
-            plain test sends most pixels to the teacher for a long time (issue 7).
+            plain test sends most pixels to the teacher for a long time.
         volume_teacher: ``λ_V`` of the volume's cross-entropy at the detached teacher depth
             (module docstring; 0: off, the paper).
         consistency_mean: how the L1-to-teacher term is averaged
             (:func:`~depthformer.losses.teacher.l1_to_teacher`): ``"image"`` (ManyDepth) over all
-            pixels, ``"mask"`` over the unreliable pixels only (before session 16).
-        automask_multi: auto-mask the multi-frame decoded depths as well (True, our earlier
-            reading of DESIGN §3); ManyDepth auto-masks only its single-frame teacher.
+            pixels, ``"mask"`` over the unreliable pixels only.
+        automask_multi: auto-mask the multi-frame decoded depths as well (True, our reading of
+            the paper); ManyDepth auto-masks only its single-frame teacher.
         volume_hints: ``λ_hint`` of the depth hints from ``D̂_C`` (module docstring; 0: off,
             the paper).
         hint_min_shift: image pixels by which ``D̂_C`` and a decoded depth must project apart

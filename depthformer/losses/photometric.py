@@ -1,4 +1,4 @@
-"""Photometric reprojection loss (DESIGN §3, paper §3.4, Monodepth2/ManyDepth practice).
+"""Photometric reprojection loss (paper §3.4; Monodepth2/ManyDepth practice).
 
 ``L_p = α (1 − SSIM(I_t, Î_t)) / 2 + (1 − α) |I_t − Î_t|`` with ``α = 0.85`` and SSIM on 3×3
 windows with reflection padding. ``Î_t`` is a context frame inverse-warped into the target view
@@ -75,7 +75,7 @@ def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0
 
 
 def upsample_depth(depth: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """Bilinearly resize a depth map to ``size`` (``align_corners=False``, DESIGN §1).
+    """Bilinearly resize a depth map to ``size`` (``align_corners=False``, docs/design.md: geometry).
 
     Args:
         depth: (B, 1, h, w) z-depth in metres.

@@ -1,4 +1,4 @@
-"""Edge-aware depth smoothness (DESIGN §3, paper §3.4; Monodepth2's ``get_smooth_loss``).
+"""Edge-aware depth smoothness (paper §3.4; Monodepth2's ``get_smooth_loss``).
 
 ``L_s = mean |∂_x d*| e^{−|∂_x I|} + mean |∂_y d*| e^{−|∂_y I|}`` on the mean-normalised inverse
 depth ``d* = d⁻¹ / mean(d⁻¹)`` (per image), with first derivatives as forward differences and

@@ -1,4 +1,4 @@
-"""Depth-supervised pre-training of the matching module (DESIGN §3 last bullet, paper §4.5).
+"""Depth-supervised pre-training of the matching module (paper §4.5).
 
 With the **true** relative pose, the matcher's own depths ``D̂_H`` and ``D̂_C`` are regressed
 onto the true depth with a smooth L1 loss. We measure the error in **bins**:

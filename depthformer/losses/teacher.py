@@ -33,7 +33,7 @@ def unreliable_matching_mask(
     lowest-cost depth the same way), so a matching cell flags all the pixels it covers.
 
     Args:
-        high_response_depth: (B, 1, h, w) ``D̂_H`` in metres (DESIGN §2.3).
+        high_response_depth: (B, 1, h, w) ``D̂_H`` in metres (paper §3.3.1).
         teacher_depth: (B, 1, H, W) single-frame teacher z-depth in metres (finest scale); it
             is detached here.
         matching_valid: (B, 1, h, w) bool, the pixel has at least one valid candidate.

@@ -1,1 +1,1 @@
-"""Networks of DESIGN §2."""
+"""The networks of DepthFormer (paper §3; docs/design.md: model)."""

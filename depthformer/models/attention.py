@@ -1,4 +1,4 @@
-"""The epipolar transformer that builds the cross-attention cost volume (paper §3.2, DESIGN §2.2).
+"""The epipolar transformer that builds the cross-attention cost volume (paper §3.2).
 
 ``L`` cross-attention layers between each target token and the ``D`` candidates sampled along its
 epipolar line (:func:`depthformer.ops.epipolar_cross_attention`), with one of three
@@ -7,7 +7,7 @@ self-attention refinements:
 * ``"candidates"`` (default, the paper): after cross layers ``1 … L−1`` the candidates of each
   pixel attend to each other, ``X ← X + MHA(LN_s(X))``; from then on the cross layers read the
   refined :class:`~depthformer.ops.CandidateVolume`. Processed in pixel chunks with activation
-  recomputation in backward (DESIGN §5, last bullet).
+  recomputation in backward (docs/design.md: backends).
 * ``"target"`` (the released code): before each cross layer a per-pixel residual on the target
   token, ``t ← t + W'_o(W'_v LN(t) + b'_v) + b'_o``.
 * ``"none"``.
@@ -186,7 +186,7 @@ class TargetRefinement(nn.Module):
 
 
 class EpipolarTransformer(nn.Module):
-    """Stack of epipolar cross-attention layers producing the cost volume (DESIGN §2.2).
+    """Stack of epipolar cross-attention layers producing the cost volume (paper §3.2).
 
     Args:
         channels: C of the matching features (128 in the paper).

@@ -1,11 +1,11 @@
 """Depth from the cost volume: high-response depth and context adjustment (paper §3.3.1–3.3.2).
 
-* :func:`high_response_depth` (DESIGN §2.3): ``h* = argmax_i A[i]``, a window of ``2s + 1``
+* :func:`high_response_depth` (paper §3.3.1): ``h* = argmax_i A[i]``, a window of ``2s + 1``
   bins around it clipped to the bin range, ``D̂_H = Σ_window d_i A_i / Σ_window A_i``, and the
   confidence ``c = max_i A[i]``.
 * :func:`mask_low_confidence`: zeroes the cost-volume column of pixels with ``c < λ_min``;
   :func:`mask_cost_volume` picks that or the released code's validity mask for the decoder.
-* :class:`ContextAdjustment` (DESIGN §2.4): a small residual CNN that refines the normalised
+* :class:`ContextAdjustment` (paper §3.3.2): a small residual CNN that refines the normalised
   ``D̂_H`` with the target image, giving ``D̂_C``.
 """
 
@@ -97,10 +97,10 @@ def mask_cost_volume(
     mode: str = "confidence",
     threshold: float = 0.1,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The cost volume the multi-frame depth network sees (DESIGN §2.3, §2.5).
+    """The cost volume the multi-frame depth network sees (paper §3.3.1, §3.3.3).
 
     Modes:
-        ``"confidence"``: DESIGN's reading of the paper, columns with ``c < λ_min`` zeroed
+        ``"confidence"``: our reading of the paper, columns with ``c < λ_min`` zeroed
             (:func:`mask_low_confidence`).
         ``"valid"``: the released code's (and ManyDepth's) mask, columns zeroed where any of the
             D candidates is invalid (out of view or behind the camera); the mask does not depend
@@ -152,14 +152,14 @@ class _ConditionedResidualBlock(nn.Module):
 
 
 class ContextAdjustment(nn.Module):
-    """Context adjustment ``D̂_H → D̂_C`` (paper §3.3.2, supplementary; DESIGN §2.4).
+    """Context adjustment ``D̂_H → D̂_C`` (paper §3.3.2 and supplementary).
 
     The per-image normalised log depth ``z = (ln D̂_H − mean) / std`` and the target image
     resized to h×w (4 channels) → 3×3 conv + GroupNorm + ReLU to ``channels`` →
     ``num_blocks`` residual blocks, each fed ``z`` concatenated to its input, expansion ×3
     inside → 3×3 conv to 1 channel ``r`` → ``D̂_C = exp((z + r) · std + mean)``.
 
-    Deviation from DESIGN §2.4, which normalises the depth itself: with depth in metres the
+    Deviation from paper §3.3.2, which normalises the depth itself: with depth in metres the
     heavy-tailed ``D̂_H`` (0.1–100 m) gives ``std`` of tens of metres, most refined pixels go
     negative and sit on the positivity clamp without gradient. In log depth the output is
     positive by construction and the residual is a relative correction.

@@ -1,4 +1,4 @@
-"""Multi-frame depth network and single-frame teacher (DESIGN §2.5, §2.6; paper §3.3.3).
+"""Multi-frame depth network and single-frame teacher (paper §3.3.3).
 
 Encoder: a ResNet-18/34 of the target image. For the multi-frame network (``num_bins > 0``)
 the ``layer1`` output (64 ch at H/4) is concatenated with the masked cost volume
@@ -10,7 +10,7 @@ network without the cost volume.
 The volume is head-averaged attention, a distribution over the ``D`` bins (``1/D`` per bin when
 uniform), beside ``layer1`` features of order 1. ``volume_scale="bins"`` multiplies it by ``D``
 before the fusion (uniform = 1 per bin, a zeroed column stays 0), so the two inputs start on
-the same scale; ``"probability"`` feeds it as it is. Under either, the tiny CPU runs of issue 7
+the same scale; ``"probability"`` feeds it as it is. Under either, the tiny CPU runs
 learnt to ignore the volume's content: after 2200 steps their decoded depth was the same with
 the volume uniform (the std of the fusion conv's output from the volume was 2–4 % of that from
 the features unscaled, 31–55 % scaled)
@@ -18,7 +18,7 @@ the features unscaled, 31–55 % scaled)
 
 Decoder (Monodepth2-style, supp. Table a): at each level a 3×3 conv, nearest ×2 upsampling,
 concatenation with the encoder skip and a second 3×3 conv; every conv is reflection-padded and
-followed by batch norm and ReLU (DESIGN §2.5; Monodepth2 uses ELU without norm). Channels
+followed by batch norm and ReLU (paper §3.3.3; Monodepth2 uses ELU without norm). Channels
 256, 128, 64, 32, 32 from H/16 to H. Heads: 3×3 conv + sigmoid mapped linearly to inverse depth
 in ``[1/max_depth, 1/min_depth]``, returned as depth.
 """

@@ -1,4 +1,6 @@
-"""DepthFormer assembled: matching, epipolar transformer, decoding, depth, teacher and pose (DESIGN §2).
+"""DepthFormer assembled: matching, epipolar transformer, decoding, depth, teacher and pose.
+
+See docs/design.md: model.
 
 Read top to bottom, one forward pass is:
 
@@ -45,7 +47,7 @@ class DepthFormer(nn.Module):
         depth_net: multi-frame depth network (``num_bins`` = D).
         teacher: single-frame depth network (``num_bins`` = 0).
         pose_net: pose network.
-        num_bins, min_depth, max_depth, bin_spacing: the depth candidates (DESIGN §1).
+        num_bins, min_depth, max_depth, bin_spacing: the depth candidates (docs/design.md: geometry).
         high_response_radius: window half-width ``s`` of ``D̂_H``.
         confidence_threshold: ``λ_min``.
         volume_mask: which cost-volume columns the depth network sees
@@ -104,7 +106,7 @@ class DepthFormer(nn.Module):
     # ------------------------------------------------------------------ pieces
 
     def predict_poses(self, target: torch.Tensor, contexts: torch.Tensor, offsets: tuple[int, ...]) -> torch.Tensor:
-        """Target → context transforms from the pose network (DESIGN §2.7).
+        """Target → context transforms from the pose network (docs/design.md: model).
 
         A previous frame (offset < 0) is fed as ``(I_ctx, I_tgt)`` and the result inverted, a
         later one as ``(I_tgt, I_ctx)`` (ManyDepth), so the network always sees time forwards.
@@ -208,7 +210,7 @@ class DepthFormer(nn.Module):
     def forward(
         self, batch: FrameBatch, backend: str | None = None, compute_baselines: bool = False
     ) -> DepthFormerOutput:
-        """Every output of DESIGN §2 for a batch.
+        """Every output of the model (docs/design.md: model) for a batch.
 
         Args:
             batch: target (B, 3, H, W), contexts (B, N, 3, H, W) including ``matching_offset``,

@@ -1,4 +1,4 @@
-"""The one place where configuration becomes constructor arguments (STYLE "Config")."""
+"""The one place where configuration becomes constructor arguments."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Matching feature network ``F`` (DESIGN §2.1; paper supp. "Cross-attention network").
+"""Matching feature network ``F`` (paper supp., "Cross-attention network").
 
 The PSMNet/STTR-style feature extractor whose output tokens the epipolar transformer matches.
 One network with shared weights is applied to the target and to the context image separately.
@@ -19,8 +19,9 @@ Read top to bottom, :meth:`MatchingFeatureNet.forward` is:
 Choices where the paper is silent (STTR's layout unless noted):
 
 * Group normalisation everywhere instead of batch norm, so that training works at batch 1
-  (DESIGN §2.1). Groups have at least 4 channels (at most 8 groups); the pooled pyramid
-  branches use one group (a layer norm over channels), because a pooled map may be 1×1.
+  (paper supp., "Cross-attention network"). Groups have at least 4 channels (at most 8
+  groups); the pooled pyramid branches use one group (a layer norm over channels), because a
+  pooled map may be 1×1.
 * The pyramid pools adaptively to ``max(1, (H/8) // k) × max(1, (W/8) // k)`` cells for pool
   size ``k``. That equals ``k×k`` average pooling when ``k`` divides the H/8 map and still
   works for small inputs such as 64×192, where a 16×16 pool would not fit.
@@ -131,7 +132,7 @@ def _upsample2(in_channels: int, out_channels: int) -> nn.ConvTranspose2d:
 
 
 class MatchingFeatureNet(nn.Module):
-    """Per-image matching features at a quarter of the input resolution (DESIGN §2.1).
+    """Per-image matching features at a quarter of the input resolution (paper supp.).
 
     Args:
         out_channels: feature channels ``C`` of the output (128 in the paper: 8 heads × 16).

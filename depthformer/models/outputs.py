@@ -1,4 +1,4 @@
-"""Typed outputs of the DepthFormer networks (DESIGN §2, "Intermediate outputs")."""
+"""Typed outputs of the DepthFormer networks (docs/design.md: model)."""
 
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ class _Float32:
 
 @dataclass(frozen=True)
 class CostVolumeOutput(_Float32):
-    """Output of the epipolar transformer (DESIGN §2.2) at the matching resolution h×w.
+    """Output of the epipolar transformer (paper §3.2) at the matching resolution h×w.
 
     Attributes:
         attention: (B, D, h, w) cross-attention cost volume ``A``: head-averaged softmax of the
@@ -47,7 +47,7 @@ class CostVolumeOutput(_Float32):
 
 @dataclass(frozen=True)
 class MatchingOutput(_Float32):
-    """The matching module's outputs for one batch (DESIGN §2.1–2.4), at h×w = H/4×W/4.
+    """The matching module's outputs for one batch (paper §3.2–3.3.2), at h×w = H/4×W/4.
 
     Attributes:
         high_response_depth: (B, 1, h, w) ``D̂_H`` in metres.
@@ -72,10 +72,10 @@ class DepthFormerOutput(_Float32):
 
     Attributes:
         depths: multi-frame decoded z-depths in metres, finest first:
-            [(B,1,H,W), (B,1,H/2,W/2), (B,1,H/4,W/4), (B,1,H/8,W/8)] (DESIGN §2.5).
-        teacher_depths: single-frame teacher depths, same layout (DESIGN §2.6).
-        high_response_depth: (B, 1, h, w) ``D̂_H`` in metres (DESIGN §2.3).
-        context_depth: (B, 1, h, w) ``D̂_C`` in metres (DESIGN §2.4).
+            [(B,1,H,W), (B,1,H/2,W/2), (B,1,H/4,W/4), (B,1,H/8,W/8)] (paper §3.3.3).
+        teacher_depths: single-frame teacher depths, same layout (docs/design.md: model).
+        high_response_depth: (B, 1, h, w) ``D̂_H`` in metres (paper §3.3.1).
+        context_depth: (B, 1, h, w) ``D̂_C`` in metres (paper §3.3.2).
         confidence: (B, 1, h, w) ``c_p = max_i A_p[i]`` in [0, 1].
         cost_volume: the transformer's :class:`CostVolumeOutput` (unmasked).
         depth_bins: (B, D) depth candidates in metres.

@@ -1,4 +1,4 @@
-"""Classical plane-sweep baselines on the matching features (paper Table 2, DESIGN §2 outputs).
+"""Classical plane-sweep baselines on the matching features (paper Table 2).
 
 The same depth candidates as the transformer: for every bin ``d_i`` the context features are
 sampled at the projection of each target pixel at depth ``d_i`` (which is the candidate

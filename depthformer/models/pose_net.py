@@ -1,4 +1,4 @@
-"""Pose network (DESIGN §2.7; paper supp., the Monodepth2/ManyDepth pose net).
+"""Pose network (paper supp., the Monodepth2/ManyDepth pose net).
 
 A ResNet on two RGB images stacked along channels (6 input channels; pretrained RGB ``conv1``
 weights are duplicated and halved by :func:`depthformer.models.resnet.load_pretrained`), then
@@ -30,7 +30,7 @@ class PoseNet(nn.Module):
     Args:
         num_layers: ResNet depth, 18 or 34.
         translation_scale: the scale of the translation outputs (the rotation keeps
-            ``POSE_SCALE``); DESIGN's ×0.01 by default.
+            ``POSE_SCALE``); ×0.01 by default.
     """
 
     def __init__(self, num_layers: int = 18, translation_scale: float = POSE_SCALE) -> None:

@@ -1,4 +1,4 @@
-"""ResNet-18/34 trunk shared by the depth and pose networks (DESIGN §2, §2.5–§2.7).
+"""ResNet-18/34 trunk shared by the depth and pose networks (docs/design.md: model).
 
 Written from scratch (torchvision is not a dependency) with torchvision's exact module names —
 ``conv1, bn1, relu, maxpool, layer1.0.conv1, …, layer2.0.downsample.0, …`` — so that a locally

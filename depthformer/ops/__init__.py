@@ -1,4 +1,4 @@
-"""Public differentiable ops with selectable backends (docs/design.md, "The fused op and its backends").
+"""Public differentiable ops with selectable backends (docs/design.md: backends).
 
 :func:`epipolar_cross_attention` is the cost-volume core; its PyTorch reference is
 :func:`~depthformer.ops.reference.epipolar_cross_attention_reference`, the types that the op,

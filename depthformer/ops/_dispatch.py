@@ -1,4 +1,4 @@
-"""Backend registry for the epipolar cross-attention op (docs/design.md, "The fused op and its backends").
+"""Backend registry for the epipolar cross-attention op (docs/design.md: backends).
 
 Every backend computes the same function as the PyTorch reference
 (:func:`depthformer.ops.reference.epipolar_cross_attention_reference`). A backend is a

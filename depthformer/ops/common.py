@@ -3,7 +3,7 @@
 The public op (:mod:`depthformer.ops.epipolar_attention`), the dispatcher
 (:mod:`depthformer.ops._dispatch`) and the backends (:mod:`depthformer.ops.reference`,
 :mod:`depthformer.ops.triton_backend`) all import from here and nothing here imports them, so
-dependencies point one way (docs/design.md, "The fused op and its backends").
+dependencies point one way (docs/design.md: backends).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 :func:`epipolar_cross_attention` checks its inputs, applies autocast and runs the backend that
 :mod:`depthformer.ops._dispatch` selects; :func:`~depthformer.ops.reference.epipolar_cross_attention_reference`
-is the specification every backend matches (docs/design.md, "The fused op and its backends").
+is the specification every backend matches (docs/design.md: backends).
 The shared types and the reference functions are re-exported here, where users import them from.
 """
 
@@ -86,8 +86,7 @@ def epipolar_cross_attention(
     return_logits: bool = False,
     need_attention: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor | None] | tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-    """One epipolar cross-attention layer on the selected backend (docs/design.md,
-    "The fused op and its backends").
+    """One epipolar cross-attention layer on the selected backend (docs/design.md: backends).
 
     Args:
         t: (B, P, C) target tokens, P = h·w pixels of the matching grid, row-major.

@@ -35,8 +35,7 @@ from depthformer.ops.common import AttentionParams, CandidateVolume, EpipolarSou
 
 
 def epipolar_coordinates(source: EpipolarSource) -> tuple[torch.Tensor, torch.Tensor]:
-    """Where each target pixel's depth candidates land in the context map (docs/design.md,
-    "Geometry conventions").
+    """Where each target pixel's depth candidates land in the context map (docs/design.md: geometry).
 
     No gradient flows to ``K``, ``T_ctx_tgt`` or ``depth_bins`` (the pose used for matching
     is detached: the pose network learns from the photometric loss alone).

@@ -1,6 +1,6 @@
 """The ``"triton"`` backend of the epipolar cross-attention layer (paper §3.2).
 
-See docs/design.md, "The fused op and its backends".
+See docs/design.md: backends.
 
 Same function as :func:`~depthformer.ops.reference.epipolar_cross_attention_reference`,
 split into dense parts in PyTorch (differentiated by autograd) and a fused attention core in

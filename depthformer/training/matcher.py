@@ -1,4 +1,4 @@
-"""The matching module as a unit that moves between runs (DESIGN §3 last bullet, paper §4.5).
+"""The matching module as a unit that moves between runs (paper §4.5).
 
 The matching module is the feature network ``F``, the epipolar transformer and the context
 adjustment: what the depth-supervised pre-training (``train.objective=matching_supervised``)

@@ -1,4 +1,4 @@
-"""Self-supervised training loop (DESIGN §3): Adam, StepLR, checkpoints, resume, interruption.
+"""Self-supervised training loop (paper §4.2): Adam, StepLR, checkpoints, resume, interruption.
 
 Reproducibility: the sample order of epoch ``e`` comes from a generator seeded with
 ``(seed, e)``, augmentation draws from ``(seed, e, index)`` and every step re-seeds torch's RNG
@@ -267,7 +267,7 @@ class Trainer:
         return nullcontext()
 
     def _photometric_terms(self, batch: FrameBatch) -> LossTerms:
-        """The self-supervised objective of one batch (DESIGN §3), warm-ups applied."""
+        """The self-supervised objective of one batch (paper §3.4), warm-ups applied."""
         weights = self.weights
         if self.step < self.cfg.loss.automask_warmup_steps:
             weights = replace(weights, automask=False)

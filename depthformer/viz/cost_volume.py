@@ -2,16 +2,16 @@
 
 For chosen target pixels, the distribution over the depth bins of
 
-* the cross-attention cost volume ``A_p`` of the epipolar transformer (DESIGN §2.2: the
+* the cross-attention cost volume ``A_p`` of the epipolar transformer (paper §3.2: the
   head-averaged softmax of the last layer, zero on invalid candidates), and
 * an SSIM matching distribution of the same matching features: per bin, the SSIM (3×3
   windows, reflection padding, averaged over channels — the similarity of the SSIM plane-sweep
-  baseline, DESIGN §2 outputs) between the target features and the context features warped at
+  baseline of paper Table 2) between the target features and the context features warped at
   that depth, mapped from ``[−1, 1]`` to ``[0, 1]``, zero on invalid bins, normalised to sum 1,
 
 drawn as curves over the bins (x axis by bin index, labelled in metres: SID bins make it a
 log-depth axis), with the ground-truth depth marked when known. The confidence map is
-``c_p = max_i A_p[i]`` (DESIGN §2.3), colourised in ``[0, 1]``. Plots are drawn with OpenCV
+``c_p = max_i A_p[i]`` (paper §3.3.1), colourised in ``[0, 1]``. Plots are drawn with OpenCV
 (no plotting dependency) and written atomically as PNG.
 """
 

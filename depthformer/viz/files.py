@@ -1,4 +1,4 @@
-"""Atomic output files: nothing the library writes is ever left half-written (issue 5).
+"""Atomic output files: nothing the library writes is ever left half-written.
 
 Every output (PNG, ``.npy``, ``.npz``, JSON, PLY, video) is written to a hidden temporary name
 beside its destination and renamed into place only once complete; on any error the temporary

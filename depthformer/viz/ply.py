@@ -1,4 +1,4 @@
-"""Coloured point clouds as PLY files (issue 5: ``depthformer predict --ply``).
+"""Coloured point clouds as PLY files (``depthformer predict --ply``).
 
 The files hold one ``vertex`` element with ``float x, y, z`` (metres, in the frame the caller
 chose: a camera frame, or the first camera of a sequence) and ``uchar red, green, blue``;
@@ -109,7 +109,7 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 def depth_to_points(
     depth: np.ndarray, K: np.ndarray, image: np.ndarray, max_depth: float | None = None, stride: int = 1
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Unproject a depth map with ``K`` into a coloured point cloud (DESIGN §1 conventions).
+    """Unproject a depth map with ``K`` into a coloured point cloud (docs/design.md: geometry).
 
     Args:
         depth: (H, W) z-depth in metres, camera frame (non-positive or non-finite = no point).

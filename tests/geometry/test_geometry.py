@@ -1,4 +1,4 @@
-"""Known-answer tests for depthformer.geometry (DESIGN §1)."""
+"""Known-answer tests for depthformer.geometry (docs/design.md: geometry)."""
 
 from __future__ import annotations
 

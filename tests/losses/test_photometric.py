@@ -1,4 +1,4 @@
-"""Tests of the photometric reprojection loss (DESIGN §3) on exact synthetic geometry."""
+"""Tests of the photometric reprojection loss (docs/design.md: losses) on exact synthetic geometry."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Tests of the edge-aware smoothness term (DESIGN §3)."""
+"""Tests of the edge-aware smoothness term (docs/design.md: losses)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Tests of the epipolar transformer (depthformer.models.attention, DESIGN §2.2)."""
+"""Tests of the epipolar transformer (depthformer.models.attention, paper §3.2)."""
 
 from __future__ import annotations
 

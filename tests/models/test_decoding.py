@@ -1,4 +1,4 @@
-"""Tests of high-response depth, confidence masking and context adjustment (DESIGN §2.3–2.4)."""
+"""Tests of high-response depth, confidence masking and context adjustment (paper §3.3.1–3.3.2)."""
 
 from __future__ import annotations
 
