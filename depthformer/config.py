@@ -1,9 +1,10 @@
-"""Experiment configuration: a tree of frozen dataclasses (STYLE "Config").
+"""Experiment configuration: a tree of frozen dataclasses.
 
-The defaults are the paper's KITTI setting (DESIGN §2–3). YAML files hold only differences from
-them; ``--set a.b=c`` overrides one value on top. An unknown key or a value of the wrong type is a
-:class:`ConfigError` naming the dotted path. Only ``models/factory.py`` and the training code turn
-these records into constructor arguments.
+The defaults are the paper's KITTI setting (paper §3–4; docs/design.md: model, losses). YAML
+files hold only differences from them; ``--set a.b=c`` overrides one value on top. An unknown
+key or a value of the wrong type is a :class:`ConfigError` naming the dotted path. Only the
+factories (``models/factory.py``, ``losses/factory.py``) and the training code turn these records
+into constructor arguments.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ class SyntheticDataConfig:
 
 @dataclass(frozen=True)
 class DataConfig:
-    """Datasets and augmentation (DESIGN §3)."""
+    """Datasets and augmentation (docs/design.md: losses)."""
 
     dataset: Literal["kitti", "ddad", "folder", "synthetic"] = "kitti"
     root: str = ""
@@ -66,7 +67,7 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Architecture of DESIGN §2."""
+    """Architecture (paper §3; docs/design.md: model)."""
 
     matching_channels: int = 128
     attention_heads: int = 8
@@ -82,7 +83,7 @@ class ModelConfig:
     high_response_radius: int = 1
     confidence_threshold: float = 0.1
     # The decoder's cost-volume mask (models.decoding.mask_cost_volume): "confidence" zeroes
-    # columns below λ_min (DESIGN §2.3), "valid" those with an invalid candidate (released code),
+    # columns below λ_min (paper §3.3.1), "valid" those with an invalid candidate (released code),
     # "all" every column (an ablation: the depth network sees the image alone).
     volume_mask: Literal["confidence", "valid", "none", "all"] = "confidence"
     # The volume fed to the depth network: "probability" (attention as is, 1/D per bin when
@@ -93,11 +94,11 @@ class ModelConfig:
     num_scales: int = 4
     resnet_layers: int = 18
     pose_rotation: Literal["euler", "axis_angle"] = "euler"
-    # Scale of the pose network's translation outputs (DESIGN §2.7: ×0.01, like the rotation).
+    # Scale of the pose network's translation outputs (×0.01, like the rotation; docs/design.md: model).
     # 1 helped at fast motion and made the pose overshoot at normal speed (README, Results).
     pose_translation_scale: float = 0.01
     # Where the camera motion of every warp and of the cost volume comes from: "network" (the
-    # pose network, DESIGN §2.7) or "dataset" (the batch's T_ctx_tgt_gt: synthetic and DDAD
+    # pose network, docs/design.md: model) or "dataset" (the batch's T_ctx_tgt_gt: synthetic and DDAD
     # frames carry it, KITTI with data.load_poses from its OXTS packets; ours). With a known
     # metric motion the depths are metric and the pose network is not used.
     pose_source: Literal["network", "dataset"] = "network"
@@ -111,7 +112,13 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """Weights of the training objective (DESIGN §3)."""
+    """The training objective's weights and switches (paper §3.4; docs/design.md: losses).
+
+    Every field that :class:`~depthformer.losses.objective.LossWeights` has is copied to it by
+    name (:func:`depthformer.losses.factory.build_loss_weights`), and its meaning is documented
+    there once. The fields of :data:`depthformer.losses.factory.TRAINER_OPTIONS` are read by the
+    trainer itself (a supervised weight and two warm-up schedules), documented here.
+    """
 
     ssim_alpha: float = 0.85
     smoothness: float = 1e-4
@@ -119,7 +126,7 @@ class LossConfig:
     context: float = 0.5
     teacher: float = 1.0
     # train.objective=matching_supervised only: weight of the cost volume's cross-entropy at the
-    # true depth's bins (losses.supervised; 0 = DESIGN's smooth L1 of D̂_H and D̂_C alone).
+    # true depth's bins (losses.supervised; 0: the smooth L1 of D̂_H and D̂_C alone).
     matching_volume: float = 0.0
     # Self-supervised: weight of the cost volume's cross-entropy at the detached teacher depth's
     # bins (losses.objective; ours, 0 = the paper). D̂_H's photometric loss reaches only the
@@ -129,49 +136,20 @@ class LossConfig:
     # Steps at the start of training without auto-masking (0 = the paper). From scratch (no
     # ImageNet weights) auto-masking rewards the first, sideways pose guesses: pixels a wrong
     # motion makes worse drop out of the loss, so the pose locks into a near-identity warp for
-    # ~1000 steps; a few dozen unmasked steps point it forward first (issue 7 diagnosis).
+    # ~1000 steps; a few dozen unmasked steps point it forward first.
     automask_warmup_steps: int = 0
     # Steps over which λ_min (model.confidence_threshold) ramps linearly from 0 to its value, in
     # both of its uses: D̂_H's photometric mask and, under model.volume_mask=confidence, the
     # zeroing of the decoder's cost-volume columns (0 = the paper). From scratch the attention
-    # starts near uniform (max ≈ 1/D): at D = 64 only 0.01 % of pixels reach λ_min = 0.1 (H100
-    # runs of issue 7), so the decoder sees an all-zero volume and D̂_H gets no photometric
-    # signal until the matcher is already peaked.
+    # starts near uniform (max ≈ 1/D): at D = 64 only 0.01 % of pixels reach λ_min = 0.1 on the
+    # H100 runs, so the decoder sees an all-zero volume and D̂_H gets no photometric signal
+    # until the matcher is already peaked.
     confidence_warmup_steps: int = 0
     teacher_ratio: float = 2.0
     use_teacher_mask: bool = True
-    # Apply the ratio test only where the matcher is confident (c ≥ λ_min); see LossWeights.
     teacher_mask_confident_only: bool = False
-    # Where each depth is warped: "full" (DESIGN §3, Monodepth2: upsampled to the image size) or
-    # "native" (each scale at its own size against area-downsampled images), whose coarse scales
-    # see a large motion as a few pixels. From scratch on the tiny fast-motion runs (2.1 / 6.5
-    # matching-grid pixels median / 90th percentile, about 4x that on the 64x192 image:
-    # benchmarks/results/synthetic_parallax_fast.json) the full-size loss left the pose at
-    # 0.2-4 % of the true translation (benchmarks/results/probe_geometry_tiny_cpu.json).
-    photometric_resolution: Literal["full", "native"] = "full"
-    # The L1-to-teacher term at unreliable pixels: "image" (ManyDepth) averages the masked error
-    # over all pixels, so each unreliable pixel weighs what its photometric term would; "mask"
-    # (before session 16) over the unreliable pixels only, a term of constant weight: at 0.6 %
-    # unreliable pixels each got 170x the weight, in metres, and it dominated the loss (issue 7).
     consistency_mean: Literal["image", "mask"] = "image"
-    # Auto-mask the multi-frame decoded depths too (our earlier reading); ManyDepth auto-masks
-    # only the teacher and trains the multi-frame network on every reliable pixel.
     automask_multi: bool = True
-    # Grid pixels (ours; 0 = off, the paper): cells where the teacher's depth and teacher_ratio
-    # times more or less project closer than this in the matching context are unreliable too:
-    # the volume cannot resolve depth there (losses.teacher.unresolved_matching_mask).
-    min_match_parallax: float = 0.0
-    # Grid pixels (ours; 0 = off, the paper): cells whose teacher depth moves more than this
-    # between the views are unreliable too (losses.teacher.large_parallax_mask): at 640x192 even
-    # an RGB SSIM plane sweep with the true pose is twice as far off at >= 4 grid px. Run once
-    # (session 24, P = 4, no ratio test): decoded AbsRel 0.462 against 0.541 without it, but no better
-    # at >= 4 px, and far behind ManyDepth's ratio test, which handles those pixels.
-    max_match_parallax: float = 0.0
-    # Weight of depth hints from the matcher's detached D̂_C for the decoded depths (ours; 0 =
-    # the paper): Watson et al. 2019's hint loss |ln D − ln D̂_C| where D̂_C warps with the lower
-    # photometric error and the two project hint_min_shift image pixels apart or more
-    # (losses.hints). Near points' single-frame depth can be grossly wrong where the photometric
-    # gradient cannot reach the truth but the matcher's search does (issue 7).
     volume_hints: float = 0.0
     hint_min_shift: float = 1.0
     # Weight of the cost volume's expected photometric error (losses.volume; ours, 0 = the
@@ -182,7 +160,7 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation schedule and run bookkeeping (DESIGN §3)."""
+    """Optimisation schedule and run bookkeeping (docs/design.md: losses)."""
 
     batch_size: int = 1
     learning_rate: float = 2e-4
@@ -196,20 +174,14 @@ class TrainConfig:
     max_minutes: float | None = None
     freeze_last_epochs: int = 5
     matching_augmentation: float = 0.0
-    # "photometric": the self-supervised objective (DESIGN §3). "matching_supervised": the
-    # matching module alone, with the true pose, regressed onto the true depth (DESIGN §3 last
-    # bullet, paper §4.5; losses.supervised); needs data with true depth and poses.
+    # "photometric": the self-supervised objective (paper §3.4). "matching_supervised": the
+    # matching module alone, with the true pose, regressed onto the true depth (paper §4.5;
+    # losses.supervised); needs data with true depth and poses.
     objective: Literal["photometric", "matching_supervised"] = "photometric"
     # A checkpoint whose matching module (features, transformer, context adjustment) initialises
     # this run's; freeze_matcher keeps it fixed (training.matcher).
     matcher_init: str | None = None
     freeze_matcher: bool = False
-    # matching_supervised only: turn each sample's true rotation by a random angle ~ N(0, σ)
-    # (σ in degrees) about a random axis before the matcher builds its volume, so that a matcher
-    # pre-trained on the truth has seen the rotation errors of a pose network (session 22: 0.16-
-    # 0.29° cost most of the multi-frame depth's gap, docs/results.md); the depth target stays the
-    # truth. 0: the exact rotation (ours; not in the paper).
-    matcher_rotation_jitter_deg: float = 0.0
     precision: Literal["fp32", "bf16"] = "fp32"
     # CUDA only: let cuBLAS run fp32 matrix products (linear layers, batched products) on TF32
     # tensor cores: 10-bit-mantissa inputs, fp32 accumulation. This covers the fp32 dense parts
@@ -235,7 +207,7 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Evaluation protocol (DESIGN §4)."""
+    """Evaluation protocol (docs/design.md: evaluation)."""
 
     min_depth: float = 1e-3
     max_depth: float = 80.0

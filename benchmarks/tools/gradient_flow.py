@@ -37,7 +37,8 @@ from depthformer.data.factory import build_dataset
 from depthformer.losses.objective import compute_objective
 from depthformer.training.checkpoint import git_commit
 from depthformer.training.diagnostics import StepProbe, gradient_rms, matching_parallax, module_groups, volume_statistics
-from depthformer.training.trainer import Trainer, resolve_device
+from depthformer.device import resolve_device
+from depthformer.training.trainer import Trainer
 
 
 def _rms(tensor: torch.Tensor | None) -> float:

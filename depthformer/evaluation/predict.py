@@ -1,9 +1,9 @@
-"""``depthformer predict``: depth for every frame of a folder of images or a video (issue 5).
+"""``depthformer predict``: depth for every frame of a folder of images or a video.
 
 Frame ``t`` is predicted from itself and its previous frame ``t − 1`` (the cost volume's
-context, DESIGN §2): the output is the decoded multi-frame depth at full network resolution
-(``depths[0]``), bilinearly resized to the input frame size. The first frame has no previous
-frame; it gets the single-frame teacher's depth (DESIGN §2.6), which the log, the printed
+context; docs/design.md: model): the output is the decoded multi-frame depth at full network
+resolution (``depths[0]``), bilinearly resized to the input frame size. The first frame has no previous
+frame; it gets the single-frame teacher's depth (docs/design.md: model), which the log, the printed
 summary and ``predictions.json`` say.
 
 Per frame ``NNNNNN`` (the frame's index in the source) the output folder receives
@@ -34,11 +34,11 @@ from tqdm import tqdm
 from depthformer.data.batch import FrameBatch
 from depthformer.data.folder import FolderFrames, load_intrinsics, read_frames
 from depthformer.data.transforms import resize_frames
+from depthformer.device import resolve_device
 from depthformer.errors import InputError
 from depthformer.geometry import resize_intrinsics
 from depthformer.evaluation.loading import load_model
 from depthformer.models.depthformer import DepthFormer
-from depthformer.training.trainer import resolve_device
 from depthformer.viz.colormap import colorize_depth, write_png
 from depthformer.viz.files import temporary_name, write_json, write_npy
 from depthformer.viz.ply import depth_to_points, write_ply
@@ -221,7 +221,7 @@ def check_intrinsics(K: np.ndarray, frame_hw: tuple[int, int], spec: str | Path)
 
 
 def _to_input_size(depth: torch.Tensor, size: tuple[int, int]) -> np.ndarray:
-    """(B, 1, h, w) → (B, H, W) float32 numpy, bilinear (align_corners=False, DESIGN §1)."""
+    """(B, 1, h, w) → (B, H, W) float32 numpy, bilinear (align_corners=False, docs/design.md: geometry)."""
     if tuple(depth.shape[-2:]) != tuple(size):
         depth = F.interpolate(depth.float(), size=size, mode="bilinear", align_corners=False)
     return depth[:, 0].float().cpu().numpy()

@@ -4,7 +4,7 @@ Angles are radians about the camera axes (x right, y down, z forward). The Euler
 ``R = Rx(rx) · Ry(ry) · Rz(rz)`` for a vector ``(rx, ry, rz)``: ``rx`` is pitch, ``ry`` yaw and
 ``rz`` roll of a forward-looking camera. The pose network's 6-vectors are
 ``(tx, ty, tz, r1, r2, r3)`` with the rotation part in one of the two parameterisations
-(DESIGN §2.7); :func:`pose_vector_to_matrix` turns them into ``[R | t]``.
+(docs/design.md: model); :func:`pose_vector_to_matrix` turns them into ``[R | t]``.
 """
 
 from __future__ import annotations
@@ -128,26 +128,6 @@ def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
     small = sin.abs() < 1e-6
     scale = torch.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * torch.where(small, torch.ones_like(sin), sin)))
     return axis * scale[..., None]
-
-
-def random_rotations(
-    count: int, sigma: float, generator: torch.Generator | None = None, dtype: torch.dtype = torch.float32
-) -> torch.Tensor:
-    """Small random rotations: a uniform random axis, an angle ~ N(0, ``sigma``).
-
-    Args:
-        count: how many; sigma: the angle's standard deviation in radians (>= 0; 0 gives identities).
-        generator: for the axes and angles (CPU); None uses torch's global generator.
-
-    Returns:
-        (count, 3, 3) rotation matrices on the CPU.
-    """
-    if sigma < 0:
-        raise ValueError(f"sigma: expected a standard deviation >= 0, got {sigma}")
-    axis = torch.randn(count, 3, generator=generator, dtype=torch.float64)
-    axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    angle = torch.randn(count, 1, generator=generator, dtype=torch.float64) * sigma
-    return axis_angle_to_matrix(axis * angle).to(dtype)
 
 
 @full_precision

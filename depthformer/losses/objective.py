@@ -1,4 +1,4 @@
-"""The DepthFormer training objective (DESIGN §3, paper §3.4 eq. 8, ManyDepth teacher–student).
+"""The DepthFormer training objective (paper §3.4, eq. 8; ManyDepth teacher–student).
 
 ``L = λ_H L_H + λ_C L_C + Σ_{i=1..4} 2^{−i} L_{M_i} + L_teacher``, each ``L_x = L_p + λ_s L_s``
 for the depth ``x``:
@@ -21,22 +21,22 @@ Teacher–student (ManyDepth): at pixels where matching is unreliable
 depths drop the photometric term and get ``|D − T.detach()|`` instead. As in ManyDepth, this L1
 term is added **once per decoded scale, with that scale's weight**, and each scale is pulled
 towards the teacher depth of its own resolution, both upsampled to H×W. ``D̂_H`` and ``D̂_C``
-are not teacher-masked (our reading of DESIGN §3's "multi-frame outputs"): they are the
-matcher's own supervision, and masking them where ``D̂_H`` disagrees with the teacher would
-remove the matcher's training signal exactly where it is still wrong; an L1 term in metres on
-them would also dwarf the photometric terms (``D̂_H`` spans 0.1–100 m). The L1 term is averaged
-over all pixels, as ManyDepth does (``consistency_mean="image"``), so an unreliable pixel weighs
-what its photometric term would have; until session 16 it was averaged over the unreliable
-pixels only (``"mask"``), whose constant total weight, in metres, dominated the loss when few
-pixels were unreliable. ManyDepth drops auto-masking for its multi-frame network; by default we
-keep it on every output (DESIGN §3 lists it as standard practice for ``L_p``), and
-``automask_multi=False`` is ManyDepth's choice.
+are not teacher-masked (our reading of the paper's "multi-frame outputs"; docs/design.md:
+losses): they are the matcher's own supervision, and masking them where ``D̂_H`` disagrees with
+the teacher would remove the matcher's training signal exactly where it is still wrong; an L1
+term in metres on them would also dwarf the photometric terms (``D̂_H`` spans 0.1–100 m). The L1
+term is averaged over all pixels, as ManyDepth does (``consistency_mean="image"``), so an
+unreliable pixel weighs what its photometric term would have; averaged over the unreliable
+pixels only (``"mask"``), its constant total weight, in metres, dominates the loss when few
+pixels are unreliable. ManyDepth drops auto-masking for its multi-frame network; by default we
+keep it on every output (standard practice for ``L_p``), and ``automask_multi=False`` is
+ManyDepth's choice.
 
 Optional, ours (``volume_teacher > 0``; not the paper's): ``λ_V`` times the cross-entropy of the
 cost volume at the bins of the detached teacher depth
 (:func:`~depthformer.losses.supervised.volume_cross_entropy`) on the matchable h×w pixels. The
 photometric ``L_H`` reaches the volume only through the ``2s + 1`` bins around its arg-max; the
-cross-entropy reaches every bin, as it did for the depth-supervised matcher (issue 7).
+cross-entropy reaches every bin, as it did for the depth-supervised matcher.
 
 Optional, ours (``volume_hints > 0``; not the paper's): depth hints (Watson et al. 2019) from
 the matcher's detached ``D̂_C`` for the decoded depths, ``λ_hint Σ_i 2^{−i} mean(|ln D_i − ln
@@ -54,7 +54,6 @@ import torch
 import torch.nn.functional as F
 
 from depthformer.data.batch import FrameBatch
-from depthformer.geometry.camera import resize_intrinsics, scale_intrinsics
 from depthformer.losses.hints import hint_error_map, hint_loss, hint_mask
 from depthformer.losses.photometric import (
     OUT_OF_VIEW_ERROR,
@@ -64,17 +63,9 @@ from depthformer.losses.photometric import (
 )
 from depthformer.losses.smoothness import edge_aware_smoothness
 from depthformer.losses.supervised import log_depth_on_grid, volume_cross_entropy
+from depthformer.losses.teacher import CONSISTENCY_MEANS, l1_to_teacher, unreliable_matching_mask
 from depthformer.losses.volume import expected_photometric_error, photometric_volume
-from depthformer.losses.teacher import (
-    CONSISTENCY_MEANS,
-    l1_to_teacher,
-    large_parallax_mask,
-    unreliable_matching_mask,
-    unresolved_matching_mask,
-)
 from depthformer.models.outputs import DepthFormerOutput
-
-PHOTOMETRIC_RESOLUTIONS = ("full", "native")
 
 
 @dataclass(frozen=True)
@@ -97,25 +88,14 @@ class LossWeights:
         teacher_mask_confident_only: apply the ratio test only where the matcher is confident
             (``c ≥ λ_min``), where a disagreement means matching is confidently wrong (moving
             objects, ManyDepth's intent); unconfident pixels stay photometric. From scratch the
-            plain test sends most pixels to the teacher for a long time (issue 7).
-        photometric_resolution: ``"full"`` (DESIGN §3, Monodepth2): every depth is upsampled to
-            the image size H×W and warped there; ``"native"`` (Monodepth, SfMLearner): a depth
-            of h×w is warped at h×w against the images area-downsampled to it (intrinsics
-            scaled), so its coarse scales see motions of many full-resolution pixels as a few.
+            plain test sends most pixels to the teacher for a long time.
         volume_teacher: ``λ_V`` of the volume's cross-entropy at the detached teacher depth
             (module docstring; 0: off, the paper).
         consistency_mean: how the L1-to-teacher term is averaged
             (:func:`~depthformer.losses.teacher.l1_to_teacher`): ``"image"`` (ManyDepth) over all
-            pixels, ``"mask"`` over the unreliable pixels only (before session 16).
-        automask_multi: auto-mask the multi-frame decoded depths as well (True, our earlier
-            reading of DESIGN §3); ManyDepth auto-masks only its single-frame teacher.
-        min_match_parallax: grid pixels (ours; 0: off, the paper). Cells where the teacher's
-            depth and ``teacher_ratio`` times more or less project closer than this in the
-            matching context are unreliable too
-            (:func:`~depthformer.losses.teacher.unresolved_matching_mask`).
-        max_match_parallax: grid pixels (ours; 0: off, the paper). Cells whose teacher depth
-            moves more than this between the views (the nearest surfaces, where matching is
-            least reliable) are unreliable too (:func:`~depthformer.losses.teacher.large_parallax_mask`).
+            pixels, ``"mask"`` over the unreliable pixels only.
+        automask_multi: auto-mask the multi-frame decoded depths as well (True, our reading of
+            the paper); ManyDepth auto-masks only its single-frame teacher.
         volume_hints: ``λ_hint`` of the depth hints from ``D̂_C`` (module docstring; 0: off,
             the paper).
         hint_min_shift: image pixels by which ``D̂_C`` and a decoded depth must project apart
@@ -134,21 +114,14 @@ class LossWeights:
     confidence_threshold: float = 0.1
     use_teacher_mask: bool = True
     teacher_mask_confident_only: bool = False
-    photometric_resolution: str = "full"
     volume_teacher: float = 0.0
     consistency_mean: str = "image"
     automask_multi: bool = True
-    min_match_parallax: float = 0.0
-    max_match_parallax: float = 0.0
     volume_hints: float = 0.0
     hint_min_shift: float = 1.0
     volume_photometric: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.photometric_resolution not in PHOTOMETRIC_RESOLUTIONS:
-            raise ValueError(
-                f"photometric_resolution: expected one of {PHOTOMETRIC_RESOLUTIONS}, got {self.photometric_resolution!r}"
-            )
         if not 0.0 <= self.ssim_alpha <= 1.0:
             raise ValueError(f"ssim_alpha: expected a value in [0, 1], got {self.ssim_alpha}")
         if self.volume_hints < 0.0 or self.hint_min_shift < 0.0:
@@ -161,11 +134,6 @@ class LossWeights:
             raise ValueError(f"volume_teacher: expected a weight >= 0, got {self.volume_teacher}")
         if self.consistency_mean not in CONSISTENCY_MEANS:
             raise ValueError(f"consistency_mean: expected one of {CONSISTENCY_MEANS}, got {self.consistency_mean!r}")
-        if self.min_match_parallax < 0.0 or self.max_match_parallax < 0.0:
-            raise ValueError(
-                "min_match_parallax, max_match_parallax: expected grid pixels >= 0, got "
-                f"{self.min_match_parallax}, {self.max_match_parallax}"
-            )
         if self.teacher_ratio <= 1.0:
             raise ValueError(f"teacher_ratio: expected a factor > 1, got {self.teacher_ratio}")
 
@@ -255,21 +223,6 @@ class _Views:
     T_ctx_tgt: torch.Tensor  # (B, N, 4, 4)
     identity_error: torch.Tensor | None  # (B, N, H, W), or None without auto-masking
 
-    def resized(self, size: tuple[int, int], weights: LossWeights, generator: torch.Generator | None) -> _Views:
-        """The same views at ``size`` (h, w): images area-downsampled, intrinsics scaled, the
-        identity error of auto-masking recomputed there."""
-        B, N, C, H, W = self.contexts_photo.shape
-        if (H, W) == tuple(size):
-            return self
-        target = F.interpolate(self.target_photo, size=size, mode="area")
-        contexts = F.interpolate(self.contexts_photo.reshape(B * N, C, H, W), size=size, mode="area")
-        contexts = contexts.reshape(B, N, C, *size)
-        identity = None
-        if self.identity_error is not None:
-            identity = identity_reprojection_error(target, contexts, weights.ssim_alpha, generator=generator)
-        K = resize_intrinsics(self.K, (H, W), tuple(size))
-        return _Views(target, contexts, K, self.T_ctx_tgt, identity)
-
 
 @dataclass
 class _DepthTerm:
@@ -298,10 +251,9 @@ def _depth_term(
 
     Args:
         depth: (B, 1, h, w) z-depth in metres, target view.
-        views: images, intrinsics and poses at H×W, or at h×w (native photometric resolution).
+        views: images, intrinsics and poses at H×W.
         weights: loss weights.
-        photo_mask: (B, 1, H, W) bool, extra restriction of the photometric term (area-reduced
-            to the views' size when they are smaller).
+        photo_mask: (B, 1, H, W) bool, extra restriction of the photometric term.
         teacher_depth: (B, 1, H, W) detached teacher depth for the L1 term, or None.
         teacher_mask: (B, 1, H, W) bool, pixels that get the L1 term.
     """
@@ -309,9 +261,6 @@ def _depth_term(
         views.target_photo, views.contexts_photo, depth, views.K, views.T_ctx_tgt,
         automask=weights.automask, alpha=weights.ssim_alpha, identity_error=views.identity_error,
     )
-    if photo_mask is not None and photo_mask.shape[-2:] != result.mask.shape[-2:]:
-        # Native resolution: a pixel of the coarse grid counts where most of its block does.
-        photo_mask = F.interpolate(photo_mask.float(), size=result.mask.shape[-2:], mode="area") >= 0.5
     photometric = result.masked_mean(photo_mask)
     smoothness = edge_aware_smoothness(depth, views.target_photo)
     if teacher_depth is None or teacher_mask is None:
@@ -358,19 +307,6 @@ def _matching_masks(
         matching_valid, batch.matching_augmented, ratio,
         tested=confident_low if weights.teacher_mask_confident_only else None,
     )
-    if weights.min_match_parallax > 0 or weights.max_match_parallax > 0:
-        h, w = matching_valid.shape[-2:]
-        H, W = batch.target_photo.shape[-2:]
-        teacher_low = F.interpolate(output.teacher_depths[0].detach(), size=(h, w), mode="area")
-        T_match = output.T_ctx_tgt[:, batch.context_index(output.matching_offset)]
-        K_low = scale_intrinsics(batch.K, w / W, h / H)
-        cells = torch.zeros_like(matching_valid)
-        if weights.min_match_parallax > 0:
-            cells |= unresolved_matching_mask(teacher_low, K_low, T_match, weights.teacher_ratio,
-                                              weights.min_match_parallax)  # fmt: skip
-        if weights.max_match_parallax > 0:
-            cells |= large_parallax_mask(teacher_low, K_low, T_match, weights.max_match_parallax)
-        unreliable = unreliable | (F.interpolate(cells.float(), size=size, mode="nearest") > 0.5)
     augmented = batch.matching_augmented.to(matching_valid.device)[:, None, None, None]
     matchable_low = matching_valid & ~augmented
     matchable = F.interpolate(matchable_low.float(), size=size, mode="nearest") > 0.5
@@ -403,16 +339,7 @@ def compute_objective(
         identity = identity_reprojection_error(
             batch.target_photo, batch.contexts_photo, weights.ssim_alpha, generator=generator
         )
-    full = _Views(batch.target_photo, batch.contexts_photo, batch.K, output.T_ctx_tgt, identity)
-    resized: dict[tuple[int, int], _Views] = {}
-
-    def views_for(depth: torch.Tensor) -> _Views:
-        if weights.photometric_resolution == "full":
-            return full
-        key = tuple(depth.shape[-2:])
-        if key not in resized:
-            resized[key] = full.resized(key, weights, generator)
-        return resized[key]
+    views = _Views(batch.target_photo, batch.contexts_photo, batch.K, output.T_ctx_tgt, identity)
 
     unreliable, matchable, confident, confident_low = _matching_masks(output, batch, weights, size)
     reliable = ~unreliable
@@ -421,16 +348,16 @@ def compute_objective(
 
     def student(depth: torch.Tensor) -> _DepthTerm:
         teacher = _teacher_for(depth, output.teacher_depths, size)
-        return _depth_term(depth, views_for(depth), student_weights, reliable, teacher, unreliable)
+        return _depth_term(depth, views, student_weights, reliable, teacher, unreliable)
 
     # D̂_H and D̂_C are the matcher's own outputs: they learn from the photometric loss wherever
     # matching is confident (D̂_H) or possible at all (D̂_C: a valid candidate, and not a
     # matching-augmented sample, whose cost volume is meaningless by construction). Teacher-masking them would starve the
     # matcher, since at initialisation D̂_H disagrees with the teacher nearly everywhere.
-    high = _depth_term(output.high_response_depth, views_for(output.high_response_depth), weights, confident)
-    ctx = _depth_term(output.context_depth, views_for(output.context_depth), weights, matchable)
+    high = _depth_term(output.high_response_depth, views, weights, confident)
+    ctx = _depth_term(output.context_depth, views, weights, matchable)
     multi = [student(depth) for depth in output.depths]
-    teach = [_depth_term(depth, views_for(depth), weights) for depth in output.teacher_depths]
+    teach = [_depth_term(depth, views, weights) for depth in output.teacher_depths]
     terms = _combine(high, ctx, multi, teach, weights, unreliable.float().mean(), confident_low.float().mean())
     if weights.volume_teacher > 0:
         volume = _volume_teacher_term(output, batch)
@@ -457,8 +384,8 @@ def _hint_terms(
     the fraction of pixels the finest scale is hinted at (:mod:`depthformer.losses.hints`).
 
     ``ctx`` and ``multi``, the photometric terms of ``D̂_C`` and of the decoded depths, lend their
-    per-pixel error maps where those are at H×W (``loss.photometric_resolution=full``), so the
-    comparison warps nothing again; otherwise the maps are computed here at H×W.
+    per-pixel error maps at H×W, so the comparison warps nothing again; without them the maps are
+    computed here.
     """
     size = tuple(batch.target_photo.shape[-2:])
     hint = upsample_depth(output.context_depth.detach(), size)
