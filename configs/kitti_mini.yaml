@@ -1,4 +1,4 @@
-# Issue 7 "Show that it learns" on real frames (benchmarks/kitti_mini.py): self-supervised training
+# Does it learn on real frames? (python -m benchmarks.kitti_mini): self-supervised training
 # on the 48 consecutive KITTI raw frames of ../shared/data/kitti_raw_mini (one drive), the model of
 # configs/synthetic_benchmark.yaml (640x192, D = 64, C = 64 in 4 heads of 16, 6 layers, reference
 # backend, constant learning rate). data.root and data.split are set by the script.

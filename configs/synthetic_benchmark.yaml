@@ -1,4 +1,4 @@
-# Issue 7 "Show that it learns" on synthetic scenes (benchmarks/synthetic_depth.py): the default
+# Does it learn? On synthetic scenes (python -m benchmarks.synthetic_depth): the default
 # architecture at reduced size, for a few minutes of a GPU shared by about five runs. The
 # paper's resolution (640x192, a 48x160 matching grid: at 320x96 the true median parallax on the
 # grid is only 1.1 px, benchmarks/results/synthetic_parallax.json), D = 64 bins, C = 64

@@ -181,7 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "benchmark", help="run a script of the checkout's benchmarks/ (no name: list them)",
-        description="Run benchmarks/NAME.py with the arguments that follow (each script's --help lists them).",
+        description="Run benchmarks/NAME.py (python -m benchmarks.NAME; tools.NAME for the diagnostics) with the "
+        "arguments that follow (each script's --help lists them).",
     )  # fmt: skip
     p.add_argument("--list", action="store_true", help="list the scripts with their first docstring line")
     p.add_argument("name", nargs="?", default=None, help="script name, e.g. synthetic_depth or bench-attention")

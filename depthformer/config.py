@@ -86,9 +86,6 @@ class ModelConfig:
     # columns below λ_min (paper §3.3.1), "valid" those with an invalid candidate (released code),
     # "all" every column (an ablation: the depth network sees the image alone).
     volume_mask: Literal["confidence", "valid", "none", "all"] = "confidence"
-    # The volume fed to the depth network: "probability" (attention as is, 1/D per bin when
-    # uniform) or "bins" (× D, on the scale of the layer1 features it is concatenated with).
-    volume_scale: Literal["probability", "bins"] = "probability"
     context_blocks: int = 8
     context_channels: int = 16
     num_scales: int = 4
@@ -128,23 +125,12 @@ class LossConfig:
     # train.objective=matching_supervised only: weight of the cost volume's cross-entropy at the
     # true depth's bins (losses.supervised; 0: the smooth L1 of D̂_H and D̂_C alone).
     matching_volume: float = 0.0
-    # Self-supervised: weight of the cost volume's cross-entropy at the detached teacher depth's
-    # bins (losses.objective; ours, 0 = the paper). D̂_H's photometric loss reaches only the
-    # arg-max window; taught with the truth, the matcher learnt to match only with such a term.
-    volume_teacher: float = 0.0
     automask: bool = True
     # Steps at the start of training without auto-masking (0 = the paper). From scratch (no
     # ImageNet weights) auto-masking rewards the first, sideways pose guesses: pixels a wrong
     # motion makes worse drop out of the loss, so the pose locks into a near-identity warp for
     # ~1000 steps; a few dozen unmasked steps point it forward first.
     automask_warmup_steps: int = 0
-    # Steps over which λ_min (model.confidence_threshold) ramps linearly from 0 to its value, in
-    # both of its uses: D̂_H's photometric mask and, under model.volume_mask=confidence, the
-    # zeroing of the decoder's cost-volume columns (0 = the paper). From scratch the attention
-    # starts near uniform (max ≈ 1/D): at D = 64 only 0.01 % of pixels reach λ_min = 0.1 on the
-    # H100 runs, so the decoder sees an all-zero volume and D̂_H gets no photometric signal
-    # until the matcher is already peaked.
-    confidence_warmup_steps: int = 0
     teacher_ratio: float = 2.0
     use_teacher_mask: bool = True
     teacher_mask_confident_only: bool = False

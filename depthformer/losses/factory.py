@@ -15,10 +15,10 @@ from depthformer.config import LossConfig
 from depthformer.losses.objective import LossWeights
 
 # LossConfig fields the trainer reads itself rather than the objective: the depth-supervised
-# matcher's volume weight and the two warm-up schedules.
-TRAINER_OPTIONS = ("matching_volume", "automask_warmup_steps", "confidence_warmup_steps")
+# matcher's volume weight and the auto-mask warm-up.
+TRAINER_OPTIONS = ("matching_volume", "automask_warmup_steps")
 # LossWeights fields set from elsewhere in the config: λ_min is model.confidence_threshold (the
-# model uses it too), ramped by the trainer during loss.confidence_warmup_steps.
+# model uses it too).
 NOT_LOSS_OPTIONS = ("confidence_threshold",)
 
 

@@ -32,12 +32,6 @@ pixels are unreliable. ManyDepth drops auto-masking for its multi-frame network;
 keep it on every output (standard practice for ``L_p``), and ``automask_multi=False`` is
 ManyDepth's choice.
 
-Optional, ours (``volume_teacher > 0``; not the paper's): ``λ_V`` times the cross-entropy of the
-cost volume at the bins of the detached teacher depth
-(:func:`~depthformer.losses.supervised.volume_cross_entropy`) on the matchable h×w pixels. The
-photometric ``L_H`` reaches the volume only through the ``2s + 1`` bins around its arg-max; the
-cross-entropy reaches every bin, as it did for the depth-supervised matcher.
-
 Optional, ours (``volume_hints > 0``; not the paper's): depth hints (Watson et al. 2019) from
 the matcher's detached ``D̂_C`` for the decoded depths, ``λ_hint Σ_i 2^{−i} mean(|ln D_i − ln
 D̂_C| · m_i)``, ``m_i`` the pixels where ``D̂_C`` warps with a lower photometric error than
@@ -62,7 +56,6 @@ from depthformer.losses.photometric import (
     upsample_depth,
 )
 from depthformer.losses.smoothness import edge_aware_smoothness
-from depthformer.losses.supervised import log_depth_on_grid, volume_cross_entropy
 from depthformer.losses.teacher import CONSISTENCY_MEANS, l1_to_teacher, unreliable_matching_mask
 from depthformer.losses.volume import expected_photometric_error, photometric_volume
 from depthformer.models.outputs import DepthFormerOutput
@@ -89,8 +82,6 @@ class LossWeights:
             (``c ≥ λ_min``), where a disagreement means matching is confidently wrong (moving
             objects, ManyDepth's intent); unconfident pixels stay photometric. From scratch the
             plain test sends most pixels to the teacher for a long time.
-        volume_teacher: ``λ_V`` of the volume's cross-entropy at the detached teacher depth
-            (module docstring; 0: off, the paper).
         consistency_mean: how the L1-to-teacher term is averaged
             (:func:`~depthformer.losses.teacher.l1_to_teacher`): ``"image"`` (ManyDepth) over all
             pixels, ``"mask"`` over the unreliable pixels only.
@@ -114,7 +105,6 @@ class LossWeights:
     confidence_threshold: float = 0.1
     use_teacher_mask: bool = True
     teacher_mask_confident_only: bool = False
-    volume_teacher: float = 0.0
     consistency_mean: str = "image"
     automask_multi: bool = True
     volume_hints: float = 0.0
@@ -130,8 +120,6 @@ class LossWeights:
             )
         if self.volume_photometric < 0.0:
             raise ValueError(f"volume_photometric: expected a weight >= 0, got {self.volume_photometric}")
-        if self.volume_teacher < 0.0:
-            raise ValueError(f"volume_teacher: expected a weight >= 0, got {self.volume_teacher}")
         if self.consistency_mean not in CONSISTENCY_MEANS:
             raise ValueError(f"consistency_mean: expected one of {CONSISTENCY_MEANS}, got {self.consistency_mean!r}")
         if self.teacher_ratio <= 1.0:
@@ -161,8 +149,6 @@ class LossTerms:
         teacher_automasked_fraction: the same for the finest teacher depth.
         unreliable_fraction: fraction of pixels where matching is unreliable.
         confident_fraction: fraction of h×w pixels with confidence ≥ ``λ_min``.
-        volume_teacher: the volume's cross-entropy at the teacher's bins (nats, unweighted; 0
-            when its weight is 0).
         volume_hints: ``Σ_i 2^{−i}`` of the hint terms (unweighted by ``λ_hint``; 0 when off).
         hint_fraction: fraction of pixels the finest decoded depth is hinted at (0 when off).
         volume_photometric: the cost volume's expected excess photometric error (unweighted;
@@ -180,7 +166,6 @@ class LossTerms:
     teacher_automasked_fraction: torch.Tensor
     unreliable_fraction: torch.Tensor
     confident_fraction: torch.Tensor
-    volume_teacher: torch.Tensor
     volume_hints: torch.Tensor
     hint_fraction: torch.Tensor
     volume_photometric: torch.Tensor | None = None
@@ -198,7 +183,6 @@ class LossTerms:
             "teacher_automasked_fraction": self.teacher_automasked_fraction,
             "unreliable_fraction": self.unreliable_fraction,
             "confident_fraction": self.confident_fraction,
-            "volume_teacher": self.volume_teacher,
             "volume_hints": self.volume_hints,
             "hint_fraction": self.hint_fraction,
         }
@@ -359,9 +343,6 @@ def compute_objective(
     multi = [student(depth) for depth in output.depths]
     teach = [_depth_term(depth, views, weights) for depth in output.teacher_depths]
     terms = _combine(high, ctx, multi, teach, weights, unreliable.float().mean(), confident_low.float().mean())
-    if weights.volume_teacher > 0:
-        volume = _volume_teacher_term(output, batch)
-        terms = replace(terms, total=terms.total + weights.volume_teacher * volume, volume_teacher=volume)
     if weights.volume_photometric > 0:
         volume = _volume_photometric_term(output, batch, weights, identity)
         terms = replace(terms, total=terms.total + weights.volume_photometric * volume, volume_photometric=volume)
@@ -432,17 +413,6 @@ def _volume_photometric_term(
     return expected_photometric_error(attention, error, valid, keep)
 
 
-def _volume_teacher_term(output: DepthFormerOutput, batch: FrameBatch) -> torch.Tensor:
-    """Cross-entropy of the cost volume at the detached finest teacher depth's bins, on the
-    matchable h×w pixels (a valid candidate, not a matching-augmented sample)."""
-    attention, valid = output.cost_volume.attention, output.cost_volume.valid  # (B, D, h, w)
-    log_bins = output.depth_bins.log()  # (B, D)
-    target, _ = log_depth_on_grid(output.teacher_depths[0].detach(), tuple(attention.shape[-2:]))
-    augmented = batch.matching_augmented.to(valid.device)[:, None, None, None]
-    keep = valid.any(dim=1, keepdim=True) & ~augmented
-    return volume_cross_entropy(attention, valid, log_bins, target, keep)
-
-
 def _combine(
     high: _DepthTerm,
     ctx: _DepthTerm,
@@ -486,7 +456,6 @@ def _combine(
         teacher_automasked_fraction=teach[0].automasked_fraction,
         unreliable_fraction=unreliable_fraction,
         confident_fraction=confident_fraction,
-        volume_teacher=torch.zeros_like(total),
         volume_hints=torch.zeros_like(total),
         hint_fraction=torch.zeros_like(total),
     )

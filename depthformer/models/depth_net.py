@@ -8,13 +8,7 @@ output, also as in ManyDepth). With ``num_bins == 0`` it is the single-frame tea
 network without the cost volume.
 
 The volume is head-averaged attention, a distribution over the ``D`` bins (``1/D`` per bin when
-uniform), beside ``layer1`` features of order 1. ``volume_scale="bins"`` multiplies it by ``D``
-before the fusion (uniform = 1 per bin, a zeroed column stays 0), so the two inputs start on
-the same scale; ``"probability"`` feeds it as it is. Under either, the tiny CPU runs
-learnt to ignore the volume's content: after 2200 steps their decoded depth was the same with
-the volume uniform (the std of the fusion conv's output from the volume was 2–4 % of that from
-the features unscaled, 31–55 % scaled)
-(``benchmarks/probe_volume_use.py``, ``benchmarks/results/probe_volume_use_tiny_cpu.json``).
+uniform), concatenated as it is beside the ``layer1`` features.
 
 Decoder (Monodepth2-style, supp. Table a): at each level a 3×3 conv, nearest ×2 upsampling,
 concatenation with the encoder skip and a second 3×3 conv; every conv is reflection-padded and
@@ -34,7 +28,6 @@ from torch import nn
 from depthformer.models.resnet import ResNetEncoder
 
 # How the cost volume is scaled before the fusion conv (see the module docstring).
-VOLUME_SCALES = ("probability", "bins")
 
 # Decoder channels at level i (resolution H / 2**i), i = 0 … 4.
 DECODER_CHANNELS = (32, 32, 64, 128, 256)
@@ -150,7 +143,6 @@ class DepthNet(nn.Module):
         max_depth: farthest predictable depth in metres.
         num_layers: ResNet depth, 18 or 34.
         num_scales: output scales (1 … 5), finest first.
-        volume_scale: ``"probability"`` (the volume as given) or ``"bins"`` (× ``num_bins``).
         initial_depth: metres: the heads' biases are set so that the untrained network's
             depth is centred there (None: PyTorch's initialisation, about 0.2 m at the default
             0.1–100 m range). A run with the true metric motion (``model.pose_source=dataset``)
@@ -165,20 +157,16 @@ class DepthNet(nn.Module):
         max_depth: float = 100.0,
         num_layers: int = 18,
         num_scales: int = 4,
-        volume_scale: str = "probability",
         initial_depth: float | None = None,
     ) -> None:
         super().__init__()
         if num_bins < 0:
             raise ValueError(f"num_bins: expected >= 0, got {num_bins}")
-        if volume_scale not in VOLUME_SCALES:
-            raise ValueError(f"volume_scale: expected one of {VOLUME_SCALES}, got {volume_scale!r}")
         if not 0.0 < min_depth < max_depth:
             raise ValueError(
                 f"min_depth, max_depth: expected 0 < min_depth < max_depth, got {min_depth}, {max_depth}"
             )
         self.num_bins = num_bins
-        self.volume_scale = volume_scale
         self.encoder = ResNetEncoder(num_layers=num_layers, in_channels=3)
         layer1_channels = self.encoder.num_ch_enc[1]
         self.fusion: nn.Sequential | None = None
@@ -233,8 +221,6 @@ class DepthNet(nn.Module):
         features.append(encoder.layer1(encoder.maxpool(features[-1])))
         x = features[-1]
         if self.fusion is not None:
-            if self.volume_scale == "bins":
-                cost_volume = cost_volume * self.num_bins
             x = self.fusion(torch.cat([x, cost_volume], dim=1))  # (B, 64, H/4, W/4)
         features.append(encoder.layer2(x))
         features.append(encoder.layer3(features[-1]))

@@ -155,7 +155,7 @@ class Trainer:
         if t.objective == "matching_supervised" and (self.dist.enabled or t.val_every or t.freeze_matcher):
             raise InputError(
                 "train.objective=matching_supervised trains the matcher, in one process, without "
-                "train.val_every or train.freeze_matcher (evaluate it with benchmarks/true_pose_eval.py --scale metric)"
+                "train.val_every or train.freeze_matcher (evaluate it with python -m benchmarks.tools.true_pose_eval --scale metric)"
             )
         self.model: DepthFormer = build_model(cfg.model).to(device)
         if t.matcher_init:
@@ -288,9 +288,6 @@ class Trainer:
         weights = self.weights
         if self.step < self.cfg.loss.automask_warmup_steps:
             weights = replace(weights, automask=False)
-        threshold = self.confidence_threshold(self.step)
-        self.model.confidence_threshold = threshold
-        weights = replace(weights, confidence_threshold=threshold)
         with self._autocast():
             output = self.net(batch)
         if self._logs_step(self.step + 1):
@@ -317,11 +314,6 @@ class Trainer:
         return supervised_matching_loss(
             matched.float32(), batch.depth_gt, excluded, loss.high_response, loss.context, loss.matching_volume
         )
-
-    def confidence_threshold(self, step: int) -> float:
-        """``λ_min`` at ``step``: ``loss.confidence_warmup_steps`` ramp from 0, then the model's."""
-        full, ramp = self.cfg.model.confidence_threshold, self.cfg.loss.confidence_warmup_steps
-        return full if ramp <= 0 else full * min(1.0, step / ramp)
 
     def _frozen(self) -> bool:
         """Pose network and teacher are frozen for the last ``freeze_last_epochs`` epochs."""
@@ -406,10 +398,7 @@ class Trainer:
         if self._val_loader is None:
             val_set = build_dataset(self.cfg.data, "val", self.cfg.train.seed)
             self._val_loader = DataLoader(val_set, batch_size=self.cfg.train.batch_size, collate_fn=collate_frames)
-        ramped = self.model.confidence_threshold  # validate with the full λ_min, not the ramp's
-        self.model.confidence_threshold = self.cfg.model.confidence_threshold
         result = evaluate_model(self.model, self._val_loader, protocol, self.device)
-        self.model.confidence_threshold = ramped
         self.net.train()
         record = {f"{name}/{k}": v for name, m in result.metrics.items() for k, v in m.as_dict().items()}
         run_log.write(self.step, record, prefix="val")

@@ -200,29 +200,6 @@ def test_as_floats_and_shape_errors(batch: FrameBatch) -> None:
         LossWeights(ssim_alpha=1.5)
 
 
-def test_volume_teacher_term_pulls_the_volume_towards_the_teachers_bins(batch: FrameBatch) -> None:
-    output = _output(batch)
-    bins = output.depth_bins[0]
-    # A teacher halfway (in ln d) between bins 3 and 4 everywhere, and a volume that is a leaf.
-    middle = math.sqrt(float(bins[3]) * float(bins[4]))
-    teacher = [torch.full_like(t, middle) for t in output.teacher_depths]
-    attention = torch.softmax(torch.randn(B, D, h, w, generator=torch.Generator().manual_seed(1)), dim=1)
-    attention.requires_grad_(True)
-    output = replace(output, teacher_depths=teacher, cost_volume=replace(output.cost_volume, attention=attention))
-    off = compute_objective(output, batch, LossWeights())
-    assert off.volume_teacher.item() == 0.0
-    on = compute_objective(output, batch, LossWeights(volume_teacher=2.0))
-    assert torch.allclose(on.total, off.total + 2.0 * on.volume_teacher)
-    keep = output.cost_volume.valid[:, 3:4] & output.cost_volume.valid[:, 4:5]
-    expected = -((0.5 * attention[:, 3:4].log() + 0.5 * attention[:, 4:5].log()) * keep).sum() / keep.sum()
-    assert on.volume_teacher.item() == pytest.approx(expected.item(), rel=1e-4)
-    (grad,) = torch.autograd.grad(on.volume_teacher, attention)
-    assert (grad[:, 3][keep[:, 0]] < 0).all() and (grad[:, 4][keep[:, 0]] < 0).all()
-    assert (grad[:, :3] == 0).all() and (grad[:, 5:] == 0).all()
-    augmented = replace(batch, matching_augmented=torch.ones(B, dtype=torch.bool))
-    assert compute_objective(output, augmented, LossWeights(volume_teacher=1.0)).volume_teacher.item() == 0.0
-    with pytest.raises(ValueError, match="volume_teacher"):
-        LossWeights(volume_teacher=-1.0)
 
 
 def test_hints_reuse_the_photometric_error_maps_at_full_resolution(batch: FrameBatch, monkeypatch) -> None:

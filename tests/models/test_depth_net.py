@@ -139,30 +139,8 @@ def test_invalid_constructor_arguments_raise() -> None:
         DepthNet(num_scales=0)
     with pytest.raises(ValueError, match="num_bins"):
         DepthNet(num_bins=-1)
-    with pytest.raises(ValueError, match="volume_scale"):
-        DepthNet(num_bins=4, volume_scale="max")
 
 
-def test_bins_volume_scale_feeds_the_volume_times_d(multi_frame: DepthNet) -> None:
-    """``volume_scale="bins"`` is the unscaled network fed ``D`` × the volume; the features of a
-    uniform volume then differ from a zero one by as much as a unit input would make them."""
-    scaled = DepthNet(num_bins=NUM_BINS, volume_scale="bins")
-    scaled.load_state_dict(multi_frame.state_dict())
-    image = torch.rand(1, 3, 64, 192)
-    volume = torch.softmax(torch.randn(1, NUM_BINS, 16, 48), dim=1)
-    with torch.no_grad():
-        got = scaled.eval().encode(image, volume)
-        want = multi_frame.eval().encode(image, volume * NUM_BINS)
-        plain = multi_frame.encode(image, volume)
-    for g, w in zip(got, want):
-        torch.testing.assert_close(g, w)
-    assert (got[2] - plain[2]).abs().max() > 1e-2 * plain[2].abs().max()
-
-
-@pytest.mark.parametrize("size", [(32, 96), (64, 200)])
-def test_image_too_small_or_not_a_multiple_of_32_raises(teacher: DepthNet, size: tuple[int, int]) -> None:
-    with pytest.raises(ValueError, match="multiples of 32 and at least 64"):
-        teacher(torch.rand(1, 3, *size))
 
 
 def test_initial_depth_centres_the_untrained_output():

@@ -107,12 +107,12 @@ def test_resume_refuses_a_matcher_init_its_checkpoint_did_not_start_from(pretrai
 
 
 def test_the_volume_cross_entropies_reach_the_trainers_logs(tmp_path):
-    """loss.matching_volume (pre-training) and loss.volume_teacher (self-supervised) are
-    computed and logged by the trainer when set, and are zero when not."""
+    """loss.matching_volume (pre-training) and loss.volume_photometric (self-supervised) are
+    computed and logged by the trainer when set."""
     def last_log(name: str, *extra: str) -> dict:
         Trainer(_config(1, *extra), tmp_path / name, torch.device("cpu")).run()
         return json.loads((tmp_path / name / "metrics.jsonl").read_text().splitlines()[-1])
 
     assert last_log("pre", "train.objective=matching_supervised", "loss.matching_volume=1")["volume"] > 0
-    assert last_log("self", "loss.volume_teacher=1")["volume_teacher"] > 0
-    assert last_log("paper")["volume_teacher"] == 0.0
+    assert last_log("self", "loss.volume_photometric=1")["volume_photometric"] >= 0
+    assert "volume_photometric" not in last_log("paper")

@@ -188,20 +188,6 @@ def test_max_minutes_must_be_positive(tmp_path):
         train(small_config(2, "train.max_minutes=0"), tmp_path, device="cpu")
 
 
-def test_confidence_warmup_ramps_lambda_min(tmp_path):
-    """``loss.confidence_warmup_steps=N``: λ_min goes 0 → full over N steps (every pixel counts
-    as confident at step 0), in the loss and in the model's decoder masking."""
-    import json
-
-    cfg = small_config(3, "loss.confidence_warmup_steps=2", "model.confidence_threshold=0.99")
-    result = train(cfg, tmp_path / "ramp", device="cpu")
-    records = [json.loads(line) for line in (tmp_path / "ramp" / "metrics.jsonl").read_text().splitlines()]
-    fractions = [r["confident_fraction"] for r in records if r.get("kind", "train") == "train"]
-    assert result.step == 3 and len(fractions) == 3
-    assert fractions[0] == 1.0 and fractions[2] < 1.0
-    train(small_config(1, "model.confidence_threshold=0.99"), tmp_path / "plain", device="cpu")
-    plain = json.loads((tmp_path / "plain" / "metrics.jsonl").read_text().splitlines()[0])
-    assert plain["confident_fraction"] < 1.0
 
 
 def test_automask_warmup_steps_train_unmasked_first(tmp_path):
