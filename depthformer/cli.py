@@ -76,6 +76,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
           f"{args.split} images at {report['input_size'][1]}x{report['input_size'][0]}; cap {p['max_depth']:g} m, "
           f"Garg crop {'on' if p['garg_crop'] else 'off'}, median scaling {'on' if p['median_scaling'] else 'off'}, "
           f"flip post-processing {'on' if p['post_process'] else 'off'}\n")
+    if result.teacher_fallback:
+        print(f"{len(result.teacher_fallback)} of the {result.num_images} images have no t-1 frame: every output "
+              f"is the single-frame teacher's depth there (first: {result.teacher_fallback[0]})")
+    if result.bad_samples:
+        print(f"{len(result.bad_samples)} bad samples left out (--skip-bad-samples; first: {result.bad_samples[0]})")
     print(result.table())
     if args.out:
         print(f"\nmetrics: {args.out}")

@@ -148,6 +148,7 @@ def build_eval_dataset(
     split: str | None = None,
     gt_depths: str | Path | None = None,
     context_offsets: tuple[int, ...] = (-1,),
+    keep_without_context: bool = False,
 ) -> Dataset:
     """The test set of ``cfg.dataset``, with ground-truth depth and no augmentation.
 
@@ -162,6 +163,8 @@ def build_eval_dataset(
         gt_depths: KITTI: an ``export-gt`` ``.npz`` (one map per split line, key ``data``).
             Without it, KITTI ground truth is read from the annotated PNGs in the raw layout.
         context_offsets: context offsets of the samples.
+        keep_without_context: KITTI: keep split lines whose context frames are missing, the
+            target standing in for them (``KittiRawDataset(keep_without_context=True)``).
 
     Raises:
         InputError: a dataset kind without ground truth (folder), or missing files.
@@ -173,7 +176,8 @@ def build_eval_dataset(
             depth = {"load_depth": "velodyne", "depth_fn": PrecomputedDepths.from_npz(gt_depths)}
         else:
             depth = {"load_depth": "annotated"}
-        return _kitti(cfg, split_path(split or "eigen", "test"), context_offsets=context_offsets, **depth)
+        return _kitti(cfg, split_path(split or "eigen", "test"), context_offsets=context_offsets,
+                      keep_without_context=keep_without_context, **depth)
     if cfg.dataset == "ddad":
         return DDADDataset(
             _root(cfg),

@@ -16,6 +16,22 @@ Intrinsics come from ``P_rect_02`` (side ``l``) / ``P_rect_03`` (side ``r``) at 
 size ``S_rect_0X`` and are rescaled to the network size with the pixel-centre convention of
 :func:`depthformer.geometry.resize_intrinsics`; or, with ``intrinsics="kitti_average"``, the
 normalised K common to Monodepth2-style code (:func:`kitti_average_intrinsics`).
+
+Pixel convention (the one statement of it; the ground-truth export and the tests refer here):
+
+* Our geometry puts pixel centres at integer, 0-based coordinates: column ``u`` of an image
+  array is centred at ``x = u`` and spans ``[u − 0.5, u + 0.5]`` (docs/design.md, §1).
+* ``P_rect_0X`` is read as 0-based: the network's K is ``P_rect_0X[:, :3]`` unchanged (then
+  resized), so a point that ``P_rect`` projects to ``(x, y)`` is taken to be seen at array
+  column ``x``, row ``y``. This is how OpenCV and the KITTI C++ devkit use the calibration.
+* The Eigen ground truth (``depthformer export-gt --split eigen``,
+  :func:`depthformer.evaluation.export_gt.project_velodyne`) alone keeps the published
+  evaluation's rule ``column = round(x) − 1``, ``row = round(y) − 1`` (a MATLAB-heritage
+  1-based reading of the same matrix), so that its maps are those every published Eigen number
+  was scored against. A Velodyne point therefore sits one pixel up and left of where the
+  training geometry projects it: a difference far below the evaluation's resolution (the
+  prediction is bilinearly resized from 1/2–1/4 of the raw size) that we keep for
+  comparability. The annotated ``eigen_benchmark`` maps come as images and need no rule.
 """
 
 from __future__ import annotations
@@ -31,7 +47,7 @@ import cv2
 import numpy as np
 import torch
 
-from depthformer.data._frames import FileFrameDataset, load_frames, log_skipped
+from depthformer.data._frames import FileFrameDataset, load_frames, log_skipped, names_preview
 from depthformer.data.batch import FrameSample
 from depthformer.data.transforms import Augmentation
 from depthformer.errors import InputError
@@ -258,6 +274,7 @@ class _Entry:
     raw_hw: tuple[int, int] | None  # rectified size from the calibration (checked on load)
     depth_path: str | None  # annotated ground truth
     poses: np.ndarray | None = None  # (N, 4, 4) OXTS T_ctx_tgt per context (load_poses)
+    context_missing: bool = False  # the target stands in for missing contexts (keep_without_context)
 
 
 def read_depth_png(path: str | Path) -> np.ndarray:
@@ -286,7 +303,12 @@ class KittiRawDataset(FileFrameDataset):
     """KITTI raw samples ``(t, t + offsets)`` of a split list, resized to ``height × width``.
 
     Samples whose context frames are not on disk (the first and last frames of a drive, or a
-    split made for other offsets) are skipped and counted in one log line. A bad entry — image
+    split made for other offsets) are skipped and counted in one log line — or, with
+    ``keep_without_context``, kept with the target standing in for each missing context and
+    ``matching_augmented`` set, so that the model matches the target against itself with the
+    identity pose (a well-formed input whose multi-frame depths mean nothing: the evaluation
+    scores such samples with the single-frame teacher, see
+    :mod:`depthformer.evaluation.evaluate`). A bad entry — image
     or calibration file missing, calibration key missing, malformed split line, annotated
     depth missing — raises :class:`InputError` naming the file, unless ``skip_bad_samples``,
     which skips and counts it (one warning line). Corrupt images are found when loaded: they
@@ -315,11 +337,16 @@ class KittiRawDataset(FileFrameDataset):
             missing packet is a bad entry.
         skip_bad_samples: skip and count bad entries instead of raising.
         seed: base seed of the augmentation draws.
+        keep_without_context: keep samples whose context frames are missing (see above)
+            instead of skipping them; evaluation only (no augmentation).
 
     Attributes:
         samples: the :class:`KittiSampleInfo` of every sample, in dataset order.
-        num_without_neighbours: split lines skipped for missing context frames.
+        num_without_neighbours: split lines with a missing context frame (skipped, or kept
+            with the target standing in under ``keep_without_context``).
+        without_neighbours: their sample names, in split order.
         num_bad: split lines skipped as bad (only with ``skip_bad_samples``).
+        bad_samples: their sample names, in split order.
     """
 
     def __init__(
@@ -338,8 +365,12 @@ class KittiRawDataset(FileFrameDataset):
         load_poses: bool = False,
         skip_bad_samples: bool = False,
         seed: int = 0,
+        keep_without_context: bool = False,
     ) -> None:
         super().__init__(context_offsets, augmentation, seed, skip_bad_samples)
+        if keep_without_context and augmentation is not None:
+            raise ValueError("keep_without_context is for evaluation: it takes no augmentation")
+        self.keep_without_context = keep_without_context
         self.root = Path(root)
         if not self.root.is_dir():
             raise InputError(f"KITTI root folder not found: {self.root}")
@@ -370,7 +401,7 @@ class KittiRawDataset(FileFrameDataset):
     def _resolve_all(self, infos: list[KittiSampleInfo]) -> list[_Entry]:
         self._listings: dict[Path, frozenset[str]] = {}
         self._calibrations: dict[tuple[Path, str], tuple[np.ndarray, tuple[int, int]]] = {}
-        entries, edge, bad = [], [], []
+        entries, edge, bad, reasons = [], [], [], []
         for info in infos:
             try:
                 entry = self._resolve(info)
@@ -380,19 +411,25 @@ class KittiRawDataset(FileFrameDataset):
                         f"{err} (split line {info.index}: {info.name}; set "
                         "data.skip_bad_samples=true to skip such samples)"
                     ) from err
-                bad.append(f"{info.name} [{err}]" if not bad else info.name)
+                bad.append(info.name)
+                reasons.append(f"{info.name} [{err}]" if not reasons else info.name)
                 continue
-            if entry is None:
+            if entry is None or entry.context_missing:
                 edge.append(info.name)
-            else:
+            if entry is not None:
                 entries.append(entry)
         # listings and calibrations are only needed here; keep them out of the workers
         self._listings, self._calibrations = {}, {}
         self.num_without_neighbours, self.num_bad = len(edge), len(bad)
-        log_skipped(
-            logger, logging.INFO, f"without context frames at offsets {self.context_offsets} on disk", edge
-        )
-        log_skipped(logger, logging.WARNING, "with bad or missing files", bad)
+        self.without_neighbours, self.bad_samples = tuple(edge), tuple(bad)
+        missing = f"without context frames at offsets {self.context_offsets} on disk"
+        if self.keep_without_context:
+            if edge:
+                logger.info("kept %d samples %s, the target standing in for the missing frames (first: %s)",
+                            len(edge), missing, names_preview(edge))
+        else:
+            log_skipped(logger, logging.INFO, missing, edge)
+        log_skipped(logger, logging.WARNING, "with bad or missing files", reasons)
         return entries
 
     def _listing(self, folder: Path) -> frozenset[str]:
@@ -420,7 +457,8 @@ class KittiRawDataset(FileFrameDataset):
             tried = " or ".join(f"{info.frame:010d}{e}" for e in self.exts)
             raise InputError(f"image not found: {drive / info.camera / 'data'} has no {tried}")
         contexts = [self._find_image(drive, info.camera, info.frame + o) for o in self.context_offsets]
-        if any(c is None for c in contexts):
+        context_missing = any(c is None for c in contexts)
+        if context_missing and not self.keep_without_context:
             return None
         depth_path = None
         if self.load_depth == "annotated":
@@ -434,8 +472,10 @@ class KittiRawDataset(FileFrameDataset):
 
             camera = int(info.camera[-1])
             poses = np.stack([camera_motion(drive, drive.parent, info.frame, info.frame + o, camera)
-                              for o in self.context_offsets])  # fmt: skip
-        return _Entry(info, (target, *contexts), K, raw_hw, depth_path, poses)
+                              if c is not None else np.eye(4)  # a stand-in: the target itself
+                              for o, c in zip(self.context_offsets, contexts)])  # fmt: skip
+        contexts = [target if c is None else c for c in contexts]
+        return _Entry(info, (target, *contexts), K, raw_hw, depth_path, poses, context_missing)
 
     def _intrinsics(self, drive: Path, side: str) -> tuple[np.ndarray, tuple[int, int] | None]:
         """(3, 3) float64 K at the network size, and the raw size to check images against."""
@@ -475,5 +515,6 @@ class KittiRawDataset(FileFrameDataset):
             context_offsets=self.context_offsets,
             depth_gt=self._depth(entry),
             T_ctx_tgt_gt=None if entry.poses is None else torch.from_numpy(entry.poses).float(),
+            matching_augmented=entry.context_missing,
             name=entry.info.name,
         )

@@ -6,6 +6,29 @@ per-image protocol (:func:`~depthformer.evaluation.metrics.evaluate_image`), opt
 flip post-processing (:mod:`depthformer.evaluation.protocol`). The whole command
 (``depthformer evaluate``: checkpoint, dataset, ground truth, table, JSON) is
 :func:`run_evaluation`.
+
+Every line of a KITTI test split is scored, as the published protocol scores all 697 Eigen
+lines (22 of them a drive's frame 0) and all 652 ``eigen_benchmark`` maps:
+
+* **Fallback for a frame without ``t − 1``** on disk: the single-frame teacher's depth
+  (DESIGN §2.6), the model's own answer for a frame with no past, as ``depthformer predict``
+  gives for a sequence's first frame. The sample is loaded with the target standing in for its
+  context and ``matching_augmented`` set (a well-formed input, see
+  :class:`~depthformer.data.kitti.KittiRawDataset`), and every output row of the table takes
+  the teacher's full-resolution depth for it, so each row is a mean over the same images.
+  We do not match against ``t + 1`` instead: the cost volume is only ever trained against
+  ``t − 1`` (``model.matching_offset``), and for a camera moving forward the two directions
+  put the epipole's expansion on opposite sides, a geometry the matcher has never seen.
+* **Counted**: the JSON gives ``num_images`` (every output is averaged over them),
+  ``num_teacher_fallback`` and ``teacher_fallback_samples``.
+* **Nothing dropped silently**: a missing target image, calibration or annotated map is an
+  :class:`~depthformer.errors.InputError` naming the file; with ``--skip-bad-samples`` such
+  lines (and samples whose files fail to decode) are left out and counted in
+  ``num_bad_samples`` / ``bad_samples``.
+
+The other datasets (``ddad``, ``folder``, ``synthetic``) have no published per-line protocol;
+their samples without ``t − 1`` are left out, with one log line and ``num_without_context``
+in the JSON where the dataset counts them.
 """
 
 from __future__ import annotations
@@ -73,18 +96,31 @@ def output_depths(output: DepthFormerOutput) -> dict[str, torch.Tensor]:
 class EvaluationResult:
     """Mean metrics per output over ``num_images`` images, and per-image median scales.
 
-    ``skipped`` counts, per output, images without any valid ground-truth pixel (not in the
-    means).
+    Attributes:
+        metrics: output name → mean metrics.
+        num_images: images scored (each output's mean is over them, less ``skipped``).
+        median_scales: output name → per-image median scale.
+        skipped: per output, images without any valid ground-truth pixel (not in the means).
+        teacher_fallback: names of the images without ``t − 1`` scored with the single-frame
+            teacher's depth for every output (see the module docstring); in ``num_images``.
+        bad_samples: names of the samples left out as bad (``skip_bad_samples`` only); not in
+            ``num_images``.
     """
 
     metrics: dict[str, DepthMetrics]
     num_images: int
     median_scales: dict[str, list[float]]
     skipped: dict[str, int] = field(default_factory=dict)
+    teacher_fallback: tuple[str, ...] = ()
+    bad_samples: tuple[str, ...] = ()
 
     def as_dict(self) -> dict:
         return {
             "num_images": self.num_images,
+            "num_teacher_fallback": len(self.teacher_fallback),
+            "teacher_fallback_samples": list(self.teacher_fallback),
+            "num_bad_samples": len(self.bad_samples),
+            "bad_samples": list(self.bad_samples),
             "metrics": {k: m.as_dict() for k, m in self.metrics.items()},
             "median_scale_mean": {k: sum(v) / len(v) for k, v in self.median_scales.items() if v},
             "median_scale_std": {k: float(np.std(v)) for k, v in self.median_scales.items() if v},
@@ -151,6 +187,51 @@ def _ground_truth_of(
     return [np.asarray(g, dtype=np.float32) for g in ground_truth[start : start + batch.batch_size]]
 
 
+@dataclass
+class _Tally:
+    """What :func:`evaluate_model` accumulates over the batches."""
+
+    per_output: dict[str, list[DepthMetrics]] = field(default_factory=dict)
+    scales: dict[str, list[float]] = field(default_factory=dict)
+    skipped: dict[str, int] = field(default_factory=dict)
+    teacher_fallback: list[str] = field(default_factory=list)
+    repeated: list[str] = field(default_factory=list)
+    seen: set[str] = field(default_factory=set)
+    images: int = 0
+
+    def add(self, name: str, gt: np.ndarray, pred: torch.Tensor, cfg: EvalConfig) -> None:
+        """Score one (h, w) prediction of output ``name`` against its (H, W) ground truth."""
+        result = evaluate_image(gt, pred, cfg.min_depth, cfg.max_depth, cfg.garg_crop, cfg.median_scaling)
+        if result is None:
+            self.skipped[name] = self.skipped.get(name, 0) + 1
+            return
+        self.per_output.setdefault(name, []).append(result[0])
+        self.scales.setdefault(name, []).append(result[1])
+
+
+def _score_batch(
+    tally: _Tally, batch: FrameBatch, gts: list[np.ndarray], depths: dict[str, torch.Tensor], cfg: EvalConfig,
+    skip_bad_samples: bool,
+) -> None:
+    """Score every output of one batch; a sample without ``t − 1`` (``matching_augmented``) is
+    scored with the teacher's depth for every output (module docstring)."""
+    fallback = batch.matching_augmented.tolist()
+    preds = {name: depth[:, 0].float().cpu() for name, depth in depths.items()}
+    for i, gt in enumerate(gts):
+        sample = batch.names[i] if batch.names else ""
+        # A loader with skip_bad_samples replaces a sample that fails to load by the next one:
+        # its second appearance is the stand-in of a bad sample, not a test line.
+        if skip_bad_samples and sample and sample in tally.seen:
+            tally.repeated.append(sample)
+            continue
+        tally.seen.add(sample)
+        if fallback[i]:
+            tally.teacher_fallback.append(sample)
+        for name, pred in preds.items():
+            tally.add(name, gt, preds["teacher"][i] if fallback[i] else pred[i], cfg)
+        tally.images += 1
+
+
 @torch.no_grad()
 def evaluate_model(
     model: DepthFormer,
@@ -159,8 +240,13 @@ def evaluate_model(
     device: torch.device,
     backend: str | None = None,
     ground_truth: GroundTruthMaps | None = None,
+    skip_bad_samples: bool = False,
 ) -> EvaluationResult:
     """Run the model in eval mode over ``loader`` and evaluate every output.
+
+    Samples flagged ``matching_augmented`` (evaluation data has no augmentation: a KITTI
+    sample whose ``t − 1`` is missing, the target standing in for it) are scored with the
+    single-frame teacher's depth for every output and listed in ``teacher_fallback``.
 
     Args:
         model: the model (moved to ``device`` by the caller).
@@ -172,32 +258,30 @@ def evaluate_model(
         ground_truth: (H, W) z-depth maps in metres (0 = invalid), e.g. from ``export-gt``:
             a sequence in loader order, or a mapping from :func:`sample_key` of the sample
             names; None to use the batches' ``depth_gt``.
+        skip_bad_samples: the loader's dataset replaces samples that fail to load by the next
+            good one; a repeated sample name is then such a stand-in, left out and listed in
+            ``bad_samples``.
     """
     model.eval()
-    per_output: dict[str, list[DepthMetrics]] = {}
-    scales: dict[str, list[float]] = {}
-    skipped: dict[str, int] = {}
-    images, start = 0, time.perf_counter()
+    tally, start = _Tally(), time.perf_counter()
+    position = 0  # samples seen, the index into a sequence of ground-truth maps
     # A context manager closes the bar before an error message prints; no bar when not a TTY.
     with tqdm(loader, desc="evaluate", dynamic_ncols=True, leave=False, disable=None) as bar:
         for item in bar:
             batch, maps = item if isinstance(item, tuple) else (item, None)
-            gts = _ground_truth_of(batch, maps, images, ground_truth)
+            gts = _ground_truth_of(batch, maps, position, ground_truth)
             depths = predict_all_outputs(model, batch.to(device), cfg.post_process, backend)
-            for name, depth in depths.items():
-                for gt, pred in zip(gts, depth[:, 0].float().cpu()):
-                    result = evaluate_image(gt, pred, cfg.min_depth, cfg.max_depth, cfg.garg_crop, cfg.median_scaling)
-                    if result is None:
-                        skipped[name] = skipped.get(name, 0) + 1
-                        continue
-                    per_output.setdefault(name, []).append(result[0])
-                    scales.setdefault(name, []).append(result[1])
-            images += len(gts)
-    if ground_truth is not None and not isinstance(ground_truth, Mapping) and images != len(ground_truth):
-        raise InputError(f"evaluate_model: {len(ground_truth)} ground-truth maps for {images} samples")
-    _log_throughput(images, time.perf_counter() - start, device)
-    metrics = {name: DepthMetrics.mean(items) for name, items in per_output.items()}
-    return EvaluationResult(metrics, images, scales, skipped)
+            _score_batch(tally, batch, gts, depths, cfg, skip_bad_samples)
+            position += len(gts)
+    if ground_truth is not None and not isinstance(ground_truth, Mapping) and position != len(ground_truth):
+        raise InputError(f"evaluate_model: {len(ground_truth)} ground-truth maps for {position} samples")
+    if tally.teacher_fallback:
+        logger.info("%d of %d images have no t-1 frame: scored with the single-frame teacher (first: %s)",
+                    len(tally.teacher_fallback), tally.images, ", ".join(tally.teacher_fallback[:3]))
+    _log_throughput(tally.images, time.perf_counter() - start, device)
+    metrics = {name: DepthMetrics.mean(items) for name, items in tally.per_output.items()}
+    return EvaluationResult(metrics, tally.images, tally.scales, tally.skipped, tuple(tally.teacher_fallback),
+                            tuple(tally.repeated))
 
 
 def _log_throughput(images: int, seconds: float, device: torch.device) -> None:
@@ -215,6 +299,9 @@ def evaluation_dataset(
     split_file: str | Path | None = None,
 ) -> Dataset:
     """The test samples of a split at the model's input size, with the matching context ``t−1`` only.
+
+    KITTI splits keep every line: one whose ``t − 1`` is not on disk has the target standing in
+    for it and ``matching_augmented`` set (scored with the teacher, see the module docstring).
 
     * ``eigen``: the KITTI Eigen test list (or ``split_file``); ``gt_path`` (from ``export-gt``,
       one map per split line) is required.
@@ -238,7 +325,8 @@ def evaluation_dataset(
         return build_dataset(data, "val")
     if split == "ddad":
         return build_eval_dataset(data)
-    return build_eval_dataset(data, str(split_file if split_file is not None else split), gt_depths=gt_path)
+    lines = str(split_file if split_file is not None else split)
+    return build_eval_dataset(data, lines, gt_depths=gt_path, keep_without_context=True)
 
 
 def _require_inputs(split: str, root: str | Path | None, gt_path: str | Path | None) -> None:
@@ -343,14 +431,19 @@ def run_evaluation(
     loader = DataLoader(dataset, batch_size=batch_size or cfg.train.batch_size, collate_fn=collate_evaluation,
                         num_workers=cfg.data.num_workers)
     logger.info("evaluating %s on %d %s samples (%s)", loaded.checkpoint, len(dataset), split, protocol)
-    result = evaluate_model(loaded.model, loader, protocol, dev, backend, ground_truth)
+    result = evaluate_model(loaded.model, loader, protocol, dev, backend, ground_truth, cfg.data.skip_bad_samples)
+    # Lines the dataset left out as bad when it was built come before the ones replaced on load.
+    result = replace(result, bad_samples=(*getattr(dataset, "bad_samples", ()), *result.bad_samples))
+    without_context = {}
+    if split not in ("eigen", "eigen_benchmark") and hasattr(dataset, "num_without_neighbours"):
+        without_context = {"num_without_context": dataset.num_without_neighbours}
     report = {
         "checkpoint": str(loaded.checkpoint), "step": loaded.step, "split": split,
         "data_root": None if data_root is None else str(data_root),
         "ground_truth": str(gt_path) if gt_path else "dataset",
         "protocol": asdict(protocol), "input_size": [cfg.data.height, cfg.data.width],
         "device": str(dev), "torch": torch.__version__, "commit": git_commit(),
-        **result.as_dict(), "config": config_to_dict(cfg),
+        **result.as_dict(), **without_context, "config": config_to_dict(cfg),
     }
     if out is not None:
         write_json(out, report)
