@@ -37,7 +37,7 @@ from depthformer.models.factory import build_model
 from depthformer.training.checkpoint import Checkpoint, git_commit, load_checkpoint, save_checkpoint
 from depthformer.training.distributed import DistInfo, barrier, init_distributed, shutdown
 from depthformer.training.logging import RunLogger
-from depthformer.training.matcher import load_matcher, matcher_parameters
+from depthformer.training.matcher import MATCHER_MODULES, load_matcher
 
 logger = logging.getLogger(__name__)
 # Seconds between progress-bar refreshes when stderr is not a terminal (a log file).
@@ -265,18 +265,14 @@ class Trainer:
             flags = torch.rand(batch.batch_size) < t.matching_augmentation
             batch = replace(batch, matching_augmented=flags)
         batch = batch.to(self.device, non_blocking=True)
+        frozen = self._freeze()
         if t.objective == "matching_supervised":
             terms = self._supervised_matching_terms(batch)
         else:
             terms = self._photometric_terms(batch)
         self.optimizer.zero_grad(set_to_none=True)
         terms.total.backward()
-        # Freezing drops the gradients (Adam skips parameters without one) rather than toggling
-        # requires_grad, which DistributedDataParallel does not allow mid-run.
-        frozen = [*self.model.pose_net.parameters(), *self.model.teacher.parameters()] if self._frozen() else []
-        if t.freeze_matcher:
-            frozen += matcher_parameters(self.model)
-        for p in frozen:
+        for p in frozen:  # under DDP the frozen parameters still require grad (see _freeze)
             p.grad = None
         if t.grad_clip is not None:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
@@ -334,6 +330,27 @@ class Trainer:
     def _frozen(self) -> bool:
         """Pose network and teacher are frozen for the last ``freeze_last_epochs`` epochs."""
         return self.epoch >= self.cfg.train.epochs - self.cfg.train.freeze_last_epochs
+
+    def _freeze(self) -> list[torch.nn.Parameter]:
+        """Freeze what this step must not train; returns its parameters.
+
+        Frozen are the pose network and the teacher in the last ``freeze_last_epochs`` epochs,
+        and the matching module under ``train.freeze_matcher``. A frozen network runs in eval
+        mode, so its BatchNorm layers use and keep their running statistics instead of the
+        batch's, and its parameters take no gradient, so Adam (which skips parameters without
+        one) never moves them. In one process they stop requiring grad (no backward through
+        them at all); DistributedDataParallel does not allow that change mid-run, so there the
+        gradients are dropped after the backward pass instead. Called every step: ``run`` and
+        ``validate`` put the whole model back in train mode.
+        """
+        modules = [self.model.pose_net, self.model.teacher] if self._frozen() else []
+        if self.cfg.train.freeze_matcher:
+            modules += [getattr(self.model, name) for name in MATCHER_MODULES]
+        for module in modules:
+            module.eval()
+            if not self.dist.enabled:
+                module.requires_grad_(False)
+        return [p for module in modules for p in module.parameters()]
 
     def _any_rank_stopping(self, signalled: bool, out_of_time: bool) -> tuple[bool, bool]:
         """A stop signal or an exhausted budget seen by one rank stops all of them after the same step."""
