@@ -1,4 +1,11 @@
-# The paper's KITTI setting: all defaults. Point data.root at a KITTI raw folder.
+# The paper's KITTI setting (§4.2): the default model, loss and schedule. It also takes what a
+# config cannot hold, and `depthformer train` warns when a run lacks it:
+# - ImageNet-pretrained ResNets: `--pretrained PATH` (a torchvision-format ResNet state_dict;
+#   nothing is downloaded). From scratch the results are not the paper's.
+# - An effective batch of 8: `torchrun --nproc_per_node 8 -m depthformer train ...` at the default
+#   train.batch_size=1, or on one GPU `--set train.batch_size=8` at the same learning rate 2e-4
+#   (DDP averages the 8 gradients, so both take the same step).
+# Point data.root at a KITTI raw folder.
 data:
   dataset: kitti
   split: eigen_zhou

@@ -25,7 +25,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from tqdm import tqdm
 
-from depthformer.config import Config, dump_config
+from depthformer.config import Config, LossConfig, ModelConfig, dump_config
 from depthformer.data.batch import FrameBatch, collate_frames
 from depthformer.data.factory import build_dataset
 from depthformer.errors import InputError
@@ -68,6 +68,33 @@ def loss_weights(cfg: Config) -> LossWeights:
         min_match_parallax=c.min_match_parallax, max_match_parallax=c.max_match_parallax,
         volume_hints=c.volume_hints, hint_min_shift=c.hint_min_shift,
     )
+
+
+# The paper's KITTI run (§4.2): 8 GPUs, batch 1 on each, ResNets initialised from ImageNet.
+PAPER_GPUS = 8
+
+
+def paper_setting_gaps(cfg: Config, world_size: int) -> list[str] | None:
+    """What a run that claims the paper's KITTI setting lacks of it; None if it claims none.
+
+    A config claims the setting when it trains on KITTI with the default model and loss (the
+    defaults are the paper's, ``configs/kitti.yaml``). It reaches it with ImageNet-pretrained
+    ResNets (``model.pretrained``, ``--pretrained PATH``) and an effective batch of 8:
+    ``torchrun --nproc_per_node 8`` at ``train.batch_size=1``, or on one GPU
+    ``train.batch_size=8`` at the same learning rate (DDP averages the 8 ranks' gradients, so
+    both take the same step; only BatchNorm sees 8 images instead of 1 per statistic).
+    """
+    if cfg.data.dataset != "kitti" or replace(cfg.model, pretrained=None) != ModelConfig() or cfg.loss != LossConfig():
+        return None
+    gaps = []
+    if cfg.model.pretrained is None:
+        gaps.append("no ImageNet-pretrained ResNets (model.pretrained, --pretrained PATH)")
+    batch = cfg.train.batch_size * world_size
+    if batch != PAPER_GPUS:
+        gaps.append(f"an effective batch of {batch} = {world_size} process(es) x train.batch_size={cfg.train.batch_size}, "
+                    f"not {PAPER_GPUS} (torchrun --nproc_per_node {PAPER_GPUS}, or train.batch_size={PAPER_GPUS} "
+                    f"on one GPU at the same learning rate)")
+    return gaps
 
 
 def resolve_device(device: str | None) -> torch.device:
@@ -182,6 +209,10 @@ class Trainer:
                 "train.objective=matching_supervised trains the matcher, in one process, without "
                 "train.val_every or train.freeze_matcher (evaluate it with benchmarks/true_pose_eval.py --scale metric)"
             )
+        gaps = paper_setting_gaps(cfg, self.dist.world_size)
+        if gaps and self.dist.is_main:
+            logger.warning("the paper's KITTI setting (the default model and loss on KITTI) but %s: the "
+                           "results will not be the paper's", "; ".join(gaps))
         self.model: DepthFormer = build_model(cfg.model).to(device)
         if t.matcher_init:
             load_matcher(self.model, t.matcher_init)
