@@ -1,4 +1,4 @@
-# The paper's KITTI setting (§4.2): the default model, loss and schedule. It also takes what a
+# The paper's KITTI setting: the default model, loss and schedule. It also takes what a
 # config cannot hold, and `depthformer train` warns when a run lacks it:
 # - ImageNet-pretrained ResNets: `--pretrained PATH` (a torchvision-format ResNet state_dict;
 #   nothing is downloaded). From scratch the results are not the paper's.

@@ -20,18 +20,18 @@ normalised K common to Monodepth2-style code (:func:`kitti_average_intrinsics`).
 Pixel convention (the one statement of it; the ground-truth export and the tests refer here):
 
 * Our geometry puts pixel centres at integer, 0-based coordinates: column ``u`` of an image
-  array is centred at ``x = u`` and spans ``[u − 0.5, u + 0.5]`` (docs/design.md, §1).
+  array is centred at ``x = u`` and spans ``[u − 0.5, u + 0.5]`` (:mod:`depthformer.geometry`).
 * ``P_rect_0X`` is read as 0-based: the network's K is ``P_rect_0X[:, :3]`` unchanged (then
   resized), so a point that ``P_rect`` projects to ``(x, y)`` is taken to be seen at array
-  column ``x``, row ``y``. This is how OpenCV and the KITTI C++ devkit use the calibration.
+  column ``x``, row ``y``, the reading of OpenCV-style pinhole code.
 * The Eigen ground truth (``depthformer export-gt --split eigen``,
   :func:`depthformer.evaluation.export_gt.project_velodyne`) alone keeps the published
   evaluation's rule ``column = round(x) − 1``, ``row = round(y) − 1`` (a MATLAB-heritage
   1-based reading of the same matrix), so that its maps are those every published Eigen number
   was scored against. A Velodyne point therefore sits one pixel up and left of where the
-  training geometry projects it: a difference far below the evaluation's resolution (the
-  prediction is bilinearly resized from 1/2–1/4 of the raw size) that we keep for
-  comparability. The annotated ``eigen_benchmark`` maps come as images and need no rule.
+  training geometry projects it — about half a pixel of a 640×192 prediction, which the
+  evaluation upsamples bilinearly to the raw size — a difference we keep for comparability.
+  The annotated ``eigen_benchmark`` maps come as images and need no rule.
 """
 
 from __future__ import annotations

@@ -10,9 +10,9 @@ flip post-processing (:mod:`depthformer.evaluation.protocol`). The whole command
 Every line of a KITTI test split is scored, as the published protocol scores all 697 Eigen
 lines (22 of them a drive's frame 0) and all 652 ``eigen_benchmark`` maps:
 
-* **Fallback for a frame without ``t − 1``** on disk: the single-frame teacher's depth
-  (DESIGN §2.6), the model's own answer for a frame with no past, as ``depthformer predict``
-  gives for a sequence's first frame. The sample is loaded with the target standing in for its
+* **Fallback for a frame without ``t − 1``** on disk: the single-frame teacher's depth (trained
+  beside the multi-frame network), the model's own answer for a frame with no past, as
+  ``depthformer predict`` gives for a sequence's first frame. The sample is loaded with the target standing in for its
   context and ``matching_augmented`` set (a well-formed input, see
   :class:`~depthformer.data.kitti.KittiRawDataset`), and every output row of the table takes
   the teacher's full-resolution depth for it, so each row is a mean over the same images.

@@ -10,10 +10,11 @@ al., Monodepth2 ``export_gt_depth.py``), so that numbers stay comparable:
   depth ``z ≤ 0`` (a few points beside the car that lie behind the camera plane; the published
   code let them through and zeroed their pixels afterwards);
 * pixel coordinates are ``u/z, v/z`` **rounded** (NumPy's round-half-to-even, as published)
-  **then shifted by −1 pixel**: the published code treats the calibration as 1-based
-  (MATLAB heritage of the devkit), so a point projecting to ``(u, v) = (10.4, 20.6)`` lands in
-  column 9, row 20 of the 0-based array. We keep the shift for comparability even though our
-  own geometry (DESIGN §1) puts pixel centres at integer 0-based coordinates;
+  **then shifted by −1 pixel**, the published rule: a point projecting to ``(u, v) = (10.4,
+  20.6)`` lands in column 9, row 20 of the array. Why the ground truth alone keeps this shift,
+  while the training K reads ``P_rect`` 0-based, is the pixel convention stated in
+  :mod:`depthformer.data.kitti` (and tested end to end in
+  ``tests/data/test_kitti_pixel_convention.py``);
 * the depth stored is the third homogeneous coordinate after ``P_rect``, i.e. the z-depth in
   metres in the frame of the chosen rectified camera (the ``P_rect`` baseline term included);
 * where several points land on one pixel the nearest (smallest depth) wins;
@@ -56,7 +57,8 @@ class VelodyneProjection:
 
     Attributes:
         P_velo_img: (3, 4) float64 projection of homogeneous Velodyne points to homogeneous
-            pixels (1-based, see the module docstring), depth in metres as the third row.
+            pixels (the published 1-based reading, see :mod:`depthformer.data.kitti`), depth
+            in metres as the third row.
         height, width: raw image size in pixels.
     """
 
@@ -149,7 +151,7 @@ def project_velodyne(points: np.ndarray, projection: VelodyneProjection) -> np.n
     z = image[:, 2]
     front = z > 0
     image, z = image[front], z[front]
-    u = np.round(image[:, 0] / z) - 1  # 1-based calibration → 0-based array (see module docstring)
+    u = np.round(image[:, 0] / z) - 1  # the published shift (pixel convention: data.kitti)
     v = np.round(image[:, 1] / z) - 1
     return nearest_depth_map(u, v, z, projection.height, projection.width)
 

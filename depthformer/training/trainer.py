@@ -70,7 +70,7 @@ def loss_weights(cfg: Config) -> LossWeights:
     )
 
 
-# The paper's KITTI run (§4.2): 8 GPUs, batch 1 on each, ResNets initialised from ImageNet.
+# The paper's KITTI run: 8 GPUs, batch 1 on each, ResNets initialised from ImageNet.
 PAPER_GPUS = 8
 
 

@@ -1,4 +1,4 @@
-"""Frozen networks are frozen (DESIGN §3, paper §4.2: pose network and teacher fixed for the last
+"""Frozen networks are frozen (the pose network and teacher are fixed for the last
 epochs): eval mode, no gradients, no optimiser step, BatchNorm running statistics unchanged."""
 
 from __future__ import annotations
