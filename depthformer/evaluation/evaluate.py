@@ -12,13 +12,14 @@ lines (22 of them a drive's frame 0) and all 652 ``eigen_benchmark`` maps:
 
 * **Fallback for a frame without ``t − 1``** on disk: the single-frame teacher's depth (trained
   beside the multi-frame network), the model's own answer for a frame with no past, as
-  ``depthformer predict`` gives for a sequence's first frame. The sample is loaded with the target standing in for its
-  context and ``matching_augmented`` set (a well-formed input, see
+  ``depthformer predict`` gives for a sequence's first frame. The sample is loaded with the
+  target standing in for its context and ``matching_augmented`` set (a well-formed input, see
   :class:`~depthformer.data.kitti.KittiRawDataset`), and every output row of the table takes
   the teacher's full-resolution depth for it, so each row is a mean over the same images.
   We do not match against ``t + 1`` instead: the cost volume is only ever trained against
-  ``t − 1`` (``model.matching_offset``), and for a camera moving forward the two directions
-  put the epipole's expansion on opposite sides, a geometry the matcher has never seen.
+  ``t − 1`` (``model.matching_offset``); for a camera moving forward a point's match in
+  ``t + 1`` lies on the other side of its pixel along the epipolar line (away from the
+  epipole, not towards it), a sweep the matcher has never seen.
 * **Counted**: the JSON gives ``num_images`` (every output is averaged over them),
   ``num_teacher_fallback`` and ``teacher_fallback_samples``.
 * **Nothing dropped silently**: a missing target image, calibration or annotated map is an
