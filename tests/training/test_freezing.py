@@ -3,9 +3,12 @@ epochs): eval mode, no gradients, no optimiser step, BatchNorm running statistic
 
 from __future__ import annotations
 
+import os
+import socket
 from pathlib import Path
 
 import torch
+import torch.multiprocessing as mp
 
 from depthformer.config import load_config
 from depthformer.data.batch import collate_frames
@@ -56,3 +59,31 @@ def test_before_the_frozen_epochs_teacher_and_pose_network_train(tmp_path):
     for name in ("teacher.", "pose_net."):
         assert _moved(before, after, name, "running_mean") and _moved(before, after, name, "weight"), name
         assert getattr(trainer.model, name[:-1]).training
+
+
+def _ddp_worker(rank: int, world_size: int, port: int, out: str) -> None:
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    from depthformer.training.distributed import shutdown
+
+    cfg = load_config(CONFIGS / "tiny.yaml", [*SMALL, "data.synthetic.frames_per_sequence=6", "train.epochs=1",
+                                              "train.freeze_last_epochs=1", "train.max_steps=1"])
+    trainer = Trainer(cfg, Path(out) / "run", torch.device("cpu"))
+    initial = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    trainer.run()
+    torch.save({"initial": initial, "final": trainer.model.state_dict()}, Path(out) / f"rank{rank}.pt")
+    shutdown(trainer.dist)
+
+
+def test_frozen_under_ddp(tmp_path):
+    """Two gloo ranks: the frozen networks keep weights and statistics, the rest trains."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    mp.spawn(_ddp_worker, args=(2, port, str(tmp_path)), nprocs=2, join=True)
+    for rank in (0, 1):
+        state = torch.load(tmp_path / f"rank{rank}.pt", weights_only=True)
+        for name in ("teacher.", "pose_net."):
+            assert _moved(state["initial"], state["final"], name) == [], (rank, name)
+        assert _moved(state["initial"], state["final"], "depth_net.", "weight"), rank
