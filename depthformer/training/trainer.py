@@ -25,7 +25,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from tqdm import tqdm
 
-from depthformer.config import Config, dump_config
+from depthformer.config import Config, LossConfig, ModelConfig, dump_config
 from depthformer.data.batch import FrameBatch, collate_frames
 from depthformer.data.factory import build_dataset
 from depthformer.device import resolve_device
@@ -41,7 +41,7 @@ from depthformer.training.checkpoint import Checkpoint, git_commit, load_checkpo
 from depthformer.training.diagnostics import StepProbe, gradient_rms, matching_parallax, module_groups
 from depthformer.training.distributed import DistInfo, barrier, init_distributed, shutdown
 from depthformer.training.logging import RunLogger
-from depthformer.training.matcher import load_matcher, matcher_parameters
+from depthformer.training.matcher import MATCHER_MODULES, load_matcher
 
 logger = logging.getLogger(__name__)
 # Seconds between progress-bar refreshes when stderr is not a terminal (a log file).
@@ -58,6 +58,33 @@ class TrainResult:
     interrupted: bool
     last_losses: dict[str, float]
     out_of_time: bool = False
+
+
+# The paper's KITTI run: 8 GPUs, batch 1 on each, ResNets initialised from ImageNet.
+PAPER_GPUS = 8
+
+
+def paper_setting_gaps(cfg: Config, world_size: int) -> list[str] | None:
+    """What a run that claims the paper's KITTI setting lacks of it; None if it claims none.
+
+    A config claims the setting when it trains on KITTI with the default model and loss (the
+    defaults are the paper's, ``configs/kitti.yaml``). It reaches it with ImageNet-pretrained
+    ResNets (``model.pretrained``, ``--pretrained PATH``) and an effective batch of 8:
+    ``torchrun --nproc_per_node 8`` at ``train.batch_size=1``, or on one GPU
+    ``train.batch_size=8`` at the same learning rate (DDP averages the 8 ranks' gradients, so
+    both take the same step; only BatchNorm sees 8 images instead of 1 per statistic).
+    """
+    if cfg.data.dataset != "kitti" or replace(cfg.model, pretrained=None) != ModelConfig() or cfg.loss != LossConfig():
+        return None
+    gaps = []
+    if cfg.model.pretrained is None:
+        gaps.append("no ImageNet-pretrained ResNets (model.pretrained, --pretrained PATH)")
+    batch = cfg.train.batch_size * world_size
+    if batch != PAPER_GPUS:
+        gaps.append(f"an effective batch of {batch} = {world_size} process(es) x train.batch_size={cfg.train.batch_size}, "
+                    f"not {PAPER_GPUS} (torchrun --nproc_per_node {PAPER_GPUS}, or train.batch_size={PAPER_GPUS} "
+                    f"on one GPU at the same learning rate)")
+    return gaps
 
 
 def ignore_stop_signals(worker_id: int = 0) -> None:
@@ -157,6 +184,10 @@ class Trainer:
                 "train.objective=matching_supervised trains the matcher, in one process, without "
                 "train.val_every or train.freeze_matcher (evaluate it with python -m benchmarks.tools.true_pose_eval --scale metric)"
             )
+        gaps = paper_setting_gaps(cfg, self.dist.world_size)
+        if gaps and self.dist.is_main:
+            logger.warning("the paper's KITTI setting (the default model and loss on KITTI) but %s: the "
+                           "results will not be the paper's", "; ".join(gaps))
         self.model: DepthFormer = build_model(cfg.model).to(device)
         if t.matcher_init:
             load_matcher(self.model, t.matcher_init)
@@ -242,18 +273,14 @@ class Trainer:
             flags = torch.rand(batch.batch_size) < t.matching_augmentation
             batch = replace(batch, matching_augmented=flags)
         batch = batch.to(self.device, non_blocking=True)
+        frozen = self._freeze()
         if t.objective == "matching_supervised":
             terms = self._supervised_matching_terms(batch)
         else:
             terms = self._photometric_terms(batch)
         self.optimizer.zero_grad(set_to_none=True)
         terms.total.backward()
-        # Freezing drops the gradients (Adam skips parameters without one) rather than toggling
-        # requires_grad, which DistributedDataParallel does not allow mid-run.
-        frozen = [*self.model.pose_net.parameters(), *self.model.teacher.parameters()] if self._frozen() else []
-        if t.freeze_matcher:
-            frozen += matcher_parameters(self.model)
-        for p in frozen:
+        for p in frozen:  # under DDP the frozen parameters still require grad (see _freeze)
             p.grad = None
         if t.grad_clip is not None:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
@@ -318,6 +345,27 @@ class Trainer:
     def _frozen(self) -> bool:
         """Pose network and teacher are frozen for the last ``freeze_last_epochs`` epochs."""
         return self.epoch >= self.cfg.train.epochs - self.cfg.train.freeze_last_epochs
+
+    def _freeze(self) -> list[torch.nn.Parameter]:
+        """Freeze what this step must not train; returns its parameters.
+
+        Frozen are the pose network and the teacher in the last ``freeze_last_epochs`` epochs,
+        and the matching module under ``train.freeze_matcher``. A frozen network runs in eval
+        mode, so its BatchNorm layers use and keep their running statistics instead of the
+        batch's, and its parameters take no gradient, so Adam (which skips parameters without
+        one) never moves them. In one process they stop requiring grad (no backward through
+        them at all); DistributedDataParallel does not allow that change mid-run, so there the
+        gradients are dropped after the backward pass instead. Called every step: ``run`` and
+        ``validate`` put the whole model back in train mode.
+        """
+        modules = [self.model.pose_net, self.model.teacher] if self._frozen() else []
+        if self.cfg.train.freeze_matcher:
+            modules += [getattr(self.model, name) for name in MATCHER_MODULES]
+        for module in modules:
+            module.eval()
+            if not self.dist.enabled:
+                module.requires_grad_(False)
+        return [p for module in modules for p in module.parameters()]
 
     def _any_rank_stopping(self, signalled: bool, out_of_time: bool) -> tuple[bool, bool]:
         """A stop signal or an exhausted budget seen by one rank stops all of them after the same step."""
