@@ -138,10 +138,12 @@ class LossConfig:
     automask_multi: bool = True
     volume_hints: float = 0.0
     hint_min_shift: float = 1.0
-    # Weight of the cost volume's expected photometric error (losses.volume; ours, 0 = the
-    # paper's literal objective): L_p at every depth bin weighted by the attention, which reaches
-    # every bin where D̂_H's photometric loss reaches only the window around its arg-max.
-    volume_photometric: float = 0.0
+    # Weight of the cost volume's expected photometric error (losses.volume; ours; 0 = the
+    # paper's literal objective, selectable). L_p at every depth bin weighted by the attention
+    # reaches every bin, where D̂_H's loss reaches three; the default differs from the paper
+    # because without it the transformer's gradient sits near 1e-10, below Adam's eps, and the
+    # matcher does not learn from scratch (docs/design.md: losses; docs/results.md).
+    volume_photometric: float = 1.0
 
 
 @dataclass(frozen=True)

@@ -92,7 +92,8 @@ class LossWeights:
         hint_min_shift: image pixels by which ``D̂_C`` and a decoded depth must project apart
             in the matching context for the photometric comparison to pick one.
         volume_photometric: ``λ_V`` of the cost volume's expected photometric error
-            (:mod:`depthformer.losses.volume`; 0: off, the paper's literal objective).
+            (:mod:`depthformer.losses.volume`; ours, on by default; 0: the paper's literal
+            objective).
     """
 
     ssim_alpha: float = 0.85
@@ -109,7 +110,7 @@ class LossWeights:
     automask_multi: bool = True
     volume_hints: float = 0.0
     hint_min_shift: float = 1.0
-    volume_photometric: float = 0.0
+    volume_photometric: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.ssim_alpha <= 1.0:

@@ -91,9 +91,12 @@ def test_terms_are_finite_and_total_is_the_weighted_sum(batch: FrameBatch) -> No
         + sum(2.0 ** -(i + 1) * term for i, term in enumerate(terms.multi_scale))
         + 1.0 * terms.teacher
         + terms.consistency
+        + 1.0 * terms.volume_photometric  # ours, on by default (losses.volume)
     )
     assert torch.allclose(terms.total, expected)
     assert scale_weights(4) == [0.5, 0.25, 0.125, 0.0625]
+    paper = compute_objective(_output(batch), batch, LossWeights(volume_photometric=0.0))
+    assert paper.volume_photometric is None and "volume_photometric" not in paper.as_floats()
 
 
 def test_teacher_term_recomputed_from_the_parts(batch: FrameBatch) -> None:
@@ -262,3 +265,22 @@ def test_objective_adds_the_weighted_hints_on_matchable_pixels_only(batch: Frame
     assert compute_objective(output, augmented, LossWeights(volume_hints=1.0)).hint_fraction.item() == 0.0
     with pytest.raises(ValueError, match="volume_hints"):
         LossWeights(volume_hints=-1.0)
+
+
+def test_volume_photometric_term_reaches_every_valid_bin(batch: FrameBatch) -> None:
+    """The cost volume's photometric term (losses.volume, on by default) sends a gradient to
+    every valid bin of a kept cell, where D̂_H's loss reaches the 2s + 1 bins of its window;
+    none flows into the pose (the plane sweep is detached)."""
+    output = _output(batch)
+    attention = output.cost_volume.attention.requires_grad_()
+    terms = compute_objective(output, batch, LossWeights(high_response=0.0, context=0.0))
+    (grad,) = torch.autograd.grad(terms.volume_photometric, attention, retain_graph=True)
+    valid = output.cost_volume.valid
+    reached = (grad != 0) & valid
+    # a cell's best bin has zero excess error; every other valid bin of a kept cell moves
+    kept = reached.any(dim=1)
+    assert kept.float().mean() > 0.2
+    assert (reached.sum(dim=1)[kept] >= valid.sum(dim=1)[kept] - 1).all()
+    assert (grad[~valid] == 0).all()
+    (pose_grad,) = torch.autograd.grad(terms.volume_photometric, output.T_ctx_tgt, allow_unused=True)
+    assert pose_grad is None or (pose_grad == 0).all()
