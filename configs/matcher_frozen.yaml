@@ -44,3 +44,6 @@ loss:
   volume_hints: 1.0
   automask_warmup_steps: 50
   teacher_mask_confident_only: true
+  # The cost volume's photometric loss trains the matcher only, which is frozen here: off, as in
+  # the measured runs (it would cost time and change nothing).
+  volume_photometric: 0.0
