@@ -60,7 +60,7 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.attention_cases import PARAM_NAMES, random_params
+from depthformer.testing import PARAM_NAMES, random_params
 from benchmarks.bench_reference import FULL, Shape, _free, card_slug, environment, measure, transformer_inputs
 from depthformer.models.attention import EpipolarTransformer
 from depthformer.ops import EpipolarSource, epipolar_cross_attention

@@ -3,14 +3,14 @@
 On a CUDA machine, runs
 
 * **parity**: ``backend="triton"`` against the reference (``backend="torch"``, fp32, TF32 off)
-  for every case of :data:`attention_cases.CASES`: the full default shape (B=1, C=128, 8 heads,
+  for every case of :data:`depthformer.testing.CASES`: the full default shape (B=1, C=128, 8 heads,
   D=128, 48×160), batch > 1 with a different pose per sample, out-of-view and behind-camera
   candidates, a sample whose candidates are all invalid (its valid fraction in the reference is
   checked to be exactly 0 before its tokens are checked to pass through exactly), non-power-of-
   two C and D, non-contiguous inputs, a ``CandidateVolume``; forward and every gradient (t,
   context or volume, all twelve parameters), fp32 and bf16. The bf16 reference is the fp32
   reference on the same bf16-rounded inputs, so the error is the backend's own. Relative error
-  = ``max |triton − reference| / max |reference|`` per tensor; tolerances ``attention_cases.TOL``;
+  = ``max |triton − reference| / max |reference|`` per tensor; tolerances ``depthformer.testing.TOL``;
 * **opcheck**: ``torch.library.opcheck`` on the four custom ops at the smallest case, one
   ``test_utils`` entry at a time (timed): ``test_schema``, ``test_autograd_registration``,
   ``test_faketensor``; ``test_aot_dispatch_dynamic`` (slow: AOTAutograd tracing with dynamic
@@ -44,7 +44,7 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.attention_cases import (
+from depthformer.testing import (
     CASES,
     CASES_BY_NAME,
     OPCHECK_CASE,
@@ -56,7 +56,7 @@ from benchmarks.attention_cases import (
     over_limits,
     run_layer,
 )
-from benchmarks.attention_cases import parity as parity_case
+from depthformer.testing import parity as parity_case
 
 DEVICE = "cuda"
 MAIN_ERRORS = ("t_out", "attn", "logits", "d_t", "d_features")

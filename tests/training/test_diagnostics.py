@@ -104,3 +104,20 @@ def test_training_logs_gradient_flow(tmp_path):
         assert 0.0 < record[f"step_ratio/{name}"] < 2.0, name
     assert record["matching_parallax_px"] >= 0.0
     assert record["volume_photometric"] >= 0.0
+
+
+def test_gradient_flow_tool_prints_the_table_for_a_config(tmp_path, capsys):
+    from benchmarks.tools import gradient_flow
+
+    out = tmp_path / "flow.json"
+    record = gradient_flow.main([
+        "--config", str(CONFIGS / "tiny.yaml"), "--set", "data.synthetic.train_seeds=[0]",
+        "data.synthetic.frames_per_sequence=4", "data.synthetic.num_boxes=2", "--steps", "2", "--out", str(out),
+    ])  # fmt: skip
+    assert json.loads(out.read_text())["steps"] == 2
+    first = record["first_step"]
+    assert set(first["grad_rms"]) >= {"matching", "transformer", "depth_net", "transformer.cross.0"}
+    assert first["grad_rms_cost_volume"] > 0 and 0.0 <= first["volume"]["confident_fraction"] <= 1.0
+    assert set(record["last_step_ratio"]) >= {"matching", "transformer"}
+    table = capsys.readouterr().out
+    assert "| transformer |" in table and "matching parallax" in table
