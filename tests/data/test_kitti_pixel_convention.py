@@ -29,8 +29,8 @@ def _velodyne_point(calib_dir, X_cam2: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.parametrize("uv", [(400.3, 150.2), (10.6, 300.8), (1000.0, 20.4)])
-def test_ground_truth_sits_one_pixel_up_left_of_the_training_projection(shared_data, uv):
-    calib_dir = shared_data / "kitti_raw_mini" / DATE
+def test_ground_truth_sits_one_pixel_up_left_of_the_training_projection(kitti_fixture, uv):
+    calib_dir = kitti_fixture / DATE
     K_raw, raw_hw = calibrated_intrinsics(calib_dir / "calib_cam_to_cam.txt", "l")
     u, v = uv
     z = 17.5
@@ -52,8 +52,8 @@ def test_ground_truth_sits_one_pixel_up_left_of_the_training_projection(shared_d
     assert torch.allclose(uv_net[0, :, 0], expected, atol=1e-6)
 
 
-def test_training_intrinsics_are_p_rect_unshifted(shared_data):
-    root = shared_data / "kitti_raw_mini"
+def test_training_intrinsics_are_p_rect_unshifted(kitti_fixture):
+    root = kitti_fixture
     P = read_calibration(root / DATE / "calib_cam_to_cam.txt")["P_rect_02"].reshape(3, 4)
     dataset = KittiRawDataset(root, root / "test_files.txt", *NET_HW, context_offsets=(-1,))
     K = dataset[0].K.double().numpy()

@@ -20,10 +20,10 @@ DRIVE = "2011_09_26/2011_09_26_drive_0013_sync"
 FRAME0 = f"{DRIVE} 0000000000 l"  # a line of the packaged Eigen test list
 
 
-def _kitti_frame0_layout(shared_data: Path, root: Path) -> Path:
+def _kitti_frame0_layout(kitti: Path, root: Path) -> Path:
     """Frames 0 and 1 of the Eigen drive 0013 (real images and a real Velodyne scan of the
     drive copied in as those frames) with the day's real calibration; returns the split file."""
-    mini = shared_data / "kitti_raw_mini"
+    mini = kitti
     (root / "2011_09_26").mkdir(parents=True)
     for calib in (mini / "2011_09_26").glob("calib_*.txt"):
         shutil.copy(calib, root / "2011_09_26" / calib.name)
@@ -39,10 +39,10 @@ def _kitti_frame0_layout(shared_data: Path, root: Path) -> Path:
     return split
 
 
-def test_frame0_line_of_the_eigen_split_is_scored_with_the_teacher(shared_data, tiny_checkpoint, tmp_path, capsys):
+def test_frame0_line_of_the_eigen_split_is_scored_with_the_teacher(kitti_fixture, tiny_checkpoint, tmp_path, capsys):
     assert FRAME0 in split_path("eigen", "test").read_text().splitlines()
     root = tmp_path / "kitti"
-    split = _kitti_frame0_layout(shared_data, root)
+    split = _kitti_frame0_layout(kitti_fixture, root)
     gt = save_ground_truth(export_ground_truth(root, "eigen", split), tmp_path / "gt.npz")
     out = tmp_path / "both.json"
     argv = ["evaluate", "--checkpoint", str(tiny_checkpoint), "--split", "eigen", "--data", str(root),

@@ -71,7 +71,7 @@ def test_expected_error_averages_over_kept_cells_only():
     keep = torch.tensor([True, False]).view(1, 1, 1, 2)
     assert float(expected_photometric_error(attention, error, valid, keep)) == 1.0
     nothing = expected_photometric_error(attention.requires_grad_(), error, valid, torch.zeros_like(keep))
-    assert float(nothing) == 0.0
+    assert float(nothing.detach()) == 0.0
     nothing.backward()  # still a graph: a batch without kept cells trains nothing, and fails nothing
 
 

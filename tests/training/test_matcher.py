@@ -115,4 +115,4 @@ def test_the_volume_cross_entropies_reach_the_trainers_logs(tmp_path):
 
     assert last_log("pre", "train.objective=matching_supervised", "loss.matching_volume=1")["volume"] > 0
     assert last_log("self", "loss.volume_photometric=1")["volume_photometric"] >= 0
-    assert "volume_photometric" not in last_log("paper")
+    assert "volume_photometric" not in last_log("paper", "loss.volume_photometric=0")
