@@ -23,9 +23,9 @@ if not torch.cuda.is_available():
 torch.set_num_threads(1)
 
 FIXTURES = Path(__file__).resolve().parent / "data" / "fixtures"
-# The project's larger data folder (more KITTI frames, a DDAD scene, the split lists) sits beside
-# the checkout (a "shared/data" folder next to it), or where DEPTHFORMER_SHARED_DATA points. Only the tests of the
-# benchmarks and of DDAD need it; they skip without it.
+# The project's larger data folder (more KITTI frames, a DDAD scene, the split lists): a
+# "shared/data" folder beside the checkout, or where DEPTHFORMER_SHARED_DATA points. Only the
+# tests of the benchmarks and of DDAD need it; they skip without it.
 SHARED_DATA = Path(
     os.environ.get("DEPTHFORMER_SHARED_DATA") or Path(__file__).resolve().parents[1].parent / "shared" / "data"
 )
