@@ -36,7 +36,13 @@ from depthformer.data.batch import collate_frames
 from depthformer.data.factory import build_dataset
 from depthformer.losses.objective import compute_objective
 from depthformer.training.checkpoint import git_commit
-from depthformer.training.diagnostics import StepProbe, gradient_rms, matching_parallax, module_groups, volume_statistics
+from depthformer.training.diagnostics import (
+    StepProbe,
+    gradient_rms,
+    matching_parallax,
+    module_groups,
+    volume_statistics,
+)
 from depthformer.device import resolve_device
 from depthformer.training.trainer import Trainer
 
@@ -50,12 +56,12 @@ def inspect_step(trainer: Trainer) -> dict[str, Any]:
     trainer.net.train()
     batch = collate_frames([trainer.dataset[i] for i in range(trainer.cfg.train.batch_size)]).to(trainer.device)
     torch.manual_seed(trainer.cfg.train.seed)
-    output = trainer.net(batch)
+    output, weights = trainer.photometric_forward(batch)  # as a training step computes it
     attention, depth_hr = output.cost_volume.attention, output.high_response_depth
     for tensor in (attention, depth_hr):
         if tensor.requires_grad:
             tensor.retain_grad()
-    terms = compute_objective(output, batch, trainer.weights)
+    terms = compute_objective(output, batch, weights)
     trainer.optimizer.zero_grad(set_to_none=True)
     terms.total.backward()
     groups = module_groups(trainer.model, layers=True)

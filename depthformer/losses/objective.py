@@ -49,12 +49,7 @@ import torch.nn.functional as F
 
 from depthformer.data.batch import FrameBatch
 from depthformer.losses.hints import hint_error_map, hint_loss, hint_mask
-from depthformer.losses.photometric import (
-    OUT_OF_VIEW_ERROR,
-    identity_reprojection_error,
-    reprojection_losses,
-    upsample_depth,
-)
+from depthformer.losses.photometric import identity_reprojection_error, reprojection_losses, upsample_depth
 from depthformer.losses.smoothness import edge_aware_smoothness
 from depthformer.losses.teacher import CONSISTENCY_MEANS, l1_to_teacher, unreliable_matching_mask
 from depthformer.losses.volume import expected_photometric_error, photometric_volume
@@ -398,20 +393,19 @@ def _volume_photometric_term(
     output: DepthFormerOutput, batch: FrameBatch, weights: LossWeights, identity: torch.Tensor | None
 ) -> torch.Tensor:
     """:func:`~depthformer.losses.volume.expected_photometric_error` of the cost volume on the
-    matchable cells that the auto-mask keeps (``identity``: (B, N, H, W), or None without it)."""
+    cells that are not matching-augmented, auto-masked with ``identity`` ((B, N, H, W), or None
+    without auto-masking)."""
     attention, valid = output.cost_volume.attention, output.cost_volume.valid  # (B, D, h, w)
     grid = tuple(attention.shape[-2:])
     error = photometric_volume(
         batch.target_photo, batch.contexts_photo, batch.K, output.T_ctx_tgt.detach(), output.depth_bins.detach(),
         grid, weights.ssim_alpha,
     )  # fmt: skip
-    augmented = batch.matching_augmented.to(valid.device)[:, None, None, None]
-    keep = ~augmented
+    keep = ~batch.matching_augmented.to(valid.device)[:, None, None, None]
+    still = None
     if identity is not None and weights.automask:
         still = F.adaptive_avg_pool2d(identity.min(dim=1, keepdim=True).values, grid)  # (B, 1, h, w)
-        best = error.masked_fill(~valid, OUT_OF_VIEW_ERROR).min(dim=1, keepdim=True).values
-        keep = keep & (still > best)
-    return expected_photometric_error(attention, error, valid, keep)
+    return expected_photometric_error(attention, error, valid, keep, still)
 
 
 def _combine(

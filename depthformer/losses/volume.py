@@ -92,7 +92,11 @@ def photometric_volume(
 
 
 def expected_photometric_error(
-    attention: torch.Tensor, error: torch.Tensor, valid: torch.Tensor, keep: torch.Tensor
+    attention: torch.Tensor,
+    error: torch.Tensor,
+    valid: torch.Tensor,
+    keep: torch.Tensor,
+    identity_error: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``mean_p Σ_i A_p[i] (e_p[i] − min_j e_p[j])`` over the kept cells (module docstring).
 
@@ -101,6 +105,8 @@ def expected_photometric_error(
         error: (B, D, h, w) detached :func:`photometric_volume`.
         valid: (B, D, h, w) bool candidate validity; invalid bins are ignored.
         keep: (B, 1, h, w) bool cells that count.
+        identity_error: (B, 1, h, w) the un-warped contexts' error pooled onto the grid, or None:
+            cells it explains at least as well as the best bin are auto-masked (Monodepth2).
 
     Returns:
         Scalar excess photometric error of the attention over each cell's best bin (0 when no
@@ -112,8 +118,11 @@ def expected_photometric_error(
             f"{tuple(error.shape)}, {tuple(valid.shape)}"
         )
     error = error.detach().masked_fill(~valid, OUT_OF_VIEW_ERROR)
-    excess = (error - error.min(dim=1, keepdim=True).values).masked_fill(~valid, 0.0)  # (B, D, h, w)
+    best = error.min(dim=1, keepdim=True).values  # (B, 1, h, w)
+    excess = (error - best).masked_fill(~valid, 0.0)  # (B, D, h, w)
     per_cell = (attention * excess).sum(dim=1, keepdim=True)  # (B, 1, h, w)
     kept = keep & valid.any(dim=1, keepdim=True)
+    if identity_error is not None:
+        kept = kept & (identity_error > best)
     count = kept.sum()
     return torch.where(count > 0, (per_cell * kept).sum() / count.clamp(min=1), per_cell.sum() * 0.0)

@@ -33,9 +33,10 @@ from depthformer.errors import InputError
 from depthformer.evaluation.evaluate import evaluate_model
 from depthformer.evaluation.protocol import eval_preset
 from depthformer.losses.factory import build_loss_weights
-from depthformer.losses.objective import LossTerms, compute_objective
+from depthformer.losses.objective import LossTerms, LossWeights, compute_objective
 from depthformer.losses.supervised import SupervisedMatchingTerms, still_camera, supervised_matching_loss
 from depthformer.models.depthformer import DepthFormer
+from depthformer.models.outputs import DepthFormerOutput
 from depthformer.models.factory import build_model
 from depthformer.training.checkpoint import Checkpoint, git_commit, load_checkpoint, save_checkpoint
 from depthformer.training.diagnostics import StepProbe, gradient_rms, matching_parallax, module_groups
@@ -310,8 +311,9 @@ class Trainer:
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return nullcontext()
 
-    def _photometric_terms(self, batch: FrameBatch) -> LossTerms:
-        """The self-supervised objective of one batch (paper §3.4), warm-ups applied."""
+    def photometric_forward(self, batch: FrameBatch) -> tuple[DepthFormerOutput, LossWeights]:
+        """The model's outputs for ``batch`` (on the device) in float32 and the objective's weights
+        at this step, warm-ups applied: what :meth:`train_step` takes the loss of (paper §3.4)."""
         weights = self.weights
         if self.step < self.cfg.loss.automask_warmup_steps:
             weights = replace(weights, automask=False)
@@ -323,7 +325,12 @@ class Trainer:
                 output.teacher_depths[0], batch.K, T_match, tuple(output.confidence.shape[-2:])
             )
         # The loss runs in float32 outside autocast (its warps and SSIM statistics need it).
-        return compute_objective(output.float32(), batch, weights)
+        return output.float32(), weights
+
+    def _photometric_terms(self, batch: FrameBatch) -> LossTerms:
+        """The self-supervised objective of one batch."""
+        output, weights = self.photometric_forward(batch)
+        return compute_objective(output, batch, weights)
 
     def _supervised_matching_terms(self, batch: FrameBatch) -> SupervisedMatchingTerms:
         """The matcher's depth-supervised loss with the true pose (``losses.supervised``)."""

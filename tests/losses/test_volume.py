@@ -79,3 +79,15 @@ def test_expected_error_checks_shapes():
     with pytest.raises(ValueError, match="one shape"):
         expected_photometric_error(torch.ones(1, 2, 1, 1), torch.ones(1, 3, 1, 1),
                                    torch.ones(1, 2, 1, 1, dtype=torch.bool), torch.ones(1, 1, 1, 1, dtype=torch.bool))
+
+
+def test_expected_error_auto_masks_cells_the_unwarped_context_explains():
+    error = torch.tensor([[0.3, 0.3], [0.5, 0.5]]).reshape(1, 2, 1, 2)  # both cells: best bin 0.3
+    attention = torch.tensor([[0.0, 0.0], [1.0, 1.0]]).reshape(1, 2, 1, 2)  # on the worse bin: 0.2
+    valid = torch.ones(1, 2, 1, 2, dtype=torch.bool)
+    keep = torch.ones(1, 1, 1, 2, dtype=torch.bool)
+    identity = torch.tensor([0.25, 0.9]).view(1, 1, 1, 2)  # cell 0 explained without motion
+    masked = expected_photometric_error(attention, error, valid, keep, identity)
+    assert float(masked) == pytest.approx(0.2)  # cell 1 alone
+    nothing = expected_photometric_error(attention, error, valid, keep, torch.full_like(identity, 0.1))
+    assert float(nothing) == 0.0
