@@ -1,7 +1,8 @@
 """Build script: pure Python everywhere, plus the optional CUDA extension ``depthformer._C``.
 
 The extension is built from ``csrc/`` only where a CUDA build of torch and ``nvcc`` exist, or when
-``DEPTHFORMER_BUILD_CUDA=1`` forces it (``=0`` forbids it). ``kernels/`` is installed as
+``DEPTHFORMER_BUILD_CUDA=1`` forces it (``=0`` forbids it): ``CUDAExtension`` + ``BuildExtension``
+(ninja when installed), for the architectures of ``TORCH_CUDA_ARCH_LIST``. ``kernels/`` is installed as
 ``depthformer.kernels``, never as a top-level ``kernels`` package.
 """
 
@@ -50,7 +51,10 @@ def _extensions() -> tuple[list, dict]:
     ext = CUDAExtension(
         name="depthformer._C",
         sources=_cuda_sources(),
-        extra_compile_args={"cxx": ["-O3"], "nvcc": ["-O3", "--use_fast_math", "-lineinfo"]},
+        # The flags of the JIT build (depthformer/ops/_extension.py); no --use_fast_math (the
+        # kernels keep IEEE expf, division and square root). TORCH_CUDA_ARCH_LIST picks the
+        # architectures, e.g. "9.0" for H100/H200 (default: the visible GPU's).
+        extra_compile_args={"cxx": ["-O3"], "nvcc": ["-O3", "-lineinfo"]},
     )
     return [ext], {"build_ext": BuildExtension}
 

@@ -6,8 +6,11 @@ Measures, in one process on one card (fp32 with TF32 off):
   grid 48×160, P = 7680), D = 128, C = 128, 8 heads, batch 1: ``forward`` (autograd on),
   ``forward_backward`` (a fixed random cotangent of the cost volume, gradients to both feature
   maps and every parameter) and ``inference`` (no grad), for the reference (``backend="torch"``,
-  fp32; bf16 too) and the fused path (``backend="triton"``, fp32 and bf16); the speed-ups and
+  fp32; bf16 too) and the fused paths (``backend="triton"`` and ``backend="cuda"``, fp32 and bf16); the speed-ups and
   memory ratios against the fp32 reference;
+* **layer**: one cross layer (``epipolar_cross_attention``) at the headline shape for the
+  reference (fp32) and both fused backends, ``triton`` and ``cuda`` (fp32, bf16), with the CUDA
+  backend's speed-up over the Triton one;
 * **profile**: one fused ``forward_backward`` of the headline stack under ``torch.profiler``:
   device time per custom op (per layer: total / calls) and the top kernels;
 * **kernels**: one cross layer's forward and backward custom ops alone at the headline shape,
@@ -73,6 +76,8 @@ RESOLUTIONS = [(96, 320), (192, 640), (288, 960), (384, 1280)]  # image height, 
 D_SCALING = [16, 32, 64, 128, 256]
 B_SCALING = [1, 2, 4]
 SCALING_RUNS = (("torch", "fp32"), ("triton", "fp32"), ("triton", "bf16"))
+FUSED = ("triton", "cuda")  # the fused backends: same dense parts, Triton or CUDA C++ cores
+LAYER_RUNS = (("torch", "fp32"), *((b, d) for b in FUSED for d in ("fp32", "bf16")))
 SCALING_MEASURES = ("forward", "forward_backward")
 AXIS_FIELD = {"P": "P", "D": "bins", "batch": "batch"}  # the shape field each axis varies
 GRAPH_POOL_NOTE = (
@@ -179,6 +184,30 @@ def layer_fns(shape: Shape, backend: str, dtype: torch.dtype, device):
     return {"forward": forward, "forward_backward": forward_backward}, leaves
 
 
+def layer(device, reps: int, warmup: int) -> dict:
+    """One cross layer (``epipolar_cross_attention``) at the headline shape, every backend of
+    ``LAYER_RUNS`` in this process: ``forward`` and ``forward_backward`` (cotangents on t_out and
+    attn), and the CUDA backend's speed-up over the Triton one per dtype."""
+    shape = replace(HEADLINE, layers=1)
+    runs = {}
+    for backend, dtype in LAYER_RUNS:
+        name = f"{backend}_{dtype}"
+        try:
+            fns, leaves = layer_fns(shape, backend, DTYPES[dtype], device)
+            runs[name] = _measure_all(fns, fns, leaves, device, reps, warmup)
+        except Exception as error:  # noqa: BLE001 -- a broken run is recorded; the others still run
+            traceback.print_exc()
+            runs[name] = {"error": f"{type(error).__name__}: {error}".splitlines()[0]}
+        fns = leaves = None
+        _free(device)
+    cuda_vs_triton = {
+        dtype: ratios(runs[f"triton_{dtype}"], runs[f"cuda_{dtype}"]) for dtype in ("fp32", "bf16")
+        if f"triton_{dtype}" in runs and f"cuda_{dtype}" in runs
+    }  # fmt: skip
+    return {"shape": shape.as_dict(), "runs": runs, "cuda_vs_triton": cuda_vs_triton,
+            "vs_reference_fp32": {k: ratios(runs["torch_fp32"], v) for k, v in runs.items() if k != "torch_fp32"}}
+
+
 def ratios(reference: dict, fused: dict) -> dict:
     """Speed-up (reference time / fused time) and memory ratio (reference peak / fused peak)."""
     out = {}
@@ -204,12 +233,11 @@ def headline_runs(
     runs = [
         ("torch", "fp32", None, False),
         ("torch", "bf16", None, False),
-        ("triton", "fp32", None, False),
-        ("triton", "bf16", None, False),
+        *((backend, dtype, None, False) for backend in FUSED for dtype in ("fp32", "bf16")),
     ]
-    runs += [("triton", dtype, mode, False) for mode in compile_modes for dtype in ("fp32", "bf16")]
+    runs += [(b, dtype, mode, False) for b in FUSED for mode in compile_modes for dtype in ("fp32", "bf16")]
     if tf32:
-        runs += [(backend, dtype, mode, True) for backend, dtype, mode, _ in runs if backend == "triton"]
+        runs += [(backend, dtype, mode, True) for backend, dtype, mode, _ in runs if backend in FUSED]
     if only:
         unknown = set(only) - {_run_name(*run) for run in runs}
         if unknown:
@@ -655,6 +683,13 @@ def format_table(record: dict) -> str:
         for name, stats in record["headline"].get("compile_stats", {}).items():
             breaks = sum(stats["graph_breaks"].values())
             lines.append(f"{name}: {stats['unique_graphs']} graphs compiled, {breaks} graph breaks")
+    if "runs" in record.get("layer", {}):
+        lines.append("one cross layer, 640x192, D=128, C=128, 8 heads, B=1")
+        for name, run in record["layer"]["runs"].items():
+            cells = [_cell(run.get(m, run)) for m in ("forward", "forward_backward")]
+            lines.append(f"{name:<14}" + "".join(f"{c:>23}" for c in cells))
+        for dtype, r in record["layer"]["cuda_vs_triton"].items():
+            lines.append(f"cuda_{dtype} vs triton_{dtype}: " + "; ".join(f"{k}: {v['speedup']}x" for k, v in r.items()))
     for dname, prof in (record.get("profile") or {}).items():
         if isinstance(prof, dict) and "custom_ops" in prof:
             parts = [
@@ -818,7 +853,7 @@ def parse_args(argv):
     )  # fmt: skip
     parser.add_argument("--sweep-reps", type=int, default=5, help="timed calls per measure in the sweep")
     parser.add_argument("--no-scaling", action="store_true", help="same as --sweep none")
-    parser.add_argument("--skip", nargs="+", default=[], choices=("headline", "profile", "kernels"),
+    parser.add_argument("--skip", nargs="+", default=[], choices=("headline", "layer", "profile", "kernels"),
                         help="sections to leave out")  # fmt: skip
     parser.add_argument(
         "--launch-sweep", nargs="*", default=None, choices=SWEEP_GROUPS, metavar="GROUP",
@@ -923,6 +958,8 @@ def main(argv=None) -> dict:
             )
         finally:
             launch.OVERRIDES.clear()
+    if "layer" not in args.skip:
+        _section(record, "layer", path, lambda: layer(device, args.reps, args.warmup))
     if "profile" not in args.skip:
         _section(record, "profile", path, lambda: profile_stack(device, tf32=args.tf32))
     if "kernels" not in args.skip:

@@ -334,9 +334,10 @@ def _b_k_error(got_grad: dict, want_grad: dict, need_attention: bool) -> float:
 
 
 def parity(
-    case: Case, dtype_name: str, device, reference_in_dtype: bool = False, fused_tf32: bool = False
-) -> dict:
-    """``backend="triton"`` against the fp32 reference, forward and every gradient.
+    case: Case, dtype_name: str, device, reference_in_dtype: bool = False, fused_tf32: bool = False,
+    backend: str = "triton",
+) -> dict:  # fmt: skip
+    """A fused backend (``"triton"`` or ``"cuda"``) against the fp32 reference, forward and every gradient.
 
     Args:
         case: sizes and edge cases; dtype_name: ``"fp32"`` or ``"bf16"``; device: a CUDA device;
@@ -358,7 +359,7 @@ def parity(
     saved_tf32 = torch.backends.cuda.matmul.allow_tf32
     torch.backends.cuda.matmul.allow_tf32 = fused_tf32 or saved_tf32
     try:
-        got_out, got_grad = run_layer("triton", t, source, params, weights, dtype, case.noncontiguous,
+        got_out, got_grad = run_layer(backend, t, source, params, weights, dtype, case.noncontiguous,
                                       case.need_attention)  # fmt: skip
     finally:
         torch.backends.cuda.matmul.allow_tf32 = saved_tf32
@@ -368,7 +369,7 @@ def parity(
     want_out, want_grad = run_layer("torch", *_rounded(source, params, t, dtype), weights, torch.float32,
                                     need_attention=case.need_attention)  # fmt: skip
     if got_out.keys() != want_out.keys():
-        raise AssertionError(f"outputs: triton {sorted(got_out)}, reference {sorted(want_out)}")
+        raise AssertionError(f"outputs: {backend} {sorted(got_out)}, reference {sorted(want_out)}")
     errors = {k: rel_err(got_out[k], want_out[k]) for k in want_out}
     errors.update({f"d_{k}": rel_err(got_grad[k], want_grad[k]) for k in want_grad})
     errors["d_b_k"] = _b_k_error(got_grad, want_grad, case.need_attention)
@@ -386,7 +387,7 @@ def parity(
     ratio = {k: errors[k] / limits[k] for k in errors}
     worst = max(ratio, key=ratio.get)
     ok = ratio[worst] <= 1.0 and stats.get("all_invalid_sample", {}).get("ok", True)
-    return {"case": case.as_dict(), "dtype": dtype_name, "ok": bool(ok), "worst": worst, "max_rel_err": errors,
+    return {"case": case.as_dict(), "backend": backend, "dtype": dtype_name, "ok": bool(ok), "worst": worst, "max_rel_err": errors,
             "limits": limits, "stats": stats, "fused_seconds_incl_compile": round(fused_s, 3)}  # fmt: skip
 
 
@@ -421,4 +422,38 @@ def opcheck_inputs(device) -> dict:
         "candidate_volume_attention_fwd": (tb.volume_attention_fwd, vargs),
         "epipolar_source_attention_bwd": (tb.source_attention_bwd, (*detached, s, lse, alpha, ds, attn, logits, 1e-5, True)),
         "candidate_volume_attention_bwd": (tb.volume_attention_bwd, (*vdetached, vs, vlse, valpha, ds, vattn, vlogits, 1e-5, True)),
+    }  # fmt: skip
+
+
+def cuda_opcheck_inputs(device) -> dict:
+    """The four operators of the CUDA extension with sample arguments at :data:`OPCHECK_CASE`
+    (name → (op, args)), as :func:`opcheck_inputs` for the Triton ops. Needs the extension."""
+    # Imported here: it needs the compiled extension.
+    from depthformer.geometry.projection import MIN_PROJECTED_DEPTH, VALIDITY_TOLERANCE_PX
+    from depthformer.ops import cuda_backend as cb
+    from depthformer.ops.folding import channels_last_context, geometry_rows, key_blocks
+
+    case = OPCHECK_CASE
+    _, source, _, _ = make_inputs(case, device)
+    g = torch.Generator(device=device).manual_seed(3)
+    B, P, C, H = case.B, case.h * case.w, case.C, case.heads
+    q = torch.randn(B, P, C, device=device, generator=g).requires_grad_()
+    w_blocks = key_blocks(torch.randn(C, C, device=device, generator=g) * 0.3, H).detach().requires_grad_()
+    c = torch.randn(B, P, H, device=device, generator=g).requires_grad_()
+    context = channels_last_context(source.context).detach().requires_grad_()
+    geometry = geometry_rows(source.K, source.T_ctx_tgt)
+    bounds = (MIN_PROJECTED_DEPTH, VALIDITY_TOLERANCE_PX)
+    args = (context, geometry, source.depth_bins, q, w_blocks, c, 1e-5, *bounds, True)
+    x, valid = epipolar_sample(source)
+    vargs = (x.detach().requires_grad_(), valid, q, w_blocks, c, 1e-5, True)
+    s, attn, logits, lse = (o.detach() for o in cb.source_attention_fwd(*args))
+    vs, vattn, vlogits, vlse = (o.detach() for o in cb.volume_attention_fwd(*vargs))
+    ds = torch.randn(s.shape, device=device, generator=g)
+    plain = [a.detach() if isinstance(a, torch.Tensor) else a for a in args[:6]]
+    vplain = [a.detach() if isinstance(a, torch.Tensor) else a for a in vargs[:5]]
+    return {
+        "cuda_source_attention_fwd": (cb.source_attention_fwd, args),
+        "cuda_volume_attention_fwd": (cb.volume_attention_fwd, vargs),
+        "cuda_source_attention_bwd": (cb.source_attention_bwd, (*plain, s, lse, ds, attn, logits, 1e-5, *bounds, True)),
+        "cuda_volume_attention_bwd": (cb.volume_attention_bwd, (*vplain, vs, vlse, ds, vattn, vlogits, 1e-5, True)),
     }  # fmt: skip

@@ -115,12 +115,14 @@ def test_bench_attention_scaling_points() -> None:
 def test_bench_attention_compiled_runs_are_named_apart() -> None:
     bench = load_script("bench_attention")
     plain = bench.headline_runs()
-    assert [bench._run_name(*r) for r in plain] == ["torch_fp32", "torch_bf16", "triton_fp32", "triton_bf16"]
+    assert [bench._run_name(*r) for r in plain] == [
+        "torch_fp32", "torch_bf16", "triton_fp32", "triton_bf16", "cuda_fp32", "cuda_bf16",
+    ]  # fmt: skip
     both = [bench._run_name(*r) for r in bench.headline_runs(("default", "reduce-overhead"))]
-    assert len(set(both)) == len(both) == 8
-    assert "triton_bf16_compiled_reduce_overhead" in both
+    assert len(set(both)) == len(both) == 6 + 8  # two compiled modes of both fused backends, two dtypes
+    assert "triton_bf16_compiled_reduce_overhead" in both and "cuda_bf16_compiled_reduce_overhead" in both
     with_tf32 = [bench._run_name(*r) for r in bench.headline_runs(("reduce-overhead",), tf32=True)]
-    assert len(set(with_tf32)) == len(with_tf32) == 6 + 4  # every fused run once more, the references not
+    assert len(set(with_tf32)) == len(with_tf32) == 10 + 8  # every fused run once more, the references not
     assert "triton_bf16_compiled_reduce_overhead_tf32" in with_tf32 and "torch_fp32_tf32" not in with_tf32
     assert bench.parse_args(["--compile", "reduce-overhead"]).compile == ["reduce-overhead"]
     with pytest.raises(SystemExit):

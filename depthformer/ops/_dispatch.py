@@ -42,12 +42,6 @@ ENV_VAR = "DEPTHFORMER_BACKEND"
 AUTO = "auto"
 AUTO_ORDER = ("cuda", "triton", "torch")  # fastest first
 
-# Remove the matching line from the check once the kernel lands and ``load`` returns it.
-NOT_IMPLEMENTED = {
-    "cuda": "not implemented yet (the fused CUDA kernels in csrc/)",
-}
-
-
 @dataclass(frozen=True)
 class Backend:
     """One registered backend.
@@ -266,26 +260,76 @@ def _triton_load() -> Implementation:
     return epipolar_cross_attention_triton
 
 
+CUDA_DTYPES = (torch.float32, torch.bfloat16)
+CUDA_MAX_HEADS = 16  # mirrors csrc/epipolar_attention.h kMaxHeads (per-thread accumulators)
+CUDA_MAX_CHANNELS = 512  # mirrors kMaxChannels
+CUDA_MAX_BINS = 1024  # mirrors kMaxBins
+CUDA_MAX_SHARED_BYTES = 227 * 1024  # a Hopper block's shared memory (opt-in); the op checks the device's
+
+
+def cuda_shared_bytes(D: int, C: int, H: int) -> int:
+    """Shared memory of the CUDA backward kernel's block (the larger of the two), in bytes:
+    mirrors ``shared_layout`` in ``csrc/epipolar_attention.cu`` (a pixel's state)."""
+    return 4 * (2 * H * C + 8 * CUDA_MAX_HEADS + 6 * D + 3 * H * D + 9 * D)
+
+
+@torch.compiler.assume_constant_result
+def cuda_extension_problem() -> str | None:
+    """Why the CUDA extension cannot be used (``None``: loaded), from :func:`extension_status`
+    (found, JIT-built or missing once per process). A trace-time constant under ``torch.compile``,
+    like :func:`triton_import_problem`."""
+    status = extension_status()
+    return None if status.module is not None else f"CUDA extension {status.state}: {status.detail}"
+
+
 def _cuda_check(t: torch.Tensor, source: Source, params: AttentionParams) -> list[str]:
     reasons = []
     if not torch.cuda.is_available():
         reasons.append("no CUDA device (torch.cuda.is_available() is False)")
     if t.device.type != "cuda":
         reasons.append(f"inputs are on {t.device}, not on a CUDA device")
-    status = extension_status()  # cached after the first call
-    if status.module is None:
-        reasons.append(f"CUDA extension {status.state}: {status.detail}")
-    reasons.append(NOT_IMPLEMENTED["cuda"])
+    problem = cuda_extension_problem()
+    if problem is not None:
+        reasons.append(problem)
+    if isinstance(source, EpipolarSource):
+        features, D = source.context, source.depth_bins.shape[1]
+        if torch.are_deterministic_algorithms_enabled() and features.requires_grad:
+            reasons.append(
+                "torch.use_deterministic_algorithms(True): the CUDA backward adds the context "
+                "gradient with fp32 atomics, whose rounding depends on their order"
+            )
+    else:
+        features, D = source.x, source.x.shape[2]
+    if t.dtype not in CUDA_DTYPES:
+        reasons.append(f"t has dtype {t.dtype}; the cuda backend supports float32 and bfloat16")
+    if features.dtype != t.dtype:
+        reasons.append(f"candidate features have dtype {features.dtype} but t has {t.dtype}; they must match")
+    mismatched = [name for name in PARAM_TENSOR_NAMES if getattr(params, name).dtype != t.dtype]
+    if mismatched:
+        reasons.append(f"AttentionParams {', '.join(mismatched)} not in t's dtype {t.dtype}")
+    C, H = t.shape[-1], params.heads
+    if H < 1 or C % H != 0:
+        reasons.append(f"heads={H} does not divide C={C}")
+    if H > CUDA_MAX_HEADS:
+        reasons.append(f"heads={H} > {CUDA_MAX_HEADS} (per-thread accumulators of the kernels)")
+    if C % 4 or C > CUDA_MAX_CHANNELS:
+        reasons.append(f"C={C}: the kernels read four channels at a time and hold at most {CUDA_MAX_CHANNELS}")
+    if D > CUDA_MAX_BINS:
+        reasons.append(f"D={D} > {CUDA_MAX_BINS} depth bins")
+    shared = cuda_shared_bytes(D, C, H)
+    if shared > CUDA_MAX_SHARED_BYTES:
+        reasons.append(f"a pixel's state needs {shared} bytes of shared memory (D={D}, C={C}, heads={H}), "
+                       f"more than {CUDA_MAX_SHARED_BYTES}")  # fmt: skip
     return reasons
 
 
-def _not_loadable(name: str) -> Callable[[], Implementation]:
-    def load() -> Implementation:
-        raise BackendUnavailableError(name, [NOT_IMPLEMENTED[name]])
+def _cuda_load() -> Implementation:
+    # Imported here: it needs the compiled extension, which only a run on this backend does.
+    from depthformer.ops.cuda_backend import epipolar_cross_attention_cuda
 
-    return load
+    return epipolar_cross_attention_cuda
 
 
 register_backend("torch", _torch_check, _torch_load)
 register_backend("triton", _triton_check, _triton_load, auto_check=_triton_auto_check)
-register_backend("cuda", _cuda_check, _not_loadable("cuda"))
+register_backend("cuda", _cuda_check, _cuda_load)

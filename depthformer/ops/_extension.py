@@ -3,7 +3,10 @@
 The extension is looked up once per process. Whatever happens, the outcome is recorded with its
 reason (never swallowed) so the dispatcher can say why ``backend="cuda"`` cannot run and
 ``depthformer info`` can print it. JIT building (ninja, ``torch.utils.cpp_extension.load``) is
-attempted only when ``DEPTHFORMER_JIT=1``, on a machine with a CUDA build of torch and nvcc.
+attempted only when ``DEPTHFORMER_JIT=1``, on a machine with a CUDA build of torch and nvcc; it
+compiles into ``build/jit/`` inside the checkout (ignored by git), for the architectures of
+``TORCH_CUDA_ARCH_LIST`` (default: the visible GPU's), and reuses that build while the sources
+are unchanged.
 """
 
 from __future__ import annotations
@@ -20,7 +23,13 @@ import torch
 
 logger = logging.getLogger(__name__)
 
-CSRC = Path(__file__).resolve().parents[2] / "csrc"
+ROOT = Path(__file__).resolve().parents[2]
+CSRC = ROOT / "csrc"
+JIT_BUILD_DIR = ROOT / "build" / "jit"
+# The same flags as setup.py's. No --use_fast_math: the kernels' softmax, projection and
+# LayerNorm statistics keep IEEE expf, division and square root (the reference's arithmetic).
+NVCC_FLAGS = ["-O3", "-lineinfo"]
+CXX_FLAGS = ["-O3"]
 
 
 @dataclass(frozen=True)
@@ -57,10 +66,18 @@ def _jit_build() -> ExtensionStatus:
     from torch.utils.cpp_extension import load
 
     try:
-        module = load(name="depthformer_C", sources=sources, extra_cuda_cflags=["-O3", "-lineinfo"], verbose=False)
+        JIT_BUILD_DIR.mkdir(parents=True, exist_ok=True)
+        module = load(
+            name="depthformer_C",
+            sources=sources,
+            extra_cflags=CXX_FLAGS,
+            extra_cuda_cflags=NVCC_FLAGS,
+            build_directory=str(JIT_BUILD_DIR),
+            verbose=os.environ.get("DEPTHFORMER_JIT_VERBOSE", "0") == "1",
+        )
     except Exception as err:  # a compiler error is reported, not hidden
         return ExtensionStatus("missing", f"JIT build failed: {err}")
-    return ExtensionStatus("jit", f"built from {CSRC}", module)
+    return ExtensionStatus("jit", f"built from {CSRC} into {JIT_BUILD_DIR}", module)
 
 
 def extension_status() -> ExtensionStatus:
@@ -76,7 +93,12 @@ def extension_status() -> ExtensionStatus:
             _STATUS = _jit_build()
         else:
             sources = _cuda_sources()
-            hint = "set DEPTHFORMER_JIT=1 to build it with ninja" if sources else f"no CUDA sources in {CSRC} yet"
+            if torch.version.cuda is None:
+                hint = "torch is a CPU build (torch.version.cuda is None), so the CUDA extension can be neither built nor loaded"
+            elif sources:
+                hint = "build it with `pip install -e .` (nvcc) or set DEPTHFORMER_JIT=1 to compile it with ninja"
+            else:
+                hint = f"no CUDA sources in {CSRC}"
             _STATUS = ExtensionStatus("missing", f"depthformer._C not installed ({err}); {hint}")
     logger.debug("CUDA extension: %s (%s)", _STATUS.state, _STATUS.detail)
     return _STATUS

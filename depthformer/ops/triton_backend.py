@@ -24,7 +24,8 @@ What does not depend on the layer is prepared outside the ops, where ``torch.com
 it once for the whole stack: the channels-last context (:func:`channels_last_context`), the
 camera rows (:func:`geometry_rows`) and ``W̃_k`` as a block-diagonal (C, H·C) matrix
 (:func:`key_blocks`, per layer), which makes every per-head product a plain matrix product
-(:func:`_block_diagonal` says why).
+(:func:`~depthformer.ops.folding.block_diagonal` says why); the dense parts around the
+ops are :func:`~depthformer.ops.folding.fused_layer`, shared with the ``cuda`` backend.
 
 Why ``register_autograd`` and not an ``autograd.Function``: the forward and backward are each
 one opaque op with a fake kernel, so ``torch.compile`` / AOT tracing and ``opcheck`` see them;
@@ -33,63 +34,26 @@ everything differentiable around them is ordinary PyTorch.
 
 from __future__ import annotations
 
-import math
-
 import torch
-import torch.nn.functional as F
 
 from depthformer import kernels
 from depthformer.geometry.precision import full_precision
 from depthformer.geometry.projection import MIN_PROJECTED_DEPTH, VALIDITY_TOLERANCE_PX
-from depthformer.ops.common import (
-    PARAM_TENSOR_NAMES,
-    AttentionParams,
-    CandidateVolume,
-    EpipolarSource,
-)
+from depthformer.ops.common import AttentionParams, CandidateVolume, EpipolarSource
+from depthformer.ops.folding import channels_last_context, fused_layer, geometry_rows, key_blocks
+
+__all__ = [
+    "channels_last_context",
+    "epipolar_cross_attention_triton",
+    "geometry_rows",
+    "key_blocks",
+    "source_attention_bwd",
+    "source_attention_fwd",
+    "volume_attention_bwd",
+    "volume_attention_fwd",
+]
 
 Tensor = torch.Tensor
-
-
-def _block_diagonal(blocks: Tensor) -> Tensor:
-    """(H, R, S) → (H·R, H·S): ``blocks[h]`` on the diagonal, zeros elsewhere (differentiable).
-
-    A per-head product ``y[n, h] = x[n, h] @ blocks[h]`` over N = B·P pixels is then one dense
-    (N, H·R) @ (H·R, H·S) product: H times the multiply-adds (the extra ones are exact zeros), but
-    a shape cuBLAS runs well, with operands and result in their (B, P, H, ·) layout, and its
-    weight gradient an ordinary matrix product. As a product batched over the H heads (what
-    einsum makes of it) the weight gradient contracts all N pixels into H tiny matrices: in the
-    profiles of ``benchmarks/results/attention_nvidia_h100.json`` (fp32, no TF32) cuBLAS ran 11
-    such calls at 0.27 ms each, 3.0 of the stack's 38.7 ms, and einsum's head-major result needed
-    a (B, P, H, C) copy to become contiguous.
-    """
-    H, R, S = blocks.shape
-    eye = torch.eye(H, dtype=blocks.dtype, device=blocks.device)
-    return torch.einsum("hrs,hg->hrgs", blocks, eye).reshape(H * R, H * S)
-
-
-def key_blocks(w_key: Tensor, heads: int) -> Tensor:
-    """(C, C) ``W̃_k`` (output rows by head) → (C, H·C) block-diagonal weight of the ops.
-
-    Row ``h·C_h + k``, column ``h·C + c`` holds ``W̃_k[h·C_h + k, c]``, so that
-    ``q̃ = q @ key_blocks`` is (B·P, H·C), the (B, P, H, C) effective queries.
-    """
-    C = w_key.shape[1]
-    return _block_diagonal(w_key.reshape(heads, C // heads, C))
-
-
-def channels_last_context(context: Tensor) -> Tensor:
-    """(B, C, h, w) → (B, h, w, C) contiguous, the layout the source ops sample (differentiable)."""
-    return context.permute(0, 2, 3, 1).contiguous()
-
-
-def geometry_rows(K: Tensor, T_ctx_tgt: Tensor) -> Tensor:
-    """(B, 30) fp32 rows ``K⁻¹ | T[:3, :4] | K``, inverted like the reference (fp32); no gradient."""
-    B = K.shape[0]
-    K32 = K.detach().to(torch.float32)
-    K_inv = torch.linalg.inv_ex(K32)[0]  # as the reference; no error check, so no stream sync
-    T34 = T_ctx_tgt.detach().to(torch.float32)[:, :3, :4]
-    return torch.cat([K_inv.reshape(B, 9), T34.reshape(B, 12), K32.reshape(B, 9)], dim=1).contiguous()
 
 
 def _effective_query(q: Tensor, w_blocks: Tensor) -> Tensor:
@@ -386,44 +350,14 @@ def epipolar_cross_attention_triton(
         logits, 0 at invalid candidates. See
         :func:`~depthformer.ops.reference.epipolar_cross_attention_reference`.
     """
-    # Under autocast (mixed-precision training) the dense parts would run in bf16 and hand the
-    # kernels bf16 queries beside fp32 candidates: they are computed here in fp32 by hand.
-    with torch.autocast(t.device.type, enabled=False):
-        return _layer(t, source, params, need_attention)
+    return fused_layer(t, source, params, need_attention, _source_core, _volume_core)
 
 
-def _layer(
-    t: Tensor, source: EpipolarSource | CandidateVolume, params: AttentionParams, need_attention: bool
-) -> tuple[Tensor, Tensor | None, Tensor | None]:
-    B, P, C = t.shape
-    H = params.heads
-    Ch = C // H
-    scale = 1.0 / math.sqrt(Ch)
-    # The dense parts run in fp32 whatever the storage dtype (they are O(P·C) and cheap), and so
-    # does the kernels' per-pixel (B, P, H, C) output s, which the backward needs exactly.
-    f32 = {name: getattr(params, name).float() for name in PARAM_TENSOR_NAMES}
-    t32 = t.float()
-    t_norm = F.layer_norm(t32, (C,), f32["ln_t_weight"], f32["ln_t_bias"], params.eps)
-    q = F.linear(t_norm, f32["w_q"], f32["b_q"])  # (B, P, C)
-    gamma, beta = f32["ln_x_weight"], f32["ln_x_bias"]
-    w_blocks = key_blocks(f32["w_k"] * (gamma[None, :] * scale), H)  # (C, H·C) of W_k diag(γ) / √C_h
-    b_key = (f32["w_k"] @ beta + f32["b_k"]) * scale  # (C,)
-    c = (q.reshape(B, P, H, Ch) * b_key.reshape(H, Ch)).sum(-1)  # (B, P, H)
-    if isinstance(source, EpipolarSource):
-        context, geometry = channels_last_context(source.context), geometry_rows(source.K, source.T_ctx_tgt)
-        s, attn, logits, lse, _ = source_attention_fwd(
-            context, geometry, source.depth_bins, q, w_blocks, c, params.eps, need_attention
-        )
-    else:
-        s, attn, logits, lse, _ = volume_attention_fwd(source.x, source.valid, q, w_blocks, c, params.eps, need_attention)
-    w_val = (f32["w_v"] * gamma[None, :]).reshape(H, Ch, C)  # W_v diag(γ), rows by head
-    b_val = f32["w_v"] @ beta + f32["b_v"]  # (C,)
-    # mixed[(h, k)] = Σ_c w_val[h, k, c] s[h, c]: per head, as one product (see _block_diagonal)
-    mixed = torch.addmm(b_val, s.reshape(B * P, H * C), _block_diagonal(w_val.transpose(1, 2)))
-    mixed = mixed.reshape(B, P, C)
-    update = F.linear(mixed, f32["w_o"], f32["b_o"])
-    any_valid = torch.isfinite(lse[..., :1])  # (B, P, 1): +inf marks a pixel without valid candidates
-    t_out = torch.where(any_valid, t32 + update, t32).to(t.dtype)
-    if not need_attention:
-        return t_out, None, None
-    return t_out, attn.to(t.dtype), logits.to(t.dtype)
+def _source_core(context, geometry, depth_bins, q, w_blocks, c, eps, need_attention):
+    s, attn, logits, lse, _ = source_attention_fwd(context, geometry, depth_bins, q, w_blocks, c, eps, need_attention)
+    return s, attn, logits, lse
+
+
+def _volume_core(x, valid, q, w_blocks, c, eps, need_attention):
+    s, attn, logits, lse, _ = volume_attention_fwd(x, valid, q, w_blocks, c, eps, need_attention)
+    return s, attn, logits, lse

@@ -293,12 +293,13 @@ def test_unavailable_backend_raises_with_reasons(volume_case, name):
     with pytest.raises(BackendUnavailableError) as info:
         epipolar_cross_attention(t, volume, params, backend=name)
     assert info.value.backend == name
-    if name == "triton":
-        assert any("float32 and bfloat16" in r for r in info.value.reasons)
-    else:
-        assert any("not implemented yet" in r for r in info.value.reasons)
+    assert any("float32 and bfloat16" in r for r in info.value.reasons)  # the inputs are float64
+    if name == "cuda":
+        assert any("not on a CUDA device" in r for r in info.value.reasons)
     if name == "cuda" and not torch.cuda.is_available():
         assert any("no CUDA device" in r for r in info.value.reasons)
+    if name == "cuda" and torch.version.cuda is None:  # a CPU build of torch: the extension cannot exist
+        assert any(r.startswith("CUDA extension missing") for r in info.value.reasons)
     assert all(r in str(info.value) for r in info.value.reasons)
 
 
