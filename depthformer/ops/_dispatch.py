@@ -274,6 +274,12 @@ def cuda_shared_bytes(D: int, C: int, H: int) -> int:
 
 
 @torch.compiler.assume_constant_result
+def _deterministic_algorithms() -> bool:
+    """``torch.are_deterministic_algorithms_enabled()``, a trace-time constant under ``torch.compile``."""
+    return torch.are_deterministic_algorithms_enabled()
+
+
+@torch.compiler.assume_constant_result
 def cuda_extension_problem() -> str | None:
     """Why the CUDA extension cannot be used (``None``: loaded), from :func:`extension_status`
     (found, JIT-built or missing once per process). A trace-time constant under ``torch.compile``,
@@ -293,7 +299,7 @@ def _cuda_check(t: torch.Tensor, source: Source, params: AttentionParams) -> lis
         reasons.append(problem)
     if isinstance(source, EpipolarSource):
         features, D = source.context, source.depth_bins.shape[1]
-        if torch.are_deterministic_algorithms_enabled() and features.requires_grad:
+        if features.requires_grad and _deterministic_algorithms():
             reasons.append(
                 "torch.use_deterministic_algorithms(True): the CUDA backward adds the context "
                 "gradient with fp32 atomics, whose rounding depends on their order"
