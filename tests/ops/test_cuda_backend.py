@@ -125,8 +125,9 @@ def test_cuda_volume_gradient_is_reproducible(exact_fp32):
 @pytest.mark.gpu
 @requires_extension
 def test_cuda_layer_allocates_no_candidate_volume(exact_fp32):
-    """Peak memory of a forward and backward at the default shape stays far below one P·D·C fp32
-    tensor (the reference's candidate volume), a bound the fused layer must keep."""
+    """Peak memory of a forward and backward at the default shape is in the per-pixel-state class:
+    a few (B, P, H, C) fp32 tensors (s, its gradient, q̃ and dq̃ rebuilt in the backward), far
+    below one P·D·C fp32 tensor (the reference's candidate volume)."""
     case = cases.CASES_BY_NAME["default"]
     t, source, params, weights = cases.make_inputs(case, "cuda")
     cases.run_layer("cuda", t, source, params, weights, torch.float32)  # warm-up (cuBLAS workspaces)
@@ -137,7 +138,8 @@ def test_cuda_layer_allocates_no_candidate_volume(exact_fp32):
     torch.cuda.synchronize()
     peak = torch.cuda.max_memory_allocated() - base
     volume_bytes = case.B * case.h * case.w * case.D * case.C * 4
-    assert peak < volume_bytes / 4, (peak, volume_bytes)
+    state_bytes = case.B * case.h * case.w * case.heads * case.C * 4
+    assert peak < 8 * state_bytes and peak < volume_bytes / 2, (peak, state_bytes, volume_bytes)
 
 
 @pytest.fixture(scope="module")
