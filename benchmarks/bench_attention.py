@@ -447,53 +447,66 @@ def _device_us(event, self_only: bool) -> float:
 
 
 def profile_stack(device, top: int = 24, tf32: bool = False) -> dict:
-    """Device time per custom op and the top kernels of one fused forward+backward of the stack.
+    """Device time per custom op and the top kernels of one fused forward+backward of the stack,
+    for each fused backend: keys ``fp32`` and ``bf16`` (triton), ``cuda_fp32`` and ``cuda_bf16``.
 
     Eager (a CUDA-graph replay would hide the kernels); ``tf32``: with TF32 cuBLAS products for the
-    fp32 dense parts, as the headline's ``*_tf32`` runs.
+    fp32 dense parts, as the headline's ``*_tf32`` runs. A backend that cannot run is recorded
+    with its error.
     """
-    from torch.profiler import ProfilerActivity, profile
-
     out = {"shape": HEADLINE.as_dict(), "layers": HEADLINE.layers, "tf32": tf32}
-    for dname, dtype in DTYPES.items():
-        torch.backends.cuda.matmul.allow_tf32 = tf32
-        fns, leaves = stack_fns(HEADLINE, "triton", dtype, device)
-        for _ in range(2):  # compile and warm up
-            fns["forward_backward"]()
-            for leaf in leaves:
-                leaf.grad = None
-        torch.cuda.synchronize()
-        with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
-            fns["forward_backward"]()
-            torch.cuda.synchronize()
-        events = prof.key_averages()
-        ops = {
-            e.key: {
-                "calls": e.count,
-                "device_ms_total": round(_device_us(e, False) / 1e3, 4),
-                "device_ms_per_call": round(_device_us(e, False) / 1e3 / max(e.count, 1), 4),
-            }
-            for e in events
-            if e.key.startswith("depthformer::")
-        }
-        kernels_ = sorted(events, key=lambda e: _device_us(e, True), reverse=True)
-        out[dname] = {
-            "total_device_ms": round(sum(_device_us(e, True) for e in events) / 1e3, 3),
-            "custom_ops": ops,
-            "top_kernels": [
-                {
-                    "name": e.key[:160],
-                    "calls": e.count,
-                    "self_device_ms_total": round(_device_us(e, True) / 1e3, 4),
-                }
-                for e in kernels_[:top]
-                if _device_us(e, True) > 0
-            ],
-        }
-        del fns, leaves, prof
+    for backend, dname in ((b, d) for b in FUSED for d in DTYPES):
+        key = dname if backend == "triton" else f"{backend}_{dname}"
+        try:
+            out[key] = _profile_one(backend, DTYPES[dname], device, top, tf32)
+        except Exception as error:  # noqa: BLE001 -- recorded; the other profiles still run
+            traceback.print_exc()
+            out[key] = {"error": f"{type(error).__name__}: {error}".splitlines()[0]}
         torch.backends.cuda.matmul.allow_tf32 = False
         _free(device)
     return out
+
+
+def _profile_one(backend: str, dtype: torch.dtype, device, top: int, tf32: bool) -> dict:
+    """One backend's profile of the headline stack (see :func:`profile_stack`)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    torch.backends.cuda.matmul.allow_tf32 = tf32
+    fns, leaves = stack_fns(HEADLINE, backend, dtype, device)
+    for _ in range(2):  # compile and warm up
+        fns["forward_backward"]()
+        for leaf in leaves:
+            leaf.grad = None
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+        fns["forward_backward"]()
+        torch.cuda.synchronize()
+    events = prof.key_averages()
+    ops = {
+        e.key: {
+            "calls": e.count,
+            "device_ms_total": round(_device_us(e, False) / 1e3, 4),
+            "device_ms_per_call": round(_device_us(e, False) / 1e3 / max(e.count, 1), 4),
+        }
+        for e in events
+        if e.key.startswith("depthformer::")
+    }
+    kernels_ = sorted(events, key=lambda e: _device_us(e, True), reverse=True)
+    result = {
+        "total_device_ms": round(sum(_device_us(e, True) for e in events) / 1e3, 3),
+        "custom_ops": ops,
+        "top_kernels": [
+            {
+                "name": e.key[:160],
+                "calls": e.count,
+                "self_device_ms_total": round(_device_us(e, True) / 1e3, 4),
+            }
+            for e in kernels_[:top]
+            if _device_us(e, True) > 0
+        ],
+    }
+    del fns, leaves, prof
+    return result
 
 
 def _compiled_stats() -> list[dict]:
