@@ -182,6 +182,23 @@ __device__ __forceinline__ void gather4(const Candidates& cand, const BinTable& 
   }
 }
 
+// One channel c of candidate d (same arithmetic as gather4).
+template <typename T, bool SOURCE>
+__device__ __forceinline__ float gather1(const Candidates& cand, const BinTable& bins, int b, int p, int d, int C,
+                                         int c) {
+  if (SOURCE) {
+    const T* map = static_cast<const T*>(cand.context) + static_cast<int64_t>(b) * cand.h * cand.w * C;
+    float out = 0.0f;
+#pragma unroll
+    for (int k = 0; k < 4; ++k) {
+      const int idx = bins.idx[4 * d + k];
+      if (idx >= 0) out = fmaf(bins.wt[4 * d + k], load1(map + static_cast<int64_t>(idx) * C + c), out);
+    }
+    return out;
+  }
+  return load1(volume_row<T>(cand, b, p, d) + c);
+}
+
 // Moments of candidate d over the C channels, by the kLanesPerBin lanes of its group (`sub` the
 // lane's index in it; every lane of the warp calls this, `active` false for padding bins):
 // mean and rstd of X, and for each of the NQ (H, C) matrices `mats` in shared memory the products
@@ -267,69 +284,30 @@ __device__ __forceinline__ Row this_row(int P) {
 }
 
 // Shared-memory carve-up, in floats (ints share the 4-byte slots).
-// Every region starts at a multiple of four floats, so a bin's four taps, its four statistics and
-// its heads' values (rows of head_stride(H) floats) are read with 16-byte loads in sweep 2.
 struct SharedLayout {
-  int qt, mat2, heads, stats, extra0, extra1, alpha, dell, qx, idx, wt, valid, total;
+  int qt, mat2, heads, mean, rstd, m_g, m_gx, extra0, extra1, alpha, dell, qx, idx, wt, valid, total;
 };
-
-__host__ __device__ inline int round4(int n) { return (n + 3) & ~3; }
-__host__ __device__ inline int head_stride(int H) { return round4(H); }
 
 __host__ __device__ inline SharedLayout shared_layout(int D, int C, int H, bool backward) {
   SharedLayout L;
-  const int HS = head_stride(H);
   int o = 0;
-  L.qt = o; o += H * C;                           // q̃ (H, C)
-  L.mat2 = o; o += backward ? H * C : 0;          // ds (H, C) in the backward
-  L.heads = o; o += 8 * kMaxHeads;                // per-head scalars
-  L.stats = o; o += 4 * D;                        // per bin: mean, rstd, mean dx̂, mean dx̂ ⊙ x̂
-  L.extra0 = o; o += backward ? round4(D) : 0;    // dattn
-  L.extra1 = o; o += backward ? round4(D) : 0;    // dlogits
-  L.alpha = o; o += D * HS;                       // (D, HS): logits, then α (forward); α (backward)
-  L.dell = o; o += backward ? D * HS : 0;         // (D, HS) ds·x̂, then dℓ
-  L.qx = o; o += backward ? D * HS : 0;           // (D, HS) q̃·x̂
+  L.qt = o; o += H * C;
+  L.mat2 = o; o += backward ? H * C : 0;  // ds in the backward
+  L.heads = o; o += 8 * kMaxHeads;        // per-head scalars
+  L.mean = o; o += D;
+  L.rstd = o; o += D;
+  L.m_g = o; o += backward ? D : 0;
+  L.m_gx = o; o += backward ? D : 0;
+  L.extra0 = o; o += backward ? D : 0;  // dattn
+  L.extra1 = o; o += backward ? D : 0;  // dlogits
+  L.alpha = o; o += H * D;              // logits, then α (forward); α (backward)
+  L.dell = o; o += backward ? H * D : 0;
+  L.qx = o; o += backward ? H * D : 0;
   L.idx = o; o += 4 * D;
   L.wt = o; o += 4 * D;
   L.valid = o; o += D;
   L.total = o;
   return L;
-}
-
-// A bin's per-head row (head_stride(H) floats, 16-byte aligned) into registers; heads ≥ H are 0.
-template <int NH>
-__device__ __forceinline__ void load_heads(const float* row, int H, float (&v)[NH]) {
-#pragma unroll
-  for (int h = 0; h < NH; h += 4) {
-    float4 q = make_float4(0.0f, 0.0f, 0.0f, 0.0f);
-    if (h < H) q = *reinterpret_cast<const float4*>(row + h);
-    v[h] = q.x; v[h + 1] = q.y; v[h + 2] = q.z; v[h + 3] = q.w;
-  }
-}
-
-// A bin's taps from the table in two 16-byte loads.
-__device__ __forceinline__ Taps load_taps(const BinTable& bins, int d) {
-  const int4 i = *reinterpret_cast<const int4*>(bins.idx + 4 * d);
-  const float4 w = *reinterpret_cast<const float4*>(bins.wt + 4 * d);
-  Taps t;
-  t.idx[0] = i.x; t.idx[1] = i.y; t.idx[2] = i.z; t.idx[3] = i.w;
-  t.wt[0] = w.x; t.wt[1] = w.y; t.wt[2] = w.z; t.wt[3] = w.w;
-  return t;
-}
-
-// One channel c of a candidate at `taps` (source) or of volume candidate d (same arithmetic as
-// gather4).
-template <typename T, bool SOURCE>
-__device__ __forceinline__ float gather1(const Candidates& cand, const Taps& taps, int b, int p, int d, int C, int c) {
-  if (SOURCE) {
-    const T* map = static_cast<const T*>(cand.context) + static_cast<int64_t>(b) * cand.h * cand.w * C;
-    float out = 0.0f;
-#pragma unroll
-    for (int k = 0; k < 4; ++k)
-      if (taps.idx[k] >= 0) out = fmaf(taps.wt[k], load1(map + static_cast<int64_t>(taps.idx[k]) * C + c), out);
-    return out;
-  }
-  return load1(volume_row<T>(cand, b, p, d) + c);
 }
 
 // Per-head scalar slots inside L.heads.
@@ -346,9 +324,9 @@ __global__ void __launch_bounds__(kThreads) attention_fwd_kernel(Candidates cand
   const Row r = this_row(prob.P);
   float* qt_s = smem + L.qt;
   float* heads = smem + L.heads;
-  float* stats_s = smem + L.stats;  // (D, 4)
-  float* ell_s = smem + L.alpha;    // (D, HS)
-  const int HS = head_stride(H);
+  float* mean_s = smem + L.mean;
+  float* rstd_s = smem + L.rstd;
+  float* ell_s = smem + L.alpha;  // (H, D)
   BinTable bins{reinterpret_cast<int*>(smem + L.idx), smem + L.wt, reinterpret_cast<int*>(smem + L.valid)};
   const int tid = threadIdx.x, warp = tid >> 5, lane = tid & 31;
 
@@ -375,14 +353,12 @@ __global__ void __launch_bounds__(kThreads) attention_fwd_kernel(Candidates cand
       for (int h = 0; h < NH; ++h) {
         if (h < H) {
           const float ell = dots[0][h] + heads[kC * kMaxHeads + h];
-          ell_s[d * HS + h] = active ? ell : -kInf;
+          ell_s[h * D + d] = active ? ell : -kInf;
           logit_sum += ell;
-        } else if (h < HS) {
-          ell_s[d * HS + h] = 0.0f;
         }
       }
-      stats_s[4 * d] = active ? mean : 0.0f;
-      stats_s[4 * d + 1] = active ? rstd : 0.0f;
+      mean_s[d] = active ? mean : 0.0f;
+      rstd_s[d] = active ? rstd : 0.0f;
       if (out.need_attn) out.logits[r.row * D + d] = active ? logit_sum : 0.0f;
     }
   }
@@ -391,15 +367,15 @@ __global__ void __launch_bounds__(kThreads) attention_fwd_kernel(Candidates cand
   // Softmax over the valid bins, one warp per head: ell_s becomes α.
   for (int h = warp; h < H; h += kWarps) {
     float m = -kInf;
-    for (int d = lane; d < D; d += 32) m = fmaxf(m, ell_s[d * HS + h]);
+    for (int d = lane; d < D; d += 32) m = fmaxf(m, ell_s[h * D + d]);
     m = warp_max(m);
     const bool any = m > -kInf;
     float l = 0.0f;
     if (any)
-      for (int d = lane; d < D; d += 32) l += expf(ell_s[d * HS + h] - m);
+      for (int d = lane; d < D; d += 32) l += expf(ell_s[h * D + d] - m);
     l = warp_sum(l);
     const float lse = any ? m + logf(l) : kInf;
-    for (int d = lane; d < D; d += 32) ell_s[d * HS + h] = any ? expf(ell_s[d * HS + h] - lse) : 0.0f;
+    for (int d = lane; d < D; d += 32) ell_s[h * D + d] = any ? expf(ell_s[h * D + d] - lse) : 0.0f;
     if (lane == 0) out.lse[r.row * H + h] = lse;
   }
   __syncthreads();
@@ -408,7 +384,7 @@ __global__ void __launch_bounds__(kThreads) attention_fwd_kernel(Candidates cand
     const float inv_h = 1.0f / H;
     for (int d = tid; d < D; d += kThreads) {
       float acc = 0.0f;
-      for (int h = 0; h < H; ++h) acc += ell_s[d * HS + h];
+      for (int h = 0; h < H; ++h) acc += ell_s[h * D + d];
       out.attn[r.row * D + d] = acc * inv_h;
     }
   }
@@ -420,14 +396,10 @@ __global__ void __launch_bounds__(kThreads) attention_fwd_kernel(Candidates cand
     for (int h = 0; h < NH; ++h) acc[h] = 0.0f;
     for (int d = 0; d < D; ++d) {
       if (!bins.valid[d]) continue;
-      const Taps taps = SOURCE ? load_taps(bins, d) : Taps{};
-      const float2 st = *reinterpret_cast<const float2*>(stats_s + 4 * d);
-      const float xh = (gather1<T, SOURCE>(cand, taps, r.b, r.p, d, C, c) - st.x) * st.y;
-      float a[NH];
-      load_heads<NH>(ell_s + d * HS, H, a);
+      const float xh = (gather1<T, SOURCE>(cand, bins, r.b, r.p, d, C, c) - mean_s[d]) * rstd_s[d];
 #pragma unroll
       for (int h = 0; h < NH; ++h)
-        if (h < H) acc[h] = fmaf(a[h], xh, acc[h]);
+        if (h < H) acc[h] = fmaf(ell_s[h * D + d], xh, acc[h]);
     }
 #pragma unroll
     for (int h = 0; h < NH; ++h)
@@ -455,8 +427,10 @@ __global__ void __launch_bounds__(kThreads) attention_bwd_kernel(Candidates cand
   float* qt_s = smem + L.qt;
   float* ds_s = smem + L.mat2;
   float* heads = smem + L.heads;
-  float* stats_s = smem + L.stats;  // (D, 4)
-  const int HS = head_stride(H);
+  float* mean_s = smem + L.mean;
+  float* rstd_s = smem + L.rstd;
+  float* mg_s = smem + L.m_g;
+  float* mgx_s = smem + L.m_gx;
   float* dattn_s = smem + L.extra0;
   float* dlog_s = smem + L.extra1;
   float* alpha_s = smem + L.alpha;
@@ -503,16 +477,15 @@ __global__ void __launch_bounds__(kThreads) attention_bwd_kernel(Candidates cand
     if (sub == 0 && d < D) {
 #pragma unroll
       for (int h = 0; h < NH; ++h) {
-        if (h < HS) {
-          const bool use = active && h < H;
+        if (h < H) {
           const float ell = dots[0][h] + heads[kC * kMaxHeads + h];
-          alpha_s[d * HS + h] = use ? expf(ell - heads[kLse * kMaxHeads + h]) : 0.0f;
-          qx_s[d * HS + h] = use ? dots[0][h] : 0.0f;
-          dell_s[d * HS + h] = use ? dots[1][h] : 0.0f;  // ds_h·x̂ for now
+          alpha_s[h * D + d] = active ? expf(ell - heads[kLse * kMaxHeads + h]) : 0.0f;
+          qx_s[h * D + d] = active ? dots[0][h] : 0.0f;
+          dell_s[h * D + d] = active ? dots[1][h] : 0.0f;  // ds_h·x̂ for now
         }
       }
-      stats_s[4 * d] = active ? mean : 0.0f;
-      stats_s[4 * d + 1] = active ? rstd : 0.0f;
+      mean_s[d] = active ? mean : 0.0f;
+      rstd_s[d] = active ? rstd : 0.0f;
     }
   }
   __syncthreads();
@@ -520,7 +493,7 @@ __global__ void __launch_bounds__(kThreads) attention_bwd_kernel(Candidates cand
   // a_h = (1/H) Σ_j α_{h,j} dattn_j (0 without dattn).
   for (int h = warp; h < H; h += kWarps) {
     float acc = 0.0f;
-    for (int d = lane; d < D; d += 32) acc = fmaf(alpha_s[d * HS + h], dattn_s[d], acc);
+    for (int d = lane; d < D; d += 32) acc = fmaf(alpha_s[h * D + d], dattn_s[d], acc);
     acc = warp_sum(acc);
     if (lane == 0) heads[kADot * kMaxHeads + h] = acc * inv_h;
   }
@@ -533,23 +506,23 @@ __global__ void __launch_bounds__(kThreads) attention_bwd_kernel(Candidates cand
     float mg = 0.0f, mgx = 0.0f;
     if (bins.valid[d]) {
       for (int h = 0; h < H; ++h) {
-        const float a = alpha_s[d * HS + h];
-        const float dsx = dell_s[d * HS + h];
+        const float a = alpha_s[h * D + d];
+        const float dsx = dell_s[h * D + d];
         const float d_alpha = dsx + dattn_s[d] * inv_h;
         const float dl = a * (d_alpha - (heads[kDelta * kMaxHeads + h] + heads[kADot * kMaxHeads + h])) + dlog_s[d];
-        dell_s[d * HS + h] = dl;
+        dell_s[h * D + d] = dl;
         mg += a * heads[kDsSum * kMaxHeads + h] + dl * heads[kQSum * kMaxHeads + h];
-        mgx += a * dsx + dl * qx_s[d * HS + h];
+        mgx += a * dsx + dl * qx_s[h * D + d];
       }
     }
-    stats_s[4 * d + 2] = mg / C;
-    stats_s[4 * d + 3] = mgx / C;
+    mg_s[d] = mg / C;
+    mgx_s[d] = mgx / C;
   }
   __syncthreads();
 
   for (int h = warp; h < H; h += kWarps) {  // dc_h = Σ_i dℓ_{h,i}
     float acc = 0.0f;
-    for (int d = lane; d < D; d += 32) acc += dell_s[d * HS + h];
+    for (int d = lane; d < D; d += 32) acc += dell_s[h * D + d];
     acc = warp_sum(acc);
     if (lane == 0) io.dc[r.row * H + h] = acc;
   }
@@ -575,30 +548,28 @@ __global__ void __launch_bounds__(kThreads) attention_bwd_kernel(Candidates cand
         if (dx_row != nullptr) store1(dx_row + static_cast<int64_t>(d) * C + c, 0.0f);
         continue;
       }
-      const Taps taps = SOURCE ? load_taps(bins, d) : Taps{};
-      const float4 st = *reinterpret_cast<const float4*>(stats_s + 4 * d);  // mean, rstd, mean dx̂, mean dx̂ ⊙ x̂
-      const float xh = (gather1<T, SOURCE>(cand, taps, r.b, r.p, d, C, c) - st.x) * st.y;
-      float a[NH], dl[NH];
-      load_heads<NH>(alpha_s + d * HS, H, a);
-      load_heads<NH>(dell_s + d * HS, H, dl);
+      const float rstd = rstd_s[d];
+      const float xh = (gather1<T, SOURCE>(cand, bins, r.b, r.p, d, C, c) - mean_s[d]) * rstd;
       float gx = 0.0f;
 #pragma unroll
       for (int h = 0; h < NH; ++h) {
         if (h < H) {
-          gx = fmaf(a[h], ds_c[h], gx);
-          gx = fmaf(dl[h], q_c[h], gx);
-          acc[h] = fmaf(dl[h], xh, acc[h]);
+          const float dl = dell_s[h * D + d];
+          gx = fmaf(alpha_s[h * D + d], ds_c[h], gx);
+          gx = fmaf(dl, q_c[h], gx);
+          acc[h] = fmaf(dl, xh, acc[h]);
         }
       }
-      const float dxv = st.y * (gx - st.z - xh * st.w);
+      const float dxv = rstd * (gx - mg_s[d] - xh * mgx_s[d]);
       if (dmap != nullptr) {
-        if (taps.idx[0] != cur[0] || taps.idx[1] != cur[1] || taps.idx[2] != cur[2] || taps.idx[3] != cur[3]) {
+        const int* idx = bins.idx + 4 * d;
+        if (idx[0] != cur[0] || idx[1] != cur[1] || idx[2] != cur[2] || idx[3] != cur[3]) {
           flush_taps(dmap, C, c, cur, g);
 #pragma unroll
-          for (int k = 0; k < 4; ++k) cur[k] = taps.idx[k];
+          for (int k = 0; k < 4; ++k) cur[k] = idx[k];
         }
 #pragma unroll
-        for (int k = 0; k < 4; ++k) g[k] = fmaf(taps.wt[k], dxv, g[k]);
+        for (int k = 0; k < 4; ++k) g[k] = fmaf(bins.wt[4 * d + k], dxv, g[k]);
       }
       if (dx_row != nullptr) store1(dx_row + static_cast<int64_t>(d) * C + c, dxv);
     }
