@@ -42,10 +42,10 @@ from depthformer.data.batch import FrameBatch, collate_frames
 from depthformer.evaluation.evaluate import evaluation_dataset
 from depthformer.evaluation.loading import load_model
 from depthformer.losses.photometric import reprojection_losses
+from depthformer.training.diagnostics import motion_agreement, motion_errors
 from depthformer.viz.files import write_json
 
 FAR_M = 1e4  # the rotation-only warp's depth
-MOVING_M = 1e-3  # true translations below this are a pause of the synthetic camera
 WARPS = ("truth", "rotation_only", "teacher", "decoded")
 
 
@@ -64,34 +64,6 @@ def _warp_errors(batch: FrameBatch, teacher: torch.Tensor, decoded: torch.Tensor
         r = reprojection_losses(batch.target_photo, batch.contexts_photo, depth, batch.K, T, automask=False)
         sums[name] = ((r.loss * r.mask).sum(), r.mask.sum())
     return sums
-
-
-def _motion_errors(T_pred: torch.Tensor, T_true: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """Of every pair of (…, 4, 4) motions: the cosine of the translation directions, the ratio of
-    their lengths (predicted / true), the angle of the relative rotation ``R_predᵀ R_true`` and the
-    angle between the translation directions, both in degrees, and whether the true translation
-    exceeds :data:`MOVING_M` (tensors of shape …). The direction's angle is what moves the epipole:
-    a cosine of 0.9995 is 1.8°, some 10 px of a forward camera's epipole at 640 px wide."""
-    t_pred, t_true = T_pred[..., :3, 3], T_true[..., :3, 3]
-    moving = t_true.norm(dim=-1) > MOVING_M
-    cosine = F.cosine_similarity(t_pred, t_true, dim=-1)
-    ratio = t_pred.norm(dim=-1) / t_true.norm(dim=-1).clamp_min(MOVING_M)
-    # atan2(sin, cos) in float64: acos of (trace − 1) / 2 cannot tell angles below ~0.02° from 0 in
-    # float32 (the order of per-frame errors) and reads a float32 rotation's non-orthogonality as
-    # one in float64; the antisymmetric part gives the sine without either problem.
-    r = T_pred[..., :3, :3].double().transpose(-1, -2) @ T_true[..., :3, :3].double()
-    axis = torch.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1)
-    cos = (r.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
-    angle = torch.rad2deg(torch.atan2(axis.norm(dim=-1) / 2, cos)).float()
-    tp, tt = t_pred.double(), t_true.double()  # atan2(|a × b|, a · b): exact near 0°, unlike acos
-    direction = torch.rad2deg(torch.atan2(torch.linalg.cross(tp, tt).norm(dim=-1), (tp * tt).sum(-1))).float()
-    return cosine, ratio, angle, direction, moving
-
-
-def _motion_agreement(T_pred: torch.Tensor, T_true: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """:func:`_motion_errors`' four measures over the moving pairs only (1-D tensors)."""
-    *measures, moving = _motion_errors(T_pred, T_true)
-    return tuple(m[moving] for m in measures)
 
 
 def _tail(values: torch.Tensor) -> dict | None:
@@ -165,7 +137,7 @@ def pose_agreement(model, loader, device: torch.device, source: str) -> dict:
             if batch.T_ctx_tgt_gt is None:
                 raise ValueError("pose_agreement: the frames carry no true camera motion (T_ctx_tgt_gt)")
             batch = batch.to(device)
-            for part, values in zip(parts, _motion_agreement(model(batch).T_ctx_tgt.float(), batch.T_ctx_tgt_gt.float())):
+            for part, values in zip(parts, motion_agreement(model(batch).T_ctx_tgt.float(), batch.T_ctx_tgt_gt.float())):
                 part.append(values.cpu())
     cosine, ratio, angle, direction = (torch.cat(p) for p in parts)
     n = int(cosine.numel())
@@ -204,12 +176,12 @@ def geometry_fit(model, loader, device: torch.device) -> dict:
                 totals[name][0] += float(s)
                 totals[name][1] += float(n)
             m = batch.context_index(model.matching_offset)  # the frames' own errors, for the volume's context
-            _, _, rotation, direction, _ = _motion_errors(T_pred[:, m], batch.T_ctx_tgt_gt[:, m].float())
+            _, _, rotation, direction, _ = motion_errors(T_pred[:, m], batch.T_ctx_tgt_gt[:, m].float())
             frames["rotation_error_deg"] += rotation.tolist()
             frames["direction_error_deg"] += direction.tolist()
             frames["decoded_abs_rel"] += _frame_abs_rel(out.depths[0].float(), batch.depth_gt.float())
             frames["teacher_abs_rel"] += _frame_abs_rel(out.teacher_depths[0].float(), batch.depth_gt.float())
-            cosine, ratio, angle, direction = _motion_agreement(T_pred, batch.T_ctx_tgt_gt.float())
+            cosine, ratio, angle, direction = motion_agreement(T_pred, batch.T_ctx_tgt_gt.float())
             cosines.append(cosine)
             ratios.append(ratio)
             angles.append(angle)

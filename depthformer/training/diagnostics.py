@@ -12,7 +12,9 @@ module show it:
 * the matching parallax: how far the predicted motion moves the teacher's depth along the
   epipolar line on the matching grid (median over cells, grid pixels). Near 0, every candidate of
   a pixel samples the same context feature, the attention cannot tell them apart and the
-  matcher's gradient cancels over the bins.
+  matcher's gradient cancels over the bins;
+* where the data carries the true motion, how the predicted one agrees with it
+  (:func:`motion_statistics`): a translation cosine below 0 is a motion guessed backwards.
 
 :class:`StepProbe` records both around one ``optimizer.step()``; the trainer runs it on the steps
 it logs, and ``benchmarks/tools/gradient_flow.py`` prints them beside the cost volume's
@@ -177,3 +179,59 @@ def matching_parallax(
     in_front, parallax = infinity_parallax(depth, K_grid, T_match.float())
     values = parallax[in_front]
     return float(values.median()) if values.numel() else 0.0
+
+
+MOVING_M = 1e-3  # true translations below this (metres) are a pause of the camera
+
+
+def motion_errors(T_pred: torch.Tensor, T_true: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """How a predicted camera motion agrees with a true one, pair by pair.
+
+    Args:
+        T_pred: (…, 4, 4) predicted ``T_ctx_tgt``.
+        T_true: (…, 4, 4) true ``T_ctx_tgt`` (synthetic frames, DDAD, KITTI's OXTS).
+
+    Returns:
+        Tensors of shape …: the cosine of the translation directions; the ratio of their lengths
+        (predicted / true; the self-supervised scale is arbitrary); the angle of the relative
+        rotation ``R_predᵀ R_true`` and the angle between the translation directions, both in
+        degrees; and whether the true translation exceeds :data:`MOVING_M`. The direction's angle
+        is what moves the epipole: a cosine of 0.9995 is 1.8°, some 10 px of a forward camera's
+        epipole at 640 px wide. A negative cosine is a motion guessed backwards.
+    """
+    t_pred, t_true = T_pred[..., :3, 3], T_true[..., :3, 3]
+    moving = t_true.norm(dim=-1) > MOVING_M
+    cosine = F.cosine_similarity(t_pred, t_true, dim=-1)
+    ratio = t_pred.norm(dim=-1) / t_true.norm(dim=-1).clamp_min(MOVING_M)
+    # atan2(sin, cos) in float64: acos of (trace − 1) / 2 cannot tell angles below ~0.02° from 0 in
+    # float32 (the order of per-frame errors) and reads a float32 rotation's non-orthogonality as
+    # one in float64; the antisymmetric part gives the sine without either problem.
+    r = T_pred[..., :3, :3].double().transpose(-1, -2) @ T_true[..., :3, :3].double()
+    axis = torch.stack(
+        [r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1
+    )
+    cos = (r.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    angle = torch.rad2deg(torch.atan2(axis.norm(dim=-1) / 2, cos)).float()
+    tp, tt = t_pred.double(), t_true.double()  # atan2(|a × b|, a · b): exact near 0°, unlike acos
+    direction = torch.rad2deg(torch.atan2(torch.linalg.cross(tp, tt).norm(dim=-1), (tp * tt).sum(-1))).float()
+    return cosine, ratio, angle, direction, moving
+
+
+def motion_agreement(T_pred: torch.Tensor, T_true: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """:func:`motion_errors`' four measures over the moving pairs only (1-D tensors)."""
+    *measures, moving = motion_errors(T_pred, T_true)
+    return tuple(m[moving] for m in measures)
+
+
+def motion_statistics(T_pred: torch.Tensor, T_true: torch.Tensor) -> dict[str, float]:
+    """What the trainer logs of the predicted motion where the batch carries the true one: the
+    mean translation cosine and the median length ratio over the moving pairs (empty: none moves).
+
+    Args:
+        T_pred: (B, N, 4, 4) predicted ``T_ctx_tgt`` of every context.
+        T_true: (B, N, 4, 4) the batch's ``T_ctx_tgt_gt``.
+    """
+    cosine, ratio, _, _ = motion_agreement(T_pred.detach().float(), T_true.float())
+    if not cosine.numel():
+        return {}
+    return {"pose_translation_cos": float(cosine.mean()), "pose_translation_ratio": float(ratio.median())}

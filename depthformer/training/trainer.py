@@ -39,7 +39,13 @@ from depthformer.models.depthformer import DepthFormer
 from depthformer.models.outputs import DepthFormerOutput
 from depthformer.models.factory import build_model
 from depthformer.training.checkpoint import Checkpoint, git_commit, load_checkpoint, save_checkpoint
-from depthformer.training.diagnostics import StepProbe, gradient_rms, matching_parallax, module_groups
+from depthformer.training.diagnostics import (
+    StepProbe,
+    gradient_rms,
+    matching_parallax,
+    module_groups,
+    motion_statistics,
+)
 from depthformer.training.distributed import DistInfo, barrier, init_distributed, shutdown
 from depthformer.training.logging import RunLogger
 from depthformer.training.matcher import MATCHER_MODULES, load_matcher
@@ -324,6 +330,9 @@ class Trainer:
             self._step_stats["matching_parallax_px"] = matching_parallax(
                 output.teacher_depths[0], batch.K, T_match, tuple(output.confidence.shape[-2:])
             )
+            if batch.T_ctx_tgt_gt is not None and self.model.pose_source == "network":
+                T_true = batch.T_ctx_tgt_gt.to(output.T_ctx_tgt.device)
+                self._step_stats.update(motion_statistics(output.T_ctx_tgt, T_true))
         # The loss runs in float32 outside autocast (its warps and SSIM statistics need it).
         return output.float32(), weights
 

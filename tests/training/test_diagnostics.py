@@ -16,6 +16,8 @@ from depthformer.training.diagnostics import (
     StepProbe,
     gradient_rms,
     matching_parallax,
+    motion_errors,
+    motion_statistics,
     module_groups,
     volume_statistics,
 )
@@ -104,6 +106,36 @@ def test_training_logs_gradient_flow(tmp_path):
         assert 0.0 < record[f"step_ratio/{name}"] < 2.0, name
     assert record["matching_parallax_px"] >= 0.0
     assert record["volume_photometric"] >= 0.0
+    # synthetic frames carry the true motion: the predicted one is compared with it
+    assert -1.0 <= record["pose_translation_cos"] <= 1.0
+    assert record["pose_translation_ratio"] > 0.0
+
+
+def _motion(t: tuple[float, float, float], yaw_deg: float = 0.0) -> torch.Tensor:
+    T = torch.eye(4)
+    a = math.radians(yaw_deg)
+    T[0, 0], T[0, 2], T[2, 0], T[2, 2] = math.cos(a), math.sin(a), -math.sin(a), math.cos(a)
+    T[:3, 3] = torch.tensor(t)
+    return T
+
+
+def test_motion_statistics_of_a_true_a_backward_and_a_still_motion():
+    true = torch.stack([_motion((0.0, 0.0, -1.0)), _motion((0.0, 0.0, 1.0))]).unsqueeze(0)  # (1, 2, 4, 4)
+    half = true.clone()
+    half[..., :3, 3] *= 0.5
+    expected = {"pose_translation_cos": 1.0, "pose_translation_ratio": 0.5}
+    assert motion_statistics(half, true) == pytest.approx(expected)
+    backward = true.clone()
+    backward[..., :3, 3] *= -0.01
+    assert motion_statistics(backward, true)["pose_translation_cos"] == pytest.approx(-1.0)
+    assert motion_statistics(half, torch.eye(4).expand(1, 2, 4, 4)) == {}  # the camera stood still
+    errors = motion_errors(_motion((1.0, 0.0, 1.0), 3.0), _motion((0.0, 0.0, 2.0)))
+    cosine, ratio, angle, direction, moving = errors
+    assert float(angle) == pytest.approx(3.0, abs=1e-4)
+    assert float(direction) == pytest.approx(45.0, abs=1e-4)
+    assert float(cosine) == pytest.approx(math.sqrt(0.5), abs=1e-6)
+    assert float(ratio) == pytest.approx(math.sqrt(2.0) / 2.0, abs=1e-6)
+    assert bool(moving)
 
 
 def test_gradient_flow_tool_prints_the_table_for_a_config(tmp_path, capsys):
