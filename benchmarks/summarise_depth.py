@@ -7,7 +7,13 @@ asked, so their budget is not equal to the others'. Below the table: the cards, 
 evaluation protocols the records name.
 
     python -m benchmarks.summarise_depth OUT [OUT2 ...] [--outputs decoded_s0 high_response ...]
-        [--metrics abs_rel a1] [--markdown FILE]
+        [--metrics abs_rel a1] [--markdown FILE] [--bars]
+
+``--bars`` adds whether each run learnt a cost volume from scratch (docs/design.md, "Training the
+matcher"): the matcher's Adam step ratio (matching features and transformer, the median
+``|Δθ|/lr`` of each logged step) stays at least :data:`MIN_STEP_RATIO` at every logged step;
+``D̂_H`` and ``D̂_C`` beat SSIM arg-min on the same features (paper Table 2); and over the runs the
+mean decoded AbsRel is at least :data:`MIN_GAIN` below the mean of their single-frame teachers'.
 """
 
 from __future__ import annotations
@@ -28,6 +34,9 @@ METRIC_LABELS = {"abs_rel": "AbsRel", "sq_rel": "SqRel", "rmse": "RMSE", "rmse_l
                  "a1": "δ<1.25", "a2": "δ<1.25²", "a3": "δ<1.25³"}
 DEFAULT_OUTPUTS = ("decoded_s0", "high_response", "context", "sad_argmin", "ssim_argmin", "teacher")
 DEFAULT_METRICS = ("abs_rel", "a1")
+MIN_STEP_RATIO = 0.3  # a module Adam moves at under a third of the learning rate is barely training
+MIN_GAIN = 0.10  # the multi-frame depth's mean AbsRel at least 10 % below its teachers'
+MATCHER_MODULES = ("matching", "transformer")
 
 
 def load_records(paths: Sequence[Path]) -> list[dict[str, Any]]:
@@ -95,6 +104,45 @@ def markdown_table(
     return table + "\n\n" + "\n".join(f"- {line}" for line in _notes(records)) + "\n"
 
 
+def _step_ratios(record: dict[str, Any], module: str) -> list[float]:
+    curve = (record.get("training") or {}).get("curve", [])
+    return [r[f"step_ratio/{module}"] for r in curve if f"step_ratio/{module}" in r]
+
+
+def learning_bars(records: list[dict[str, Any]]) -> str:
+    """The from-scratch learning bars per run and over the runs (GitHub markdown)."""
+    header = ["run", "steps", *(f"{m} step ratio min / median" for m in MATCHER_MODULES),
+              "D_H", "D_C", "SSIM", "D_H, D_C beat SSIM", "decoded", "teacher", "vs teacher"]
+    rows = [header, ["---"] * len(header)]
+    ratio_ok, beat_ok = [], []
+    for record in records:
+        values = {k: v["abs_rel"] for k, v in record["evaluation"]["metrics"].items()}
+        cells = [record["name"], _steps(record)]
+        run_ok = True
+        for module in MATCHER_MODULES:
+            ratios = _step_ratios(record, module)
+            run_ok = run_ok and bool(ratios) and min(ratios) >= MIN_STEP_RATIO
+            cells.append(f"{min(ratios):.2f} / {sorted(ratios)[len(ratios) // 2]:.2f}" if ratios else "not logged")
+        ratio_ok.append(run_ok)
+        beat = values["high_response"] < values["ssim_argmin"] and values["context"] < values["ssim_argmin"]
+        beat_ok.append(beat)
+        gain = values["decoded_s0"] / values["teacher"] - 1
+        cells += [f"{values[k]:.3f}" for k in ("high_response", "context", "ssim_argmin")]
+        cells += ["yes" if beat else "no", f"{values['decoded_s0']:.3f}", f"{values['teacher']:.3f}", f"{100 * gain:+.1f} %"]
+        rows.append(cells)
+    decoded = sum(r["evaluation"]["metrics"]["decoded_s0"]["abs_rel"] for r in records) / len(records)
+    teacher = sum(r["evaluation"]["metrics"]["teacher"]["abs_rel"] for r in records) / len(records)
+    gain = decoded / teacher - 1
+    table = "\n".join("| " + " | ".join(row) + " |" for row in rows)
+    verdicts = [
+        f"matcher step ratio >= {MIN_STEP_RATIO} at every logged step: {sum(ratio_ok)} of {len(records)} runs",
+        f"D_H and D_C beat SSIM arg-min: {sum(beat_ok)} of {len(records)} runs",
+        f"mean decoded AbsRel {decoded:.3f} against the teachers' {teacher:.3f} ({100 * gain:+.1f} %; "
+        f"bar {-100 * MIN_GAIN:.0f} %): {'met' if gain <= -MIN_GAIN else 'not met'}",
+    ]
+    return table + "\n\n" + "\n".join(f"- {line}" for line in verdicts) + "\n"
+
+
 def main(argv: list[str] | None = None) -> str:
     """Print the table (and write it with ``--markdown``); returns it."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -102,6 +150,7 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--outputs", nargs="+", default=list(DEFAULT_OUTPUTS), choices=list(OUTPUT_LABELS))
     parser.add_argument("--metrics", nargs="+", default=list(DEFAULT_METRICS), choices=list(METRIC_LABELS))
     parser.add_argument("--markdown", type=Path, default=None, help="also write the table to this file")
+    parser.add_argument("--bars", action="store_true", help="add the from-scratch learning bars")
     args = parser.parse_args(argv)
     try:
         records = load_records(args.paths)
@@ -110,6 +159,8 @@ def main(argv: list[str] | None = None) -> str:
     if not records:
         parser.error(f"no {' or '.join(BENCHMARKS)} records in {', '.join(map(str, args.paths))}")
     text = markdown_table(records, args.outputs, args.metrics)
+    if args.bars:
+        text += "\n" + learning_bars(records)
     if args.markdown is not None:
         args.markdown.parent.mkdir(parents=True, exist_ok=True)
         args.markdown.write_text(text)

@@ -27,6 +27,8 @@ from depthformer.training.checkpoint import git_commit
 from depthformer.training.trainer import train
 
 ROOT = Path(__file__).resolve().parents[1]
+DIAGNOSTIC_PREFIXES = ("step_ratio/", "grad_rms/")
+DIAGNOSTIC_KEYS = ("matching_parallax_px", "pose_translation_cos", "pose_translation_ratio", "automasked_fraction")
 
 
 def _card() -> str:
@@ -44,11 +46,13 @@ def summarise(metrics_file: Path) -> dict:
     records = [json.loads(line) for line in metrics_file.read_text().splitlines()]
     records = [r for r in records if r.get("kind", "train") == "train"]
     keys = ("total", "multi_scale/0", "high_response", "context", "teacher", "confident_fraction", "unreliable_fraction")
+    # The gradient-flow diagnostics (training.diagnostics) where the run logged them.
+    extra = sorted({k for r in records for k in r if k.startswith(DIAGNOSTIC_PREFIXES) or k in DIAGNOSTIC_KEYS})
     return {
         "logged_records": len(records),
         "first_10pct": {k: _window_mean(records, k, True) for k in keys},
         "last_10pct": {k: _window_mean(records, k, False) for k in keys},
-        "curve": [{k: r[k] for k in ("step", *keys) if k in r} for r in records],
+        "curve": [{k: r[k] for k in ("step", *keys, *extra) if k in r} for r in records],
     }
 
 

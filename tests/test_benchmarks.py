@@ -255,6 +255,9 @@ def test_synthetic_depth_tiny_on_cpu_writes_the_record(tmp_path: Path, capsys) -
     row = next(line for line in table.splitlines() if line.startswith("| tiny |"))
     assert row.count("|") == 13 and "| candidates | 16 | 16 | 192x64 | 2 |" in row
     assert (tmp_path / "t.md").read_text() == table
+    assert "step_ratio/transformer" in record["training"]["curve"][-1]  # the diagnostics reach the record
+    bars = summarise.main([str(out), "--bars"])
+    assert "| tiny | 2 |" in bars and "D_H and D_C beat SSIM arg-min:" in bars
 
 
 def test_synthetic_depth_resume_continues_the_checkpoint(tmp_path: Path) -> None:
@@ -330,6 +333,28 @@ def test_summary_marks_runs_stopped_early() -> None:
     table = summarise.markdown_table([record], outputs=("decoded_s0", "ssim_argmin"), metrics=("abs_rel",))
     assert "| bins_128 | synthetic_depth | none | 128 | 64 | 320x96 | 3* | 1.0 | 0.250 | – |" in table
     assert "stopped early" in table
+
+
+def _bars_record(name: str, ratios: list[float], decoded: float, teacher: float, dh: float, dc: float) -> dict:
+    values = {"decoded_s0": decoded, "teacher": teacher, "high_response": dh, "context": dc, "ssim_argmin": 1.0}
+    curve = [{"step": 25 * (i + 1), "step_ratio/matching": r, "step_ratio/transformer": r} for i, r in enumerate(ratios)]
+    return {"name": name, "steps_done": 100, "stopped_early": False, "training": {"curve": curve},
+            "evaluation": {"metrics": {k: {"abs_rel": v} for k, v in values.items()}}}
+
+
+def test_learning_bars_judge_each_run_and_the_mean_over_runs() -> None:
+    summarise = load_script("summarise_depth")
+    learnt = _bars_record("s0", [0.9, 0.4, 0.31], decoded=0.20, teacher=0.25, dh=0.8, dc=0.6)
+    stalled = _bars_record("s1", [0.9, 0.1], decoded=0.30, teacher=0.30, dh=1.2, dc=0.6)
+    text = summarise.learning_bars([learnt, stalled])
+    assert "| s0 | 100 | 0.31 / 0.40 | 0.31 / 0.40 | 0.800 | 0.600 | 1.000 | yes | 0.200 | 0.250 | -20.0 % |" in text
+    assert "| s1 | 100 | 0.10 / 0.90 |" in text and "| no |" in text
+    assert "at every logged step: 1 of 2 runs" in text
+    assert "beat SSIM arg-min: 1 of 2 runs" in text
+    # mean decoded 0.25 against the teachers' 0.275: -9.1 %, short of the -10 % bar
+    assert "(-9.1 %; bar -10 %): not met" in text
+    assert "(-20.0 %; bar -10 %): met" in summarise.learning_bars([learnt])
+    assert "not logged" in summarise.learning_bars([_bars_record("old", [], 0.2, 0.3, 0.5, 0.5)])
 
 
 def test_oracle_cost_volume_ranks_the_bin_floor_above_matching(tmp_path: Path, capsys) -> None:
