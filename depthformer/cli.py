@@ -33,6 +33,10 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--run-dir", metavar="DIR", help="folder for checkpoints, logs and outputs")
     parser.add_argument("--device", default=None, help="torch device, e.g. cpu, cuda, cuda:1 (default: cuda if available)")
+    parser.add_argument(
+        "--memory-budget", type=float, default=None, metavar="GB",
+        help="GiB per chunk of the cost volume's candidate stack (model.memory_budget_gb)",
+    )
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
@@ -50,9 +54,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _overrides(args: argparse.Namespace) -> list[str]:
-    """``--set`` items, plus ``data.skip_bad_samples=true`` for ``--skip-bad-samples`` and
-    ``model.pretrained=PATH`` for ``--pretrained PATH``."""
+    """``--set`` items, plus ``data.skip_bad_samples=true`` for ``--skip-bad-samples``,
+    ``model.memory_budget_gb=GB`` for ``--memory-budget GB`` and ``model.pretrained=PATH`` for
+    ``--pretrained PATH``."""
     items = [*args.overrides, *(["data.skip_bad_samples=true"] if getattr(args, "skip_bad_samples", False) else [])]
+    if getattr(args, "memory_budget", None) is not None:
+        items.append(f"model.memory_budget_gb={args.memory_budget}")
     if getattr(args, "pretrained", None):
         items.append(f"model.pretrained={json.dumps(args.pretrained)}")  # quoted: any path stays a string
     return items
@@ -97,7 +104,7 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     options = PredictOptions(ply=args.ply, accumulate=args.accumulate, batch_size=args.batch_size,
                              ply_stride=args.ply_stride, max_depth=args.max_depth)
     summary = run_prediction(args.checkpoint, args.input, args.intrinsics, args.out, options, device=args.device,
-                             config_path=args.config, overrides=args.overrides)
+                             config_path=args.config, overrides=_overrides(args))
     print(summary.describe())
     return 0
 

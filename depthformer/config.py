@@ -74,6 +74,10 @@ class ModelConfig:
     attention_layers: int = 6
     self_attention: Literal["candidates", "target", "none"] = "candidates"
     attention_backend: str | None = None
+    # GiB of working memory for one chunk of pixels of the candidate stack (sampling, every
+    # candidate self-attention and cross layer, recomputed in backward; models.attention); None:
+    # all pixels at once, every (B, P, D, C) volume kept (self_attention=candidates only).
+    memory_budget_gb: float | None = 1.0
     num_bins: int = 128
     min_depth: float = 0.1
     max_depth: float = 100.0

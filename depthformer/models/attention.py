@@ -6,8 +6,9 @@ self-attention refinements:
 
 * ``"candidates"`` (default, the paper): after cross layers ``1 … L−1`` the candidates of each
   pixel attend to each other, ``X ← X + MHA(LN_s(X))``; from then on the cross layers read the
-  refined :class:`~depthformer.ops.CandidateVolume`. Processed in pixel chunks with activation
-  recomputation in backward (docs/design.md: backends).
+  refined :class:`~depthformer.ops.CandidateVolume`. The whole candidate stack (sampling and
+  every layer) runs per chunk of pixels, recomputed in backward, so that no (B, P, D, C) volume
+  outlives its chunk (docs/design.md: model).
 * ``"target"`` (the released code): before each cross layer a per-pixel residual on the target
   token, ``t ← t + W'_o(W'_v LN(t) + b'_v) + b'_o``.
 * ``"none"``.
@@ -17,6 +18,8 @@ attention ``A`` (the cost volume) and head-summed logits, as a :class:`CostVolum
 """
 
 from __future__ import annotations
+
+import logging
 
 import torch
 import torch.nn.functional as F
@@ -32,6 +35,9 @@ from depthformer.ops import (
     epipolar_cross_attention,
     epipolar_sample,
 )
+from depthformer.ops.reference import sample_candidates
+
+logger = logging.getLogger(__name__)
 
 SELF_ATTENTION_MODES = ("candidates", "target", "none")
 
@@ -109,39 +115,21 @@ class CandidateSelfAttention(nn.Module):
     """``X ← X + MHA(LN_s(X))`` among the D candidates of each pixel (paper §3.2).
 
     Invalid candidates are masked as keys and keep their value; a pixel without any valid
-    candidate is not updated.
+    candidate is not updated. Pixels are independent: :class:`EpipolarTransformer` runs it on
+    one chunk of pixels at a time.
 
     Args:
         channels: C.
         heads: attention heads, dividing C (the paper uses 8).
-        chunk_size: pixels per chunk; each chunk runs under ``torch.utils.checkpoint`` when
-            gradients are enabled, so the peak memory of the attention (``chunk·heads·D²``
-            scores and ``chunk·D·3C`` projections) is bounded by the chunk, not by ``B·P``.
-            ``None``: all pixels at once, no recomputation.
     """
 
-    def __init__(self, channels: int, heads: int = 8, chunk_size: int | None = 1024) -> None:
+    def __init__(self, channels: int, heads: int = 8) -> None:
         super().__init__()
         _check_heads("CandidateSelfAttention", channels, heads)
-        if chunk_size is not None and chunk_size < 1:
-            raise ValueError(f"chunk_size: expected a positive int or None, got {chunk_size}")
-        self.heads, self.chunk_size = heads, chunk_size
+        self.heads = heads
         self.norm = nn.LayerNorm(channels)
         self.qkv = nn.Linear(channels, 3 * channels)
         self.out = nn.Linear(channels, channels)
-
-    def _block(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """(N, D, C) candidates of N pixels, (N, D) validity → (N, D, C) refined candidates."""
-        N, D, C = x.shape
-        H = self.heads
-        qkv = self.qkv(self.norm(x)).reshape(N, D, 3, H, C // H).permute(2, 0, 3, 1, 4)  # (3, N, H, D, C_h)
-        q, k, v = qkv.unbind(0)
-        # A pixel without valid keys would give NaN rows; let it attend to everything, then
-        # drop its update below.
-        keys = valid | ~valid.any(dim=-1, keepdim=True)  # (N, D)
-        mixed = F.scaled_dot_product_attention(q, k, v, attn_mask=keys[:, None, None, :])  # (N, H, D, C_h)
-        update = self.out(mixed.transpose(1, 2).reshape(N, D, C))  # (N, H, D, C_h) → (N, D, C)
-        return torch.where(valid[..., None], x + update, x)
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """Refine a candidate volume.
@@ -153,15 +141,16 @@ class CandidateSelfAttention(nn.Module):
             (B, P, D, C) refined candidates.
         """
         B, P, D, C = x.shape
-        flat_x, flat_valid = x.reshape(B * P, D, C), valid.reshape(B * P, D)  # pixels are independent
-        if self.chunk_size is None or B * P == 0:  # (an empty batch has no chunks to concatenate)
-            return self._block(flat_x, flat_valid).reshape(B, P, D, C)
-        recompute = torch.is_grad_enabled()
-        chunks = []
-        for start in range(0, B * P, self.chunk_size):
-            xc, vc = flat_x[start : start + self.chunk_size], flat_valid[start : start + self.chunk_size]
-            chunks.append(checkpoint(self._block, xc, vc, use_reentrant=False) if recompute else self._block(xc, vc))
-        return torch.cat(chunks).reshape(B, P, D, C)  # (B·P, D, C) → (B, P, D, C)
+        N, H = B * P, self.heads
+        flat_x, flat_valid = x.reshape(N, D, C), valid.reshape(N, D)  # pixels are independent
+        qkv = self.qkv(self.norm(flat_x)).reshape(N, D, 3, H, C // H).permute(2, 0, 3, 1, 4)  # (3, N, H, D, C_h)
+        q, k, v = qkv.unbind(0)
+        # A pixel without valid keys would give NaN rows; let it attend to everything, then
+        # drop its update below.
+        keys = flat_valid | ~flat_valid.any(dim=-1, keepdim=True)  # (N, D)
+        mixed = F.scaled_dot_product_attention(q, k, v, attn_mask=keys[:, None, None, :])  # (N, H, D, C_h)
+        update = self.out(mixed.transpose(1, 2).reshape(N, D, C))  # (N, H, D, C_h) → (N, D, C)
+        return torch.where(flat_valid[..., None], flat_x + update, flat_x).reshape(B, P, D, C)
 
 
 class TargetRefinement(nn.Module):
@@ -185,8 +174,40 @@ class TargetRefinement(nn.Module):
         return t + self.out(self.value(self.norm(t)))
 
 
+def stack_bytes_per_pixel(bins: int, channels: int, layers: int, heads: int) -> int:
+    """Working memory of one pixel in a chunk of the candidate stack, in bytes (an upper bound).
+
+    While a chunk is recomputed and differentiated, each of its ``L`` layers keeps at most
+    :data:`VOLUMES_PER_LAYER` tensors of ``D·C`` fp32 elements per pixel (the sampled or refined
+    candidates, their LayerNorm, the three projections, the attention output and its gradient
+    in flight) and ``heads·D²`` fp32 attention scores (PyTorch's unfused attention path keeps
+    them; the fused one keeps less). fp32 throughout, so bf16 chunks are no larger than fp32
+    ones. Checked against what autograd actually keeps in ``tests/models/test_attention.py``.
+    """
+    return 4 * layers * (VOLUMES_PER_LAYER * bins * channels + heads * bins * bins)
+
+
+# See stack_bytes_per_pixel. Saved for backward, measured: 8.7–9.4 per layer (torch backend, CPU).
+VOLUMES_PER_LAYER = 12
+
+def chunk_pixels(memory_budget_gb: float, bins: int, channels: int, layers: int, heads: int) -> int:
+    """Pixels per chunk of the candidate stack whose working memory fits ``memory_budget_gb`` (≥ 1)."""
+    budget = memory_budget_gb * 2**30
+    return max(1, int(budget // stack_bytes_per_pixel(bins, channels, layers, heads)))
+
+
 class EpipolarTransformer(nn.Module):
     """Stack of epipolar cross-attention layers producing the cost volume (paper §3.2).
+
+    With ``self_attention="candidates"`` every pixel's candidate volume exists from the first
+    refinement on. The whole candidate stack — sampling the candidates, every cross layer and
+    every candidate self-attention — then runs one chunk of pixels at a time (pixels are
+    independent), each chunk under ``torch.utils.checkpoint`` when gradients are enabled: only
+    the chunk's (B·P_chunk, D, C) volumes ever exist, in the forward and, recomputed, in the
+    backward, and what outlives a chunk is its (P_chunk, C) tokens and (P_chunk, D) attention.
+    The chunk is ``chunk_size`` pixels, or what ``memory_budget_gb`` allows
+    (:func:`chunk_pixels`); with neither, the layers run on all pixels at once (the unchunked
+    path, the first layer sampling on the fly).
 
     Args:
         channels: C of the matching features (128 in the paper).
@@ -194,8 +215,10 @@ class EpipolarTransformer(nn.Module):
         layers: L cross-attention layers (6).
         self_attention: ``"candidates"`` (paper), ``"target"`` (released code) or ``"none"``.
         candidate_heads: heads of the candidate self-attention (8).
-        chunk_size: pixels per chunk of the candidate self-attention (see
-            :class:`CandidateSelfAttention`); ``None`` processes all pixels at once.
+        chunk_size: pixels (over the batch) per chunk of the candidate stack; overrides
+            ``memory_budget_gb``.
+        memory_budget_gb: working memory of one chunk of the candidate stack, in GiB
+            (:func:`stack_bytes_per_pixel`); ``None`` with ``chunk_size=None``: unchunked.
         backend: op backend used when ``forward`` gets none (the config's value); ``None``
             defers to ``DEPTHFORMER_BACKEND``, then ``"auto"``.
     """
@@ -207,7 +230,8 @@ class EpipolarTransformer(nn.Module):
         layers: int = 6,
         self_attention: str = "candidates",
         candidate_heads: int = 8,
-        chunk_size: int | None = 1024,
+        chunk_size: int | None = None,
+        memory_budget_gb: float | None = None,
         backend: str | None = None,
     ) -> None:
         super().__init__()
@@ -215,15 +239,22 @@ class EpipolarTransformer(nn.Module):
             raise ValueError(f"self_attention: expected one of {SELF_ATTENTION_MODES}, got {self_attention!r}")
         if layers < 1:
             raise ValueError(f"layers: expected >= 1, got {layers}")
+        if chunk_size is not None and chunk_size < 1:
+            raise ValueError(f"chunk_size: expected a positive int or None, got {chunk_size}")
+        if memory_budget_gb is not None and not memory_budget_gb > 0:
+            raise ValueError(f"memory_budget_gb: expected a positive number or None, got {memory_budget_gb}")
         _check_heads("EpipolarTransformer", channels, heads)
         self.channels, self.self_attention, self.backend = channels, self_attention, backend
+        self.candidate_heads = candidate_heads
+        self.chunk_size, self.memory_budget_gb = chunk_size, memory_budget_gb
+        # Pixels per chunk of the last forward pass (None: unchunked), for logs and benchmarks.
+        self.last_chunk_pixels: int | None = None
+        self._reported: set[tuple[int, int]] = set()
         self.cross = nn.ModuleList(EpipolarCrossAttention(channels, heads) for _ in range(layers))
         self.candidate_refine = nn.ModuleList()
         self.target_refine = nn.ModuleList()
         if self_attention == "candidates":
-            self.candidate_refine.extend(
-                CandidateSelfAttention(channels, candidate_heads, chunk_size) for _ in range(layers - 1)
-            )
+            self.candidate_refine.extend(CandidateSelfAttention(channels, candidate_heads) for _ in range(layers - 1))
         elif self_attention == "target":
             self.target_refine.extend(TargetRefinement(channels) for _ in range(layers))
 
@@ -237,6 +268,17 @@ class EpipolarTransformer(nn.Module):
                 f"target_features: expected shape (B, C, h, w) = {expected} (C of the model, B/h/w of "
                 f"source.context), got {tuple(target_features.shape)}"
             )
+
+    def chunk_for(self, pixels: int, bins: int) -> int | None:
+        """Pixels per chunk of the candidate stack for ``pixels`` = B·P pixels of D = ``bins``
+        candidates (None: unchunked, or no candidate stack)."""
+        if not self.candidate_refine:
+            return None
+        if self.chunk_size is not None:
+            return self.chunk_size
+        if self.memory_budget_gb is None:
+            return None
+        return chunk_pixels(self.memory_budget_gb, bins, self.channels, len(self.cross), self.candidate_heads)
 
     def forward(
         self, target_features: torch.Tensor, source: EpipolarSource, backend: str | None = None
@@ -255,7 +297,41 @@ class EpipolarTransformer(nn.Module):
         self._check(target_features, source)
         backend = backend if backend is not None else self.backend
         B, C, h, w = target_features.shape
+        D = source.num_bins
         t = target_features.flatten(2).transpose(1, 2)  # (B, C, h, w) → (B, P, C)
+        chunk = self.chunk_for(B * h * w, D)
+        self.last_chunk_pixels = chunk
+        if chunk is None or B * h * w == 0:  # (an empty batch has no chunks to concatenate)
+            t, attn, logits, valid = self._layers(t, source, backend)
+        else:
+            self._report(B * h * w, chunk, D)
+            t, attn, logits, valid = self._chunked_stack(t, source, backend, chunk)
+
+        def to_map(volume: torch.Tensor) -> torch.Tensor:
+            return volume.transpose(1, 2).reshape(B, D, h, w)  # (B, P, D) → (B, D, P) → (B, D, h, w)
+
+        return CostVolumeOutput(
+            attention=to_map(attn),
+            logits=to_map(logits),
+            valid=to_map(valid),
+            tokens=t.transpose(1, 2).reshape(B, C, h, w),  # (B, P, C) → (B, C, h, w)
+        )
+
+    def _report(self, pixels: int, chunk: int, bins: int) -> None:
+        key = (pixels, chunk)
+        if key in self._reported or torch.compiler.is_compiling():
+            return
+        self._reported.add(key)
+        per_pixel = stack_bytes_per_pixel(bins, self.channels, len(self.cross), self.candidate_heads)
+        logger.info(
+            "candidate stack: %d pixels in %d chunk(s) of %d (memory budget %s GiB, ~%.2f MiB per pixel)",
+            pixels, -(-pixels // chunk), chunk, self.memory_budget_gb, per_pixel / 2**20,
+        )  # fmt: skip
+
+    def _layers(
+        self, t: torch.Tensor, source: EpipolarSource, backend: str | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The unchunked path: every layer on all pixels; (B, P, C), (B, P, D) ×2, (B, P, D) bool."""
         current: EpipolarSource | CandidateVolume = source
         valid = None
         last = len(self.cross) - 1
@@ -272,14 +348,56 @@ class EpipolarTransformer(nn.Module):
                 current = CandidateVolume(self.candidate_refine[index](x, valid), valid)
         if valid is None:
             valid = epipolar_coordinates(source)[1]  # (B, P, D)
+        return t, attn, logits, valid
+
+    def _chunked_stack(
+        self, t: torch.Tensor, source: EpipolarSource, backend: str | None, chunk: int
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The candidate stack one chunk of ``chunk`` pixels (of all B·P) at a time; as :meth:`_layers`."""
+        B, P, C = t.shape
+        uv, valid = epipolar_coordinates(source)  # (B, P, D, 2), (B, P, D): no gradient, O(P·D)
         D = valid.shape[-1]
+        flat_t = t.reshape(1, B * P, C)  # pixels of every sample in one row: they are independent
+        flat_uv, flat_valid = uv.reshape(1, B * P, D, 2), valid.reshape(1, B * P, D)
+        # One chunk of everything needs no recomputation: nothing else would be freed by it.
+        recompute = torch.is_grad_enabled() and chunk < B * P
+        outputs = []
+        for start in range(0, B * P, chunk):
+            stop = min(start + chunk, B * P)
+            args = (flat_t[:, start:stop], source.context, flat_uv[:, start:stop], flat_valid[:, start:stop],
+                    start, P, backend)  # fmt: skip
+            if recompute:
+                outputs.append(checkpoint(self._stack_chunk, *args, use_reentrant=False))
+            else:
+                outputs.append(self._stack_chunk(*args))
+        t_out, attn, logits = (torch.cat(parts, dim=1).reshape(B, P, -1) for parts in zip(*outputs))
+        return t_out, attn, logits, valid
 
-        def to_map(volume: torch.Tensor) -> torch.Tensor:
-            return volume.transpose(1, 2).reshape(B, D, h, w)  # (B, P, D) → (B, D, P) → (B, D, h, w)
+    def _stack_chunk(
+        self, t: torch.Tensor, context: torch.Tensor, uv: torch.Tensor, valid: torch.Tensor,
+        start: int, P: int, backend: str | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sampling and every layer for the N pixels ``start … start+N−1`` of all B·P.
 
-        return CostVolumeOutput(
-            attention=to_map(attn),
-            logits=to_map(logits),
-            valid=to_map(valid),
-            tokens=t.transpose(1, 2).reshape(B, C, h, w),  # (B, P, C) → (B, C, h, w)
-        )
+        Args:
+            t: (1, N, C) tokens; context: (B, C, h, w); uv: (1, N, D, 2) their candidates'
+                coordinates; valid: (1, N, D); P: pixels per sample (pixel ``n`` of the flat
+                row belongs to sample ``n // P``).
+
+        Returns:
+            (1, N, C) tokens, (1, N, D) attention and logits of the last layer.
+        """  # fmt: skip
+        N = t.shape[1]
+        parts = []
+        for b in range(start // P, (start + N - 1) // P + 1):  # the samples this chunk covers
+            lo, hi = max(start, b * P) - start, min(start + N, (b + 1) * P) - start
+            parts.append(sample_candidates(context[b : b + 1], uv[:, lo:hi]))  # (1, hi−lo, D, C)
+        x = (parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)).contiguous()  # (1, N, D, C)
+        last = len(self.cross) - 1
+        for index, cross in enumerate(self.cross):
+            t, attn, logits = cross(
+                t, CandidateVolume(x, valid), backend=backend, return_logits=True, need_attention=index == last
+            )
+            if index < len(self.candidate_refine):
+                x = self.candidate_refine[index](x, valid)
+        return t, attn, logits

@@ -37,6 +37,7 @@ def build_model(cfg: ModelConfig, pretrained: str | Path | None = None) -> Depth
             layers=cfg.attention_layers,
             self_attention=cfg.self_attention,
             candidate_heads=cfg.attention_heads,
+            memory_budget_gb=cfg.memory_budget_gb,
             backend=cfg.attention_backend,
         ),
         context_adjustment=ContextAdjustment(num_blocks=cfg.context_blocks, channels=cfg.context_channels),

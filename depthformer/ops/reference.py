@@ -74,17 +74,32 @@ def epipolar_sample(source: EpipolarSource) -> tuple[torch.Tensor, torch.Tensor]
         x: (B, P, D, C) candidates, dtype of ``source.context``.
         valid: (B, P, D) bool validity, as :func:`epipolar_coordinates`.
     """
-    context = source.context
-    _, C, h, w = context.shape
     uv, valid = epipolar_coordinates(source)
+    return sample_candidates(source.context, uv), valid
+
+
+def sample_candidates(context: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples of ``context`` at continuous pixel coordinates, zero outside the map.
+
+    The sampling step of :func:`epipolar_sample`, for any subset of pixels (the transformer
+    samples the candidates of one chunk of pixels at a time).
+
+    Args:
+        context: (B, C, h, w) feature map.
+        uv: (B, N, D, 2) pixel coordinates ``(u', v')`` in ``context`` (N pixels, D each).
+
+    Returns:
+        (B, N, D, C) samples in the dtype of ``context`` (low precision is sampled in fp32).
+    """
+    h, w = context.shape[-2:]
     # Far-outside coordinates are clamped to just beyond the edge: same all-zero taps, no
     # float → int overflow inside grid_sample for nearly-singular projections.
-    grid = pixel_to_grid(uv.permute(0, 3, 1, 2), h, w).clamp(-2.0, 2.0)  # (B, P, D, 2)
+    grid = pixel_to_grid(uv.permute(0, 3, 1, 2), h, w).clamp(-2.0, 2.0)  # (B, N, D, 2)
     work = torch.promote_types(context.dtype, torch.float32)  # sample low precision in fp32
     x = F.grid_sample(
         context.to(work), grid.to(work), mode="bilinear", padding_mode="zeros", align_corners=False
-    )  # (B, C, P, D)
-    return x.permute(0, 2, 3, 1).to(context.dtype), valid  # (B, P, D, C)
+    )  # (B, C, N, D)
+    return x.permute(0, 2, 3, 1).to(context.dtype)  # (B, N, D, C)
 
 
 def _candidates(source: EpipolarSource | CandidateVolume) -> tuple[torch.Tensor, torch.Tensor]:

@@ -5,9 +5,17 @@ from __future__ import annotations
 import pytest
 import torch
 from torch.func import functional_call
+from torch.utils import _pytree as pytree
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from depthformer.geometry import depth_bins
-from depthformer.models.attention import CandidateSelfAttention, EpipolarCrossAttention, EpipolarTransformer
+from depthformer.models.attention import (
+    CandidateSelfAttention,
+    EpipolarCrossAttention,
+    EpipolarTransformer,
+    chunk_pixels,
+    stack_bytes_per_pixel,
+)
 from depthformer.models.outputs import CostVolumeOutput
 from depthformer.ops import EpipolarSource, epipolar_coordinates
 
@@ -83,7 +91,7 @@ def test_heads_must_divide_channels():
 
 def test_candidate_self_attention_keeps_invalid_and_empty():
     torch.manual_seed(0)
-    block = CandidateSelfAttention(8, heads=2, chunk_size=None).double()
+    block = CandidateSelfAttention(8, heads=2).double()
     x = torch.randn(2, 5, 4, 8, dtype=F64)
     valid = torch.rand(2, 5, 4) > 0.5
     valid[0, 2] = False
@@ -147,24 +155,121 @@ def test_transformer_batch_independence(mode):
             assert torch.equal(single.valid[0], batched.valid[b])
 
 
-def test_chunked_candidate_attention_matches_unchunked():
-    B, C, h, w, D = 2, 16, 4, 5, 6
-    results = []
-    for chunk in (None, 7):  # 40 pixels: 5 full chunks and one of 5
-        model = small_transformer("candidates", chunk_size=chunk)
-        source = make_source(B, C, h, w, D, seed=4, requires_grad=True)
-        target = torch.randn(B, C, h, w, dtype=F64, generator=torch.Generator().manual_seed(5), requires_grad=True)
-        out = model(target, source)
-        (out.attention.square().sum() + out.tokens.sin().sum()).backward()
-        grads = {n: p.grad for n, p in model.named_parameters()}
-        results.append((out, grads, target.grad, source.context.grad))
-    (out_a, grads_a, gt_a, gc_a), (out_b, grads_b, gt_b, gc_b) = results
-    torch.testing.assert_close(out_a.attention, out_b.attention, **TOL["chunk"])
-    torch.testing.assert_close(out_a.tokens, out_b.tokens, **TOL["chunk"])
-    torch.testing.assert_close(gt_a, gt_b, **TOL["chunk"])
-    torch.testing.assert_close(gc_a, gc_b, **TOL["chunk"])
-    for name in grads_a:
-        torch.testing.assert_close(grads_a[name], grads_b[name], **TOL["chunk"], msg=name)
+def run_stack(chunk: int | None, B: int = 2, C: int = 12, heads: int = 3, h: int = 3, w: int = 5, D: int = 5):
+    """Forward and backward of a 3-layer candidate stack in float64: outputs, parameter, target
+    and context gradients."""
+    torch.manual_seed(1)
+    model = EpipolarTransformer(C, heads, layers=3, candidate_heads=heads, chunk_size=chunk).double()
+    source = make_source(B, C, h, w, D, seed=4, requires_grad=True)
+    target = torch.randn(B, C, h, w, dtype=F64, generator=torch.Generator().manual_seed(5), requires_grad=True)
+    out = model(target, source)
+    (out.attention.square().sum() + out.logits.cos().sum() + out.tokens.sin().sum()).backward()
+    grads = {n: p.grad for n, p in model.named_parameters() if p.grad is not None}
+    return out, grads, target.grad, source.context.grad
+
+
+# 2 × 15 pixels: chunks of 1, chunks that straddle the two samples (7, 13), one sample's exact
+# size (15), one chunk of everything (30) and one larger than everything
+@pytest.mark.parametrize("chunk", [1, 7, 13, 15, 30, 1000])
+def test_chunked_stack_matches_unchunked(chunk):
+    """The whole candidate stack per chunk of pixels equals all layers on all pixels (the first
+    sampling on the fly), forward and every gradient."""
+    want, got = run_stack(None), run_stack(chunk)
+    for name in ("attention", "logits", "tokens"):
+        torch.testing.assert_close(getattr(got[0], name), getattr(want[0], name), **TOL["chunk"], msg=name)
+    assert torch.equal(got[0].valid, want[0].valid)
+    assert got[1].keys() == want[1].keys()
+    for name in want[1]:
+        torch.testing.assert_close(got[1][name], want[1][name], **TOL["chunk"], msg=name)
+    torch.testing.assert_close(got[2], want[2], **TOL["chunk"])
+    torch.testing.assert_close(got[3], want[3], **TOL["chunk"])
+
+
+class LargestTensor(TorchDispatchMode):
+    """Records the largest number of elements of any tensor an op makes."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.numel = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        for value in pytree.tree_leaves(out):
+            if isinstance(value, torch.Tensor):
+                self.numel = max(self.numel, value.numel())
+        return out
+
+
+@pytest.mark.parametrize("chunk", [None, 4])
+def test_chunked_stack_never_makes_a_whole_volume(chunk):
+    """In the forward and the backward, no tensor of the stack exceeds its chunk's: the largest is
+    the chunk's (N, D, 3C) projections, far below the B·P·D·C of the whole volume; unchunked,
+    the whole volume exists (the test can fail)."""
+    B, C, h, w, D = 2, 12, 3, 5, 5
+    with LargestTensor() as largest:
+        run_stack(chunk, B=B, C=C, h=h, w=w, D=D)
+    volume = B * h * w * D * C
+    if chunk is None:
+        assert largest.numel >= volume
+    else:
+        assert largest.numel <= 3 * chunk * D * C < volume
+
+
+@pytest.mark.parametrize("C, D, heads, layers", [(32, 16, 4, 3), (16, 24, 2, 4), (64, 8, 8, 2)])
+def test_stack_bytes_per_pixel_bounds_what_a_chunk_keeps(C, D, heads, layers):
+    """What autograd keeps of one chunk's forward (fp32, CPU) stays below the estimate that sizes
+    the chunks, with room for the gradients in flight."""
+    B, h, w = 1, 4, 6
+    torch.manual_seed(0)
+    model = EpipolarTransformer(C, heads, layers=layers, candidate_heads=heads)
+    source = make_source(B, C, h, w, D)
+    source = EpipolarSource(source.context.float().requires_grad_(), source.K.float(), source.T_ctx_tgt.float(),
+                            source.depth_bins.float())  # fmt: skip
+    target = torch.randn(1, h * w, C, requires_grad=True)
+    uv, valid = epipolar_coordinates(source)
+    kept: dict[int, int] = {}
+
+    def pack(tensor: torch.Tensor) -> torch.Tensor:
+        kept[tensor.untyped_storage().data_ptr()] = tensor.untyped_storage().nbytes()
+        return tensor
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+        model._stack_chunk(target, source.context, uv, valid, 0, h * w, "torch")
+    kept.pop(source.context.untyped_storage().data_ptr(), None)  # the shared map, not the chunk's
+    estimate = stack_bytes_per_pixel(D, C, layers, heads) * B * h * w
+    assert 0.3 * estimate < sum(kept.values()) <= 0.8 * estimate
+
+
+def test_chunk_pixels_follow_the_budget():
+    per_pixel = stack_bytes_per_pixel(128, 128, 6, 8)
+    assert chunk_pixels(1.0, 128, 128, 6, 8) == 2**30 // per_pixel
+    assert chunk_pixels(2.0, 128, 128, 6, 8) >= 2 * chunk_pixels(1.0, 128, 128, 6, 8)
+    assert chunk_pixels(1e-9, 128, 128, 6, 8) == 1
+    model = EpipolarTransformer(16, 4, layers=3, memory_budget_gb=1e-4)
+    assert model.chunk_for(1000, 8) == chunk_pixels(1e-4, 8, 16, 3, 4) < 1000
+    assert EpipolarTransformer(16, 4, layers=3, memory_budget_gb=1e-4, chunk_size=9).chunk_for(1000, 8) == 9
+    assert EpipolarTransformer(16, 4, layers=3, self_attention="target", memory_budget_gb=1e-4).chunk_for(1000, 8) is None
+    assert EpipolarTransformer(16, 4, layers=3).chunk_for(1000, 8) is None
+    for bad in ({"chunk_size": 0}, {"memory_budget_gb": 0.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            EpipolarTransformer(16, 4, **bad)
+
+
+def test_chunked_stack_runs_under_no_grad_and_reports_its_chunk(caplog):
+    model = small_transformer("candidates", chunk_size=None)
+    model.memory_budget_gb = 1e-5  # a few pixels per chunk at this size
+    source = make_source(2, 16, 4, 5, 6, seed=6)
+    target = torch.randn(2, 16, 4, 5, dtype=F64)
+    with torch.no_grad(), caplog.at_level("INFO", logger="depthformer.models.attention"):
+        chunked = model(target, source)
+    assert model.last_chunk_pixels == chunk_pixels(1e-5, 6, 16, 3, 4) < 40
+    assert "candidate stack: 40 pixels in" in caplog.text
+    model.memory_budget_gb = None
+    with torch.no_grad():
+        whole = model(target, source)
+    assert model.last_chunk_pixels is None
+    torch.testing.assert_close(chunked.attention, whole.attention, **TOL["chunk"])
+    torch.testing.assert_close(chunked.tokens, whole.tokens, **TOL["chunk"])
 
 
 def test_transformer_checks_target_shape():
