@@ -756,7 +756,9 @@ def test_transformer_end_to_end(mode, poison, monkeypatch):
         return out, context.grad, grads
 
     got, want = run("triton"), run("torch")
-    assert flags == [False, False, True]
+    # the candidate stack runs per chunk of 5 of the 24 pixels, again in backward (recomputed)
+    launches = 2 * math.ceil(B * h * w / 5) if mode == "candidates" else 1
+    assert flags == [False, False, True] * launches
     for name in ("attention", "logits", "tokens"):
         assert rel_err(getattr(got[0], name), getattr(want[0], name)) <= TOL["fp32"], name
     assert torch.equal(got[0].valid, want[0].valid)
@@ -764,6 +766,38 @@ def test_transformer_end_to_end(mode, poison, monkeypatch):
     assert got[2].keys() == want[2].keys()
     # Some gradients vanish in exact arithmetic (k.bias only shifts each head's logits); they are
     # compared on the scale of the largest gradient instead of their own.
+    floor = 1e-2 * max(float(grad.abs().max()) for grad in want[2].values())
+    for name, grad in want[2].items():
+        scale = max(float(grad.abs().max()), floor)
+        assert float((got[2][name] - grad).abs().max()) <= TOL["fp32"] * scale, name
+
+
+@pytest.mark.parametrize("chunk", [4, 11])
+def test_chunked_candidate_stack_matches_unchunked(chunk):
+    """The candidate stack per chunk of pixels on the triton backend (every cross layer on the
+    chunk's volume, recomputed in backward) against all layers on all pixels, forward and every
+    gradient."""
+    from depthformer.models.attention import EpipolarTransformer
+
+    g = torch.Generator().manual_seed(13)
+    B, C, H, D, h, w = 2, 12, 3, 7, 3, 5
+    source = make_source(B, C, h, w, D, g)
+    target = torch.randn(B, C, h, w, generator=g).to(DEVICE)
+
+    def run(chunk_size):
+        torch.manual_seed(0)
+        model = EpipolarTransformer(C, H, layers=3, candidate_heads=H, chunk_size=chunk_size).to(DEVICE)
+        context = source.context.clone().requires_grad_()
+        src = EpipolarSource(context, source.K, source.T_ctx_tgt, source.depth_bins)
+        out = model(target, src, backend="triton")
+        (out.attention * out.attention.detach().roll(1, 1)).sum().add(out.tokens.square().mean()).backward()
+        return out, context.grad, {n: p.grad for n, p in model.named_parameters() if p.grad is not None}
+
+    got, want = run(chunk), run(None)
+    for name in ("attention", "logits", "tokens"):
+        assert rel_err(getattr(got[0], name), getattr(want[0], name)) <= TOL["fp32"], name
+    assert rel_err(got[1], want[1]) <= TOL["fp32"]
+    assert got[2].keys() == want[2].keys()
     floor = 1e-2 * max(float(grad.abs().max()) for grad in want[2].values())
     for name, grad in want[2].items():
         scale = max(float(grad.abs().max()), floor)
