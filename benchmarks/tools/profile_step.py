@@ -40,7 +40,7 @@ import tempfile
 import time
 import traceback
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -69,12 +69,14 @@ class RegionStats:
     recompute_forward_ms: float = 0.0
     saved_bytes: int = 0
     share: float = 0.0
+    saved_by_dtype: dict[str, int] = field(default_factory=dict)
 
-    def as_dict(self) -> dict[str, float]:
+    def as_dict(self) -> dict[str, object]:
         record = asdict(self)
-        saved = record.pop("saved_bytes")
+        saved, by_dtype = record.pop("saved_bytes"), record.pop("saved_by_dtype")
         record.update({k: round(v, 3) for k, v in record.items() if isinstance(v, float)})
         record["saved_mib"] = round(saved / MIB, 1)
+        record["saved_mib_by_dtype"] = {dtype: round(n / MIB, 1) for dtype, n in sorted(by_dtype.items())}
         return record
 
 
@@ -148,7 +150,10 @@ class StepProfiler:
         if key not in self.parameters and key not in self.owned:
             name = self.stack[-1][0] if self.stack else OTHER
             self.owned[key] = name
-            self.stats.setdefault(name, RegionStats()).saved_bytes += tensor.untyped_storage().nbytes()
+            stats, size = self.stats.setdefault(name, RegionStats()), tensor.untyped_storage().nbytes()
+            stats.saved_bytes += size
+            dtype = str(tensor.dtype).removeprefix("torch.")
+            stats.saved_by_dtype[dtype] = stats.saved_by_dtype.get(dtype, 0) + size
         return tensor
 
     # ---------------------------------------------------------------- backward
