@@ -366,8 +366,8 @@ class EpipolarTransformer(nn.Module):
             stop = min(start + chunk, B * P)
             args = (flat_t[:, start:stop], source.context, flat_uv[:, start:stop], flat_valid[:, start:stop],
                     start, P, backend)  # fmt: skip
-            if recompute:
-                outputs.append(checkpoint(self._stack_chunk, *args, use_reentrant=False))
+            if recompute:  # nothing in the stack is random: no RNG state to keep for the recomputation
+                outputs.append(checkpoint(self._stack_chunk, *args, use_reentrant=False, preserve_rng_state=False))
             else:
                 outputs.append(self._stack_chunk(*args))
         t_out, attn, logits = (torch.cat(parts, dim=1).reshape(B, P, -1) for parts in zip(*outputs))
