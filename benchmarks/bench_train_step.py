@@ -6,8 +6,8 @@ Adam) of the configured model on a batch of random frames, timed with ``do_bench
 the same initial weights, in one process, on one device, beside the torch fp32 reference.
 Variants are named ``{backend}_{precision}[_tf32][_compiled][@TAG]`` (``@TAG``: a repeat): ``backend`` is
 ``model.attention_backend`` (``torch`` or ``triton``), ``precision`` is ``train.precision``
-(``fp32`` or ``bf16``), ``_tf32`` sets ``train.tf32``, ``_compiled`` ``train.compile=transformer``, ``_budget{GB|none}``
-``model.memory_budget_gb`` (the candidate stack's chunks; ``none``: unchunked).
+(``fp32`` or ``bf16``), ``_tf32`` sets ``train.tf32``, ``_compiled`` ``train.compile=transformer``,
+``_budget{GB|none}`` ``model.memory_budget_gb`` (the candidate stack's chunks; ``none``: unchunked).
 Memory is the step's peak ``max_memory_allocated`` above what was allocated before it (the
 model, the optimiser's state after the warm-up, the batch); for compiled variants too (no CUDA
 graphs here).
@@ -36,7 +36,9 @@ from depthformer.training.trainer import Trainer
 
 REPO = Path(__file__).resolve().parents[1]
 
-VARIANT = re.compile(r"^(torch|triton)_(fp32|bf16)(_tf32)?(_compiled)?(?:_budget(none|[0-9]+(?:\.[0-9]+)?))?$")
+VARIANT = re.compile(
+    r"^(torch|triton)_(fp32|bf16)(_tf32)?(_compiled)?(?:_budget(none|[0-9]+(?:\.[0-9]+)?))?$"
+)
 DEFAULT_VARIANTS = ("torch_fp32", "triton_fp32", "triton_bf16_tf32", "triton_bf16_tf32_compiled")
 REFERENCE = "torch_fp32"
 
@@ -118,7 +120,9 @@ def time_inference(trainer: Trainer, batch, device: torch.device, reps: int) -> 
 # time from the paper's model (D = C = 128, L = 6).
 ABLATION_DEFAULT = {"bins": 128, "channels": 128, "layers": 6}
 ABLATION_VALUES = {"bins": (16, 48, 96, 128), "channels": (32, 48, 96, 128), "layers": (2, 4, 6)}
-ABLATION_KEYS = {"bins": "model.num_bins", "channels": "model.matching_channels", "layers": "model.attention_layers"}
+ABLATION_KEYS = {
+    "bins": "model.num_bins", "channels": "model.matching_channels", "layers": "model.attention_layers",
+}  # fmt: skip
 ABLATION_VARIANTS = ("torch_fp32", "triton_fp32")
 
 
@@ -256,7 +260,9 @@ def main(argv: list[str] | None = None) -> dict:
             "measure": "absolute max_memory_allocated in GiB (weights, optimiser state, batch, activations; "
             "no CUDA context): train = a training step after one warm-up step, test = a no-grad forward in "
             "eval mode; one factor at a time from D = C = 128, L = 6",
-            "runs": run_ablation(config_path, args.overrides, args.ablation_variants, device, args.seed, rows),
+            "runs": run_ablation(
+                config_path, args.overrides, args.ablation_variants, device, args.seed, rows
+            ),
         }
         args.out.write_text(json.dumps(record, indent=1))
         print_ablation(record["ablation"]["runs"])
@@ -273,7 +279,8 @@ def print_ablation(runs: dict[str, list[dict]]) -> None:
         cells = []
         for name in names:
             entry = runs[name][index]
-            cells.append(f"{entry.get('train_gib')}/{entry.get('test_gib')}" if "error" not in entry else "OOM")
+            ok = "error" not in entry
+            cells.append(f"{entry.get('train_gib')}/{entry.get('test_gib')}" if ok else "OOM")
         print(f"{row['bins']:>5}{row['channels']:>5}{row['layers']:>3}" + "".join(f"{c:>34}" for c in cells))
 
 

@@ -944,8 +944,10 @@ def test_bench_train_step_budget_variants_and_the_memory_ablation_rows(tmp_path:
     assert len(rows) == 4 + 4 + 3 - 2 and rows.count({"bins": 128, "channels": 128, "layers": 6}) == 1
     assert {row["bins"] for row in rows} == {16, 48, 96, 128} and {row["layers"] for row in rows} == {2, 4, 6}
     out = tmp_path / "ablation.json"
-    record = bench.main(["--tiny", "--device", "cpu", "--skip-steps", "--ablation", "--ablation-variants", "torch_fp32",
-                         "--ablation-default", "8", "16", "2", "--set", "train.batch_size=1", "--out", str(out)])  # fmt: skip
+    record = bench.main([
+        "--tiny", "--device", "cpu", "--skip-steps", "--ablation", "--ablation-variants", "torch_fp32",
+        "--ablation-default", "8", "16", "2", "--set", "train.batch_size=1", "--out", str(out),
+    ])  # fmt: skip
     assert record["runs"] == {}
     (row,) = json.loads(out.read_text())["ablation"]["runs"]["torch_fp32"]
     assert row["bins"] == 8 and row["train_gib"] is None and row["chunk_pixels"] > 0  # memory: CUDA only
@@ -956,19 +958,24 @@ def test_profile_step_tiny_on_cpu_attributes_time_and_saved_memory(tmp_path: Pat
     backward, the chunked one (recomputed) keeps none of them."""
     profile = load_script("tools.profile_step")
     out = tmp_path / "profile.json"
-    record = profile.main(["--tiny", "--device", "cpu", "--variants", "torch_fp32_budgetnone", "torch_fp32_budget0.001",
-                           "--set", "train.batch_size=1", "--reps", "1", "--warmup", "0", "--out", str(out),
-                           "--commit", "abc123"])  # fmt: skip
+    record = profile.main([
+        "--tiny", "--device", "cpu", "--variants", "torch_fp32_budgetnone", "torch_fp32_budget0.001",
+        "--set", "train.batch_size=1", "--reps", "1", "--warmup", "0", "--out", str(out),
+        "--commit", "abc123",
+    ])  # fmt: skip
     assert json.loads(out.read_text()) == json.loads(json.dumps(record))
     assert record["environment"]["commit"] == "abc123" and record["environment"]["card"] == "cpu"
     whole, chunked = record["runs"]["torch_fp32_budgetnone"], record["runs"]["torch_fp32_budget0.001"]
     assert whole["chunk_pixels"] is None and 0 < chunked["chunk_pixels"] < record["shape"]["P"]
-    expected = {"matching", "transformer", "transformer.layer0.cross_attention", "transformer.layer1.cross_attention",
-                "transformer.layer0.candidate_self_attention", "context_adjustment", "depth_net", "teacher",
-                "pose_net", "loss", "loss.volume_photometric", "optimiser"}  # fmt: skip
+    expected = {
+        "matching", "transformer", "transformer.layer0.cross_attention", "transformer.layer1.cross_attention",
+        "transformer.layer0.candidate_self_attention", "context_adjustment", "depth_net", "teacher",
+        "pose_net", "loss", "loss.volume_photometric", "optimiser",
+    }  # fmt: skip
     for run in (whole, chunked):
         assert expected <= set(run["regions"])
-        assert sum(name.startswith("loss.photometric.") for name in run["regions"]) == 10  # D̂_H, D̂_C, 2 × 4 scales
+        # D̂_H, D̂_C, the multi-frame and the teacher's 4 scales
+        assert sum(name.startswith("loss.photometric.") for name in run["regions"]) == 10
         for name in ("matching", "depth_net", "teacher", "pose_net"):
             assert run["regions"][name]["forward_ms"] > 0 and run["regions"][name]["backward_ms"] > 0, name
             assert run["regions"][name]["saved_mib"] > 0, name

@@ -201,7 +201,8 @@ class StepProfiler:
     @contextlib.contextmanager
     def installed(self, trainer: Trainer) -> Iterator[None]:
         """Hooks on the model's regions, the objective's terms and the optimiser, for one step."""
-        self.parameters = {(str(p.device), p.untyped_storage().data_ptr()) for p in trainer.model.parameters()}
+        params = trainer.model.parameters()
+        self.parameters = {(str(p.device), p.untyped_storage().data_ptr()) for p in params}
         handles = []
         for name, module in model_regions(trainer):
             handles.append(module.register_forward_pre_hook(lambda m, a, name=name: self.enter(name)))
@@ -315,7 +316,8 @@ def print_table(record: dict) -> None:
               f"peak {peak} MiB, saved {run['saved_mib_total']:.0f} MiB, chunk {run['chunk_pixels']}")
         print(f"  {'region':<46}{'fwd ms':>9}{'bwd ms':>9}{'share':>7}{'saved MiB':>11}")
         for name, r in sorted(run["regions"].items(), key=lambda item: -item[1]["share"]):
-            print(f"  {name:<46}{r['forward_ms']:>9.1f}{r['backward_ms']:>9.1f}{r['share']:>7.1%}{r['saved_mib']:>11.1f}")
+            print(f"  {name:<46}{r['forward_ms']:>9.1f}{r['backward_ms']:>9.1f}{r['share']:>7.1%}"
+                  f"{r['saved_mib']:>11.1f}")
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -345,7 +347,7 @@ def main(argv: list[str] | None = None) -> dict:
         "benchmark": "profile_step",
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "environment": environment(device, args.commit),
-        "config": str(config_path.relative_to(REPO)) if config_path.is_relative_to(REPO) else str(config_path),
+        "config": str(config_path.relative_to(REPO) if config_path.is_relative_to(REPO) else config_path),
         "overrides": args.overrides,
         "shape": config_shape(base).as_dict(),
         "self_attention": base.model.self_attention,

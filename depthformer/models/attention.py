@@ -143,7 +143,8 @@ class CandidateSelfAttention(nn.Module):
         B, P, D, C = x.shape
         N, H = B * P, self.heads
         flat_x, flat_valid = x.reshape(N, D, C), valid.reshape(N, D)  # pixels are independent
-        qkv = self.qkv(self.norm(flat_x)).reshape(N, D, 3, H, C // H).permute(2, 0, 3, 1, 4)  # (3, N, H, D, C_h)
+        qkv = self.qkv(self.norm(flat_x)).reshape(N, D, 3, H, C // H)
+        qkv = qkv.permute(2, 0, 3, 1, 4)  # (N, D, 3, H, C_h) → (3, N, H, D, C_h)
         q, k, v = qkv.unbind(0)
         # A pixel without valid keys would give NaN rows; let it attend to everything, then
         # drop its update below.
@@ -254,7 +255,9 @@ class EpipolarTransformer(nn.Module):
         self.candidate_refine = nn.ModuleList()
         self.target_refine = nn.ModuleList()
         if self_attention == "candidates":
-            self.candidate_refine.extend(CandidateSelfAttention(channels, candidate_heads) for _ in range(layers - 1))
+            self.candidate_refine.extend(
+                CandidateSelfAttention(channels, candidate_heads) for _ in range(layers - 1)
+            )
         elif self_attention == "target":
             self.target_refine.extend(TargetRefinement(channels) for _ in range(layers))
 
@@ -367,7 +370,9 @@ class EpipolarTransformer(nn.Module):
             args = (flat_t[:, start:stop], source.context, flat_uv[:, start:stop], flat_valid[:, start:stop],
                     start, P, backend)  # fmt: skip
             if recompute:  # nothing in the stack is random: no RNG state to keep for the recomputation
-                outputs.append(checkpoint(self._stack_chunk, *args, use_reentrant=False, preserve_rng_state=False))
+                outputs.append(
+                    checkpoint(self._stack_chunk, *args, use_reentrant=False, preserve_rng_state=False)
+                )
             else:
                 outputs.append(self._stack_chunk(*args))
         t_out, attn, logits = (torch.cat(parts, dim=1).reshape(B, P, -1) for parts in zip(*outputs))
@@ -395,9 +400,9 @@ class EpipolarTransformer(nn.Module):
         x = (parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)).contiguous()  # (1, N, D, C)
         last = len(self.cross) - 1
         for index, cross in enumerate(self.cross):
-            t, attn, logits = cross(
-                t, CandidateVolume(x, valid), backend=backend, return_logits=True, need_attention=index == last
-            )
+            volume = CandidateVolume(x, valid)
+            need = index == last  # only the last layer's attention is the cost volume
+            t, attn, logits = cross(t, volume, backend=backend, return_logits=True, need_attention=need)
             if index < len(self.candidate_refine):
                 x = self.candidate_refine[index](x, valid)
         return t, attn, logits

@@ -161,7 +161,8 @@ def run_stack(chunk: int | None, B: int = 2, C: int = 12, heads: int = 3, h: int
     torch.manual_seed(1)
     model = EpipolarTransformer(C, heads, layers=3, candidate_heads=heads, chunk_size=chunk).double()
     source = make_source(B, C, h, w, D, seed=4, requires_grad=True)
-    target = torch.randn(B, C, h, w, dtype=F64, generator=torch.Generator().manual_seed(5), requires_grad=True)
+    g = torch.Generator().manual_seed(5)
+    target = torch.randn(B, C, h, w, dtype=F64, generator=g, requires_grad=True)
     out = model(target, source)
     (out.attention.square().sum() + out.logits.cos().sum() + out.tokens.sin().sum()).backward()
     grads = {n: p.grad for n, p in model.named_parameters() if p.grad is not None}
@@ -223,8 +224,8 @@ def test_stack_bytes_per_pixel_bounds_what_a_chunk_keeps(C, D, heads, layers):
     torch.manual_seed(0)
     model = EpipolarTransformer(C, heads, layers=layers, candidate_heads=heads)
     source = make_source(B, C, h, w, D)
-    source = EpipolarSource(source.context.float().requires_grad_(), source.K.float(), source.T_ctx_tgt.float(),
-                            source.depth_bins.float())  # fmt: skip
+    context = source.context.float().requires_grad_()
+    source = EpipolarSource(context, source.K.float(), source.T_ctx_tgt.float(), source.depth_bins.float())
     target = torch.randn(1, h * w, C, requires_grad=True)
     uv, valid = epipolar_coordinates(source)
     kept: dict[int, int] = {}
@@ -248,7 +249,8 @@ def test_chunk_pixels_follow_the_budget():
     model = EpipolarTransformer(16, 4, layers=3, memory_budget_gb=1e-4)
     assert model.chunk_for(1000, 8) == chunk_pixels(1e-4, 8, 16, 3, 4) < 1000
     assert EpipolarTransformer(16, 4, layers=3, memory_budget_gb=1e-4, chunk_size=9).chunk_for(1000, 8) == 9
-    assert EpipolarTransformer(16, 4, layers=3, self_attention="target", memory_budget_gb=1e-4).chunk_for(1000, 8) is None
+    target_mode = EpipolarTransformer(16, 4, layers=3, self_attention="target", memory_budget_gb=1e-4)
+    assert target_mode.chunk_for(1000, 8) is None
     assert EpipolarTransformer(16, 4, layers=3).chunk_for(1000, 8) is None
     for bad in ({"chunk_size": 0}, {"memory_budget_gb": 0.0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
