@@ -7,8 +7,9 @@ Runs :meth:`Trainer.train_step` of the configured model on random frames (as
 * ``backward_ms``: the autograd nodes its forward created, each timed as it runs in the backward
   (a node belongs to the innermost region whose forward created it: autograd numbers its nodes
   in creation order, and each region records the numbers it spans); a checkpointed region's
-  recomputation runs inside its own nodes and counts there, and its forward, run again, is
-  ``recompute_forward_ms``;
+  recomputation runs inside the node whose saved tensors it rebuilds and counts there, and its
+  forward, run again, is also ``recompute_forward_ms`` (a recomputation stops once it has rebuilt
+  what the backward needs, so the last region of a chunk may show none);
 * ``share``: (forward + backward) / the instrumented step's time (regions nest: a parent
   includes its children);
 * ``saved_mib``: what autograd keeps of its forward for the backward (tensors saved by the
@@ -127,6 +128,10 @@ class StepProfiler:
 
     def exit(self, name: str) -> None:
         top, start, first = self.stack.pop()
+        while top != name and self.in_backward:
+            # A recomputation stops once it has rebuilt what the backward needs (checkpoint's early
+            # stop), inside a region whose exit then never comes: drop it.
+            top, start, first = self.stack.pop()
         assert top == name, (top, name)
         elapsed = 1e3 * (self._now() - start)
         stats = self.stats.setdefault(name, RegionStats())
