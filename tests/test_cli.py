@@ -75,3 +75,14 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
         assert name in out
     assert (tmp_path / "metrics.json").is_file()
     assert len(list((tmp_path / "depth").glob("depth_*.png"))) == 4
+
+
+def test_memory_budget_flag_sets_the_model_key(monkeypatch, tmp_path):
+    """``--memory-budget GB`` is ``--set model.memory_budget_gb=GB`` (train, evaluate and predict)."""
+    import depthformer.training.trainer as trainer
+
+    seen = {}
+    monkeypatch.setattr(trainer, "train", lambda cfg, **kwargs: seen.setdefault("cfg", cfg))
+    config = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
+    assert main(["train", "--config", str(config), "--memory-budget", "0.25", "--run-dir", str(tmp_path)]) == 0
+    assert seen["cfg"].model.memory_budget_gb == 0.25
