@@ -123,7 +123,8 @@ ABLATION_VALUES = {"bins": (16, 48, 96, 128), "channels": (32, 48, 96, 128), "la
 ABLATION_KEYS = {
     "bins": "model.num_bins", "channels": "model.matching_channels", "layers": "model.attention_layers",
 }  # fmt: skip
-ABLATION_VARIANTS = ("torch_fp32", "triton_fp32")
+# The reference with every volume kept (as the paper's code), and the fused path as a user gets it.
+ABLATION_VARIANTS = ("torch_fp32_budgetnone", "triton_fp32")
 
 
 def ablation_rows(
