@@ -175,26 +175,32 @@ class TargetRefinement(nn.Module):
         return t + self.out(self.value(self.norm(t)))
 
 
-def stack_bytes_per_pixel(bins: int, channels: int, layers: int, heads: int) -> int:
+def stack_bytes_per_pixel(bins: int, channels: int, layers: int, heads: int, training: bool = True) -> int:
     """Working memory of one pixel in a chunk of the candidate stack, in bytes (an upper bound).
 
-    While a chunk is recomputed and differentiated, each of its ``L`` layers keeps at most
-    :data:`VOLUMES_PER_LAYER` tensors of ``D·C`` fp32 elements per pixel (the sampled or refined
-    candidates, their LayerNorm, the three projections, the attention output and its gradient
-    in flight) and ``heads·D²`` fp32 attention scores (PyTorch's unfused attention path keeps
-    them; the fused one keeps less). fp32 throughout, so bf16 chunks are no larger than fp32
-    ones. Checked against what autograd actually keeps in ``tests/models/test_attention.py``.
+    While a chunk is recomputed and differentiated (``training``), each of its ``L`` layers keeps
+    at most :data:`VOLUMES_PER_LAYER` tensors of ``D·C`` fp32 elements per pixel (the sampled or
+    refined candidates, their LayerNorm, the three projections, the attention output and its
+    gradient in flight) and ``heads·D²`` fp32 attention scores (PyTorch's unfused attention path
+    keeps them; the fused one keeps less). Without gradients nothing outlives a layer, so one
+    layer's worth bounds the chunk. fp32 throughout, so bf16 chunks are no larger than fp32 ones.
+    Checked against what autograd keeps and against the peak in ``tests/models/test_attention.py``.
     """
-    return 4 * layers * (VOLUMES_PER_LAYER * bins * channels + heads * bins * bins)
+    kept = layers if training else 1
+    return 4 * kept * (VOLUMES_PER_LAYER * bins * channels + heads * bins * bins)
 
 
-# See stack_bytes_per_pixel. Saved for backward, measured: 8.7–9.4 per layer (torch backend, CPU).
+# See stack_bytes_per_pixel. Measured on the CPU (torch backend): 8.7–9.4 saved per layer, a peak
+# of 9.1–9.5 per layer with the backward, and of 9.1 in all without gradients.
 VOLUMES_PER_LAYER = 12
 
-def chunk_pixels(memory_budget_gb: float, bins: int, channels: int, layers: int, heads: int) -> int:
+
+def chunk_pixels(
+    memory_budget_gb: float, bins: int, channels: int, layers: int, heads: int, training: bool = True
+) -> int:
     """Pixels per chunk of the candidate stack whose working memory fits ``memory_budget_gb`` (≥ 1)."""
     budget = memory_budget_gb * 2**30
-    return max(1, int(budget // stack_bytes_per_pixel(bins, channels, layers, heads)))
+    return max(1, int(budget // stack_bytes_per_pixel(bins, channels, layers, heads, training)))
 
 
 class EpipolarTransformer(nn.Module):
@@ -272,16 +278,18 @@ class EpipolarTransformer(nn.Module):
                 f"source.context), got {tuple(target_features.shape)}"
             )
 
-    def chunk_for(self, pixels: int, bins: int) -> int | None:
+    def chunk_for(self, pixels: int, bins: int, training: bool = True) -> int | None:
         """Pixels per chunk of the candidate stack for ``pixels`` = B·P pixels of D = ``bins``
-        candidates (None: unchunked, or no candidate stack)."""
+        candidates, with gradients (``training``) or without (None: unchunked, or no candidate
+        stack)."""
         if not self.candidate_refine:
             return None
         if self.chunk_size is not None:
             return self.chunk_size
         if self.memory_budget_gb is None:
             return None
-        return chunk_pixels(self.memory_budget_gb, bins, self.channels, len(self.cross), self.candidate_heads)
+        layers, heads = len(self.cross), self.candidate_heads
+        return chunk_pixels(self.memory_budget_gb, bins, self.channels, layers, heads, training)
 
     def forward(
         self, target_features: torch.Tensor, source: EpipolarSource, backend: str | None = None
@@ -302,12 +310,13 @@ class EpipolarTransformer(nn.Module):
         B, C, h, w = target_features.shape
         D = source.num_bins
         t = target_features.flatten(2).transpose(1, 2)  # (B, C, h, w) → (B, P, C)
-        chunk = self.chunk_for(B * h * w, D)
+        training = torch.is_grad_enabled()
+        chunk = self.chunk_for(B * h * w, D, training)
         self.last_chunk_pixels = chunk
         if chunk is None or B * h * w == 0:  # (an empty batch has no chunks to concatenate)
             t, attn, logits, valid = self._layers(t, source, backend)
         else:
-            self._report(B * h * w, chunk, D)
+            self._report(B * h * w, chunk, D, training)
             t, attn, logits, valid = self._chunked_stack(t, source, backend, chunk)
 
         def to_map(volume: torch.Tensor) -> torch.Tensor:
@@ -320,15 +329,17 @@ class EpipolarTransformer(nn.Module):
             tokens=t.transpose(1, 2).reshape(B, C, h, w),  # (B, P, C) → (B, C, h, w)
         )
 
-    def _report(self, pixels: int, chunk: int, bins: int) -> None:
+    def _report(self, pixels: int, chunk: int, bins: int, training: bool) -> None:
         key = (pixels, chunk)
         if key in self._reported or torch.compiler.is_compiling():
             return
         self._reported.add(key)
-        per_pixel = stack_bytes_per_pixel(bins, self.channels, len(self.cross), self.candidate_heads)
+        layers, heads = len(self.cross), self.candidate_heads
+        per_pixel = stack_bytes_per_pixel(bins, self.channels, layers, heads, training)
         logger.info(
-            "candidate stack: %d pixels in %d chunk(s) of %d (memory budget %s GiB, ~%.2f MiB per pixel)",
-            pixels, -(-pixels // chunk), chunk, self.memory_budget_gb, per_pixel / 2**20,
+            "candidate stack %s: %d pixels in %d chunk(s) of %d (memory budget %s GiB, ~%.2f MiB per pixel)",
+            "with gradients" if training else "without gradients", pixels, -(-pixels // chunk), chunk,
+            self.memory_budget_gb, per_pixel / 2**20,
         )  # fmt: skip
 
     def _layers(

@@ -241,13 +241,57 @@ def test_stack_bytes_per_pixel_bounds_what_a_chunk_keeps(C, D, heads, layers):
     assert 0.3 * estimate < sum(kept.values()) <= 0.8 * estimate
 
 
+def cpu_peak_bytes(fn) -> int:
+    """The peak of the CPU memory that ``fn`` allocates, from the profiler's allocation records."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        fn()
+    live = peak = 0
+    for event in sorted(prof.events(), key=lambda event: event.time_range.start):
+        live += event.self_cpu_memory_usage
+        peak = max(peak, live)
+    return peak
+
+
+@pytest.mark.parametrize("C, D, heads, layers", [(32, 16, 4, 3), (64, 8, 8, 2)])
+def test_stack_bytes_per_pixel_bounds_a_chunks_peak(C, D, heads, layers):
+    """The peak of one chunk, forward and backward or forward alone without gradients, stays below
+    the estimate of each (fp32, CPU); without gradients it is a fraction of the training one."""
+    h, w = 4, 6
+    torch.manual_seed(0)
+    model = EpipolarTransformer(C, heads, layers=layers, candidate_heads=heads)
+    source = make_source(1, C, h, w, D)
+    context = source.context.float().requires_grad_()
+    source = EpipolarSource(context, source.K.float(), source.T_ctx_tgt.float(), source.depth_bins.float())
+    target = torch.randn(1, h * w, C, requires_grad=True)
+    uv, valid = epipolar_coordinates(source)
+
+    def chunk():
+        return model._stack_chunk(target, context, uv, valid, 0, h * w, "torch")
+
+    def train():
+        sum(y.sum() for y in chunk()).backward()
+
+    def infer():
+        with torch.no_grad():
+            chunk()
+
+    train_estimate = stack_bytes_per_pixel(D, C, layers, heads) * h * w
+    infer_estimate = stack_bytes_per_pixel(D, C, layers, heads, training=False) * h * w
+    assert 0.3 * train_estimate < cpu_peak_bytes(train) <= 0.8 * train_estimate
+    assert 0.3 * infer_estimate < cpu_peak_bytes(infer) <= infer_estimate
+
+
 def test_chunk_pixels_follow_the_budget():
     per_pixel = stack_bytes_per_pixel(128, 128, 6, 8)
     assert chunk_pixels(1.0, 128, 128, 6, 8) == 2**30 // per_pixel
     assert chunk_pixels(2.0, 128, 128, 6, 8) >= 2 * chunk_pixels(1.0, 128, 128, 6, 8)
     assert chunk_pixels(1e-9, 128, 128, 6, 8) == 1
     model = EpipolarTransformer(16, 4, layers=3, memory_budget_gb=1e-4)
-    assert model.chunk_for(1000, 8) == chunk_pixels(1e-4, 8, 16, 3, 4) < 1000
+    assert model.chunk_for(1000, 8) == chunk_pixels(1e-4, 8, 16, 3, 8) < 1000  # candidate_heads: 8
+    assert model.chunk_for(1000, 8, training=False) == chunk_pixels(1e-4, 8, 16, 3, 8, training=False)
+    assert chunk_pixels(1.0, 128, 128, 6, 8, training=False) >= 6 * chunk_pixels(1.0, 128, 128, 6, 8)
     assert EpipolarTransformer(16, 4, layers=3, memory_budget_gb=1e-4, chunk_size=9).chunk_for(1000, 8) == 9
     target_mode = EpipolarTransformer(16, 4, layers=3, self_attention="target", memory_budget_gb=1e-4)
     assert target_mode.chunk_for(1000, 8) is None
@@ -264,8 +308,8 @@ def test_chunked_stack_runs_under_no_grad_and_reports_its_chunk(caplog):
     target = torch.randn(2, 16, 4, 5, dtype=F64)
     with torch.no_grad(), caplog.at_level("INFO", logger="depthformer.models.attention"):
         chunked = model(target, source)
-    assert model.last_chunk_pixels == chunk_pixels(1e-5, 6, 16, 3, 4) < 40
-    assert "candidate stack: 40 pixels in" in caplog.text
+    assert model.last_chunk_pixels == chunk_pixels(1e-5, 6, 16, 3, 4, training=False) < 40
+    assert "candidate stack without gradients: 40 pixels in" in caplog.text
     model.memory_budget_gb = None
     with torch.no_grad():
         whole = model(target, source)
