@@ -289,6 +289,10 @@ class Trainer:
         terms.total.backward()
         for p in frozen:  # under DDP the frozen parameters still require grad (see _freeze)
             p.grad = None
+        if self.step < t.pose_warmup_steps:  # the depth networks wait for the pose (TrainConfig)
+            for module in (self.model.teacher, self.model.depth_net):
+                for p in module.parameters():
+                    p.grad = None
         if t.grad_clip is not None:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
         probe = None

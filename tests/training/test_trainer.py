@@ -235,3 +235,23 @@ def test_dataset_pose_source_trains_without_the_pose_network(tmp_path):
     assert pose and all(torch.equal(trained[k], initial[k]) for k in pose)
     teacher = [k for k in trained if k.startswith("teacher.") and k.endswith(".weight")]
     assert any(not torch.equal(trained[k], initial[k]) for k in teacher)
+
+
+def test_pose_warmup_steps_train_the_pose_network_alone_first(tmp_path):
+    """``train.pose_warmup_steps=N``: in steps 0..N−1 the two depth networks keep their weights
+    (BatchNorm statistics still follow the batches) while the pose network learns; after, both."""
+    from depthformer.models.factory import build_model
+
+    def weights(state, prefix):
+        return [k for k in state if k.startswith(prefix) and k.endswith(".weight")]
+
+    cfg = small_config(2, "train.pose_warmup_steps=2")
+    torch.manual_seed(cfg.train.seed)
+    initial = build_model(cfg.model).state_dict()
+    warm = load_checkpoint(train(cfg, tmp_path / "warm", device="cpu").checkpoint).model
+    for prefix in ("teacher.", "depth_net."):
+        assert weights(warm, prefix) and all(torch.equal(warm[k], initial[k]) for k in weights(warm, prefix))
+    assert any(not torch.equal(warm[k], initial[k]) for k in weights(warm, "pose_net."))
+    after = load_checkpoint(train(small_config(3, "train.pose_warmup_steps=2"), tmp_path / "after",
+                                  device="cpu").checkpoint).model
+    assert any(not torch.equal(after[k], initial[k]) for k in weights(after, "teacher."))
