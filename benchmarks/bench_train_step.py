@@ -26,6 +26,7 @@ import re
 import tempfile
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -195,6 +196,40 @@ def run_ablation(config_path: Path, overrides: list[str], variants: list[str], d
     return results
 
 
+def record_header(benchmark: str, device: torch.device, commit: str | None, config_path: Path,
+                  overrides: list[str]) -> dict:
+    """The fields every training-step record starts with: what ran where, on which model."""
+    base = load_config(config_path, overrides)
+    return {
+        "benchmark": benchmark,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "environment": environment(device, commit),
+        "config": str(config_path.relative_to(REPO)) if config_path.is_relative_to(REPO) else str(config_path),
+        "overrides": overrides,
+        "shape": config_shape(base).as_dict(),
+        "self_attention": base.model.self_attention,
+    }
+
+
+def run_variants(record: dict, config_path: Path, overrides: list[str], variants: list[str],
+                 measure: Callable[[Config], dict], device: torch.device, out: Path, echo: bool = False) -> None:
+    """``record["runs"][name] = measure(cfg)`` for each variant, in a fresh compile cache; a broken
+    variant is recorded with its error and the others still run. The record is written after each."""
+    for name in variants:
+        cfg = load_config(config_path, [*overrides, *variant_overrides(name)])
+        torch._dynamo.reset()
+        try:
+            record["runs"][name] = measure(cfg)
+        except Exception as error:  # noqa: BLE001 -- a broken variant is recorded; the others still run
+            traceback.print_exc()
+            record["runs"][name] = {"error": f"{type(error).__name__}: {error}".splitlines()[0]}
+        torch.backends.cuda.matmul.allow_tf32 = False  # train.tf32 is process-wide; back to the default
+        _free(device)
+        if echo:
+            print(name, record["runs"][name], flush=True)
+        out.write_text(json.dumps(record, indent=1))
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=REPO / "configs" / "kitti.yaml")
@@ -225,15 +260,8 @@ def main(argv: list[str] | None = None) -> dict:
         args.variants.insert(0, REFERENCE)  # every ratio needs it
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     config_path = REPO / "configs" / "tiny.yaml" if args.tiny else args.config
-    base = load_config(config_path, args.overrides)
     record = {
-        "benchmark": "bench_train_step",
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "environment": environment(device, args.commit),
-        "config": str(config_path.relative_to(REPO)) if config_path.is_relative_to(REPO) else str(config_path),
-        "overrides": args.overrides,
-        "shape": config_shape(base).as_dict(),
-        "self_attention": base.model.self_attention,
+        **record_header("bench_train_step", device, args.commit, config_path, args.overrides),
         # train.tf32 sets cuBLAS's flag only: the convolutions run as cuDNN's flag says (PyTorch's
         # default: TF32 on), in every variant alike.
         "cudnn_allow_tf32": torch.backends.cudnn.allow_tf32,
@@ -241,17 +269,10 @@ def main(argv: list[str] | None = None) -> dict:
         "median on CUDA; memory: max_memory_allocated above the inputs, model and optimiser state",
         "runs": {},
     }
-    for name in args.variants:
-        cfg = load_config(config_path, [*args.overrides, *variant_overrides(name)])
-        torch._dynamo.reset()
-        try:
-            record["runs"][name] = time_variant(cfg, device, args.reps, args.warmup, args.seed)
-        except Exception as error:  # noqa: BLE001 -- a broken variant is recorded; the others still run
-            traceback.print_exc()
-            record["runs"][name] = {"error": f"{type(error).__name__}: {error}".splitlines()[0]}
-        _free(device)
-        print(name, record["runs"][name], flush=True)
-        args.out.write_text(json.dumps(record, indent=1))
+    def time_one(cfg: Config) -> dict:
+        return time_variant(cfg, device, args.reps, args.warmup, args.seed)
+
+    run_variants(record, config_path, args.overrides, args.variants, time_one, device, args.out, echo=True)
     if args.ablation:
         rows = ablation_rows()
         if args.ablation_default is not None:

@@ -34,12 +34,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import datetime
 import functools
-import json
 import tempfile
 import time
-import traceback
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -47,9 +44,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.bench_reference import _free, environment, median_ms, random_frames
-from benchmarks.bench_train_step import REFERENCE, config_shape, variant_overrides
-from depthformer.config import Config, load_config
+from benchmarks.bench_reference import _free, median_ms, random_frames
+from benchmarks.bench_train_step import REFERENCE, config_shape, record_header, run_variants, variant_overrides
+from depthformer.config import Config
 from depthformer.losses import objective as objective_module
 from depthformer.training import trainer as trainer_module
 from depthformer.training.trainer import Trainer
@@ -347,32 +344,18 @@ def main(argv: list[str] | None = None) -> dict:
             parser.error(str(error))
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     config_path = REPO / "configs" / "tiny.yaml" if args.tiny else args.config
-    base = load_config(config_path, args.overrides)
     record = {
-        "benchmark": "profile_step",
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "environment": environment(device, args.commit),
-        "config": str(config_path.relative_to(REPO) if config_path.is_relative_to(REPO) else config_path),
-        "overrides": args.overrides,
-        "shape": config_shape(base).as_dict(),
-        "self_attention": base.model.self_attention,
+        **record_header("profile_step", device, args.commit, config_path, args.overrides),
         "reference": REFERENCE,
         "method": "one instrumented Trainer.train_step on random frames after the warm-up; forward timed "
         "per region with the device synchronised, backward per autograd node; saved: tensors autograd "
         "keeps for the backward, by the region that saved them",
         "runs": {},
     }
-    for name in args.variants:
-        cfg = load_config(config_path, [*args.overrides, *variant_overrides(name)])
-        torch._dynamo.reset()
-        try:
-            record["runs"][name] = profile_variant(cfg, device, args.reps, args.warmup, args.seed)
-        except Exception as error:  # noqa: BLE001 -- a broken variant is recorded; the others still run
-            traceback.print_exc()
-            record["runs"][name] = {"error": f"{type(error).__name__}: {error}".splitlines()[0]}
-        torch.backends.cuda.matmul.allow_tf32 = False
-        _free(device)
-        args.out.write_text(json.dumps(record, indent=1))
+    def measure(cfg: Config) -> dict:
+        return profile_variant(cfg, device, args.reps, args.warmup, args.seed)
+
+    run_variants(record, config_path, args.overrides, args.variants, measure, device, args.out)
     if not args.quiet:
         print_table(record)
     return record
