@@ -178,6 +178,25 @@ TRITON_MIN_MAP_SIZE = 2  # mirrors depthformer.kernels.launch.MIN_MAP_SIZE
 _TRITON_PROBE: dict[str, str | None] = {}  # "problem" -> the probe's answer, once per process
 
 
+
+def _fused_input_reasons(
+    backend: str, dtypes: tuple[torch.dtype, ...], t: torch.Tensor, features: torch.Tensor, params: AttentionParams
+) -> list[str]:
+    """What a fused backend refuses in the inputs' dtypes and head split (shared by triton and cuda)."""
+    reasons = []
+    if t.dtype not in dtypes:
+        names = " and ".join(str(d).removeprefix("torch.") for d in dtypes)
+        reasons.append(f"t has dtype {t.dtype}; the {backend} backend supports {names}")
+    if features.dtype != t.dtype:
+        reasons.append(f"candidate features have dtype {features.dtype} but t has {t.dtype}; they must match")
+    mismatched = [name for name in PARAM_TENSOR_NAMES if getattr(params, name).dtype != t.dtype]
+    if mismatched:
+        reasons.append(f"AttentionParams {', '.join(mismatched)} not in t's dtype {t.dtype}")
+    C = t.shape[-1]
+    if params.heads < 1 or C % params.heads != 0:
+        reasons.append(f"heads={params.heads} does not divide C={C}")
+    return reasons
+
 def _probe_triton() -> str | None:
     if importlib.util.find_spec("triton") is None:
         return "the triton package is not installed"
@@ -228,16 +247,8 @@ def _triton_check(t: torch.Tensor, source: Source, params: AttentionParams) -> l
             reasons.append(f"context map {h}x{w}: the kernels' bilinear taps need at least 2x2")
     else:
         features, D = source.x, source.x.shape[2]
-    if t.dtype not in TRITON_DTYPES:
-        reasons.append(f"t has dtype {t.dtype}; the triton backend supports float32 and bfloat16")
-    if features.dtype != t.dtype:
-        reasons.append(f"candidate features have dtype {features.dtype} but t has {t.dtype}; they must match")
-    mismatched = [name for name in PARAM_TENSOR_NAMES if getattr(params, name).dtype != t.dtype]
-    if mismatched:
-        reasons.append(f"AttentionParams {', '.join(mismatched)} not in t's dtype {t.dtype}")
+    reasons += _fused_input_reasons("triton", TRITON_DTYPES, t, features, params)
     C = t.shape[-1]
-    if params.heads < 1 or C % params.heads != 0:
-        reasons.append(f"heads={params.heads} does not divide C={C}")
     if C > TRITON_MAX_CHANNELS:
         reasons.append(f"C={C} > {TRITON_MAX_CHANNELS} channels (register tiles of the kernel)")
     if D > TRITON_MAX_BINS:
@@ -306,16 +317,8 @@ def _cuda_check(t: torch.Tensor, source: Source, params: AttentionParams) -> lis
             )
     else:
         features, D = source.x, source.x.shape[2]
-    if t.dtype not in CUDA_DTYPES:
-        reasons.append(f"t has dtype {t.dtype}; the cuda backend supports float32 and bfloat16")
-    if features.dtype != t.dtype:
-        reasons.append(f"candidate features have dtype {features.dtype} but t has {t.dtype}; they must match")
-    mismatched = [name for name in PARAM_TENSOR_NAMES if getattr(params, name).dtype != t.dtype]
-    if mismatched:
-        reasons.append(f"AttentionParams {', '.join(mismatched)} not in t's dtype {t.dtype}")
+    reasons += _fused_input_reasons("cuda", CUDA_DTYPES, t, features, params)
     C, H = t.shape[-1], params.heads
-    if H < 1 or C % H != 0:
-        reasons.append(f"heads={H} does not divide C={C}")
     if H > CUDA_MAX_HEADS:
         reasons.append(f"heads={H} > {CUDA_MAX_HEADS} (per-thread accumulators of the kernels)")
     if C % 4 or C > CUDA_MAX_CHANNELS:
