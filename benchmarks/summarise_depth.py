@@ -36,7 +36,7 @@ DEFAULT_OUTPUTS = ("decoded_s0", "high_response", "context", "sad_argmin", "ssim
 DEFAULT_METRICS = ("abs_rel", "a1")
 MIN_STEP_RATIO = 0.3  # a module Adam moves at under a third of the learning rate is barely training
 MIN_GAIN = 0.10  # the multi-frame depth's mean AbsRel at least 10 % below its teachers'
-MATCHER_MODULES = ("matching", "transformer")
+MATCHER_GROUPS = ("matching", "transformer")  # the matcher's groups in training.diagnostics
 
 
 def load_records(paths: Sequence[Path]) -> list[dict[str, Any]]:
@@ -111,7 +111,7 @@ def _step_ratios(record: dict[str, Any], module: str) -> list[float]:
 
 def learning_bars(records: list[dict[str, Any]]) -> str:
     """The from-scratch learning bars per run and over the runs (GitHub markdown)."""
-    header = ["run", "steps", *(f"{m} step ratio min / median" for m in MATCHER_MODULES),
+    header = ["run", "steps", *(f"{m} step ratio min / median" for m in MATCHER_GROUPS),
               "D_H", "D_C", "SSIM", "D_H, D_C beat SSIM", "decoded", "teacher", "vs teacher"]
     rows = [header, ["---"] * len(header)]
     ratio_ok, beat_ok = [], []
@@ -119,7 +119,7 @@ def learning_bars(records: list[dict[str, Any]]) -> str:
         values = {k: v["abs_rel"] for k, v in record["evaluation"]["metrics"].items()}
         cells = [record["name"], _steps(record)]
         run_ok = True
-        for module in MATCHER_MODULES:
+        for module in MATCHER_GROUPS:
             ratios = _step_ratios(record, module)
             run_ok = run_ok and bool(ratios) and min(ratios) >= MIN_STEP_RATIO
             cells.append(f"{min(ratios):.2f} / {sorted(ratios)[len(ratios) // 2]:.2f}" if ratios else "not logged")

@@ -287,12 +287,8 @@ class Trainer:
             terms = self._photometric_terms(batch)
         self.optimizer.zero_grad(set_to_none=True)
         terms.total.backward()
-        for p in frozen:  # under DDP the frozen parameters still require grad (see _freeze)
+        for p in frozen:  # gradients dropped: see _freeze
             p.grad = None
-        if self.step < t.pose_warmup_steps:  # the depth networks wait for the pose (TrainConfig)
-            for module in (self.model.teacher, self.model.depth_net):
-                for p in module.parameters():
-                    p.grad = None
         if t.grad_clip is not None:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
         probe = None
@@ -367,7 +363,7 @@ class Trainer:
         return self.epoch >= self.cfg.train.epochs - self.cfg.train.freeze_last_epochs
 
     def _freeze(self) -> list[torch.nn.Parameter]:
-        """Freeze what this step must not train; returns its parameters.
+        """Freeze what this step must not train; returns the parameters whose gradients are dropped.
 
         Frozen are the pose network and the teacher in the last ``freeze_last_epochs`` epochs,
         and the matching module under ``train.freeze_matcher``. A frozen network runs in eval
@@ -376,7 +372,9 @@ class Trainer:
         one) never moves them. In one process they stop requiring grad (no backward through
         them at all); DistributedDataParallel does not allow that change mid-run, so there the
         gradients are dropped after the backward pass instead. Called every step: ``run`` and
-        ``validate`` put the whole model back in train mode.
+        ``validate`` put the whole model back in train mode. During ``train.pose_warmup_steps``
+        the teacher and the depth network are held by their dropped gradients alone: they stay
+        in train mode (BatchNorm follows the batches) and train as usual afterwards.
         """
         modules = [self.model.pose_net, self.model.teacher] if self._frozen() else []
         if self.cfg.train.freeze_matcher:
@@ -385,6 +383,8 @@ class Trainer:
             module.eval()
             if not self.dist.enabled:
                 module.requires_grad_(False)
+        if self.step < self.cfg.train.pose_warmup_steps:
+            modules += [self.model.teacher, self.model.depth_net]
         return [p for module in modules for p in module.parameters()]
 
     def _any_rank_stopping(self, signalled: bool, out_of_time: bool) -> tuple[bool, bool]:
