@@ -5,7 +5,7 @@ Adam) of the configured model on a batch of random frames, timed with ``do_bench
 ``--reps`` calls) after ``--warmup`` untimed steps, which also compile. Every variant starts from
 the same initial weights, in one process, on one device, beside the torch fp32 reference.
 Variants are named ``{backend}_{precision}[_tf32][_compiled][@TAG]`` (``@TAG``: a repeat): ``backend`` is
-``model.attention_backend`` (``torch`` or ``triton``), ``precision`` is ``train.precision``
+``model.attention_backend`` (``torch``, ``triton`` or ``cuda``), ``precision`` is ``train.precision``
 (``fp32`` or ``bf16``), ``_tf32`` sets ``train.tf32``, ``_compiled`` ``train.compile=transformer``,
 ``_budget{GB|none}`` ``model.memory_budget_gb`` (the candidate stack's chunks; ``none``: unchunked).
 Memory is the step's peak ``max_memory_allocated`` above what was allocated before it (the
@@ -38,7 +38,7 @@ from depthformer.training.trainer import Trainer
 REPO = Path(__file__).resolve().parents[1]
 
 VARIANT = re.compile(
-    r"^(torch|triton)_(fp32|bf16)(_tf32)?(_compiled)?(?:_budget(none|[0-9]+(?:\.[0-9]+)?))?$"
+    r"^(torch|triton|cuda)_(fp32|bf16)(_tf32)?(_compiled)?(?:_budget(none|[0-9]+(?:\.[0-9]+)?))?$"
 )
 DEFAULT_VARIANTS = ("torch_fp32", "triton_fp32", "triton_bf16_tf32", "triton_bf16_tf32_compiled")
 REFERENCE = "torch_fp32"
@@ -50,12 +50,12 @@ def variant_overrides(name: str) -> list[str]:
     drift apart is the yardstick for the gaps between variants.
 
     Raises:
-        ValueError: not ``{torch|triton}_{fp32|bf16}[_tf32][_compiled][@TAG]``.
+        ValueError: not ``{torch|triton|cuda}_{fp32|bf16}[_tf32][_compiled][_budget{GB|none}][@TAG]``.
     """
     match = VARIANT.match(name.split("@", 1)[0])
     if match is None:
         raise ValueError(
-            f"variant {name!r}: expected {{torch|triton}}_{{fp32|bf16}}[_tf32][_compiled][_budget{{GB|none}}]"
+            f"variant {name!r}: expected {{torch|triton|cuda}}_{{fp32|bf16}}[_tf32][_compiled][_budget{{GB|none}}]"
         )
     backend, precision, tf32, compiled, budget = match.groups()
     overrides = [
