@@ -11,7 +11,10 @@ evaluation protocols the records name.
 
 ``--bars`` adds whether each run learnt a cost volume from scratch (docs/design.md, "Training the
 matcher"): the matcher's Adam step ratio (matching features and transformer, the median
-``|Δθ|/lr`` of each logged step) stays at least :data:`MIN_STEP_RATIO` at every logged step;
+``|Δθ|/lr`` of each logged step) stays at least :data:`MIN_STEP_RATIO` at every logged step, and,
+since minibatch noise holds every module's ratio near 0.1 (the depth network's too), whether the
+median over the run of the transformer's ratio is at least :data:`MIN_STEP_RATIO` of the depth
+network's: a matcher that Adam moves like the network that learns;
 ``D̂_H`` and ``D̂_C`` beat SSIM arg-min on the same features (paper Table 2); and over the runs the
 mean decoded AbsRel is at least :data:`MIN_GAIN` below the mean of their single-frame teachers'.
 """
@@ -109,12 +112,17 @@ def _step_ratios(record: dict[str, Any], module: str) -> list[float]:
     return [r[f"step_ratio/{module}"] for r in curve if f"step_ratio/{module}" in r]
 
 
+def _median(values: list[float]) -> float:
+    return sorted(values)[len(values) // 2]
+
+
 def learning_bars(records: list[dict[str, Any]]) -> str:
     """The from-scratch learning bars per run and over the runs (GitHub markdown)."""
     header = ["run", "steps", *(f"{m} step ratio min / median" for m in MATCHER_GROUPS),
-              "D_H", "D_C", "SSIM", "D_H, D_C beat SSIM", "decoded", "teacher", "vs teacher"]
+              "transformer / depth net (medians)", "D_H", "D_C", "SSIM", "D_H, D_C beat SSIM", "decoded", "teacher",
+              "vs teacher"]
     rows = [header, ["---"] * len(header)]
-    ratio_ok, beat_ok = [], []
+    ratio_ok, relative_ok, beat_ok = [], [], []
     for record in records:
         values = {k: v["abs_rel"] for k, v in record["evaluation"]["metrics"].items()}
         cells = [record["name"], _steps(record)]
@@ -122,8 +130,12 @@ def learning_bars(records: list[dict[str, Any]]) -> str:
         for module in MATCHER_GROUPS:
             ratios = _step_ratios(record, module)
             run_ok = run_ok and bool(ratios) and min(ratios) >= MIN_STEP_RATIO
-            cells.append(f"{min(ratios):.2f} / {sorted(ratios)[len(ratios) // 2]:.2f}" if ratios else "not logged")
+            cells.append(f"{min(ratios):.2f} / {_median(ratios):.2f}" if ratios else "not logged")
         ratio_ok.append(run_ok)
+        matcher, depth = _step_ratios(record, "transformer"), _step_ratios(record, "depth_net")
+        relative = _median(matcher) / _median(depth) if matcher and depth and _median(depth) > 0 else None
+        relative_ok.append(relative is not None and relative >= MIN_STEP_RATIO)
+        cells.append("not logged" if relative is None else f"{relative:.2f}")
         beat = values["high_response"] < values["ssim_argmin"] and values["context"] < values["ssim_argmin"]
         beat_ok.append(beat)
         gain = values["decoded_s0"] / values["teacher"] - 1
@@ -136,6 +148,8 @@ def learning_bars(records: list[dict[str, Any]]) -> str:
     table = "\n".join("| " + " | ".join(row) + " |" for row in rows)
     verdicts = [
         f"matcher step ratio >= {MIN_STEP_RATIO} at every logged step: {sum(ratio_ok)} of {len(records)} runs",
+        f"transformer's median step ratio >= {MIN_STEP_RATIO} of the depth network's: {sum(relative_ok)} of "
+        f"{len(records)} runs",
         f"D_H and D_C beat SSIM arg-min: {sum(beat_ok)} of {len(records)} runs",
         f"mean decoded AbsRel {decoded:.3f} against the teachers' {teacher:.3f} ({100 * gain:+.1f} %; "
         f"bar {-100 * MIN_GAIN:.0f} %): {'met' if gain <= -MIN_GAIN else 'not met'}",

@@ -335,9 +335,11 @@ def test_summary_marks_runs_stopped_early() -> None:
     assert "stopped early" in table
 
 
-def _bars_record(name: str, ratios: list[float], decoded: float, teacher: float, dh: float, dc: float) -> dict:
+def _bars_record(name: str, ratios: list[float], decoded: float, teacher: float, dh: float, dc: float,
+                 depth_ratio: float = 0.5) -> dict:
     values = {"decoded_s0": decoded, "teacher": teacher, "high_response": dh, "context": dc, "ssim_argmin": 1.0}
-    curve = [{"step": 25 * (i + 1), "step_ratio/matching": r, "step_ratio/transformer": r} for i, r in enumerate(ratios)]
+    curve = [{"step": 25 * (i + 1), "step_ratio/matching": r, "step_ratio/transformer": r,
+              "step_ratio/depth_net": depth_ratio} for i, r in enumerate(ratios)]
     return {"name": name, "steps_done": 100, "stopped_early": False, "training": {"curve": curve},
             "evaluation": {"metrics": {k: {"abs_rel": v} for k, v in values.items()}}}
 
@@ -345,11 +347,12 @@ def _bars_record(name: str, ratios: list[float], decoded: float, teacher: float,
 def test_learning_bars_judge_each_run_and_the_mean_over_runs() -> None:
     summarise = load_script("summarise_depth")
     learnt = _bars_record("s0", [0.9, 0.4, 0.31], decoded=0.20, teacher=0.25, dh=0.8, dc=0.6)
-    stalled = _bars_record("s1", [0.9, 0.1], decoded=0.30, teacher=0.30, dh=1.2, dc=0.6)
+    stalled = _bars_record("s1", [0.9, 0.1], decoded=0.30, teacher=0.30, dh=1.2, dc=0.6, depth_ratio=4.0)
     text = summarise.learning_bars([learnt, stalled])
-    assert "| s0 | 100 | 0.31 / 0.40 | 0.31 / 0.40 | 0.800 | 0.600 | 1.000 | yes | 0.200 | 0.250 | -20.0 % |" in text
-    assert "| s1 | 100 | 0.10 / 0.90 |" in text and "| no |" in text
+    assert "| s0 | 100 | 0.31 / 0.40 | 0.31 / 0.40 | 0.80 | 0.800 | 0.600 | 1.000 | yes | 0.200 | 0.250 | -20.0 % |" in text
+    assert "| s1 | 100 | 0.10 / 0.90 | 0.10 / 0.90 | 0.23 |" in text and "| no |" in text
     assert "at every logged step: 1 of 2 runs" in text
+    assert "of the depth network's: 1 of 2 runs" in text
     assert "beat SSIM arg-min: 1 of 2 runs" in text
     # mean decoded 0.25 against the teachers' 0.275: -9.1 %, short of the -10 % bar
     assert "(-9.1 %; bar -10 %): not met" in text
