@@ -23,6 +23,8 @@ from depthformer.errors import DepthFormerError
 logger = logging.getLogger("depthformer")
 
 EXIT_INPUT_ERROR = 2
+PRECISIONS = ("fp32", "bf16")  # depthformer.device.PRECISIONS, without importing torch
+PRECISION_HELP = "inference precision: fp32, or bf16 autocast (default: fp32)"
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
@@ -80,7 +82,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     result, report = run_evaluation(
         args.checkpoint, args.split, data_root=args.data, out=args.out, gt_path=args.gt,
         split_file=args.split_file, post_process=args.post_process, device=args.device, batch_size=args.batch_size,
-        config_path=args.config, overrides=_overrides(args), backend=args.backend,
+        config_path=args.config, overrides=_overrides(args), backend=args.backend, precision=args.precision,
     )
     p = report["protocol"]
     print(f"DepthFormer evaluation: {report['checkpoint']} (step {report['step']}) on {result.num_images} "
@@ -102,7 +104,7 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     from depthformer.evaluation.predict import PredictOptions, run_prediction
 
     options = PredictOptions(ply=args.ply, accumulate=args.accumulate, batch_size=args.batch_size,
-                             ply_stride=args.ply_stride, max_depth=args.max_depth)
+                             ply_stride=args.ply_stride, max_depth=args.max_depth, precision=args.precision)
     summary = run_prediction(args.checkpoint, args.input, args.intrinsics, args.out, options, device=args.device,
                              config_path=args.config, overrides=_overrides(args))
     print(summary.describe())
@@ -146,6 +148,7 @@ def _add_evaluation_commands(sub: argparse._SubParsersAction, skip_help: str) ->
     p.add_argument("--batch-size", type=int, default=None, help="default: the training batch size")
     p.add_argument("--backend", default=None, help="epipolar attention backend (torch, triton, cuda, auto)")
     p.add_argument("--skip-bad-samples", action="store_true", help=skip_help)
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32", help=PRECISION_HELP)
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("predict", help="predict depth for a folder of frames or a video")
@@ -161,6 +164,7 @@ def _add_evaluation_commands(sub: argparse._SubParsersAction, skip_help: str) ->
     p.add_argument("--ply-stride", type=int, default=1, help="keep every N-th pixel in the point clouds")
     p.add_argument("--max-depth", type=float, default=None, help="drop points at or beyond this depth (m)")
     p.add_argument("--batch-size", type=int, default=4, help="frames per forward pass (default: 4)")
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32", help=PRECISION_HELP)
     p.set_defaults(func=_cmd_predict)
 
     p = sub.add_parser("export-gt", help="export KITTI ground-truth depth (Velodyne / annotated) to .npz")

@@ -1,10 +1,12 @@
-"""The torch device a command runs on, from its ``--device`` argument.
+"""The torch device a command runs on, from its ``--device`` argument, and its precision.
 
-Training, evaluation, prediction and the demo all resolve ``--device`` here, so that none of
-them imports another to do it.
+Training, evaluation, prediction and the demo all resolve ``--device`` (and enter their
+``precision``) here, so that none of them imports another to do it.
 """
 
 from __future__ import annotations
+
+from contextlib import AbstractContextManager, nullcontext
 
 import torch
 
@@ -29,3 +31,24 @@ def resolve_device(device: str | None) -> torch.device:
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise InputError(f"--device {device}: no CUDA GPU is available")
     return dev
+
+
+PRECISIONS = ("fp32", "bf16")
+
+
+def check_precision(precision: str) -> None:
+    """Raises InputError unless ``precision`` is one of :data:`PRECISIONS`."""
+    if precision not in PRECISIONS:
+        raise InputError(f"precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
+
+
+def autocast(device: torch.device, precision: str) -> AbstractContextManager:
+    """bf16 autocast on ``device`` for ``precision="bf16"`` (weights stay float32; matrix products,
+    convolutions and the fused attention run in bf16; geometry stays float32), a no-op for
+    ``"fp32"``.
+
+    Raises:
+        InputError: another precision.
+    """
+    check_precision(precision)
+    return torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else nullcontext()

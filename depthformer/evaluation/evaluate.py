@@ -51,7 +51,7 @@ from depthformer.data.batch import FrameBatch, FrameSample, collate_frames
 from depthformer.data.factory import build_dataset, build_eval_dataset
 from depthformer.data.kitti import read_split, split_path
 from depthformer.data.transforms import flip_frames
-from depthformer.device import resolve_device
+from depthformer.device import autocast, check_precision, resolve_device
 from depthformer.errors import InputError
 from depthformer.evaluation.export_gt import load_ground_truth
 from depthformer.evaluation.loading import load_model
@@ -242,6 +242,7 @@ def evaluate_model(
     backend: str | None = None,
     ground_truth: GroundTruthMaps | None = None,
     skip_bad_samples: bool = False,
+    precision: str = "fp32",
 ) -> EvaluationResult:
     """Run the model in eval mode over ``loader`` and evaluate every output.
 
@@ -262,6 +263,8 @@ def evaluate_model(
         skip_bad_samples: the loader's dataset replaces samples that fail to load by the next
             good one; a repeated sample name is then such a stand-in, left out and listed in
             ``bad_samples``.
+        precision: ``"fp32"`` or ``"bf16"`` (autocast; see :func:`depthformer.device.autocast`);
+            the depths are scored in float32 either way.
     """
     model.eval()
     tally, start = _Tally(), time.perf_counter()
@@ -271,7 +274,9 @@ def evaluate_model(
         for item in bar:
             batch, maps = item if isinstance(item, tuple) else (item, None)
             gts = _ground_truth_of(batch, maps, position, ground_truth)
-            depths = predict_all_outputs(model, batch.to(device), cfg.post_process, backend)
+            with torch.no_grad(), autocast(device, precision):
+                depths = predict_all_outputs(model, batch.to(device), cfg.post_process, backend)
+            depths = {name: depth.float() for name, depth in depths.items()}
             _score_batch(tally, batch, gts, depths, cfg, skip_bad_samples)
             position += len(gts)
     if ground_truth is not None and not isinstance(ground_truth, Mapping) and position != len(ground_truth):
@@ -400,6 +405,7 @@ def run_evaluation(
     config_path: str | Path | None = None,
     overrides: Sequence[str] = (),
     backend: str | None = None,
+    precision: str = "fp32",
 ) -> tuple[EvaluationResult, dict[str, Any]]:
     """``depthformer evaluate``: every output of a checkpoint on a test split; writes JSON.
 
@@ -418,11 +424,13 @@ def run_evaluation(
         config_path, overrides: differences applied on top of the checkpoint's config; ``eval.*``
             values named there override the split's preset.
         backend: epipolar attention backend.
+        precision: ``"fp32"`` or ``"bf16"`` inference (see :func:`evaluate_model`).
 
     Returns:
         The result and the JSON report.
     """
     dev = resolve_device(device)
+    check_precision(precision)
     check_evaluation_inputs(split, data_root, gt_path, split_file)
     loaded = load_model(checkpoint, dev, config_path, overrides)
     cfg = loaded.config
@@ -432,7 +440,8 @@ def run_evaluation(
     loader = DataLoader(dataset, batch_size=batch_size or cfg.train.batch_size, collate_fn=collate_evaluation,
                         num_workers=cfg.data.num_workers)
     logger.info("evaluating %s on %d %s samples (%s)", loaded.checkpoint, len(dataset), split, protocol)
-    result = evaluate_model(loaded.model, loader, protocol, dev, backend, ground_truth, cfg.data.skip_bad_samples)
+    result = evaluate_model(loaded.model, loader, protocol, dev, backend, ground_truth, cfg.data.skip_bad_samples,
+                            precision)
     # Lines the dataset left out as bad when it was built come before the ones replaced on load.
     result = replace(result, bad_samples=(*getattr(dataset, "bad_samples", ()), *result.bad_samples))
     without_context = {}
@@ -443,7 +452,7 @@ def run_evaluation(
         "data_root": None if data_root is None else str(data_root),
         "ground_truth": str(gt_path) if gt_path else "dataset",
         "protocol": asdict(protocol), "input_size": [cfg.data.height, cfg.data.width],
-        "device": str(dev), "torch": torch.__version__, "commit": git_commit(),
+        "device": str(dev), "precision": precision, "torch": torch.__version__, "commit": git_commit(),
         **result.as_dict(), **without_context, "config": config_to_dict(cfg),
     }
     if out is not None:

@@ -34,7 +34,7 @@ from tqdm import tqdm
 from depthformer.data.batch import FrameBatch
 from depthformer.data.folder import FolderFrames, load_intrinsics, read_frames
 from depthformer.data.transforms import resize_frames
-from depthformer.device import resolve_device
+from depthformer.device import autocast, check_precision, resolve_device
 from depthformer.errors import InputError
 from depthformer.geometry import resize_intrinsics
 from depthformer.evaluation.loading import load_model
@@ -59,6 +59,7 @@ class PredictOptions:
         ply_stride: keep every ``ply_stride``-th pixel along each axis in the clouds.
         max_depth: drop cloud points at or beyond this depth (metres), or None.
         video_fps: frame rate of the side-by-side video when the input's is unknown.
+        precision: ``"fp32"`` or ``"bf16"`` (autocast; see :func:`depthformer.device.autocast`).
     """
 
     ply: bool = False
@@ -67,6 +68,10 @@ class PredictOptions:
     ply_stride: int = 1
     max_depth: float | None = None
     video_fps: float = 10.0
+    precision: str = "fp32"
+
+    def __post_init__(self) -> None:
+        check_precision(self.precision)
 
 
 @dataclass
@@ -229,15 +234,17 @@ def _to_input_size(depth: torch.Tensor, size: tuple[int, int]) -> np.ndarray:
 
 def _predict_chunk(
     model: DepthFormer, chunk: list[tuple[_Frame | None, _Frame]], K_net: torch.Tensor, device: torch.device,
-    backend: str | None,
+    backend: str | None, precision: str = "fp32",
 ) -> tuple[torch.Tensor, list[np.ndarray | None]]:
-    """(B, 1, h, w) depth of a chunk and each frame's ``T_prev_cur`` (None: the teacher, no previous frame)."""
+    """(B, 1, h, w) float32 depth of a chunk and each frame's ``T_prev_cur`` (None: the teacher,
+    no previous frame), the model run in ``precision``."""
     current = torch.stack([c.net for _, c in chunk]).to(device)
-    if chunk[0][0] is None:  # the first frame: only the single-frame teacher can run
-        return model.teacher(current)[0], [None]
-    previous = torch.stack([p.net for p, _ in chunk]).to(device)
-    depth, T = predict_pairs(model, previous, current, K_net.expand(len(chunk), 3, 3), backend)
-    return depth, list(T.double().cpu().numpy())
+    with torch.no_grad(), autocast(device, precision):
+        if chunk[0][0] is None:  # the first frame: only the single-frame teacher can run
+            return model.teacher(current)[0].float(), [None]
+        previous = torch.stack([p.net for p, _ in chunk]).to(device)
+        depth, T = predict_pairs(model, previous, current, K_net.expand(len(chunk), 3, 3), backend)
+    return depth.float(), list(T.double().cpu().numpy())
 
 
 @torch.no_grad()
@@ -272,7 +279,7 @@ def predict_sequence(
         bar_args = dict(desc="predict", unit="frame", dynamic_ncols=True, leave=False, disable=None)
         with tqdm(total=len(source) or None, **bar_args) as bar:
             for chunk in _chunks(_frames(source, size), max(options.batch_size, 1)):
-                depth, poses = _predict_chunk(model, chunk, K_net.to(device), device, backend)
+                depth, poses = _predict_chunk(model, chunk, K_net.to(device), device, backend, options.precision)
                 if poses[0] is None:
                     logger.info("frame %d: %s", chunk[0][1].index, TEACHER_NOTE)
                     summary.teacher_frames.append(chunk[0][1].index)

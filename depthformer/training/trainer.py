@@ -15,7 +15,6 @@ import math
 import signal
 import sys
 import time
-from contextlib import nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -28,7 +27,7 @@ from tqdm import tqdm
 from depthformer.config import Config, LossConfig, ModelConfig, dump_config
 from depthformer.data.batch import FrameBatch, collate_frames
 from depthformer.data.factory import build_dataset
-from depthformer.device import resolve_device
+from depthformer.device import autocast, resolve_device
 from depthformer.errors import InputError
 from depthformer.evaluation.evaluate import evaluate_model
 from depthformer.evaluation.protocol import eval_preset
@@ -313,9 +312,7 @@ class Trainer:
 
     def _autocast(self):
         """bf16 autocast under ``train.precision=bf16``, else nothing."""
-        if self.cfg.train.precision == "bf16":
-            return torch.autocast(self.device.type, dtype=torch.bfloat16)
-        return nullcontext()
+        return autocast(self.device, self.cfg.train.precision)
 
     def photometric_forward(self, batch: FrameBatch) -> tuple[DepthFormerOutput, LossWeights]:
         """The model's outputs for ``batch`` (on the device) in float32 and the objective's weights

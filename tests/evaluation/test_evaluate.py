@@ -146,6 +146,17 @@ def test_folder_of_frames_with_a_ground_truth_file(synthetic_frames, tiny_checkp
     assert main(argv) == EXIT_INPUT_ERROR and "--gt" in _error_line(capsys)
 
 
+def test_bf16_evaluation_is_close_to_fp32(synthetic_report, tiny_checkpoint):
+    from depthformer.evaluation.evaluate import run_evaluation
+
+    fp32 = json.loads(synthetic_report[1].read_text())
+    _, bf16 = run_evaluation(tiny_checkpoint, "synthetic", out=None, device="cpu", precision="bf16")
+    assert fp32["precision"] == "fp32" and bf16["precision"] == "bf16"
+    for name in ("decoded_s0", "teacher"):
+        assert bf16["metrics"][name]["abs_rel"] != fp32["metrics"][name]["abs_rel"], name  # it ran in bf16
+        assert bf16["metrics"][name]["abs_rel"] == pytest.approx(fp32["metrics"][name]["abs_rel"], rel=0.05), name
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 def test_gpu_evaluation_matches_cpu(synthetic_report, tiny_checkpoint):

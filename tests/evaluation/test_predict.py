@@ -11,6 +11,8 @@ import pytest
 import torch
 
 from depthformer.cli import EXIT_INPUT_ERROR, main
+from depthformer.errors import InputError
+from depthformer.evaluation.predict import PredictOptions
 from depthformer.viz.ply import read_ply
 
 H, W, N = 80, 240, 5
@@ -84,6 +86,23 @@ def test_batch_size_does_not_change_the_depths(folder_run, tiny_checkpoint, synt
     for i in range(N):
         np.testing.assert_allclose(np.load(tmp_path / f"{i:06d}_depth.npy"),
                                    np.load(folder_run[1] / f"{i:06d}_depth.npy"), rtol=1e-4, atol=1e-5)
+
+
+def test_bf16_prediction_is_close_to_fp32(folder_run, tiny_checkpoint, synthetic_frames, tmp_path, capsys):
+    folder, K, _, _ = synthetic_frames
+    assert main(["predict", "--checkpoint", str(tiny_checkpoint), "--input", str(folder), "--intrinsics",
+                 _intrinsics(K), "--out", str(tmp_path), "--precision", "bf16", "--device", "cpu"]) == 0
+    capsys.readouterr()
+    for i in range(N):
+        bf16 = np.load(tmp_path / f"{i:06d}_depth.npy")
+        fp32 = np.load(folder_run[1] / f"{i:06d}_depth.npy")
+        assert bf16.dtype == np.float32 and not np.array_equal(bf16, fp32)  # it did run in bf16
+        assert np.median(np.abs(bf16 / fp32 - 1)) < 0.05
+
+
+def test_unknown_precision_is_refused() -> None:
+    with pytest.raises(InputError, match="precision"):
+        PredictOptions(precision="fp16")
 
 
 def _write_video(path, images) -> bool:
