@@ -1015,3 +1015,16 @@ def test_profile_step_tiny_on_cpu_attributes_time_and_saved_memory(tmp_path: Pat
     assert all(chunked["regions"][name]["saved_mib"] == 0 for name in stack)
     assert chunked["regions"]["transformer.layer0.candidate_self_attention"]["recompute_forward_ms"] > 0
     assert "depth_net" in capsys.readouterr().out
+
+
+def test_data_throughput_times_loading_and_the_loader(kitti_fixture: Path, tmp_path: Path, capsys) -> None:
+    split = tmp_path / "train.txt"
+    split.write_text("2011_09_26/2011_09_26_drive_0013_sync 0000000100 l\n")
+    argv = ["--set", f"data.root={kitti_fixture}", f"data.split={split}", "--workers", "0", "--batches", "2",
+            "--samples", "1", "--out", str(tmp_path / "data.json")]  # fmt: skip
+    record = load_script("tools.data_throughput").main(argv)
+    assert record["dataset"] == "KittiRawDataset" and record["samples_in_split"] == 1
+    assert record["per_sample"]["load_ms"] > 0 and record["per_sample"]["augment_ms"] > 0
+    assert [row["workers"] for row in record["loader"]] == [0] and record["loader"][0]["first_batch_s"] > 0
+    assert json.loads((tmp_path / "data.json").read_text())["per_sample"] == record["per_sample"]
+    assert "samples/s" in capsys.readouterr().out
