@@ -169,8 +169,9 @@ class TrainConfig:
     # nearly constant depth, while the pose network learns (0 = the paper; ours). From scratch a
     # first motion guessed backwards is pulled forward by the photometric loss only while the
     # depth cannot adapt to it: seed 2 at 320x96 reached a translation cosine of 0.97 with the
-    # truth by step 50 with 40 such steps, 0.46 by step 90 without
-    # (benchmarks/results/pose_warmup_320x96_cpu/); its effect on the depth is not measured yet.
+    # truth by step 50 with 40 such steps, 0.46 by step 90 without; with a small matcher, the seed
+    # whose motion wavered held 0.98 after step 50 against 0.73 (benchmarks/results/
+    # pose_warmup_320x96_cpu/); its effect on the depth is not measured yet.
     pose_warmup_steps: int = 0
     matching_augmentation: float = 0.0
     # "photometric": the self-supervised objective (paper §3.4). "matching_supervised": the
