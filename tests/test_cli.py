@@ -86,3 +86,9 @@ def test_memory_budget_flag_sets_the_model_key(monkeypatch, tmp_path):
     config = Path(__file__).resolve().parents[1] / "configs" / "tiny.yaml"
     assert main(["train", "--config", str(config), "--memory-budget", "0.25", "--run-dir", str(tmp_path)]) == 0
     assert seen["cfg"].model.memory_budget_gb == 0.25
+
+
+def test_cli_precisions_are_the_library_ones():
+    from depthformer import cli, device
+
+    assert cli.PRECISIONS == device.PRECISIONS
