@@ -274,7 +274,7 @@ def evaluate_model(
         for item in bar:
             batch, maps = item if isinstance(item, tuple) else (item, None)
             gts = _ground_truth_of(batch, maps, position, ground_truth)
-            with torch.no_grad(), autocast(device, precision):
+            with autocast(device, precision):
                 depths = predict_all_outputs(model, batch.to(device), cfg.post_process, backend)
             depths = {name: depth.float() for name, depth in depths.items()}
             _score_batch(tally, batch, gts, depths, cfg, skip_bad_samples)

@@ -239,7 +239,7 @@ def _predict_chunk(
     """(B, 1, h, w) float32 depth of a chunk and each frame's ``T_prev_cur`` (None: the teacher,
     no previous frame), the model run in ``precision``."""
     current = torch.stack([c.net for _, c in chunk]).to(device)
-    with torch.no_grad(), autocast(device, precision):
+    with autocast(device, precision):  # predict_sequence runs under no_grad
         if chunk[0][0] is None:  # the first frame: only the single-frame teacher can run
             return model.teacher(current)[0].float(), [None]
         previous = torch.stack([p.net for p, _ in chunk]).to(device)

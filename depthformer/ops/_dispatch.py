@@ -178,7 +178,6 @@ TRITON_MIN_MAP_SIZE = 2  # mirrors depthformer.kernels.launch.MIN_MAP_SIZE
 _TRITON_PROBE: dict[str, str | None] = {}  # "problem" -> the probe's answer, once per process
 
 
-
 def _fused_input_reasons(
     backend: str, dtypes: tuple[torch.dtype, ...], t: torch.Tensor, features: torch.Tensor, params: AttentionParams
 ) -> list[str]:
@@ -196,6 +195,7 @@ def _fused_input_reasons(
     if params.heads < 1 or C % params.heads != 0:
         reasons.append(f"heads={params.heads} does not divide C={C}")
     return reasons
+
 
 def _probe_triton() -> str | None:
     if importlib.util.find_spec("triton") is None:
