@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from statistics import median_high
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -112,10 +113,6 @@ def _step_ratios(record: dict[str, Any], module: str) -> list[float]:
     return [r[f"step_ratio/{module}"] for r in curve if f"step_ratio/{module}" in r]
 
 
-def _median(values: list[float]) -> float:
-    return sorted(values)[len(values) // 2]
-
-
 def learning_bars(records: list[dict[str, Any]]) -> str:
     """The from-scratch learning bars per run and over the runs (GitHub markdown)."""
     header = ["run", "steps", *(f"{m} step ratio min / median" for m in MATCHER_GROUPS),
@@ -126,14 +123,15 @@ def learning_bars(records: list[dict[str, Any]]) -> str:
     for record in records:
         values = {k: v["abs_rel"] for k, v in record["evaluation"]["metrics"].items()}
         cells = [record["name"], _steps(record)]
-        run_ok = True
+        ratios = {module: _step_ratios(record, module) for module in (*MATCHER_GROUPS, "depth_net")}
         for module in MATCHER_GROUPS:
-            ratios = _step_ratios(record, module)
-            run_ok = run_ok and bool(ratios) and min(ratios) >= MIN_STEP_RATIO
-            cells.append(f"{min(ratios):.2f} / {_median(ratios):.2f}" if ratios else "not logged")
-        ratio_ok.append(run_ok)
-        matcher, depth = _step_ratios(record, "transformer"), _step_ratios(record, "depth_net")
-        relative = _median(matcher) / _median(depth) if matcher and depth and _median(depth) > 0 else None
+            r = ratios[module]
+            cells.append(f"{min(r):.2f} / {median_high(r):.2f}" if r else "not logged")
+        ratio_ok.append(all(ratios[m] and min(ratios[m]) >= MIN_STEP_RATIO for m in MATCHER_GROUPS))
+        matcher, depth = ratios["transformer"], ratios["depth_net"]
+        relative = None
+        if matcher and depth and median_high(depth) > 0:
+            relative = median_high(matcher) / median_high(depth)
         relative_ok.append(relative is not None and relative >= MIN_STEP_RATIO)
         cells.append("not logged" if relative is None else f"{relative:.2f}")
         beat = values["high_response"] < values["ssim_argmin"] and values["context"] < values["ssim_argmin"]
