@@ -27,8 +27,6 @@ from torch import nn
 
 from depthformer.models.resnet import ResNetEncoder
 
-# How the cost volume is scaled before the fusion conv (see the module docstring).
-
 # Decoder channels at level i (resolution H / 2**i), i = 0 … 4.
 DECODER_CHANNELS = (32, 32, 64, 128, 256)
 # Smallest image side: the 1/32 features must be at least 2 pixels for the decoder's reflection padding.
