@@ -76,7 +76,9 @@ class ModelConfig:
     attention_backend: str | None = None
     # GiB of working memory for one chunk of pixels of the candidate stack (sampling, every
     # candidate self-attention and cross layer, recomputed in backward; models.attention); None:
-    # all pixels at once, every (B, P, D, C) volume kept (self_attention=candidates only).
+    # all pixels at once, every (B, P, D, C) volume kept (self_attention=candidates only). Set,
+    # the matching network's full-resolution tail is recomputed in backward too (models.matching:
+    # 399 → 67 MiB saved an image at 640×192, C = 128, fp32); None: nothing is recomputed.
     memory_budget_gb: float | None = 1.0
     num_bins: int = 128
     min_depth: float = 0.1

@@ -30,7 +30,9 @@ def build_model(cfg: ModelConfig, pretrained: str | Path | None = None) -> Depth
         InputError: the pretrained file is missing or not a ResNet state_dict of that depth.
     """
     model = DepthFormer(
-        matching=MatchingFeatureNet(out_channels=cfg.matching_channels),
+        matching=MatchingFeatureNet(
+            out_channels=cfg.matching_channels, recompute_full_resolution=cfg.memory_budget_gb is not None
+        ),
         transformer=EpipolarTransformer(
             channels=cfg.matching_channels,
             heads=cfg.attention_heads,

@@ -28,6 +28,14 @@ Choices where the paper is silent (STTR's layout unless noted):
 * Transposed convs are 4×4 with stride 2 and padding 1, giving exact doublings (STTR uses
   3×3 kernels and centre-crops).
 * The image concatenated at full resolution is the normalised image ``(x − 0.45)/0.225``.
+
+Memory: the full-resolution tail (the ×4 upsampling, the image concatenation and the two 3×3
+convs at ``C`` channels, then the downsampling) holds most of what the network saves for its
+backward: about 400 MiB an image at 640×192 with ``C = 128`` in fp32, where the rest of the
+network holds a few tens. With ``recompute_full_resolution`` the tail runs under
+``torch.utils.checkpoint`` when gradients are on: only its small inputs are kept and it runs
+again in the backward. The outputs and gradients are the same (every norm here is a group norm,
+with no running statistics to update twice).
 """
 
 from __future__ import annotations
@@ -37,6 +45,7 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from depthformer.models.resnet import IMAGE_MEAN, IMAGE_STD
 
@@ -136,11 +145,14 @@ class MatchingFeatureNet(nn.Module):
 
     Args:
         out_channels: feature channels ``C`` of the output (128 in the paper: 8 heads × 16).
+        recompute_full_resolution: run the full-resolution tail under activation checkpointing
+            when gradients are on (module docstring: memory); the results are unchanged.
     """
 
-    def __init__(self, out_channels: int = 128) -> None:
+    def __init__(self, out_channels: int = 128, recompute_full_resolution: bool = False) -> None:
         super().__init__()
         self.out_channels = out_channels
+        self.recompute_full_resolution = recompute_full_resolution
         c1, c2, c3 = STEM_CHANNELS
         skip4, skip8 = SKIP_CHANNELS
         # Encoder.
@@ -214,5 +226,20 @@ class MatchingFeatureNet(nn.Module):
         y = self.bottleneck(self.spatial_pyramid(x8))  # (B, 16, H/16, W/16)
         y = self.dense8(torch.cat([self.up8(y), x8], dim=1))  # (B, 16, H/8, W/8)
         y = self.dense4(torch.cat([self.up4(y), x4], dim=1))  # (B, 16, H/4, W/4)
-        y = self.head(torch.cat([self.up1(y), x], dim=1))  # (B, C, H, W)
+        if self.recompute_full_resolution and torch.is_grad_enabled():
+            return checkpoint(self.full_resolution, y, x, use_reentrant=False)
+        return self.full_resolution(y, x)
+
+    def full_resolution(self, y4: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+        """The tail: ×4 upsampling, the image concatenated, two 3×3 convs, bilinear downsampling.
+
+        Args:
+            y4: (B, 16, H/4, W/4) decoder features.
+            image: (B, 3, H, W) the normalised image.
+
+        Returns:
+            (B, out_channels, H/4, W/4) features.
+        """
+        height, width = image.shape[-2:]
+        y = self.head(torch.cat([self.up1(y4), image], dim=1))  # (B, C, H, W)
         return F.interpolate(y, size=(height // 4, width // 4), mode="bilinear", align_corners=False)

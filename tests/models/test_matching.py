@@ -78,3 +78,46 @@ def test_features_depend_on_the_image(net: MatchingFeatureNet) -> None:
     with torch.no_grad():
         out = net.eval()(images)
     assert (out[0] - out[1]).abs().max() > 1e-3
+
+
+def _saved_bytes(net: MatchingFeatureNet, image: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """The features and the bytes autograd saves for their backward (parameters left out)."""
+    parameters = {p.data_ptr() for p in net.parameters()}
+    storages: dict[int, int] = {}
+
+    def pack(tensor: torch.Tensor) -> torch.Tensor:
+        storage = tensor.untyped_storage()
+        if storage.data_ptr() not in parameters:
+            storages[storage.data_ptr()] = storage.nbytes()
+        return tensor
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+        features = net(image)
+    return features, sum(storages.values())
+
+
+def test_recomputed_tail_gives_the_same_features_and_gradients_for_less_memory() -> None:
+    torch.manual_seed(0)
+    plain = MatchingFeatureNet(out_channels=32)
+    recomputed = MatchingFeatureNet(out_channels=32, recompute_full_resolution=True)
+    recomputed.load_state_dict(plain.state_dict())
+    image = torch.rand(2, 3, 64, 192)
+    results = []
+    for net in (plain, recomputed):
+        net.train().zero_grad()
+        features, saved = _saved_bytes(net, image)
+        (features * torch.linspace(-1, 1, features.numel()).view_as(features)).sum().backward()
+        results.append((features.detach(), saved, [p.grad.clone() for p in net.parameters()]))
+    (out_a, saved_a, grads_a), (out_b, saved_b, grads_b) = results
+    torch.testing.assert_close(out_b, out_a, rtol=0, atol=0)
+    for grad_a, grad_b in zip(grads_a, grads_b):
+        torch.testing.assert_close(grad_b, grad_a, rtol=1e-5, atol=1e-7)
+    # The tail's full-resolution activations are most of what the plain network saves.
+    assert saved_b < 0.5 * saved_a, (saved_a, saved_b)
+
+
+def test_recomputed_tail_is_plain_without_gradients() -> None:
+    net = MatchingFeatureNet(out_channels=16, recompute_full_resolution=True).eval()
+    with torch.no_grad():
+        features = net(torch.rand(1, 3, 64, 192))
+    assert features.grad_fn is None and features.shape == (1, 16, 16, 48)
