@@ -1,6 +1,8 @@
 """Builders shared by the tests and the benchmarks: tiny configs and models, attention inputs,
 and the parity check of a backend against the reference.
 
+Memory (:func:`saved_tensor_bytes`): the bytes autograd keeps for a backward, device-independent.
+
 Configs and models (:func:`tiny_config`, :func:`tiny_model`, :func:`short_synthetic`): the
 packaged ``tiny.yaml`` (64×192, C=16, D=16, two layers, synthetic scenes) with a few overrides,
 small enough for CPU tests.
@@ -24,8 +26,10 @@ Geometry of :func:`make_inputs` (``T_ctx_tgt`` per sample ``b``, SID-like bins 0
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, fields, replace
 from importlib import resources
 from pathlib import Path
@@ -41,6 +45,28 @@ from depthformer.ops.epipolar_attention import epipolar_cross_attention
 from depthformer.ops.reference import epipolar_coordinates, epipolar_sample
 
 # --- tiny configs and models ------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def saved_tensor_bytes(exclude: Iterable[torch.Tensor] = ()) -> Iterator[dict[str, int]]:
+    """Count what autograd saves for the backward of the operations run inside the block.
+
+    Each storage is counted once, whole; the storages of ``exclude`` (parameters, say) are left
+    out. ``counter["bytes"]`` holds the total once the block ends.
+    """
+    skip = {tensor.untyped_storage().data_ptr() for tensor in exclude}
+    storages: dict[int, int] = {}
+
+    def pack(tensor: torch.Tensor) -> torch.Tensor:
+        storage = tensor.untyped_storage()
+        if storage.data_ptr() not in skip:
+            storages[storage.data_ptr()] = storage.nbytes()
+        return tensor
+
+    counter = {"bytes": 0}
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+        yield counter
+    counter["bytes"] = sum(storages.values())
 
 
 def tiny_config_path() -> Path:

@@ -10,6 +10,10 @@ with the predicted depth and pose (:func:`depthformer.geometry.inverse_warp`). O
 * no context sees the pixel (projection out of view or behind the camera).
 
 Depths of lower resolution are bilinearly upsampled to the image size before warping.
+
+Memory: the SSIM's local statistics are a dozen image-sized maps per context. With gradients on,
+:func:`reprojection_losses` keeps none of them for the backward: the error is recomputed there
+from the warped and target images (activation checkpointing; the same values and gradients).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 
 from depthformer.geometry.warp import inverse_warp
 
@@ -230,7 +235,11 @@ def reprojection_losses(
         T_ctx_tgt.reshape(B * N, 4, 4),
     )
     target = target_photo.unsqueeze(1).expand(B, N, C, H, W).reshape(B * N, C, H, W)
-    errors = photometric_error(warped, target, alpha).reshape(B, N, H, W)
+    if torch.is_grad_enabled() and warped.requires_grad:  # module docstring: memory
+        errors = checkpoint(photometric_error, warped, target, alpha, use_reentrant=False)
+    else:
+        errors = photometric_error(warped, target, alpha)
+    errors = errors.reshape(B, N, H, W)
     valid = valid.reshape(B, N, H, W)
     errors = torch.where(valid, errors, torch.full_like(errors, OUT_OF_VIEW_ERROR))
     min_error, winner = errors.min(dim=1, keepdim=True)  # (B, 1, H, W)

@@ -15,6 +15,8 @@ from depthformer.losses.photometric import (
     ssim_dissimilarity,
     upsample_depth,
 )
+from depthformer.losses import photometric
+from depthformer.testing import saved_tensor_bytes
 
 
 @pytest.fixture(scope="module")
@@ -149,6 +151,31 @@ def test_gradients_reach_depth_and_pose(sequence: SyntheticSequence) -> None:
     result.masked_mean().backward()
     assert depth.grad.abs().sum() > 0 and torch.isfinite(depth.grad).all()
     assert T.grad[:, :, :3, :].abs().sum() > 0
+
+
+def test_recomputed_error_keeps_values_and_gradients_for_less_memory(
+    sequence: SyntheticSequence, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    v = _views(sequence, 2, (1, 3))
+    runs = []
+    for recompute in (False, True):
+        if not recompute:  # the error kept for the backward, as without checkpointing
+            monkeypatch.setattr(photometric, "checkpoint", lambda fn, *args, **kwargs: fn(*args))
+        else:
+            monkeypatch.undo()
+        depth = (v["depth"] * 1.1).requires_grad_()
+        T = v["T"].clone().requires_grad_()
+        torch.manual_seed(0)  # the auto-mask's identity noise
+        with saved_tensor_bytes() as saved:
+            result = reprojection_losses(v["target"], v["contexts"], depth, v["K"], T)
+        result.masked_mean().backward()
+        runs.append((result.loss.detach(), saved["bytes"], depth.grad, T.grad))
+    (loss_a, saved_a, depth_a, pose_a), (loss_b, saved_b, depth_b, pose_b) = runs
+    torch.testing.assert_close(loss_b, loss_a, rtol=0, atol=0)
+    torch.testing.assert_close(depth_b, depth_a)
+    torch.testing.assert_close(pose_b, pose_a)
+    # The SSIM's maps are half of what the term saves here (the warp's grid and masks are the rest).
+    assert saved_b < 0.6 * saved_a, (saved_a, saved_b)
 
 
 def test_shape_errors_name_the_argument() -> None:

@@ -7,6 +7,7 @@ import torch
 from torch import nn
 
 from depthformer.models.matching import MatchingFeatureNet
+from depthformer.testing import saved_tensor_bytes
 
 
 @pytest.fixture(scope="module")
@@ -80,22 +81,6 @@ def test_features_depend_on_the_image(net: MatchingFeatureNet) -> None:
     assert (out[0] - out[1]).abs().max() > 1e-3
 
 
-def _saved_bytes(net: MatchingFeatureNet, image: torch.Tensor) -> tuple[torch.Tensor, int]:
-    """The features and the bytes autograd saves for their backward (parameters left out)."""
-    parameters = {p.data_ptr() for p in net.parameters()}
-    storages: dict[int, int] = {}
-
-    def pack(tensor: torch.Tensor) -> torch.Tensor:
-        storage = tensor.untyped_storage()
-        if storage.data_ptr() not in parameters:
-            storages[storage.data_ptr()] = storage.nbytes()
-        return tensor
-
-    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
-        features = net(image)
-    return features, sum(storages.values())
-
-
 def test_recomputed_tail_gives_the_same_features_and_gradients_for_less_memory() -> None:
     torch.manual_seed(0)
     plain = MatchingFeatureNet(out_channels=32)
@@ -105,9 +90,10 @@ def test_recomputed_tail_gives_the_same_features_and_gradients_for_less_memory()
     results = []
     for net in (plain, recomputed):
         net.train().zero_grad()
-        features, saved = _saved_bytes(net, image)
+        with saved_tensor_bytes(exclude=net.parameters()) as saved:
+            features = net(image)
         (features * torch.linspace(-1, 1, features.numel()).view_as(features)).sum().backward()
-        results.append((features.detach(), saved, [p.grad.clone() for p in net.parameters()]))
+        results.append((features.detach(), saved["bytes"], [p.grad.clone() for p in net.parameters()]))
     (out_a, saved_a, grads_a), (out_b, saved_b, grads_b) = results
     torch.testing.assert_close(out_b, out_a, rtol=0, atol=0)
     for grad_a, grad_b in zip(grads_a, grads_b):
