@@ -44,7 +44,7 @@ from depthformer.ops.common import PARAM_TENSOR_NAMES, AttentionParams, Candidat
 from depthformer.ops.epipolar_attention import epipolar_cross_attention
 from depthformer.ops.reference import epipolar_coordinates, epipolar_sample
 
-# --- tiny configs and models ------------------------------------------------------------------
+# --- memory ----------------------------------------------------------------------------------
 
 
 @contextlib.contextmanager
@@ -67,6 +67,9 @@ def saved_tensor_bytes(exclude: Iterable[torch.Tensor] = ()) -> Iterator[dict[st
     with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
         yield counter
     counter["bytes"] = sum(storages.values())
+
+
+# --- tiny configs and models ------------------------------------------------------------------
 
 
 def tiny_config_path() -> Path:
