@@ -157,12 +157,13 @@ def test_recomputed_error_keeps_values_and_gradients_for_less_memory(
     sequence: SyntheticSequence, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     v = _views(sequence, 2, (1, 3))
+
+    def kept(fn, *args, **kwargs):  # the error kept for the backward, as without checkpointing
+        return fn(*args)
+
     runs = []
-    for recompute in (False, True):
-        if not recompute:  # the error kept for the backward, as without checkpointing
-            monkeypatch.setattr(photometric, "checkpoint", lambda fn, *args, **kwargs: fn(*args))
-        else:
-            monkeypatch.undo()
+    for wrapper in (kept, photometric.checkpoint):
+        monkeypatch.setattr(photometric, "checkpoint", wrapper)
         depth = (v["depth"] * 1.1).requires_grad_()
         T = v["T"].clone().requires_grad_()
         torch.manual_seed(0)  # the auto-mask's identity noise
