@@ -92,6 +92,10 @@ class ModelConfig:
     # columns below λ_min (paper §3.3.1), "valid" those with an invalid candidate (released code),
     # "all" every column (an ablation: the depth network sees the image alone).
     volume_mask: Literal["confidence", "valid", "none", "all"] = "confidence"
+    # The volume at the depth network's input: "probability" (the attention as is, 1/D per bin
+    # when uniform; the paper) or "bins" (× D: 1 per bin when uniform, the scale of the layer1
+    # features it is concatenated with; models.depth_net).
+    volume_scale: Literal["probability", "bins"] = "probability"
     context_blocks: int = 8
     context_channels: int = 16
     num_scales: int = 4

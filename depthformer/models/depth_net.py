@@ -8,7 +8,11 @@ output, also as in ManyDepth). With ``num_bins == 0`` it is the single-frame tea
 network without the cost volume.
 
 The volume is head-averaged attention, a distribution over the ``D`` bins (``1/D`` per bin when
-uniform), concatenated as it is beside the ``layer1`` features.
+uniform). ``volume_scale="probability"`` concatenates it as it is beside the ``layer1`` features
+(the paper); ``"bins"`` multiplies it by ``D`` first (1 per bin when uniform, a zeroed column
+stays 0). The scale matters for learning, not for what the network can express: Adam moves the
+fusion conv's weights by about the learning rate per step whatever their gradient, so the
+volume's part of the fused features changes per step in proportion to the volume's own size.
 
 Decoder (Monodepth2-style, supp. Table a): at each level a 3×3 conv, nearest ×2 upsampling,
 concatenation with the encoder skip and a second 3×3 conv; every conv is reflection-padded and
@@ -29,6 +33,8 @@ from depthformer.models.resnet import ResNetEncoder
 
 # Decoder channels at level i (resolution H / 2**i), i = 0 … 4.
 DECODER_CHANNELS = (32, 32, 64, 128, 256)
+# How the cost volume is scaled before the fusion conv (see the module docstring).
+VOLUME_SCALES = ("probability", "bins")
 # Smallest image side: the 1/32 features must be at least 2 pixels for the decoder's reflection padding.
 MIN_SIZE = 64
 
@@ -146,6 +152,7 @@ class DepthNet(nn.Module):
             0.1–100 m range). A run with the true metric motion (``model.pose_source=dataset``)
             needs its depth near the scene's scale from the start: at 0.2 m and a few metres
             of motion every warp leaves the image.
+        volume_scale: ``"probability"`` (the volume as given) or ``"bins"`` (× ``num_bins``).
     """
 
     def __init__(
@@ -156,15 +163,19 @@ class DepthNet(nn.Module):
         num_layers: int = 18,
         num_scales: int = 4,
         initial_depth: float | None = None,
+        volume_scale: str = "probability",
     ) -> None:
         super().__init__()
         if num_bins < 0:
             raise ValueError(f"num_bins: expected >= 0, got {num_bins}")
+        if volume_scale not in VOLUME_SCALES:
+            raise ValueError(f"volume_scale: expected one of {VOLUME_SCALES}, got {volume_scale!r}")
         if not 0.0 < min_depth < max_depth:
             raise ValueError(
                 f"min_depth, max_depth: expected 0 < min_depth < max_depth, got {min_depth}, {max_depth}"
             )
         self.num_bins = num_bins
+        self.volume_scale = volume_scale
         self.encoder = ResNetEncoder(num_layers=num_layers, in_channels=3)
         layer1_channels = self.encoder.num_ch_enc[1]
         self.fusion: nn.Sequential | None = None
@@ -219,6 +230,8 @@ class DepthNet(nn.Module):
         features.append(encoder.layer1(encoder.maxpool(features[-1])))
         x = features[-1]
         if self.fusion is not None:
+            if self.volume_scale == "bins":
+                cost_volume = cost_volume * self.num_bins
             x = self.fusion(torch.cat([x, cost_volume], dim=1))  # (B, 64, H/4, W/4)
         features.append(encoder.layer2(x))
         features.append(encoder.layer3(features[-1]))

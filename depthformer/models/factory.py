@@ -45,7 +45,7 @@ def build_model(cfg: ModelConfig, pretrained: str | Path | None = None) -> Depth
         context_adjustment=ContextAdjustment(num_blocks=cfg.context_blocks, channels=cfg.context_channels),
         depth_net=DepthNet(
             cfg.num_bins, cfg.min_depth, cfg.max_depth, cfg.resnet_layers, cfg.num_scales,
-            initial_depth=cfg.initial_depth,
+            initial_depth=cfg.initial_depth, volume_scale=cfg.volume_scale,
         ),
         teacher=DepthNet(
             0, cfg.min_depth, cfg.max_depth, cfg.resnet_layers, cfg.num_scales, initial_depth=cfg.initial_depth

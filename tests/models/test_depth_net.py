@@ -139,6 +139,23 @@ def test_invalid_constructor_arguments_raise() -> None:
         DepthNet(num_scales=0)
     with pytest.raises(ValueError, match="num_bins"):
         DepthNet(num_bins=-1)
+    with pytest.raises(ValueError, match="volume_scale"):
+        DepthNet(num_bins=4, volume_scale="max")
+
+
+def test_bins_volume_scale_feeds_the_volume_times_d(multi_frame: DepthNet) -> None:
+    """``volume_scale="bins"`` is the unscaled network fed ``D`` × the volume."""
+    scaled = DepthNet(num_bins=NUM_BINS, volume_scale="bins")
+    scaled.load_state_dict(multi_frame.state_dict())
+    image = torch.rand(1, 3, 64, 192)
+    volume = torch.softmax(torch.randn(1, NUM_BINS, 16, 48), dim=1)
+    with torch.no_grad():
+        got = scaled.eval().encode(image, volume)
+        want = multi_frame.eval().encode(image, volume * NUM_BINS)
+        plain = multi_frame.encode(image, volume)
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w)
+    assert (got[2] - plain[2]).abs().max() > 1e-2 * plain[2].abs().max()
 
 
 
