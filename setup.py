@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import sys
 from pathlib import Path
 
 from setuptools import find_packages, setup
@@ -19,6 +20,17 @@ ROOT = Path(__file__).resolve().parent
 
 def _cuda_sources() -> list[str]:
     return sorted(str(p.relative_to(ROOT)) for p in (ROOT / "csrc").rglob("*") if p.suffix in (".cu", ".cpp"))
+
+
+def _nvcc() -> str | None:
+    """nvcc on PATH, else where torch's build helpers look for it (``CUDA_HOME``/bin)."""
+    found = shutil.which("nvcc")
+    if found:
+        return found
+    from torch.utils.cpp_extension import CUDA_HOME
+
+    candidate = Path(CUDA_HOME) / "bin" / "nvcc" if CUDA_HOME else None
+    return str(candidate) if candidate is not None and candidate.exists() else None
 
 
 def _want_cuda() -> bool:
@@ -32,15 +44,17 @@ def _want_cuda() -> bool:
         if flag == "1":
             raise SystemExit("DEPTHFORMER_BUILD_CUDA=1 but torch is not importable in the build environment")
         return False
-    have_cuda = torch.version.cuda is not None and shutil.which("nvcc") is not None
+    nvcc = _nvcc() if torch.version.cuda is not None else None
+    have_cuda = nvcc is not None
+    reason = f"torch CUDA={torch.version.cuda}, nvcc={nvcc}, csrc sources={len(sources)}"
     if flag == "1":
         if not (have_cuda and sources):
-            raise SystemExit(
-                f"DEPTHFORMER_BUILD_CUDA=1 but cannot build: torch CUDA={torch.version.cuda}, "
-                f"nvcc={shutil.which('nvcc')}, csrc sources={len(sources)}"
-            )
+            raise SystemExit(f"DEPTHFORMER_BUILD_CUDA=1 but cannot build: {reason}")
         return True
-    return have_cuda and bool(sources)
+    if not (have_cuda and sources):
+        print(f"depthformer: building without the CUDA extension ({reason})", file=sys.stderr)
+        return False
+    return True
 
 
 def _extensions() -> tuple[list, dict]:
