@@ -43,6 +43,11 @@ def _want_cuda() -> bool:
     except ImportError:
         if flag == "1":
             raise SystemExit("DEPTHFORMER_BUILD_CUDA=1 but torch is not importable in the build environment")
+        print(
+            f"depthformer: building without the CUDA extension (torch is not importable by {sys.executable}; "
+            "install with that interpreter's torch: python -m pip install --no-build-isolation -e .)",
+            file=sys.stderr,
+        )
         return False
     nvcc = _nvcc() if torch.version.cuda is not None else None
     have_cuda = nvcc is not None
