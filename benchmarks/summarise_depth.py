@@ -16,7 +16,8 @@ since minibatch noise holds every module's ratio near 0.1 (the depth network's t
 median over the run of the transformer's ratio is at least :data:`MIN_STEP_RATIO` of the depth
 network's: a matcher that Adam moves like the network that learns;
 ``D̂_H`` and ``D̂_C`` beat SSIM arg-min on the same features (paper Table 2); and over the runs the
-mean decoded AbsRel is at least :data:`MIN_GAIN` below the mean of their single-frame teachers'.
+mean decoded AbsRel is at least :data:`MIN_GAIN` below the mean of their single-frame teachers',
+judged only where every teacher learnt (AbsRel below :data:`LEARNT_ABS_REL`).
 """
 
 from __future__ import annotations
@@ -40,6 +41,9 @@ DEFAULT_OUTPUTS = ("decoded_s0", "high_response", "context", "sad_argmin", "ssim
 DEFAULT_METRICS = ("abs_rel", "a1")
 MIN_STEP_RATIO = 0.3  # a module Adam moves at under a third of the learning rate is barely training
 MIN_GAIN = 0.10  # the multi-frame depth's mean AbsRel at least 10 % below its teachers'
+# A teacher at or above this AbsRel has not learnt depth: a constant depth, median-scaled, scores
+# about 0.57 on the synthetic test sequence (docs/results.md). Beating such a teacher says nothing.
+LEARNT_ABS_REL = 0.5
 MATCHER_GROUPS = ("matching", "transformer")  # the matcher's groups in training.diagnostics
 
 
@@ -143,6 +147,11 @@ def learning_bars(records: list[dict[str, Any]]) -> str:
     decoded = sum(r["evaluation"]["metrics"]["decoded_s0"]["abs_rel"] for r in records) / len(records)
     teacher = sum(r["evaluation"]["metrics"]["teacher"]["abs_rel"] for r in records) / len(records)
     gain = decoded / teacher - 1
+    unlearnt = sum(r["evaluation"]["metrics"]["teacher"]["abs_rel"] >= LEARNT_ABS_REL for r in records)
+    if unlearnt:
+        verdict = f"not judged: {unlearnt} of {len(records)} teachers did not learn (AbsRel >= {LEARNT_ABS_REL})"
+    else:
+        verdict = "met" if gain <= -MIN_GAIN else "not met"
     table = "\n".join("| " + " | ".join(row) + " |" for row in rows)
     verdicts = [
         f"matcher step ratio >= {MIN_STEP_RATIO} at every logged step: {sum(ratio_ok)} of {len(records)} runs",
@@ -150,7 +159,7 @@ def learning_bars(records: list[dict[str, Any]]) -> str:
         f"{len(records)} runs",
         f"D_H and D_C beat SSIM arg-min: {sum(beat_ok)} of {len(records)} runs",
         f"mean decoded AbsRel {decoded:.3f} against the teachers' {teacher:.3f} ({100 * gain:+.1f} %; "
-        f"bar {-100 * MIN_GAIN:.0f} %): {'met' if gain <= -MIN_GAIN else 'not met'}",
+        f"bar {-100 * MIN_GAIN:.0f} %): {verdict}",
     ]
     return table + "\n\n" + "\n".join(f"- {line}" for line in verdicts) + "\n"
 

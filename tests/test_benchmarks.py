@@ -360,6 +360,15 @@ def test_learning_bars_judge_each_run_and_the_mean_over_runs() -> None:
     assert "not logged" in summarise.learning_bars([_bars_record("old", [], 0.2, 0.3, 0.5, 0.5)])
 
 
+def test_learning_bars_do_not_judge_the_gain_over_teachers_that_did_not_learn() -> None:
+    summarise = load_script("summarise_depth")
+    learnt = _bars_record("s0", [0.5], decoded=0.20, teacher=0.25, dh=0.8, dc=0.6)
+    lost = _bars_record("s1", [0.5], decoded=0.8, teacher=1.8, dh=2.3, dc=2.3)  # far below its teacher
+    text = summarise.learning_bars([learnt, lost])
+    assert "not judged: 1 of 2 teachers did not learn (AbsRel >= 0.5)" in text
+    assert ": met" not in text
+
+
 def test_oracle_cost_volume_ranks_the_bin_floor_above_matching(tmp_path: Path, capsys) -> None:
     argv = ["--seeds", "1000", "--frames", "2", "--height", "64", "--width", "192", "--bins", "16",
             "--scales", "1", "0.01", "--out", str(tmp_path / "oracle.json")]  # fmt: skip
