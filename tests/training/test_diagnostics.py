@@ -153,3 +153,34 @@ def test_gradient_flow_tool_prints_the_table_for_a_config(tmp_path, capsys):
     assert set(record["last_step_ratio"]) >= {"matching", "transformer"}
     table = capsys.readouterr().out
     assert "| transformer |" in table and "matching parallax" in table
+
+
+def test_translation_push_is_descent_along_the_true_direction():
+    from benchmarks.tools.pose_gradient import translation_push
+
+    T_true = torch.eye(4).repeat(2, 2, 1, 1)
+    T_true[..., :3, 3] = torch.tensor([0.0, 0.0, 3.0])
+    T_pred = torch.eye(4).repeat(2, 2, 1, 1).requires_grad_()
+    toward = -(T_pred[..., 2, 3]).sum() / 4  # lower when the translation grows along +z
+    assert translation_push(toward, T_pred, T_true) == pytest.approx(0.25)
+    assert translation_push((T_pred[..., 2, 3] * 4).sum(), T_pred, T_true) == pytest.approx(-4.0)
+    assert translation_push(T_pred[..., 0, 3].sum(), T_pred, T_true) == pytest.approx(0.0)  # sideways
+    assert translation_push(torch.tensor(1.0), T_pred, T_true) is None
+
+
+def test_pose_gradient_tool_reports_each_step(tmp_path):
+    from benchmarks.tools import pose_gradient
+
+    out = tmp_path / "pose.json"
+    record = pose_gradient.main([
+        "--config", str(CONFIGS / "tiny.yaml"), "--set", "data.synthetic.train_seeds=[0]",
+        "data.synthetic.frames_per_sequence=8", "data.synthetic.num_boxes=2",
+        "--steps", "2", "--out", str(out),
+    ])  # fmt: skip
+    assert [row["step"] for row in json.loads(out.read_text())["steps"]] == [0, 1]
+    rows = [row for row in record["steps"] if row["cos"] is not None]
+    assert rows, "no moving pair in two batches"
+    for row in rows:
+        assert -1.0 <= row["cos"] <= 1.0 and row["alpha"] > 0
+        assert set(row["push"]) == {"decoded", "teacher", "high_response", "context", "consistency", "total"}
+        assert row["push"]["decoded"] is not None and math.isfinite(row["push"]["total"])

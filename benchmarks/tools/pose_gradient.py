@@ -1,0 +1,138 @@
+"""Does the objective pull the predicted motion toward the true one? Step by step, per loss term.
+
+On data that carries the true motion (the synthetic scenes), builds the model and trainer as
+``depthformer train`` does and trains ``--steps`` steps. Before each step it reports, on that
+step's batch:
+
+* ``cos``: the cosine between the predicted and the true translation (mean over the contexts);
+* ``alpha``: the predicted motion's length on the depth network's own scale,
+  ``(|t_pred| / |t_true|) / (median teacher depth / median true depth)``: 1 is the true motion
+  for the depth the network predicts; far below 1 every warp moves pixels by a fraction of the
+  true flow;
+* per loss term (the decoded scales, the teacher, ``D̂_H``, ``D̂_C``, the consistency, the total),
+  the *push*: minus the term's gradient with respect to the predicted translations, projected on
+  the true direction and averaged over the batch's contexts. Positive: gradient descent moves the
+  translation toward the truth; negative: away from it.
+
+    python -m benchmarks.tools.pose_gradient --config configs/tiny.yaml --steps 24 \\
+        --set data.synthetic.speed_range=[3.0,5.0] train.seed=1 --out pose_gradient.json
+
+Prints one line per step; ``--out`` writes them as JSON. CPU is enough.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from depthformer.config import load_config
+from depthformer.data.factory import build_dataset
+from depthformer.device import resolve_device
+from depthformer.losses.objective import LossTerms, LossWeights, compute_objective, scale_weights
+from depthformer.training.checkpoint import git_commit
+from depthformer.training.diagnostics import MOVING_M
+from depthformer.training.trainer import Trainer
+
+
+def weighted_terms(terms: LossTerms, weights: LossWeights) -> dict[str, torch.Tensor]:
+    """The parts of ``terms.total`` by loss term, each with its weight in the total."""
+    multi = sum(w * m for w, m in zip(scale_weights(len(terms.multi_scale)), terms.multi_scale))
+    return {
+        "decoded": multi,
+        "teacher": weights.teacher * terms.teacher,
+        "high_response": weights.high_response * terms.high_response,
+        "context": weights.context * terms.context,
+        "consistency": terms.consistency,
+        "total": terms.total,
+    }
+
+
+def translation_push(term: torch.Tensor, T_pred: torch.Tensor, T_true: torch.Tensor) -> float | None:
+    """Minus ``d term / d t_pred`` along the unit true translation, mean over (B, N) (a static pair
+    counts as 0); None: no path.
+
+    Args:
+        term: scalar loss.
+        T_pred: (B, N, 4, 4) predicted ``T_ctx_tgt`` in the graph of ``term``.
+        T_true: (B, N, 4, 4) true ``T_ctx_tgt``.
+    """
+    if not term.requires_grad:
+        return None
+    (grad,) = torch.autograd.grad(term, T_pred, retain_graph=True, allow_unused=True)
+    if grad is None:
+        return None
+    direction = T_true[..., :3, 3] / T_true[..., :3, 3].norm(dim=-1, keepdim=True).clamp_min(MOVING_M)
+    return float(-(grad[..., :3, 3] * direction).sum(-1).mean())
+
+
+def inspect(trainer: Trainer, batch: Any) -> dict[str, Any]:
+    """The step's ``cos``, ``alpha`` and per-term pushes over its moving pairs (None and no pushes
+    where none moves); no parameter changes."""
+    if batch.T_ctx_tgt_gt is None or batch.depth_gt is None:
+        raise SystemExit("pose_gradient: the data carries no true motion or depth (use the synthetic scenes)")
+    output, weights = trainer.photometric_forward(batch)
+    terms = compute_objective(output, batch, weights)
+    T_pred, T_true = output.T_ctx_tgt, batch.T_ctx_tgt_gt.to(output.T_ctx_tgt)
+    t_pred, t_true = T_pred.detach()[..., :3, 3], T_true[..., :3, 3]
+    moving = t_true.norm(dim=-1) > MOVING_M  # pairs of a static stretch have no direction
+    if not moving.any():
+        return {"cos": None, "alpha": None, "push": {}}
+    t_pred, t_true = t_pred[moving], t_true[moving]
+    cos = torch.nn.functional.cosine_similarity(t_pred, t_true, dim=-1).mean()
+    length = (t_pred.norm(dim=-1) / t_true.norm(dim=-1)).median()
+    scale = (output.teacher_depths[0].detach().flatten(1).median(1).values
+             / batch.depth_gt.flatten(1).median(1).values).median()  # fmt: skip
+    pushes = {name: translation_push(term, T_pred, T_true) for name, term in weighted_terms(terms, weights).items()}
+    return {"cos": float(cos), "alpha": float(length / scale), "push": pushes}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", default=None, help="YAML config (differences from the defaults)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], nargs="+", metavar="KEY=VALUE")
+    parser.add_argument("--steps", type=int, default=24, help="training steps, each inspected first")
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--out", default=None, help="JSON file for the numbers")
+    args = parser.parse_args(argv)
+    if args.steps < 1:
+        parser.error("--steps: expected >= 1")
+    overrides = [item for group in args.overrides for item in group] + ["data.num_workers=0"]
+    cfg = load_config(args.config, overrides)
+    torch.manual_seed(cfg.train.seed)
+    rows = []
+    with tempfile.TemporaryDirectory() as run_dir:
+        trainer = Trainer(cfg, run_dir, resolve_device(args.device), build_dataset(cfg.data, "train", cfg.train.seed))
+        batches = iter(trainer._loader(0))
+        for step in range(args.steps):
+            batch = next(batches).to(trainer.device)
+            rows.append({"step": step, **inspect(trainer, batch)})
+            _print_row(rows[-1])
+            trainer.train_step(batch)
+            trainer.step += 1
+    record = {
+        "benchmark": "pose_gradient", "config": args.config, "overrides": overrides, "steps": rows,
+        "device": str(trainer.device), "torch": torch.__version__, "python": platform.python_version(),
+        "commit": git_commit(),
+    }
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(record, indent=1))
+    return record
+
+
+def _print_row(row: dict[str, Any]) -> None:
+    if row["cos"] is None:
+        print(f"step {row['step']:3d}  no moving pair in the batch", flush=True)
+        return
+    pushes = " ".join(f"{k} {'-' if v is None else f'{v:+.2e}'}" for k, v in row["push"].items())
+    print(f"step {row['step']:3d}  cos {row['cos']:+.2f}  alpha {row['alpha']:.3f}  push: {pushes}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
