@@ -17,7 +17,7 @@ step's batch:
     python -m benchmarks.tools.pose_gradient --config configs/tiny.yaml --steps 24 \\
         --set data.synthetic.speed_range=[3.0,5.0] train.seed=1 --out pose_gradient.json
 
-Prints one line per step; ``--out`` writes them as JSON. CPU is enough.
+Prints one line per step; ``--out`` writes them as JSON, rewritten after every step. CPU is enough.
 """
 
 from __future__ import annotations
@@ -105,24 +105,24 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     overrides = [item for group in args.overrides for item in group] + ["data.num_workers=0"]
     cfg = load_config(args.config, overrides)
     torch.manual_seed(cfg.train.seed)
-    rows = []
+    device = resolve_device(args.device)
+    record: dict[str, Any] = {
+        "benchmark": "pose_gradient", "config": args.config, "overrides": overrides, "steps": [],
+        "device": str(device), "torch": torch.__version__, "python": platform.python_version(),
+        "commit": git_commit(),
+    }
     with tempfile.TemporaryDirectory() as run_dir:
-        trainer = Trainer(cfg, run_dir, resolve_device(args.device), build_dataset(cfg.data, "train", cfg.train.seed))
+        trainer = Trainer(cfg, run_dir, device, build_dataset(cfg.data, "train", cfg.train.seed))
         batches = iter(trainer._loader(0))
         for step in range(args.steps):
             batch = next(batches).to(trainer.device)
-            rows.append({"step": step, **inspect(trainer, batch)})
-            _print_row(rows[-1])
+            record["steps"].append({"step": step, **inspect(trainer, batch)})
+            _print_row(record["steps"][-1])
+            if args.out:  # after every step: an interrupted run keeps what it measured
+                Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+                Path(args.out).write_text(json.dumps(record, indent=1))
             trainer.train_step(batch)
             trainer.step += 1
-    record = {
-        "benchmark": "pose_gradient", "config": args.config, "overrides": overrides, "steps": rows,
-        "device": str(trainer.device), "torch": torch.__version__, "python": platform.python_version(),
-        "commit": git_commit(),
-    }
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(record, indent=1))
     return record
 
 
