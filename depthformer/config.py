@@ -178,7 +178,8 @@ class TrainConfig:
     # truth by step 50 with 40 such steps, 0.46 by step 90 without; with a small matcher, the seed
     # whose motion wavered held 0.98 after step 50 against 0.73 (benchmarks/results/
     # pose_warmup_320x96_cpu/); on the tiny CPU model (3 seeds, 300 steps) the mean teacher AbsRel
-    # fell from 0.309 to 0.272 (benchmarks/results/pose_warmup_tiny_cpu/); not measured at 640x192.
+    # fell from 0.309 to 0.272 (benchmarks/results/pose_warmup_tiny_cpu/). At 640x192 (6 runs,
+    # benchmarks/results/pose_warmup_640x192_h100/) no pose network found the motion with it.
     pose_warmup_steps: int = 0
     matching_augmentation: float = 0.0
     # "photometric": the self-supervised objective (paper §3.4). "matching_supervised": the
