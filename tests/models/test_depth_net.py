@@ -186,3 +186,11 @@ def test_depth_to_sigmoid_inverts_sigmoid_to_depth():
         assert sigmoid_to_depth(torch.tensor(s, dtype=torch.float64), 0.1, 100.0).item() == pytest.approx(depth)
     with pytest.raises(ValueError, match="depth"):
         depth_to_sigmoid(0.1, 0.1, 100.0)
+
+
+def test_the_config_key_reaches_the_multi_frame_network_only() -> None:
+    from depthformer.config import load_config
+    from depthformer.models.factory import build_model
+
+    model = build_model(load_config(None, ["model.volume_scale=bins", "model.num_bins=4"]).model)
+    assert model.depth_net.volume_scale == "bins" and model.teacher.volume_scale == "probability"
