@@ -4,14 +4,14 @@ On data that carries the true motion (the synthetic scenes), builds the model an
 ``depthformer train`` does and trains ``--steps`` steps. Before each step it reports, on that
 step's batch:
 
-* ``cos``: the cosine between the predicted and the true translation (mean over the contexts);
+* ``cos``: the cosine between the predicted and the true translation (mean over the moving pairs);
 * ``alpha``: the predicted motion's length on the depth network's own scale,
   ``(|t_pred| / |t_true|) / (median teacher depth / median true depth)``: 1 is the true motion
   for the depth the network predicts; far below 1 every warp moves pixels by a fraction of the
   true flow;
 * per loss term (the decoded scales, the teacher, ``D̂_H``, ``D̂_C``, the consistency, the total),
   the *push*: minus the term's gradient with respect to the predicted translations, projected on
-  the true direction and averaged over the batch's contexts. Positive: gradient descent moves the
+  the true direction and averaged over the batch's pairs (a pair of a camera pause adds 0). Positive: gradient descent moves the
   translation toward the truth; negative: away from it.
 
     python -m benchmarks.tools.pose_gradient --config configs/tiny.yaml --steps 24 \\
