@@ -12,7 +12,13 @@ step's batch:
 * per loss term (the decoded scales, the teacher, ``D̂_H``, ``D̂_C``, the consistency, the total),
   the *push*: minus the term's gradient with respect to the predicted translations, projected on
   the true direction and averaged over the batch's pairs (a pair of a camera pause adds 0). Positive: gradient descent moves the
-  translation toward the truth; negative: away from it.
+  translation toward the truth; negative: away from it;
+* ``depth_corr``: the correlation of the teacher's log depth with the true log depth (mean over
+  the batch): 1 is the true layout up to scale, 0 none, below 0 an inverted one;
+* ``loss_at``: the teacher's minimum reprojection error (no auto-masking, mean over the image)
+  under the predicted motion (``pred``), under it without translation (``zero``) and under the
+  predicted rotation with the true translation on the depth's scale (``true``): which motion the
+  current depth can use.
 
     python -m benchmarks.tools.pose_gradient --config configs/tiny.yaml --steps 24 \\
         --set data.synthetic.speed_range=[3.0,5.0] train.seed=1 --out pose_gradient.json
@@ -35,6 +41,7 @@ from depthformer.config import load_config
 from depthformer.data.factory import build_dataset
 from depthformer.device import resolve_device
 from depthformer.losses.objective import LossTerms, LossWeights, compute_objective, scale_weights
+from depthformer.losses.photometric import reprojection_losses
 from depthformer.training.checkpoint import git_commit
 from depthformer.training.diagnostics import MOVING_M
 from depthformer.training.trainer import Trainer
@@ -89,7 +96,35 @@ def inspect(trainer: Trainer, batch: Any) -> dict[str, Any]:
     scale = (output.teacher_depths[0].detach().flatten(1).median(1).values
              / batch.depth_gt.flatten(1).median(1).values).median()  # fmt: skip
     pushes = {name: translation_push(term, T_pred, T_true) for name, term in weighted_terms(terms, weights).items()}
-    return {"cos": float(cos), "alpha": float(length / scale), "push": pushes}
+    return {"cos": float(cos), "alpha": float(length / scale), "push": pushes,
+            "depth_corr": depth_correlation(output.teacher_depths[0].detach(), batch.depth_gt),
+            "loss_at": motion_losses(batch, output.teacher_depths[0].detach(), T_pred.detach(), T_true)}
+
+
+def depth_correlation(depth: torch.Tensor, depth_gt: torch.Tensor) -> float:
+    """Mean over the batch of the Pearson correlation of log ``depth`` (B, 1, h, w) with log
+    ``depth_gt`` (B, 1, H, W; 0 = invalid, nearest-resampled to h×w) over the valid pixels."""
+    gt = torch.nn.functional.interpolate(depth_gt.to(depth), size=depth.shape[-2:], mode="nearest")
+    values = []
+    for pred_b, gt_b in zip(depth, gt):
+        valid = gt_b > 0
+        pair = torch.stack([pred_b[valid].log(), gt_b[valid].log()])
+        values.append(float(torch.corrcoef(pair)[0, 1]))
+    return sum(values) / len(values)
+
+
+def motion_losses(batch: Any, depth: torch.Tensor, T_pred: torch.Tensor, T_true: torch.Tensor) -> dict[str, float]:
+    """The mean minimum reprojection error of ``depth`` (B, 1, h, w) under the predicted motion,
+    under it with zero translation, and under the predicted rotation with the true translation
+    scaled by the depth's median ratio to the true depth (all (B, N, 4, 4) ``T_ctx_tgt``)."""
+    scale = depth.flatten(1).median(1).values / batch.depth_gt.to(depth).flatten(1).median(1).values
+    motions = {"pred": T_pred, "zero": T_pred.clone(), "true": T_pred.clone()}
+    motions["zero"][..., :3, 3] = 0
+    motions["true"][..., :3, 3] = T_true[..., :3, 3] * scale.view(-1, 1, 1)
+    with torch.no_grad():
+        return {name: float(reprojection_losses(batch.target_photo, batch.contexts_photo, depth, batch.K, T,
+                                                automask=False).loss.mean())
+                for name, T in motions.items()}
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -131,7 +166,9 @@ def _print_row(row: dict[str, Any]) -> None:
         print(f"step {row['step']:3d}  no moving pair in the batch", flush=True)
         return
     pushes = " ".join(f"{k} {'-' if v is None else f'{v:+.2e}'}" for k, v in row["push"].items())
-    print(f"step {row['step']:3d}  cos {row['cos']:+.2f}  alpha {row['alpha']:.3f}  push: {pushes}", flush=True)
+    losses = " ".join(f"{k} {v:.4f}" for k, v in row["loss_at"].items())
+    print(f"step {row['step']:3d}  cos {row['cos']:+.2f}  alpha {row['alpha']:.3f}  depth_corr {row['depth_corr']:+.2f}"
+          f"  loss_at: {losses}  push: {pushes}", flush=True)
 
 
 if __name__ == "__main__":

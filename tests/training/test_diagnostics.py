@@ -184,3 +184,15 @@ def test_pose_gradient_tool_reports_each_step(tmp_path):
         assert -1.0 <= row["cos"] <= 1.0 and row["alpha"] > 0
         assert set(row["push"]) == {"decoded", "teacher", "high_response", "context", "consistency", "total"}
         assert row["push"]["decoded"] is not None and math.isfinite(row["push"]["total"])
+        assert -1.0 <= row["depth_corr"] <= 1.0
+        assert set(row["loss_at"]) == {"pred", "zero", "true"} and all(v >= 0 for v in row["loss_at"].values())
+
+
+def test_depth_correlation_sees_scale_free_and_inverted_layouts():
+    from benchmarks.tools.pose_gradient import depth_correlation
+
+    gt = torch.rand(2, 1, 8, 12) * 30 + 1
+    gt[0, 0, 0, 0] = 0  # invalid: ignored
+    nearest = torch.nn.functional.interpolate(gt, size=(4, 6), mode="nearest")
+    assert depth_correlation(3 * nearest.clamp_min(1), gt) == pytest.approx(1.0, abs=1e-5)
+    assert depth_correlation(1 / nearest.clamp_min(1), gt) == pytest.approx(-1.0, abs=1e-5)
