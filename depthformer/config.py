@@ -79,7 +79,11 @@ class ModelConfig:
     # all pixels at once, every (B, P, D, C) volume kept (self_attention=candidates only). Set,
     # the matching network's full-resolution tail is recomputed in backward too (models.matching:
     # 399 → 67 MiB saved an image at 640×192, C = 128, fp32); None: nothing is recomputed.
-    memory_budget_gb: float | None = 1.0
+    # Every chunk costs about as much host time as the whole unchunked layer, so the budget sets the
+    # step time: on an H100 at 640×192 (triton, fp32) 1 GiB gives 57 chunks, 3388 ms and a 1236 MiB
+    # peak; 6 GiB 10 chunks, 754 ms and 2287 MiB, the fastest step measured within 2.5 GB
+    # (benchmarks/results/train_step*_34d28e9_nvidia_h100.json).
+    memory_budget_gb: float | None = 6.0
     num_bins: int = 128
     min_depth: float = 0.1
     max_depth: float = 100.0
