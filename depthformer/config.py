@@ -185,6 +185,10 @@ class TrainConfig:
     # fell from 0.309 to 0.272 (benchmarks/results/pose_warmup_tiny_cpu/). At 640x192 (6 runs,
     # benchmarks/results/pose_warmup_640x192_h100/) no pose network found the motion with it.
     pose_warmup_steps: int = 0
+    # Steps at the start trained on frames resized to coarse_size (height, width, multiples of
+    # 32, at least 64; intrinsics rescaled) before the configured resolution (0 = the paper; ours).
+    coarse_steps: int = 0
+    coarse_size: tuple[int, int] = (64, 192)
     matching_augmentation: float = 0.0
     # "photometric": the self-supervised objective (paper §3.4). "matching_supervised": the
     # matching module alone, with the true pose, regressed onto the true depth (paper §4.5;

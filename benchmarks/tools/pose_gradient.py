@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         trainer = Trainer(cfg, run_dir, device, build_dataset(cfg.data, "train", cfg.train.seed))
         batches = iter(trainer._loader(0))
         for step in range(args.steps):
-            batch = next(batches).to(trainer.device)
+            batch = trainer.step_batch(next(batches).to(trainer.device))
             record["steps"].append({"step": step, **inspect(trainer, batch)})
             _print_row(record["steps"][-1])
             if args.out:  # after every step: an interrupted run keeps what it measured

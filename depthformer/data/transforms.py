@@ -118,17 +118,27 @@ def resize_frames(images: torch.Tensor, K: torch.Tensor, size: tuple[int, int]) 
     """Resize frames and rescale their intrinsics with the pixel-centre convention (docs/design.md: geometry).
 
     Args:
-        images: (N, 3, H, W) float images.
-        K: (3, 3) intrinsics at H×W.
+        images: (..., 3, H, W) float images (any leading dimensions).
+        K: (..., 3, 3) intrinsics at H×W.
         size: target (height, width).
 
     Returns:
-        (N, 3, h, w) images (area interpolation when shrinking, bilinear otherwise) and (3, 3) K.
+        (..., 3, h, w) images (area interpolation when shrinking, bilinear otherwise) and K at h×w.
     """
     H, W = images.shape[-2:]
     if (H, W) == tuple(size):
         return images, K
     mode = "area" if size[0] < H and size[1] < W else "bilinear"
     kwargs = {} if mode == "area" else {"align_corners": False}
-    out = F.interpolate(images, size=size, mode=mode, **kwargs)
-    return out, resize_intrinsics(K, (H, W), size)
+    out = F.interpolate(images.reshape(-1, *images.shape[-3:]), size=size, mode=mode, **kwargs)
+    return out.reshape(*images.shape[:-2], *size), resize_intrinsics(K, (H, W), size)
+
+
+def resize_batch(batch: FrameBatch, size: tuple[int, int]) -> FrameBatch:
+    """``batch`` with every image (network inputs and photometric copies) resized to ``size``
+    (height, width) and its intrinsics rescaled; ground-truth depth and poses are unchanged (the
+    evaluation resamples depth to its own resolution)."""
+    images = {}
+    for name in ("target", "contexts", "target_photo", "contexts_photo"):
+        images[name], K_resized = resize_frames(getattr(batch, name), batch.K, size)
+    return replace(batch, K=K_resized, **images)

@@ -27,6 +27,7 @@ from tqdm import tqdm
 from depthformer.config import Config, LossConfig, ModelConfig, dump_config
 from depthformer.data.batch import FrameBatch, collate_frames
 from depthformer.data.factory import build_dataset
+from depthformer.data.transforms import resize_batch
 from depthformer.device import autocast, resolve_device
 from depthformer.errors import InputError
 from depthformer.evaluation.evaluate import evaluate_model
@@ -180,6 +181,9 @@ class Trainer:
         if t.max_minutes is not None and not t.max_minutes > 0:
             raise InputError(f"train.max_minutes: expected a positive number of minutes or null, "
                              f"got {t.max_minutes}")
+        if t.coarse_steps and (len(t.coarse_size) != 2 or any(n < 64 or n % 32 for n in t.coarse_size)):
+            raise InputError(f"train.coarse_size: expected (height, width), multiples of 32 and at least 64 "
+                             f"(the depth network's input), got {t.coarse_size}")
         if self.steps_per_epoch == 0:
             raise InputError(
                 f"dataset has {len(self.dataset)} samples: fewer than train.batch_size={t.batch_size} per process "
@@ -278,7 +282,7 @@ class Trainer:
         if t.matching_augmentation > 0:
             flags = torch.rand(batch.batch_size) < t.matching_augmentation
             batch = replace(batch, matching_augmented=flags)
-        batch = batch.to(self.device, non_blocking=True)
+        batch = self.step_batch(batch.to(self.device, non_blocking=True))
         frozen = self._freeze()
         if t.objective == "matching_supervised":
             terms = self._supervised_matching_terms(batch)
@@ -305,6 +309,13 @@ class Trainer:
         if not math.isfinite(logs["total"]):
             raise FloatingPointError(f"non-finite loss at step {self.step}: {logs}")
         return logs
+
+    def step_batch(self, batch: FrameBatch) -> FrameBatch:
+        """``batch`` as the next step trains on it: resized to ``train.coarse_size`` during the
+        first ``train.coarse_steps`` steps, as given after them."""
+        if self.step < self.cfg.train.coarse_steps:
+            return resize_batch(batch, self.cfg.train.coarse_size)
+        return batch
 
     def _logs_step(self, step: int) -> bool:
         """Whether step number ``step`` (1-based) writes a ``metrics.jsonl`` record."""

@@ -157,3 +157,26 @@ def test_resize_frames_same_size_is_noop():
     K = torch.eye(3)
     out, K_out = resize_frames(images, K, (10, 16))
     assert out is images and K_out is K
+
+
+def test_resize_batch_resizes_every_image_and_the_intrinsics_alike():
+    from depthformer.data.batch import FrameBatch
+    from depthformer.data.transforms import resize_batch
+
+    B, N, H, W = 2, 2, 12, 20
+    K = torch.tensor([[18.0, 0.0, 9.7], [0.0, 17.0, 5.6], [0.0, 0.0, 1.0]]).repeat(B, 1, 1)
+    batch = FrameBatch(
+        target=torch.rand(B, 3, H, W), contexts=torch.rand(B, N, 3, H, W), target_photo=torch.rand(B, 3, H, W),
+        contexts_photo=torch.rand(B, N, 3, H, W), K=K, context_offsets=(-1, 1),
+        matching_augmented=torch.zeros(B, dtype=torch.bool), depth_gt=torch.rand(B, 1, H, W),
+    )
+    out = resize_batch(batch, (6, 10))
+    for name in ("target", "target_photo"):
+        assert torch.allclose(getattr(out, name), torch.nn.functional.avg_pool2d(getattr(batch, name), 2))
+    for name in ("contexts", "contexts_photo"):
+        pooled = torch.nn.functional.avg_pool2d(getattr(batch, name).flatten(0, 1), 2).unflatten(0, (B, N))
+        assert torch.allclose(getattr(out, name), pooled)
+    for b in range(B):  # each sample's intrinsics as one frame's
+        assert torch.allclose(out.K[b], resize_frames(batch.target[b : b + 1], K[b], (6, 10))[1])
+    assert out.K[0, 0, 2] == pytest.approx((9.7 + 0.5) / 2 - 0.5)
+    assert out.depth_gt is batch.depth_gt

@@ -255,3 +255,20 @@ def test_pose_warmup_steps_train_the_pose_network_alone_first(tmp_path):
     after = load_checkpoint(train(small_config(3, "train.pose_warmup_steps=2"), tmp_path / "after",
                                   device="cpu").checkpoint).model
     assert any(not torch.equal(after[k], initial[k]) for k in weights(after, "teacher."))
+
+
+def test_coarse_steps_train_the_first_steps_on_resized_frames(tmp_path):
+    """``train.coarse_steps=N``: steps 0..N−1 see ``train.coarse_size``, later ones the data's size."""
+    from depthformer.data.factory import build_dataset
+    from depthformer.training.trainer import Trainer
+
+    cfg = small_config(2, "train.coarse_steps=1", "train.coarse_size=[64,128]")
+    trainer = Trainer(cfg, tmp_path, torch.device("cpu"), build_dataset(cfg.data, "train", cfg.train.seed))
+    batch = next(iter(trainer._loader(0)))
+    assert trainer.step_batch(batch).target.shape[-2:] == (64, 128)
+    assert math.isfinite(trainer.train_step(batch)["total"])
+    trainer.step += 1
+    assert trainer.step_batch(batch) is batch
+    with pytest.raises(InputError, match="coarse_size"):
+        Trainer(small_config(2, "train.coarse_steps=1", "train.coarse_size=[64,100]"), tmp_path / "bad", torch.device("cpu"),
+                build_dataset(cfg.data, "train", cfg.train.seed))
