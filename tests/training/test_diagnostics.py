@@ -196,3 +196,21 @@ def test_depth_correlation_sees_scale_free_and_inverted_layouts():
     nearest = torch.nn.functional.interpolate(gt, size=(4, 6), mode="nearest")
     assert depth_correlation(3 * nearest.clamp_min(1), gt) == pytest.approx(1.0, abs=1e-5)
     assert depth_correlation(1 / nearest.clamp_min(1), gt) == pytest.approx(-1.0, abs=1e-5)
+
+
+def test_motion_descent_points_toward_the_true_motion_with_the_true_depth(tmp_path):
+    """With the true depth and half the true translation, the descent direction of the
+    photometric loss lengthens the motion along the truth (positive cosine) in most pairs."""
+    from benchmarks.tools import motion_descent
+
+    out = tmp_path / "descent.json"
+    record = motion_descent.main([
+        "--config", str(CONFIGS / "tiny.yaml"), "--set", "data.synthetic.train_seeds=[0]",
+        "data.synthetic.frames_per_sequence=16",
+        "--eps", "0.5", "--depth", "true", "--samples", "3", "--out", str(out),
+    ])  # fmt: skip
+    assert json.loads(out.read_text())["samples"] == record["samples"] == 3
+    rows = {row["pool"]: row for row in record["results"]}
+    assert set(rows) == set(motion_descent.POOLS)
+    assert all(-1.0 <= c <= 1.0 for row in rows.values() for c in row["cos"])
+    assert rows[1]["fraction_forward"] >= 0.8 and rows[1]["mean_cos"] > 0.2
