@@ -31,7 +31,7 @@ from typing import Any
 import torch
 from torch.utils.data import Subset
 
-from depthformer.config import load_config
+from benchmarks.tools.config_args import add_config_arguments, config_from_arguments
 from depthformer.data.batch import collate_frames
 from depthformer.data.factory import build_dataset
 from depthformer.losses.objective import compute_objective
@@ -87,8 +87,7 @@ def inspect_step(trainer: Trainer) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", default=None, help="YAML config (differences from the defaults)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], nargs="+", metavar="KEY=VALUE")
+    add_config_arguments(parser)
     parser.add_argument("--steps", type=int, default=1, help="optimiser steps in all (the first is inspected)")
     parser.add_argument("--samples", type=int, default=0, help="use only the first N training samples (0: all)")
     parser.add_argument("--device", default=None)
@@ -96,8 +95,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     if args.steps < 1:
         parser.error("--steps: expected >= 1")
-    overrides = [item for group in args.overrides for item in group] + ["train.log_every=1", "data.num_workers=0"]
-    cfg = load_config(args.config, overrides)
+    cfg, overrides = config_from_arguments(args, ["train.log_every=1", "data.num_workers=0"])
     dataset = build_dataset(cfg.data, "train", cfg.train.seed)
     if args.samples:
         dataset = Subset(dataset, range(min(args.samples, len(dataset))))

@@ -20,13 +20,14 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 
-from depthformer.config import load_config
+from benchmarks.tools.config_args import add_config_arguments, config_from_arguments
 from depthformer.data.factory import build_dataset
 from depthformer.data.transforms import resize_frames
 from depthformer.losses.photometric import reprojection_losses
@@ -36,23 +37,25 @@ POOLS = (1, 2, 4, 8)
 MIN_TRANSLATION_M = 0.2  # pairs moving less are skipped: no direction to compare
 
 
-def descent_cosines(sample: Any, eps: float, depth_kind: str, constant_m: float | None) -> dict[int, list[float]]:
-    """Per image pooling factor, the cosine of ``-dL/dt`` with the true translation per context.
+def descent_cosines(
+    sample: Any, eps_values: Sequence[float], depth_kind: str, constant_m: float | None
+) -> dict[tuple[float, int], list[float]]:
+    """Per ``(eps, image pooling factor)``, the cosine of ``-dL/dt`` with the true translation,
+    one per context.
 
     Args:
         sample: a :class:`~depthformer.data.batch.FrameSample` with ``T_ctx_tgt_gt``.
-        eps: the translation's length as a fraction of the true one.
+        eps_values: the translation's lengths as fractions of the true one.
         depth_kind: ``"constant"`` (``constant_m``, or the median of the sample's true depth) or
             ``"true"`` (the sample's dense true depth, nearest-resampled).
         constant_m: the constant depth in metres; None: the median of the true depth.
     """
     T_true = sample.T_ctx_tgt_gt  # (N, 4, 4)
     if depth_kind == "constant" and constant_m is None:
-        valid = sample.depth_gt[sample.depth_gt > 0]
-        constant_m = float(valid.median())
-    out: dict[int, list[float]] = {}
-    for pool in POOLS:
-        H, W = sample.target_photo.shape[-2:]
+        constant_m = float(sample.depth_gt[sample.depth_gt > 0].median())
+    H, W = sample.target_photo.shape[-2:]
+    out: dict[tuple[float, int], list[float]] = {}
+    for pool in POOLS:  # the images and depth once per resolution, then every eps
         size = (H // pool, W // pool)
         target, K = resize_frames(sample.target_photo, sample.K, size)
         contexts, _ = resize_frames(sample.contexts_photo, sample.K, size)
@@ -60,18 +63,18 @@ def descent_cosines(sample: Any, eps: float, depth_kind: str, constant_m: float 
             depth = F.interpolate(sample.depth_gt[None], size=size, mode="nearest").clamp_min(0.5)
         else:
             depth = torch.full((1, 1, *size), constant_m)
-        t = (eps * T_true[:, :3, 3]).clone().requires_grad_(True)
-        T = torch.cat([torch.cat([T_true[:, :3, :3], t[:, :, None]], -1), T_true[:, 3:]], -2)
-        loss = reprojection_losses(target[None], contexts[None], depth, K[None], T[None], automask=False).loss.mean()
-        (grad,) = torch.autograd.grad(loss, t)
-        out[pool] = F.cosine_similarity(-grad, T_true[:, :3, 3], dim=-1).tolist()
+        for eps in eps_values:
+            t = (eps * T_true[:, :3, 3]).clone().requires_grad_(True)
+            T = torch.cat([torch.cat([T_true[:, :3, :3], t[:, :, None]], -1), T_true[:, 3:]], -2)
+            loss = reprojection_losses(target[None], contexts[None], depth, K[None], T[None], automask=False).loss.mean()
+            (grad,) = torch.autograd.grad(loss, t)
+            out[eps, pool] = F.cosine_similarity(-grad, T_true[:, :3, 3], dim=-1).tolist()
     return out
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", default=None, help="YAML config of the data (differences from the defaults)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], nargs="+", metavar="KEY=VALUE")
+    add_config_arguments(parser)
     parser.add_argument("--eps", type=float, nargs="+", default=[0.02, 0.5], help="translation / true translation")
     parser.add_argument("--depth", choices=("constant", "true"), default="constant")
     parser.add_argument("--constant-m", type=float, default=None,
@@ -79,8 +82,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--samples", type=int, default=10, help="moving samples, spread over the dataset")
     parser.add_argument("--out", default=None, help="JSON file for the numbers")
     args = parser.parse_args(argv)
-    overrides = [item for group in args.overrides for item in group] + ["data.num_workers=0"]
-    cfg = load_config(args.config, overrides)
+    cfg, overrides = config_from_arguments(args, ["data.num_workers=0"])
     dataset = build_dataset(cfg.data, "train", cfg.train.seed)
     stride = max(1, len(dataset) // args.samples)
     samples = []
@@ -99,17 +101,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "constant_m": args.constant_m, "samples": len(samples), "results": [],
         "torch": torch.__version__, "python": platform.python_version(), "commit": git_commit(),
     }
-    for eps in args.eps:
-        per_pool: dict[int, list[float]] = {pool: [] for pool in POOLS}
-        for sample in samples:
-            for pool, values in descent_cosines(sample, eps, args.depth, args.constant_m).items():
-                per_pool[pool].extend(values)
-        for pool, values in per_pool.items():
-            row = {"eps": eps, "pool": pool, "mean_cos": sum(values) / len(values),
-                   "fraction_forward": sum(v > 0 for v in values) / len(values), "cos": values}
-            record["results"].append(row)
-            print(f"eps {eps:<5g} images 1/{pool}: mean cos {row['mean_cos']:+.2f}, forward in "
-                  f"{row['fraction_forward']:.0%} of {len(values)} pairs", flush=True)
+    per_cell: dict[tuple[float, int], list[float]] = {(eps, pool): [] for eps in args.eps for pool in POOLS}
+    for sample in samples:
+        for cell, values in descent_cosines(sample, args.eps, args.depth, args.constant_m).items():
+            per_cell[cell].extend(values)
+    for (eps, pool), values in per_cell.items():
+        row = {"eps": eps, "pool": pool, "mean_cos": sum(values) / len(values),
+               "fraction_forward": sum(v > 0 for v in values) / len(values), "cos": values}
+        record["results"].append(row)
+        print(f"eps {eps:<5g} images 1/{pool}: mean cos {row['mean_cos']:+.2f}, forward in "
+              f"{row['fraction_forward']:.0%} of {len(values)} pairs", flush=True)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(record, indent=1))

@@ -37,7 +37,7 @@ from typing import Any
 
 import torch
 
-from depthformer.config import load_config
+from benchmarks.tools.config_args import add_config_arguments, config_from_arguments
 from depthformer.data.factory import build_dataset
 from depthformer.device import resolve_device
 from depthformer.losses.objective import LossTerms, LossWeights, compute_objective, scale_weights
@@ -93,12 +93,18 @@ def inspect(trainer: Trainer, batch: Any) -> dict[str, Any]:
     t_pred, t_true = t_pred[moving], t_true[moving]
     cos = torch.nn.functional.cosine_similarity(t_pred, t_true, dim=-1).mean()
     length = (t_pred.norm(dim=-1) / t_true.norm(dim=-1)).median()
-    scale = (output.teacher_depths[0].detach().flatten(1).median(1).values
-             / batch.depth_gt.flatten(1).median(1).values).median()  # fmt: skip
+    depth = output.teacher_depths[0].detach()
+    scale = depth_scale(depth, batch.depth_gt)
     pushes = {name: translation_push(term, T_pred, T_true) for name, term in weighted_terms(terms, weights).items()}
-    return {"cos": float(cos), "alpha": float(length / scale), "push": pushes,
-            "depth_corr": depth_correlation(output.teacher_depths[0].detach(), batch.depth_gt),
-            "loss_at": motion_losses(batch, output.teacher_depths[0].detach(), T_pred.detach(), T_true)}
+    return {"cos": float(cos), "alpha": float(length / scale.median()), "push": pushes,
+            "depth_corr": depth_correlation(depth, batch.depth_gt),
+            "loss_at": motion_losses(batch, depth, scale, T_pred.detach(), T_true)}
+
+
+def depth_scale(depth: torch.Tensor, depth_gt: torch.Tensor) -> torch.Tensor:
+    """(B,) the median of ``depth`` (B, 1, h, w) over the median of ``depth_gt`` (B, 1, H, W):
+    the network's scale against the truth's."""
+    return depth.flatten(1).median(1).values / depth_gt.to(depth).flatten(1).median(1).values
 
 
 def depth_correlation(depth: torch.Tensor, depth_gt: torch.Tensor) -> float:
@@ -113,11 +119,12 @@ def depth_correlation(depth: torch.Tensor, depth_gt: torch.Tensor) -> float:
     return sum(values) / len(values)
 
 
-def motion_losses(batch: Any, depth: torch.Tensor, T_pred: torch.Tensor, T_true: torch.Tensor) -> dict[str, float]:
+def motion_losses(
+    batch: Any, depth: torch.Tensor, scale: torch.Tensor, T_pred: torch.Tensor, T_true: torch.Tensor
+) -> dict[str, float]:
     """The mean minimum reprojection error of ``depth`` (B, 1, h, w) under the predicted motion,
     under it with zero translation, and under the predicted rotation with the true translation
-    scaled by the depth's median ratio to the true depth (all (B, N, 4, 4) ``T_ctx_tgt``)."""
-    scale = depth.flatten(1).median(1).values / batch.depth_gt.to(depth).flatten(1).median(1).values
+    times ``scale`` ((B,), :func:`depth_scale`); all motions (B, N, 4, 4) ``T_ctx_tgt``."""
     motions = {"pred": T_pred, "zero": T_pred.clone(), "true": T_pred.clone()}
     motions["zero"][..., :3, 3] = 0
     motions["true"][..., :3, 3] = T_true[..., :3, 3] * scale.view(-1, 1, 1)
@@ -129,16 +136,14 @@ def motion_losses(batch: Any, depth: torch.Tensor, T_pred: torch.Tensor, T_true:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--config", default=None, help="YAML config (differences from the defaults)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], nargs="+", metavar="KEY=VALUE")
+    add_config_arguments(parser)
     parser.add_argument("--steps", type=int, default=24, help="training steps, each inspected first")
     parser.add_argument("--device", default=None)
     parser.add_argument("--out", default=None, help="JSON file for the numbers")
     args = parser.parse_args(argv)
     if args.steps < 1:
         parser.error("--steps: expected >= 1")
-    overrides = [item for group in args.overrides for item in group] + ["data.num_workers=0"]
-    cfg = load_config(args.config, overrides)
+    cfg, overrides = config_from_arguments(args, ["data.num_workers=0"])
     torch.manual_seed(cfg.train.seed)
     device = resolve_device(args.device)
     record: dict[str, Any] = {
