@@ -191,8 +191,9 @@ class TrainConfig:
     # at 192x64 a nearly constant depth still draws the motion toward the truth
     # (benchmarks/results/motion_descent_cpu/). With 30 steps at 192x64 the translation cosine
     # held 0.98-1.00 over the next 10-12 steps at 640x192 in 3 of 3 seeds, against means of -0.09,
-    # 0.72 and 0.89 over the same steps without (benchmarks/results/coarse_640x192_cpu/). Its
-    # effect on depth is not measured yet, so it is off by default.
+    # 0.72 and 0.89 over the same steps without (CPU runs, benchmarks/results/coarse_640x192_cpu/;
+    # the runs without are H100 ones, pose_gradient_640x192_h100/). Its effect on depth is not
+    # measured yet, so it is off by default.
     coarse_steps: int = 0
     coarse_size: tuple[int, int] = (64, 192)
     matching_augmentation: float = 0.0
