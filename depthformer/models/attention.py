@@ -178,16 +178,19 @@ class TargetRefinement(nn.Module):
 def stack_bytes_per_pixel(bins: int, channels: int, layers: int, heads: int, training: bool = True) -> int:
     """Working memory of one pixel in a chunk of the candidate stack, in bytes (an upper bound).
 
-    While a chunk is recomputed and differentiated (``training``), each of its ``L`` layers keeps
-    at most :data:`VOLUMES_PER_LAYER` tensors of ``D·C`` fp32 elements per pixel (the sampled or
-    refined candidates, their LayerNorm, the three projections, the attention output and its
-    gradient in flight) and ``heads·D²`` fp32 attention scores (PyTorch's unfused attention path
-    keeps them; the fused one keeps less). Without gradients nothing outlives a layer, so one
-    layer's worth bounds the chunk. fp32 throughout, so bf16 chunks are no larger than fp32 ones.
-    Checked against what autograd keeps and against the peak in ``tests/models/test_attention.py``.
+    One layer (a cross layer and the candidate self-attention after it) keeps at most
+    :data:`VOLUMES_PER_LAYER` tensors of ``D·C`` fp32 elements per pixel (the sampled or refined
+    candidates, their LayerNorm, the three projections, the attention output and its gradient in
+    flight) and ``heads·D²`` fp32 attention scores (PyTorch's unfused attention path keeps them;
+    the fused one keeps less). While a chunk is recomputed and differentiated (``training``), each
+    layer is recomputed once more in its own backward, so what outlives a layer is its input
+    candidates (``D·C`` per layer), and one layer's working set exists at a time beside the
+    gradients of its output and input candidates (two more volumes). Without gradients nothing
+    outlives a layer. fp32 throughout, so bf16 chunks are no larger than fp32 ones. Checked
+    against the peak in ``tests/models/test_attention.py``.
     """
-    kept = layers if training else 1
-    return 4 * kept * (VOLUMES_PER_LAYER * bins * channels + heads * bins * bins)
+    volumes = VOLUMES_PER_LAYER + (layers + 2 if training else 0)
+    return 4 * (volumes * bins * channels + heads * bins * bins)
 
 
 # See stack_bytes_per_pixel. Measured on the CPU (torch backend): 8.7–9.4 saved per layer, a peak
@@ -212,7 +215,9 @@ class EpipolarTransformer(nn.Module):
     independent), each chunk under ``torch.utils.checkpoint`` when gradients are enabled: only
     the chunk's (B·P_chunk, D, C) volumes ever exist, in the forward and, recomputed, in the
     backward, and what outlives a chunk is its (P_chunk, C) tokens and (P_chunk, D) attention.
-    The chunk is ``chunk_size`` pixels, or what ``memory_budget_gb`` allows
+    Inside a chunk's recomputation each layer runs under its own checkpoint, so the chunk's
+    backward holds one layer's working set at a time and the chunks can be about three times
+    larger for the same memory (:func:`stack_bytes_per_pixel`). The chunk is ``chunk_size`` pixels, or what ``memory_budget_gb`` allows
     (:func:`chunk_pixels`); with neither, the layers run on all pixels at once (the unchunked
     path, the first layer sampling on the fly).
 
@@ -379,7 +384,7 @@ class EpipolarTransformer(nn.Module):
         for start in range(0, B * P, chunk):
             stop = min(start + chunk, B * P)
             args = (flat_t[:, start:stop], source.context, flat_uv[:, start:stop], flat_valid[:, start:stop],
-                    start, P, backend)  # fmt: skip
+                    start, P, backend, recompute)  # fmt: skip
             if recompute:  # nothing in the stack is random: no RNG state to keep for the recomputation
                 outputs.append(
                     checkpoint(self._stack_chunk, *args, use_reentrant=False, preserve_rng_state=False)
@@ -391,14 +396,16 @@ class EpipolarTransformer(nn.Module):
 
     def _stack_chunk(
         self, t: torch.Tensor, context: torch.Tensor, uv: torch.Tensor, valid: torch.Tensor,
-        start: int, P: int, backend: str | None,
+        start: int, P: int, backend: str | None, recompute_layers: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Sampling and every layer for the N pixels ``start … start+N−1`` of all B·P.
 
         Args:
             t: (1, N, C) tokens; context: (B, C, h, w); uv: (1, N, D, 2) their candidates'
                 coordinates; valid: (1, N, D); P: pixels per sample (pixel ``n`` of the flat
-                row belongs to sample ``n // P``).
+                row belongs to sample ``n // P``); recompute_layers: run each layer under
+                ``torch.utils.checkpoint`` (the chunk's own recomputation does), so that its
+                backward holds one layer's working set, not all of them.
 
         Returns:
             (1, N, C) tokens, (1, N, D) attention and logits of the last layer.
@@ -409,11 +416,24 @@ class EpipolarTransformer(nn.Module):
             lo, hi = max(start, b * P) - start, min(start + N, (b + 1) * P) - start
             parts.append(sample_candidates(context[b : b + 1], uv[:, lo:hi]))  # (1, hi−lo, D, C)
         x = (parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)).contiguous()  # (1, N, D, C)
-        last = len(self.cross) - 1
-        for index, cross in enumerate(self.cross):
-            volume = CandidateVolume(x, valid)
-            need = index == last  # only the last layer's attention is the cost volume
-            t, attn, logits = cross(t, volume, backend=backend, return_logits=True, need_attention=need)
-            if index < len(self.candidate_refine):
-                x = self.candidate_refine[index](x, valid)
+        for index in range(len(self.cross)):
+            args = (index, t, x, valid, backend)
+            if recompute_layers:  # only the layer's inputs outlive it; recomputed in its backward
+                t, x, attn, logits = checkpoint(self._stack_layer, *args, use_reentrant=False, preserve_rng_state=False)
+            else:
+                t, x, attn, logits = self._stack_layer(*args)
         return t, attn, logits
+
+    def _stack_layer(
+        self, index: int, t: torch.Tensor, x: torch.Tensor, valid: torch.Tensor, backend: str | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """Cross layer ``index`` on a chunk's (1, N, C) tokens and (1, N, D, C) candidates, then the
+        candidate self-attention after it (none after the last): tokens, candidates, and the
+        (1, N, D) attention and logits (only the last layer's, the cost volume; else ``None``)."""
+        need = index == len(self.cross) - 1
+        t, attn, logits = self.cross[index](
+            t, CandidateVolume(x, valid), backend=backend, return_logits=True, need_attention=need
+        )
+        if index < len(self.candidate_refine):
+            x = self.candidate_refine[index](x, valid)
+        return t, x, attn, logits

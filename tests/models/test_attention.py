@@ -7,6 +7,7 @@ import torch
 from torch.func import functional_call
 from torch.utils import _pytree as pytree
 from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.checkpoint import checkpoint
 
 from depthformer.geometry import depth_bins
 from depthformer.models.attention import (
@@ -216,31 +217,6 @@ def test_chunked_stack_never_makes_a_whole_volume(chunk):
         assert largest.numel <= 3 * chunk * D * C < volume
 
 
-@pytest.mark.parametrize("C, D, heads, layers", [(32, 16, 4, 3), (16, 24, 2, 4), (64, 8, 8, 2)])
-def test_stack_bytes_per_pixel_bounds_what_a_chunk_keeps(C, D, heads, layers):
-    """What autograd keeps of one chunk's forward (fp32, CPU) stays below the estimate that sizes
-    the chunks, with room for the gradients in flight."""
-    B, h, w = 1, 4, 6
-    torch.manual_seed(0)
-    model = EpipolarTransformer(C, heads, layers=layers, candidate_heads=heads)
-    source = make_source(B, C, h, w, D)
-    context = source.context.float().requires_grad_()
-    source = EpipolarSource(context, source.K.float(), source.T_ctx_tgt.float(), source.depth_bins.float())
-    target = torch.randn(1, h * w, C, requires_grad=True)
-    uv, valid = epipolar_coordinates(source)
-    kept: dict[int, int] = {}
-
-    def pack(tensor: torch.Tensor) -> torch.Tensor:
-        kept[tensor.untyped_storage().data_ptr()] = tensor.untyped_storage().nbytes()
-        return tensor
-
-    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
-        model._stack_chunk(target, source.context, uv, valid, 0, h * w, "torch")
-    kept.pop(source.context.untyped_storage().data_ptr(), None)  # the shared map, not the chunk's
-    estimate = stack_bytes_per_pixel(D, C, layers, heads) * B * h * w
-    assert 0.3 * estimate < sum(kept.values()) <= 0.8 * estimate
-
-
 def cpu_peak_bytes(fn) -> int:
     """The peak of the CPU memory that ``fn`` allocates, from the profiler's allocation records."""
     from torch.profiler import ProfilerActivity, profile
@@ -254,11 +230,10 @@ def cpu_peak_bytes(fn) -> int:
     return peak
 
 
-@pytest.mark.parametrize("C, D, heads, layers", [(32, 16, 4, 3), (64, 8, 8, 2)])
-def test_stack_bytes_per_pixel_bounds_a_chunks_peak(C, D, heads, layers):
-    """The peak of one chunk, forward and backward or forward alone without gradients, stays below
-    the estimate of each (fp32, CPU); without gradients it is a fraction of the training one."""
-    h, w = 4, 6
+def chunk_peaks(C: int, D: int, heads: int, layers: int, h: int = 4, w: int = 6) -> dict[str, int]:
+    """CPU peaks (fp32) of one chunk of h·w pixels: ``train`` as the chunked stack runs it (under
+    the chunk's checkpoint, each layer recomputed in its backward), ``plain`` the chunk's forward
+    and backward without the per-layer recomputation, ``infer`` without gradients."""
     torch.manual_seed(0)
     model = EpipolarTransformer(C, heads, layers=layers, candidate_heads=heads)
     source = make_source(1, C, h, w, D)
@@ -266,21 +241,45 @@ def test_stack_bytes_per_pixel_bounds_a_chunks_peak(C, D, heads, layers):
     source = EpipolarSource(context, source.K.float(), source.T_ctx_tgt.float(), source.depth_bins.float())
     target = torch.randn(1, h * w, C, requires_grad=True)
     uv, valid = epipolar_coordinates(source)
-
-    def chunk():
-        return model._stack_chunk(target, context, uv, valid, 0, h * w, "torch")
+    args = (target, context, uv, valid, 0, h * w, "torch")
 
     def train():
-        sum(y.sum() for y in chunk()).backward()
+        outputs = checkpoint(model._stack_chunk, *args, True, use_reentrant=False, preserve_rng_state=False)
+        sum(y.sum() for y in outputs).backward()
+
+    def plain():
+        sum(y.sum() for y in model._stack_chunk(*args)).backward()
 
     def infer():
         with torch.no_grad():
-            chunk()
+            model._stack_chunk(*args)
 
-    train_estimate = stack_bytes_per_pixel(D, C, layers, heads) * h * w
-    infer_estimate = stack_bytes_per_pixel(D, C, layers, heads, training=False) * h * w
-    assert 0.3 * train_estimate < cpu_peak_bytes(train) <= 0.8 * train_estimate
-    assert 0.3 * infer_estimate < cpu_peak_bytes(infer) <= infer_estimate
+    return {"train": cpu_peak_bytes(train), "plain": cpu_peak_bytes(plain), "infer": cpu_peak_bytes(infer)}
+
+
+@pytest.mark.parametrize("C, D, heads, layers", [(32, 16, 4, 3), (16, 24, 2, 4), (64, 8, 8, 2), (32, 16, 4, 6)])
+def test_stack_bytes_per_pixel_bounds_a_chunks_peak(C, D, heads, layers):
+    """The peak of one chunk, as training runs it or forward alone without gradients, stays below
+    the estimate of each (fp32, CPU) and not far below it."""
+    peaks = chunk_peaks(C, D, heads, layers)
+    pixels = 4 * 6
+    train_estimate = stack_bytes_per_pixel(D, C, layers, heads) * pixels
+    infer_estimate = stack_bytes_per_pixel(D, C, layers, heads, training=False) * pixels
+    assert 0.3 * train_estimate < peaks["train"] <= 0.9 * train_estimate
+    assert 0.3 * infer_estimate < peaks["infer"] <= infer_estimate
+
+
+def test_layer_recomputation_keeps_one_layer_at_a_time():
+    """Recomputing each layer in its backward is what keeps a deep chunk within the estimate:
+    without it the chunk's backward holds every layer's working set (the test can fail)."""
+    C, D, heads, layers = 32, 16, 4, 6
+    peaks = chunk_peaks(C, D, heads, layers)
+    estimate = stack_bytes_per_pixel(D, C, layers, heads) * 4 * 6
+    assert peaks["train"] <= 0.9 * estimate < peaks["plain"]
+    shallow = chunk_peaks(C, D, heads, 2)
+    volume = 4 * 4 * 6 * D * C  # one fp32 (N, D, C) volume of the chunk
+    assert peaks["train"] - shallow["train"] < 2.5 * (layers - 2) * volume  # ~ an input per layer
+    assert peaks["plain"] - shallow["plain"] > 5 * (layers - 2) * volume  # a working set per layer
 
 
 def test_chunk_pixels_follow_the_budget():
@@ -291,7 +290,7 @@ def test_chunk_pixels_follow_the_budget():
     model = EpipolarTransformer(16, 4, layers=3, memory_budget_gb=1e-4)
     assert model.chunk_for(1000, 8) == chunk_pixels(1e-4, 8, 16, 3, 8) < 1000  # candidate_heads: 8
     assert model.chunk_for(1000, 8, training=False) == chunk_pixels(1e-4, 8, 16, 3, 8, training=False)
-    assert chunk_pixels(1.0, 128, 128, 6, 8, training=False) >= 6 * chunk_pixels(1.0, 128, 128, 6, 8)
+    assert chunk_pixels(1.0, 128, 128, 6, 8, training=False) > chunk_pixels(1.0, 128, 128, 6, 8)
     assert EpipolarTransformer(16, 4, layers=3, memory_budget_gb=1e-4, chunk_size=9).chunk_for(1000, 8) == 9
     target_mode = EpipolarTransformer(16, 4, layers=3, self_attention="target", memory_budget_gb=1e-4)
     assert target_mode.chunk_for(1000, 8) is None
