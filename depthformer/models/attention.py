@@ -20,6 +20,7 @@ attention ``A`` (the cost volume) and head-summed logits, as a :class:`CostVolum
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 
 import torch
 import torch.nn.functional as F
@@ -35,6 +36,7 @@ from depthformer.ops import (
     epipolar_cross_attention,
     epipolar_sample,
 )
+from depthformer.ops.folding import fold_weights
 from depthformer.ops.reference import sample_candidates
 
 logger = logging.getLogger(__name__)
@@ -92,6 +94,7 @@ class EpipolarCrossAttention(nn.Module):
         backend: str | None = None,
         return_logits: bool = False,
         need_attention: bool = True,
+        params: AttentionParams | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None] | tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Apply the layer.
 
@@ -102,13 +105,23 @@ class EpipolarCrossAttention(nn.Module):
             return_logits: also return the (B, P, D) head-summed logits.
             need_attention: False: attn and logits come back as None (a layer whose attention
                 nobody reads; the fused backends then skip it).
+            params: :meth:`params` prepared by the caller (:meth:`folded_params`), or ``None``.
 
         Returns:
             t_out: (B, P, C); attn: (B, P, D) head-averaged attention; [logits: (B, P, D)].
         """
+        params = self.params() if params is None else params
         return epipolar_cross_attention(
-            t, source, self.params(), backend=backend, return_logits=return_logits, need_attention=need_attention
+            t, source, params, backend=backend, return_logits=return_logits, need_attention=need_attention
         )
+
+    def folded_params(self, device_type: str) -> AttentionParams:
+        """:meth:`params` with their fused form folded once (:func:`~depthformer.ops.folding.fold_weights`),
+        as the op will see them under the current autocast state of ``device_type``: for a caller
+        that runs the layer on many chunks of pixels."""
+        params = self.params()
+        dtype = torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type) else None
+        return replace(params, folded=fold_weights(params, dtype))
 
 
 class CandidateSelfAttention(nn.Module):
@@ -380,11 +393,13 @@ class EpipolarTransformer(nn.Module):
         flat_uv, flat_valid = uv.reshape(1, B * P, D, 2), valid.reshape(1, B * P, D)
         # One chunk of everything needs no recomputation: nothing else would be freed by it.
         recompute = torch.is_grad_enabled() and chunk < B * P
+        # Folded once for every chunk (their gradients add up over the chunks, then reach the weights).
+        params = [cross.folded_params(t.device.type) for cross in self.cross]
         outputs = []
         for start in range(0, B * P, chunk):
             stop = min(start + chunk, B * P)
             args = (flat_t[:, start:stop], source.context, flat_uv[:, start:stop], flat_valid[:, start:stop],
-                    start, P, backend, recompute)  # fmt: skip
+                    start, P, backend, recompute, params)  # fmt: skip
             if recompute:  # nothing in the stack is random: no RNG state to keep for the recomputation
                 outputs.append(
                     checkpoint(self._stack_chunk, *args, use_reentrant=False, preserve_rng_state=False)
@@ -397,6 +412,7 @@ class EpipolarTransformer(nn.Module):
     def _stack_chunk(
         self, t: torch.Tensor, context: torch.Tensor, uv: torch.Tensor, valid: torch.Tensor,
         start: int, P: int, backend: str | None, recompute_layers: bool = False,
+        params: list[AttentionParams] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Sampling and every layer for the N pixels ``start … start+N−1`` of all B·P.
 
@@ -405,7 +421,8 @@ class EpipolarTransformer(nn.Module):
                 coordinates; valid: (1, N, D); P: pixels per sample (pixel ``n`` of the flat
                 row belongs to sample ``n // P``); recompute_layers: run each layer under
                 ``torch.utils.checkpoint`` (the chunk's own recomputation does), so that its
-                backward holds one layer's working set, not all of them.
+                backward holds one layer's working set, not all of them; params: each cross
+                layer's :meth:`EpipolarCrossAttention.folded_params`, or ``None``.
 
         Returns:
             (1, N, C) tokens, (1, N, D) attention and logits of the last layer.
@@ -417,7 +434,7 @@ class EpipolarTransformer(nn.Module):
             parts.append(sample_candidates(context[b : b + 1], uv[:, lo:hi]))  # (1, hi−lo, D, C)
         x = (parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)).contiguous()  # (1, N, D, C)
         for index in range(len(self.cross)):
-            args = (index, t, x, valid, backend)
+            args = (index, t, x, valid, backend, None if params is None else params[index])
             if recompute_layers:  # only the layer's inputs outlive it; recomputed in its backward
                 t, x, attn, logits = checkpoint(self._stack_layer, *args, use_reentrant=False, preserve_rng_state=False)
             else:
@@ -425,14 +442,15 @@ class EpipolarTransformer(nn.Module):
         return t, attn, logits
 
     def _stack_layer(
-        self, index: int, t: torch.Tensor, x: torch.Tensor, valid: torch.Tensor, backend: str | None
+        self, index: int, t: torch.Tensor, x: torch.Tensor, valid: torch.Tensor, backend: str | None,
+        params: AttentionParams | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Cross layer ``index`` on a chunk's (1, N, C) tokens and (1, N, D, C) candidates, then the
         candidate self-attention after it (none after the last): tokens, candidates, and the
         (1, N, D) attention and logits (only the last layer's, the cost volume; else ``None``)."""
         need = index == len(self.cross) - 1
         t, attn, logits = self.cross[index](
-            t, CandidateVolume(x, valid), backend=backend, return_logits=True, need_attention=need
+            t, CandidateVolume(x, valid), backend=backend, return_logits=True, need_attention=need, params=params
         )
         if index < len(self.candidate_refine):
             x = self.candidate_refine[index](x, valid)

@@ -98,6 +98,33 @@ class CandidateVolume:
 
 
 @dataclass(frozen=True)
+class FoldedWeights:
+    """A layer's parameters in the form the fused backends use them, all fp32
+    (:func:`depthformer.ops.folding.fold_weights`; docs/design.md: backends).
+
+    Attributes:
+        ln_t_weight, ln_t_bias: (C,) LayerNorm of the target token.
+        w_q, b_q: (C, C) and (C,) query projection.
+        key_blocks: (C, H·C) block-diagonal ``W̃_k = W_k diag(γ_x) / √C_h``, by head.
+        b_key: (C,) ``b̃_k = (W_k β_x + b_k) / √C_h``.
+        value_blocks: (H·C, C) block-diagonal ``(W_v diag(γ_x))ᵀ``, by head.
+        b_value: (C,) ``W_v β_x + b_v``.
+        w_o, b_o: (C, C) and (C,) output projection.
+    """
+
+    ln_t_weight: torch.Tensor
+    ln_t_bias: torch.Tensor
+    w_q: torch.Tensor
+    b_q: torch.Tensor
+    key_blocks: torch.Tensor
+    b_key: torch.Tensor
+    value_blocks: torch.Tensor
+    b_value: torch.Tensor
+    w_o: torch.Tensor
+    b_o: torch.Tensor
+
+
+@dataclass(frozen=True)
 class AttentionParams:
     """The tensors of one cross-attention layer (``nn.Linear`` layout: weight is out × in).
 
@@ -108,6 +135,10 @@ class AttentionParams:
         b_q, b_k, b_v, b_o: (C,) their biases.
         heads: N_h, dividing C.
         eps: LayerNorm epsilon (both norms).
+        folded: these tensors folded once by :func:`depthformer.ops.folding.fold_weights`, for a
+            caller that runs the layer many times on the same weights (the chunked candidate
+            stack); the fused backends then skip the folding, the reference ignores it. They
+            must be folded from the tensors the op will see (after autocast's cast), or ``None``.
     """
 
     ln_t_weight: torch.Tensor
@@ -124,6 +155,7 @@ class AttentionParams:
     b_o: torch.Tensor
     heads: int
     eps: float = 1e-5
+    folded: FoldedWeights | None = None
 
     def validate(self, channels: int) -> None:
         """Check every tensor against ``channels`` = C and that ``heads`` divides C."""

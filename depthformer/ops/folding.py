@@ -20,7 +20,7 @@ from collections.abc import Callable
 import torch
 import torch.nn.functional as F
 
-from depthformer.ops.common import PARAM_TENSOR_NAMES, AttentionParams, CandidateVolume, EpipolarSource
+from depthformer.ops.common import AttentionParams, CandidateVolume, EpipolarSource, FoldedWeights
 
 Tensor = torch.Tensor
 # (context (B, h, w, C), geometry (B, 30), depth_bins (B, D), q (B, P, C), w_blocks (C, H·C),
@@ -96,34 +96,57 @@ def fused_layer(
         return _layer(t, source, params, need_attention, source_core, volume_core)
 
 
+def fold_weights(params: AttentionParams, dtype: torch.dtype | None = None) -> FoldedWeights:
+    """The fp32 weights of the fused layer (module docstring), differentiable in ``params``.
+
+    Args:
+        params: the layer's tensors.
+        dtype: round every tensor to this dtype first (what autocast hands the op), or ``None``.
+    """
+    def f32(name: str) -> Tensor:
+        value = getattr(params, name)
+        return (value if dtype is None else value.to(dtype)).float()
+
+    w_k, w_v, gamma, beta = f32("w_k"), f32("w_v"), f32("ln_x_weight"), f32("ln_x_bias")
+    C, H = w_k.shape[1], params.heads
+    Ch = C // H
+    scale = 1.0 / math.sqrt(Ch)
+    w_val = (w_v * gamma[None, :]).reshape(H, Ch, C)  # W_v diag(γ), rows by head
+    return FoldedWeights(
+        ln_t_weight=f32("ln_t_weight"),
+        ln_t_bias=f32("ln_t_bias"),
+        w_q=f32("w_q"),
+        b_q=f32("b_q"),
+        key_blocks=key_blocks(w_k * (gamma[None, :] * scale), H),  # (C, H·C) of W_k diag(γ) / √C_h
+        b_key=(w_k @ beta + f32("b_k")) * scale,  # (C,)
+        value_blocks=block_diagonal(w_val.transpose(1, 2)),  # (H·C, C)
+        b_value=w_v @ beta + f32("b_v"),  # (C,)
+        w_o=f32("w_o"),
+        b_o=f32("b_o"),
+    )
+
+
 def _layer(t, source, params, need_attention, source_core, volume_core):
     B, P, C = t.shape
     H = params.heads
     Ch = C // H
-    scale = 1.0 / math.sqrt(Ch)
     # The dense parts run in fp32 whatever the storage dtype (they are O(P·C) and cheap), and so
     # does the cores' per-pixel (B, P, H, C) output s, which the backward needs exactly.
-    f32 = {name: getattr(params, name).float() for name in PARAM_TENSOR_NAMES}
+    w = params.folded if params.folded is not None else fold_weights(params)
     t32 = t.float()
-    t_norm = F.layer_norm(t32, (C,), f32["ln_t_weight"], f32["ln_t_bias"], params.eps)
-    q = F.linear(t_norm, f32["w_q"], f32["b_q"])  # (B, P, C)
-    gamma, beta = f32["ln_x_weight"], f32["ln_x_bias"]
-    w_blocks = key_blocks(f32["w_k"] * (gamma[None, :] * scale), H)  # (C, H·C) of W_k diag(γ) / √C_h
-    b_key = (f32["w_k"] @ beta + f32["b_k"]) * scale  # (C,)
-    c = (q.reshape(B, P, H, Ch) * b_key.reshape(H, Ch)).sum(-1)  # (B, P, H)
+    t_norm = F.layer_norm(t32, (C,), w.ln_t_weight, w.ln_t_bias, params.eps)
+    q = F.linear(t_norm, w.w_q, w.b_q)  # (B, P, C)
+    c = (q.reshape(B, P, H, Ch) * w.b_key.reshape(H, Ch)).sum(-1)  # (B, P, H)
     if isinstance(source, EpipolarSource):
         context, geometry = channels_last_context(source.context), geometry_rows(source.K, source.T_ctx_tgt)
         s, attn, logits, lse = source_core(
-            context, geometry, source.depth_bins, q, w_blocks, c, params.eps, need_attention
+            context, geometry, source.depth_bins, q, w.key_blocks, c, params.eps, need_attention
         )
     else:
-        s, attn, logits, lse = volume_core(source.x, source.valid, q, w_blocks, c, params.eps, need_attention)
-    w_val = (f32["w_v"] * gamma[None, :]).reshape(H, Ch, C)  # W_v diag(γ), rows by head
-    b_val = f32["w_v"] @ beta + f32["b_v"]  # (C,)
+        s, attn, logits, lse = volume_core(source.x, source.valid, q, w.key_blocks, c, params.eps, need_attention)
     # mixed[(h, k)] = Σ_c w_val[h, k, c] s[h, c]: per head, as one product (see block_diagonal)
-    mixed = torch.addmm(b_val, s.reshape(B * P, H * C), block_diagonal(w_val.transpose(1, 2)))
-    mixed = mixed.reshape(B, P, C)
-    update = F.linear(mixed, f32["w_o"], f32["b_o"])
+    mixed = torch.addmm(w.b_value, s.reshape(B * P, H * C), w.value_blocks).reshape(B, P, C)
+    update = F.linear(mixed, w.w_o, w.b_o)
     any_valid = torch.isfinite(lse[..., :1])  # (B, P, 1): +inf marks a pixel without valid candidates
     t_out = torch.where(any_valid, t32 + update, t32).to(t.dtype)
     if not need_attention:
