@@ -756,9 +756,14 @@ def test_transformer_end_to_end(mode, poison, monkeypatch):
         return out, context.grad, grads
 
     got, want = run("triton"), run("torch")
-    # the candidate stack runs per chunk of 5 of the 24 pixels, again in backward (recomputed)
-    launches = 2 * math.ceil(B * h * w / 5) if mode == "candidates" else 1
-    assert flags == [False, False, True] * launches
+    if mode == "candidates":
+        # per chunk of 5 of the 24 pixels: the forward, then in the backward the chunk's
+        # recomputation, whose last layer is differentiated at once, and the other layers' own
+        chunks = math.ceil(B * h * w / 5)
+        assert flags[: 3 * chunks] == [False, False, True] * chunks
+        assert flags[3 * chunks :] == [False, False, True, False, False] * chunks
+    else:
+        assert flags == [False, False, True]
     for name in ("attention", "logits", "tokens"):
         assert rel_err(getattr(got[0], name), getattr(want[0], name)) <= TOL["fp32"], name
     assert torch.equal(got[0].valid, want[0].valid)
