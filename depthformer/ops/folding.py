@@ -103,6 +103,12 @@ def fold_weights(params: AttentionParams, dtype: torch.dtype | None = None) -> F
         params: the layer's tensors.
         dtype: round every tensor to this dtype first (what autocast hands the op), or ``None``.
     """
+    # Under autocast the products below would come out in its low precision: they are fp32 here.
+    with torch.autocast(params.w_k.device.type, enabled=False):
+        return _fold(params, dtype)
+
+
+def _fold(params: AttentionParams, dtype: torch.dtype | None) -> FoldedWeights:
     def f32(name: str) -> Tensor:
         value = getattr(params, name)
         return (value if dtype is None else value.to(dtype)).float()

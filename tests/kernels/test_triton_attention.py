@@ -902,3 +902,29 @@ def test_import_probe_is_a_constant_under_torch_compile():
         assert torch.equal(compiled(torch.zeros(3)), torch.ones(3))
     finally:
         _dispatch.forget_triton_probe()
+
+
+@pytest.mark.parametrize("dtype", [None, torch.bfloat16], ids=["fp32", "bf16_autocast"])
+def test_folded_weights_change_nothing(dtype):
+    """A layer given its weights folded once (what the chunked stack does) computes exactly what it
+    computes folding them itself, in fp32 and under bf16 autocast, outputs and gradients."""
+    from depthformer.models.attention import EpipolarCrossAttention
+
+    g = torch.Generator().manual_seed(21)
+    B, C, H, D, P = 1, 16, 2, 5, 7
+    torch.manual_seed(0)
+    layer = EpipolarCrossAttention(C, H).to(DEVICE)
+    x = torch.randn(B, P, D, C, generator=g).to(DEVICE)
+    valid = torch.rand(B, P, D, generator=g).to(DEVICE) > 0.2
+    t = torch.randn(B, P, C, generator=g).to(DEVICE)
+
+    def run(folded: bool):
+        layer.zero_grad()
+        with torch.autocast(DEVICE, dtype=dtype or torch.bfloat16, enabled=dtype is not None):
+            params = layer.folded_params(DEVICE) if folded else None
+            out, attn, logits = layer(t, CandidateVolume(x, valid), "triton", return_logits=True, params=params)
+        (out.float().square().sum() + (attn.float() * logits.float()).sum()).backward()
+        return [out, attn, logits] + [p.grad.clone() for p in layer.parameters()]
+
+    for got, want in zip(run(True), run(False), strict=True):
+        assert torch.equal(got, want)
