@@ -79,11 +79,11 @@ class ModelConfig:
     # all pixels at once, every (B, P, D, C) volume kept (self_attention=candidates only). Set,
     # the matching network's full-resolution tail is recomputed in backward too (models.matching:
     # 399 → 67 MiB saved an image at 640×192, C = 128, fp32); None: nothing is recomputed.
-    # Every chunk costs about as much host time as the whole unchunked layer, so the budget sets the
-    # step time: on an H100 at 640×192 (triton, fp32) 1 GiB gives 57 chunks, 3388 ms and a 1236 MiB
-    # peak; 6 GiB 10 chunks, 754 ms and 2287 MiB, the fastest step measured within 2.5 GB
-    # (benchmarks/results/train_step*_34d28e9_nvidia_h100.json).
-    memory_budget_gb: float | None = 6.0
+    # Fewer chunks are faster (each costs host time) and need more memory: at 640×192 (triton,
+    # fp32, H200) 2 GiB gives 7 chunks, 1016 ms and a 1650 MiB peak; 3 GiB 5 chunks, 837 ms and
+    # 2351 MiB, the fastest step measured within 2.5 GB; 4 GiB 753 ms and 3061 MiB
+    # (benchmarks/results/train_step_ed7ae3a_nvidia_h200.json).
+    memory_budget_gb: float | None = 3.0
     num_bins: int = 128
     min_depth: float = 0.1
     max_depth: float = 100.0
@@ -186,15 +186,14 @@ class TrainConfig:
     # benchmarks/results/pose_warmup_640x192_h100/) no pose network found the motion with it.
     pose_warmup_steps: int = 0
     # Steps at the start trained on frames resized to coarse_size (height, width, multiples of
-    # 32, at least 64; intrinsics rescaled) before the configured resolution (0 = the paper; ours).
-    # From scratch at 640x192 the pose network's motion stays short and its direction wavers;
-    # at 192x64 a nearly constant depth still draws the motion toward the truth
-    # (benchmarks/results/motion_descent_cpu/). With 30 steps at 192x64 the translation cosine
-    # held 0.98-1.00 over the next 10-12 steps at 640x192 in 3 of 3 seeds, against means of -0.09,
-    # 0.72 and 0.89 over the same steps without (CPU runs, benchmarks/results/coarse_640x192_cpu/;
-    # the runs without are H100 ones, pose_gradient_640x192_h100/). Its effect on depth is not
-    # measured yet, so it is off by default.
-    coarse_steps: int = 0
+    # 32, at least 64; intrinsics rescaled; frames no larger train as given), then the configured
+    # resolution. 0 is the paper (640x192 throughout); the default differs because from scratch
+    # at 640x192 the pose network rarely finds the motion, and without it the matcher gets no
+    # gradient: at 640x192 with 100 steps at 192x64 first the translation pointed along the truth
+    # (cosine 0.98-1.00) in 6 of 6 runs and D_H and D_C beat SSIM arg-min in 5 of 6, against 1 of 6
+    # and 1 of 6 with the translation outputs x0.1 and 0 of 6 and 1 of 6 with a pose warm-up
+    # (benchmarks/results/coarse_640x192_h200/, pose_scale0.1_640x192_h100/, pose_warmup_640x192_h100/).
+    coarse_steps: int = 100
     coarse_size: tuple[int, int] = (64, 192)
     matching_augmentation: float = 0.0
     # "photometric": the self-supervised objective (paper §3.4). "matching_supervised": the

@@ -218,6 +218,7 @@ class Trainer:
         self.step, self.epoch, self.epoch_batch = 0, 0, 0
         # Diagnostics of the current step's forward pass, merged into its logs.
         self._step_stats: dict[str, float] = {}
+        self._coarse_skip_logged = False
 
     # ------------------------------------------------------------------ state
 
@@ -312,10 +313,18 @@ class Trainer:
 
     def step_batch(self, batch: FrameBatch) -> FrameBatch:
         """``batch`` as the next step trains on it: resized to ``train.coarse_size`` during the
-        first ``train.coarse_steps`` steps, as given after them."""
-        if self.step < self.cfg.train.coarse_steps:
-            return resize_batch(batch, self.cfg.train.coarse_size)
-        return batch
+        first ``train.coarse_steps`` steps, as given after them. Frames no larger than the coarse
+        size in either dimension are trained as given (logged once)."""
+        if self.step >= self.cfg.train.coarse_steps:
+            return batch
+        (H, W), (h, w) = batch.target.shape[-2:], self.cfg.train.coarse_size
+        if h >= H and w >= W:
+            if not self._coarse_skip_logged:
+                logger.info("train.coarse_steps: the frames (%dx%d) are no larger than train.coarse_size "
+                            "(%dx%d); the first steps train at the frames' own size", W, H, w, h)  # fmt: skip
+                self._coarse_skip_logged = True
+            return batch
+        return resize_batch(batch, (h, w))
 
     def _logs_step(self, step: int) -> bool:
         """Whether step number ``step`` (1-based) writes a ``metrics.jsonl`` record."""

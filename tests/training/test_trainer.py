@@ -272,3 +272,6 @@ def test_coarse_steps_train_the_first_steps_on_resized_frames(tmp_path):
     with pytest.raises(InputError, match="coarse_size"):
         Trainer(small_config(2, "train.coarse_steps=1", "train.coarse_size=[64,100]"), tmp_path / "bad", torch.device("cpu"),
                 build_dataset(cfg.data, "train", cfg.train.seed))
+    same = small_config(2, "train.coarse_steps=1", f"train.coarse_size=[{cfg.data.height},{cfg.data.width}]")
+    trainer = Trainer(same, tmp_path / "same", torch.device("cpu"), build_dataset(same.data, "train", same.train.seed))
+    assert trainer.step == 0 and trainer.step_batch(batch) is batch  # nothing coarser to train on
