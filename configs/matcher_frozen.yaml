@@ -31,6 +31,9 @@ model:
   adaptive_bins: true
   volume_mask: valid
 train:
+  # Measured at 640x192 from the first step; the coarse start (train.coarse_steps) is not
+  # measured with a pre-trained matcher.
+  coarse_steps: 0
   matcher_init: runs/matcher_pretrain/checkpoints/last.pt
   freeze_matcher: true
   batch_size: 2

@@ -25,6 +25,9 @@ model:
   adaptive_bins: true
   volume_mask: valid
 train:
+  # Measured at 640x192 from the first step; the coarse start (train.coarse_steps) is not
+  # measured with a pre-trained matcher.
+  coarse_steps: 0
   objective: matching_supervised
   batch_size: 2
   max_steps: 500
