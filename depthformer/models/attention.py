@@ -230,7 +230,8 @@ class EpipolarTransformer(nn.Module):
     backward, and what outlives a chunk is its (P_chunk, C) tokens and (P_chunk, D) attention.
     Inside a chunk's recomputation each layer runs under its own checkpoint, so the chunk's
     backward holds one layer's working set at a time and the chunks can be about three times
-    larger for the same memory (:func:`stack_bytes_per_pixel`). The chunk is ``chunk_size`` pixels, or what ``memory_budget_gb`` allows
+    larger for the same memory (:func:`stack_bytes_per_pixel`). The chunk is ``chunk_size``
+    pixels, or what ``memory_budget_gb`` allows
     (:func:`chunk_pixels`); with neither, the layers run on all pixels at once (the unchunked
     path, the first layer sampling on the fly).
 
@@ -436,7 +437,9 @@ class EpipolarTransformer(nn.Module):
         for index in range(len(self.cross)):
             args = (index, t, x, valid, backend, None if params is None else params[index])
             if recompute_layers:  # only the layer's inputs outlive it; recomputed in its backward
-                t, x, attn, logits = checkpoint(self._stack_layer, *args, use_reentrant=False, preserve_rng_state=False)
+                t, x, attn, logits = checkpoint(
+                    self._stack_layer, *args, use_reentrant=False, preserve_rng_state=False
+                )
             else:
                 t, x, attn, logits = self._stack_layer(*args)
         return t, attn, logits
@@ -450,7 +453,8 @@ class EpipolarTransformer(nn.Module):
         (1, N, D) attention and logits (only the last layer's, the cost volume; else ``None``)."""
         need = index == len(self.cross) - 1
         t, attn, logits = self.cross[index](
-            t, CandidateVolume(x, valid), backend=backend, return_logits=True, need_attention=need, params=params
+            t, CandidateVolume(x, valid), backend=backend, return_logits=True, need_attention=need,
+            params=params,
         )
         if index < len(self.candidate_refine):
             x = self.candidate_refine[index](x, valid)

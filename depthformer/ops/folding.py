@@ -149,7 +149,9 @@ def _layer(t, source, params, need_attention, source_core, volume_core):
             context, geometry, source.depth_bins, q, w.key_blocks, c, params.eps, need_attention
         )
     else:
-        s, attn, logits, lse = volume_core(source.x, source.valid, q, w.key_blocks, c, params.eps, need_attention)
+        s, attn, logits, lse = volume_core(
+            source.x, source.valid, q, w.key_blocks, c, params.eps, need_attention
+        )
     # mixed[(h, k)] = Σ_c w_val[h, k, c] s[h, c]: per head, as one product (see block_diagonal)
     mixed = torch.addmm(w.b_value, s.reshape(B * P, H * C), w.value_blocks).reshape(B, P, C)
     update = F.linear(mixed, w.w_o, w.b_o)
