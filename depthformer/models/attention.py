@@ -229,8 +229,8 @@ class EpipolarTransformer(nn.Module):
     the chunk's (B·P_chunk, D, C) volumes ever exist, in the forward and, recomputed, in the
     backward, and what outlives a chunk is its (P_chunk, C) tokens and (P_chunk, D) attention.
     Inside a chunk's recomputation each layer runs under its own checkpoint, so the chunk's
-    backward holds one layer's working set at a time and the chunks can be about three times
-    larger for the same memory (:func:`stack_bytes_per_pixel`). The chunk is ``chunk_size``
+    backward holds one layer's working set at a time and the chunks can be about twice as large
+    for the same memory (:func:`stack_bytes_per_pixel`). The chunk is ``chunk_size``
     pixels, or what ``memory_budget_gb`` allows
     (:func:`chunk_pixels`); with neither, the layers run on all pixels at once (the unchunked
     path, the first layer sampling on the fly).
