@@ -314,7 +314,7 @@ class Trainer:
     def step_batch(self, batch: FrameBatch) -> FrameBatch:
         """``batch`` as the next step trains on it: resized to ``train.coarse_size`` during the
         first ``train.coarse_steps`` steps, as given after them. Frames no larger than the coarse
-        size in either dimension are trained as given (logged once)."""
+        size in both dimensions are trained as given (logged once)."""
         if self.step >= self.cfg.train.coarse_steps:
             return batch
         (H, W), (h, w) = batch.target.shape[-2:], self.cfg.train.coarse_size
