@@ -218,7 +218,7 @@ class Trainer:
         self.step, self.epoch, self.epoch_batch = 0, 0, 0
         # Diagnostics of the current step's forward pass, merged into its logs.
         self._step_stats: dict[str, float] = {}
-        self._coarse_skip_logged = False
+        self._coarse_logged = False  # the coarse steps' resolution is logged once
 
     # ------------------------------------------------------------------ state
 
@@ -318,13 +318,16 @@ class Trainer:
         if self.step >= self.cfg.train.coarse_steps:
             return batch
         (H, W), (h, w) = batch.target.shape[-2:], self.cfg.train.coarse_size
-        if h >= H and w >= W:
-            if not self._coarse_skip_logged:
+        coarser = not (h >= H and w >= W)
+        if not self._coarse_logged:
+            self._coarse_logged = True
+            if coarser:
+                logger.info("train.coarse_steps: steps %d-%d train on frames resized to %dx%d, then at %dx%d",
+                            self.step + 1, self.cfg.train.coarse_steps, w, h, W, H)  # fmt: skip
+            else:
                 logger.info("train.coarse_steps: the frames (%dx%d) are no larger than train.coarse_size "
                             "(%dx%d); the first steps train at the frames' own size", W, H, w, h)  # fmt: skip
-                self._coarse_skip_logged = True
-            return batch
-        return resize_batch(batch, (h, w))
+        return resize_batch(batch, (h, w)) if coarser else batch
 
     def _logs_step(self, step: int) -> bool:
         """Whether step number ``step`` (1-based) writes a ``metrics.jsonl`` record."""

@@ -257,7 +257,7 @@ def test_pose_warmup_steps_train_the_pose_network_alone_first(tmp_path):
     assert any(not torch.equal(after[k], initial[k]) for k in weights(after, "teacher."))
 
 
-def test_coarse_steps_train_the_first_steps_on_resized_frames(tmp_path):
+def test_coarse_steps_train_the_first_steps_on_resized_frames(tmp_path, caplog):
     """``train.coarse_steps=N``: steps 0..N−1 see ``train.coarse_size``, later ones the data's size."""
     from depthformer.data.factory import build_dataset
     from depthformer.training.trainer import Trainer
@@ -265,7 +265,9 @@ def test_coarse_steps_train_the_first_steps_on_resized_frames(tmp_path):
     cfg = small_config(2, "train.coarse_steps=1", "train.coarse_size=[64,128]")
     trainer = Trainer(cfg, tmp_path, torch.device("cpu"), build_dataset(cfg.data, "train", cfg.train.seed))
     batch = next(iter(trainer._loader(0)))
-    assert trainer.step_batch(batch).target.shape[-2:] == (64, 128)
+    with caplog.at_level("INFO", logger="depthformer.training.trainer"):
+        assert trainer.step_batch(batch).target.shape[-2:] == (64, 128)
+    assert "steps 1-1 train on frames resized to 128x64" in caplog.text
     assert math.isfinite(trainer.train_step(batch)["total"])
     trainer.step += 1
     assert trainer.step_batch(batch) is batch
@@ -274,4 +276,6 @@ def test_coarse_steps_train_the_first_steps_on_resized_frames(tmp_path):
                 build_dataset(cfg.data, "train", cfg.train.seed))
     same = small_config(2, "train.coarse_steps=1", f"train.coarse_size=[{cfg.data.height},{cfg.data.width}]")
     trainer = Trainer(same, tmp_path / "same", torch.device("cpu"), build_dataset(same.data, "train", same.train.seed))
-    assert trainer.step == 0 and trainer.step_batch(batch) is batch  # nothing coarser to train on
+    with caplog.at_level("INFO", logger="depthformer.training.trainer"):
+        assert trainer.step == 0 and trainer.step_batch(batch) is batch  # nothing coarser to train on
+    assert "no larger than train.coarse_size" in caplog.text
