@@ -7,7 +7,7 @@
 #   (DDP averages the 8 gradients, so both take the same step).
 # Two defaults are ours, not the paper's: loss.volume_photometric=1, the cost volume's photometric
 # loss, without which the matcher's gradient sits below Adam's eps and it does not learn
-# (docs/design.md: losses; --set loss.volume_photometric=0 is the paper's literal objective); and
+# (depthformer/losses/volume.py; --set loss.volume_photometric=0 is the paper's literal objective); and
 # train.coarse_steps=100, the first steps at 192x64, without which the pose network rarely finds
 # the motion from scratch at 640x192 (--set train.coarse_steps=0 is the paper's).
 # Point data.root at a KITTI raw folder.

@@ -100,7 +100,7 @@ class CandidateVolume:
 @dataclass(frozen=True)
 class FoldedWeights:
     """A layer's parameters in the form the fused backends use them, all fp32
-    (:func:`depthformer.ops.folding.fold_weights`; docs/design.md: backends).
+    (:func:`depthformer.ops.folding.fold_weights`, whose module docstring derives them).
 
     Attributes:
         ln_t_weight, ln_t_bias: (C,) LayerNorm of the target token.
