@@ -279,3 +279,24 @@ def test_coarse_steps_train_the_first_steps_on_resized_frames(tmp_path, caplog):
     with caplog.at_level("INFO", logger="depthformer.training.trainer"):
         assert trainer.step == 0 and trainer.step_batch(batch) is batch  # nothing coarser to train on
     assert "no larger than train.coarse_size" in caplog.text
+
+
+def test_the_loop_not_train_step_applies_the_coarse_steps(tmp_path):
+    """``Trainer.run`` hands ``train_step`` the resized frames during the coarse steps, so that a
+    direct ``train_step`` call (what the step benchmarks time) trains on the frames as given."""
+    from depthformer.data.factory import build_dataset
+    from depthformer.training.trainer import Trainer
+
+    cfg = small_config(2, "train.coarse_steps=1", "train.coarse_size=[64,128]")
+    trainer = Trainer(cfg, tmp_path, torch.device("cpu"), build_dataset(cfg.data, "train", cfg.train.seed))
+    seen = []
+    step = trainer.train_step
+
+    def recording(batch):
+        seen.append(tuple(batch.target.shape[-2:]))
+        return step(batch)
+
+    trainer.train_step = recording
+    trainer.run()
+    full = (cfg.data.height, cfg.data.width)
+    assert seen == [(64, 128), full]
