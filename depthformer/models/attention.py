@@ -195,9 +195,9 @@ def stack_bytes_per_pixel(bins: int, channels: int, layers: int, heads: int, tra
     :data:`VOLUMES_PER_LAYER` tensors of ``D·C`` fp32 elements per pixel (the sampled or refined
     candidates, their LayerNorm, the three projections, the attention output and its gradient in
     flight) and ``heads·D²`` fp32 attention scores (PyTorch's unfused attention path keeps them;
-    the fused one keeps less). While a chunk is recomputed and differentiated (``training``), each
-    layer is recomputed once more in its own backward, so what outlives a layer is its input
-    candidates (``D·C`` per layer), and one layer's working set exists at a time beside the
+    the fused one keeps less). While a chunk is recomputed and differentiated (``training``),
+    every layer but the last is recomputed once more in its own backward, so what outlives a layer
+    is its input candidates (``D·C`` per layer), and one layer's working set exists at a time beside the
     gradients of its output and input candidates (two more volumes). Without gradients nothing
     outlives a layer. fp32 throughout, so bf16 chunks are no larger than fp32 ones. Checked
     against the peak in ``tests/models/test_attention.py``.
@@ -206,8 +206,9 @@ def stack_bytes_per_pixel(bins: int, channels: int, layers: int, heads: int, tra
     return 4 * (volumes * bins * channels + heads * bins * bins)
 
 
-# See stack_bytes_per_pixel. Measured on the CPU (torch backend): 8.7–9.4 saved per layer, a peak
-# of 9.1–9.5 per layer with the backward, and of 9.1 in all without gradients.
+# See stack_bytes_per_pixel. Measured on the CPU (torch backend, tests/models/test_attention.py): a
+# chunk's peak is 0.74–0.92 of the estimate in training (12–18 volumes a pixel at L = 2–6) and
+# 0.57–0.70 of it without gradients.
 VOLUMES_PER_LAYER = 12
 
 
