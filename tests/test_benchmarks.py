@@ -1019,6 +1019,9 @@ def test_profile_step_tiny_on_cpu_attributes_time_and_saved_memory(tmp_path: Pat
             assert run["regions"][name]["forward_ms"] > 0 and run["regions"][name]["backward_ms"] > 0, name
             assert run["regions"][name]["saved_mib"] > 0, name
         assert 0 < run["regions"]["depth_net"]["share"] < 1 and run["peak_mib"] is None
+        assert run["backward_attributed"] and run["backward_nodes_timed"] > 100
+        attributed = sum(r["backward_ms"] for r in run["regions"].values())
+        assert 0 < attributed <= run["backward_total_ms"] < run["profiled_step_ms"]
     stack = ("transformer.layer0.cross_attention", "transformer.layer0.candidate_self_attention")
     assert all(whole["regions"][name]["saved_mib"] > 0 for name in stack)
     assert all(chunked["regions"][name]["saved_mib"] == 0 for name in stack)

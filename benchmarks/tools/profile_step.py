@@ -12,6 +12,10 @@ Runs :meth:`Trainer.train_step` of the configured model on random frames (as
   what the backward needs, so the last region of a chunk may show none);
 * ``share``: (forward + backward) / the instrumented step's time (regions nest: a parent
   includes its children);
+* per step, ``backward_total_ms``: from the objective's end to the optimiser's start (the whole
+  backward, clipping included), and ``backward_nodes_timed``: how many autograd nodes the hooks
+  timed. Where no node was timed (seen on CUDA) the per-region backward times are unknown, not 0:
+  ``backward_attributed`` is false and the table prints ``-``;
 * ``saved_mib``: what autograd keeps of its forward for the backward (tensors saved by the
   region's own operators, each storage counted once, parameters left out): the activations it
   holds at the peak of the step, which sits at the end of the forward.
@@ -107,6 +111,9 @@ class StepProfiler:
         self.parameters: set[tuple[str, int]] = set()
         self.in_backward = False
         self._node_start: dict[int, float] = {}
+        self.nodes_timed = 0
+        self._objective_end: float | None = None
+        self.backward_total_ms: float | None = None
         self._probe = torch.zeros(1, requires_grad=True)
 
     # ---------------------------------------------------------------- forward
@@ -197,6 +204,7 @@ class StepProfiler:
         start = self._node_start.pop(key, None)
         if start is not None:
             self.stats.setdefault(name, RegionStats()).backward_ms += 1e3 * (self._now() - start)
+            self.nodes_timed += 1
 
     # ---------------------------------------------------------------- wiring
 
@@ -229,12 +237,15 @@ class StepProfiler:
                 terms = objective(*args, **kwargs)
             self.in_backward = True  # the forward ends with the objective
             self.hook_graph(terms.total)
+            self._objective_end = self._now()
             return terms
 
         step = trainer.optimizer.step
 
         def profiled_step(*args, **kwargs):
             self.in_backward = False
+            if self._objective_end is not None:
+                self.backward_total_ms = 1e3 * (self._now() - self._objective_end)
             with self.region("optimiser"):
                 return step(*args, **kwargs)
 
@@ -303,6 +314,9 @@ def profile_variant(cfg: Config, device: torch.device, reps: int, warmup: int, s
         "parameters_mib": round(parameters / MIB, 1),
         "optimiser_state_mib": round(optimiser_state / MIB, 1),
         "chunk_pixels": chunk,
+        "backward_total_ms": None if profiler.backward_total_ms is None else round(profiler.backward_total_ms, 2),
+        "backward_nodes_timed": profiler.nodes_timed,
+        "backward_attributed": profiler.nodes_timed > 0,
         "regions": {name: stats.as_dict() for name, stats in profiler.stats.items()},
     }
 
@@ -316,10 +330,13 @@ def print_table(record: dict) -> None:
         peak = "-" if run["peak_mib"] is None else f"{run['peak_mib']:.0f}"
         print(f"\n{variant}: step {run['step_ms']:.1f} ms (instrumented {run['profiled_step_ms']:.1f}), "
               f"peak {peak} MiB, saved {run['saved_mib_total']:.0f} MiB, chunk {run['chunk_pixels']}")
+        attributed = run["backward_attributed"]
+        print(f"  backward {run['backward_total_ms']:.1f} ms in all" + ("" if attributed else
+              "; no autograd node was timed, so the per-region backward is unknown"))
         print(f"  {'region':<46}{'fwd ms':>9}{'bwd ms':>9}{'share':>7}{'saved MiB':>11}")
         for name, r in sorted(run["regions"].items(), key=lambda item: -item[1]["share"]):
-            print(f"  {name:<46}{r['forward_ms']:>9.1f}{r['backward_ms']:>9.1f}{r['share']:>7.1%}"
-                  f"{r['saved_mib']:>11.1f}")
+            backward = f"{r['backward_ms']:>9.1f}" if attributed else f"{'-':>9}"
+            print(f"  {name:<46}{r['forward_ms']:>9.1f}{backward}{r['share']:>7.1%}{r['saved_mib']:>11.1f}")
 
 
 def main(argv: list[str] | None = None) -> dict:
