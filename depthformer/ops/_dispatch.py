@@ -123,7 +123,8 @@ def select_backend(
         entry = _REGISTRY[candidate]
         reasons = (entry.auto_check or entry.check)(t, source, params)
         if not reasons:
-            logger.debug("auto backend: %s (refused: %s)", candidate, refusals)
+            if not torch.compiler.is_compiling():  # a logger call would break a compiled graph
+                logger.debug("auto backend: %s (refused: %s)", candidate, refusals)
             return _REGISTRY[candidate]
         refusals.extend(f"{candidate}: {reason}" for reason in reasons)
     raise BackendUnavailableError(AUTO, refusals)

@@ -329,6 +329,18 @@ def test_auto_picks_torch_on_cpu(volume_case, monkeypatch):
     assert (table["triton"] == []) == interpreted
 
 
+def test_auto_backend_compiles_without_graph_breaks(volume_case, monkeypatch, caplog):
+    """The default backend (``auto``) logs its choice, but not while compiling: a logger call
+    inside a compiled region is a graph break, one per layer of the transformer."""
+    monkeypatch.delenv(_dispatch.ENV_VAR, raising=False)
+    t, volume, params = volume_case
+    caplog.set_level("DEBUG", logger=_dispatch.logger.name)
+    torch._dynamo.reset()
+    compiled = torch.compile(lambda t_in: epipolar_cross_attention(t_in, volume, params)[0], fullgraph=True)
+    torch.testing.assert_close(compiled(t), epipolar_cross_attention(t, volume, params)[0])
+    assert "auto backend: torch" in caplog.text  # the eager call still says which backend ran
+
+
 def test_param_tensor_names_are_the_tensor_fields():
     """``PARAM_TENSOR_NAMES`` (what compiled code iterates over instead of ``vars(params)``):
     the twelve tensors of ``AttentionParams`` in declaration order, not ``heads`` or ``eps``."""
