@@ -158,6 +158,10 @@ class LossConfig:
     # because without it the transformer's gradient sits near 1e-10, below Adam's eps, and the
     # matcher does not learn from scratch (docs/design.md: losses; docs/results.md).
     volume_photometric: float = 1.0
+    # Weight of the teacher's hints for the cost volume (losses.objective; ours; 0 = off): the
+    # volume's cross-entropy at the detached single-frame depth's bins where that depth warps
+    # better than D̂_C.
+    volume_teacher: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,13 @@ the matcher's detached ``D̂_C`` for the decoded depths, ``λ_hint Σ_i 2^{−i}
 D̂_C| · m_i)``, ``m_i`` the pixels where ``D̂_C`` warps with a lower photometric error than
 ``D_i`` and the two project ``hint_min_shift`` pixels apart or more in the matching context, in
 the matchable cells (:mod:`depthformer.losses.hints`).
+
+Optional, ours (``volume_teacher > 0``; not the paper's): hints for the matcher from the
+single-frame teacher, the other way round. The cost volume's cross-entropy at the detached
+teacher depth's two neighbouring bins (:func:`~depthformer.losses.supervised.volume_cross_entropy`,
+the teacher's ``ln d`` averaged over each grid cell and clipped to the bins), on the matchable
+cells where the teacher warps with a lower photometric error than ``D̂_C`` on at least half the
+cell's pixels. No ground truth: the teacher learns from the photometric loss alone.
 """
 
 from __future__ import annotations
@@ -51,6 +58,7 @@ from depthformer.data.batch import FrameBatch
 from depthformer.losses.hints import hint_error_map, hint_loss, hint_mask
 from depthformer.losses.photometric import identity_reprojection_error, reprojection_losses, upsample_depth
 from depthformer.losses.smoothness import edge_aware_smoothness
+from depthformer.losses.supervised import log_depth_on_grid, volume_cross_entropy
 from depthformer.losses.teacher import CONSISTENCY_MEANS, l1_to_teacher, unreliable_matching_mask
 from depthformer.losses.volume import expected_photometric_error, photometric_volume
 from depthformer.models.outputs import DepthFormerOutput
@@ -89,6 +97,8 @@ class LossWeights:
         volume_photometric: ``λ_V`` of the cost volume's expected photometric error
             (:mod:`depthformer.losses.volume`; ours, on by default; 0: the paper's literal
             objective).
+        volume_teacher: ``λ_T`` of the teacher's hints for the cost volume (module docstring;
+            ours; 0: off).
     """
 
     ssim_alpha: float = 0.85
@@ -106,6 +116,7 @@ class LossWeights:
     volume_hints: float = 0.0
     hint_min_shift: float = 1.0
     volume_photometric: float = 1.0
+    volume_teacher: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.ssim_alpha <= 1.0:
@@ -114,8 +125,11 @@ class LossWeights:
             raise ValueError(
                 f"volume_hints, hint_min_shift: expected values >= 0, got {self.volume_hints}, {self.hint_min_shift}"
             )
-        if self.volume_photometric < 0.0:
-            raise ValueError(f"volume_photometric: expected a weight >= 0, got {self.volume_photometric}")
+        if self.volume_photometric < 0.0 or self.volume_teacher < 0.0:
+            raise ValueError(
+                f"volume_photometric, volume_teacher: expected weights >= 0, got {self.volume_photometric}, "
+                f"{self.volume_teacher}"
+            )
         if self.consistency_mean not in CONSISTENCY_MEANS:
             raise ValueError(f"consistency_mean: expected one of {CONSISTENCY_MEANS}, got {self.consistency_mean!r}")
         if self.teacher_ratio <= 1.0:
@@ -149,6 +163,9 @@ class LossTerms:
         hint_fraction: fraction of pixels the finest decoded depth is hinted at (0 when off).
         volume_photometric: the cost volume's expected excess photometric error (unweighted;
             None when its weight is 0).
+        volume_teacher: the volume's cross-entropy at the teacher's bins (unweighted; None when
+            its weight is 0).
+        volume_teacher_fraction: fraction of h×w cells that carry it (None when off).
     """
 
     total: torch.Tensor
@@ -165,6 +182,8 @@ class LossTerms:
     volume_hints: torch.Tensor
     hint_fraction: torch.Tensor
     volume_photometric: torch.Tensor | None = None
+    volume_teacher: torch.Tensor | None = None
+    volume_teacher_fraction: torch.Tensor | None = None
 
     def as_floats(self) -> dict[str, float]:
         """Every term as a Python float, keyed ``"total"``, ``"multi_scale/0"`` (finest), …"""
@@ -183,8 +202,12 @@ class LossTerms:
             "hint_fraction": self.hint_fraction,
         }
         values.update({f"multi_scale/{i}": term for i, term in enumerate(self.multi_scale)})
-        if self.volume_photometric is not None:
-            values["volume_photometric"] = self.volume_photometric
+        optional = {
+            "volume_photometric": self.volume_photometric,
+            "volume_teacher": self.volume_teacher,
+            "volume_teacher_fraction": self.volume_teacher_fraction,
+        }
+        values.update({name: value for name, value in optional.items() if value is not None})
         return {name: float(value.detach()) for name, value in values.items()}
 
 
@@ -211,7 +234,7 @@ class _DepthTerm:
     consistency: torch.Tensor
     automasked_fraction: torch.Tensor
     # (B, 1, H', W') ReprojectionResult.seen_error at the views' size, kept only with hints on
-    # (they reuse it rather than warp again); None otherwise.
+    # or the teacher's volume hints (they reuse it rather than warp again); None otherwise.
     error_map: torch.Tensor | None = None
 
     def value(self, smoothness_weight: float) -> torch.Tensor:
@@ -247,7 +270,7 @@ def _depth_term(
         consistency = torch.zeros((), dtype=depth.dtype, device=depth.device)
     else:
         consistency = l1_to_teacher(depth, teacher_depth, teacher_mask, weights.consistency_mean)
-    error_map = result.seen_error() if weights.volume_hints > 0 else None
+    error_map = result.seen_error() if weights.volume_hints > 0 or weights.volume_teacher > 0 else None
     return _DepthTerm(photometric, smoothness, consistency, result.automasked.float().mean(), error_map)
 
 
@@ -342,6 +365,10 @@ def compute_objective(
     if weights.volume_photometric > 0:
         volume = _volume_photometric_term(output, batch, weights, identity)
         terms = replace(terms, total=terms.total + weights.volume_photometric * volume, volume_photometric=volume)
+    if weights.volume_teacher > 0:
+        volume, fraction = _volume_teacher_term(output, batch, weights, ctx)
+        terms = replace(terms, total=terms.total + weights.volume_teacher * volume, volume_teacher=volume,
+                        volume_teacher_fraction=fraction)  # fmt: skip
     if weights.volume_hints > 0:
         hints, fraction = _hint_terms(output, batch, weights, matchable, ctx, multi)
         terms = replace(terms, total=terms.total + weights.volume_hints * hints, volume_hints=hints,
@@ -387,6 +414,32 @@ def _hint_terms(
         if i == 0:
             fraction = mask.float().mean()
     return total, fraction
+
+
+def _volume_teacher_term(
+    output: DepthFormerOutput, batch: FrameBatch, weights: LossWeights, ctx: _DepthTerm
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The cost volume's cross-entropy at the detached teacher depth's bins, on the matchable
+    cells where the teacher warps better than ``D̂_C`` (module docstring), and the fraction of
+    h×w cells that carry it. ``ctx``'s error map of ``D̂_C`` is reused when it has one."""
+    attention, valid = output.cost_volume.attention, output.cost_volume.valid  # (B, D, h, w)
+    h, w = attention.shape[-2:]
+    size = tuple(batch.target_photo.shape[-2:])
+    teacher = upsample_depth(output.teacher_depths[0].detach(), size)  # (B, 1, H, W)
+    log_bins = output.depth_bins.detach().float().log()  # (B, D)
+    target, _ = log_depth_on_grid(teacher.float(), (h, w))  # every teacher depth is positive
+    target = torch.maximum(torch.minimum(target, log_bins[:, -1:, None, None]), log_bins[:, :1, None, None])
+    args = (batch.target_photo, batch.contexts_photo)
+    ctx_error = ctx.error_map
+    if ctx_error is None or tuple(ctx_error.shape[-2:]) != size:
+        ctx_error = hint_error_map(*args, upsample_depth(output.context_depth, size), batch.K, output.T_ctx_tgt,
+                                   weights.ssim_alpha)  # fmt: skip
+    teacher_error = hint_error_map(*args, teacher, batch.K, output.T_ctx_tgt, weights.ssim_alpha)
+    better = F.avg_pool2d((teacher_error < ctx_error.detach()).float(), (size[0] // h, size[1] // w)) >= 0.5
+    augmented = batch.matching_augmented.to(valid.device)[:, None, None, None]
+    keep = better & valid.any(dim=1, keepdim=True) & ~augmented  # (B, 1, h, w)
+    loss = volume_cross_entropy(attention.float(), valid, log_bins, target, keep)
+    return loss, keep.float().mean()
 
 
 def _volume_photometric_term(

@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from depthformer.data.batch import FrameBatch
 from depthformer.data.synthetic import SyntheticSceneSpec, generate_sequence
@@ -284,3 +285,66 @@ def test_volume_photometric_term_reaches_every_valid_bin(batch: FrameBatch) -> N
     assert (grad[~valid] == 0).all()
     (pose_grad,) = torch.autograd.grad(terms.volume_photometric, output.T_ctx_tgt, allow_unused=True)
     assert pose_grad is None or (pose_grad == 0).all()
+
+
+def test_teacher_hints_for_the_volume_reach_the_attention_only(batch: FrameBatch) -> None:
+    """``volume_teacher`` adds the volume's cross-entropy at the teacher's bins, weighted; its
+    gradient reaches the attention and nothing else (the teacher, ``D̂_C`` and the pose are
+    detached)."""
+    output = _output(batch)
+    attention = output.cost_volume.attention.requires_grad_()
+
+    def seeded() -> torch.Generator:
+        return torch.Generator().manual_seed(0)
+
+    off = compute_objective(output, batch, LossWeights(), seeded())
+    assert off.volume_teacher is None and "volume_teacher" not in off.as_floats()
+    on = compute_objective(output, batch, LossWeights(volume_teacher=0.5), seeded())
+    assert torch.allclose(on.total, off.total + 0.5 * on.volume_teacher)
+    assert on.volume_teacher.item() > 0 and 0.0 < on.volume_teacher_fraction.item() < 1.0
+    assert set(on.as_floats()) >= {"volume_teacher", "volume_teacher_fraction"}
+    grads = torch.autograd.grad(
+        on.volume_teacher, [attention, output.teacher_depths[0], output.context_depth, output.T_ctx_tgt],
+        allow_unused=True,
+    )  # fmt: skip
+    assert grads[0].abs().sum() > 0
+    assert all(g is None or (g == 0).all() for g in grads[1:])
+    augmented = replace(batch, matching_augmented=torch.ones(B, dtype=torch.bool))
+    assert compute_objective(output, augmented, LossWeights(volume_teacher=1.0)).volume_teacher_fraction.item() == 0.0
+    with pytest.raises(ValueError, match="volume_teacher"):
+        LossWeights(volume_teacher=-1.0)
+
+
+def test_teacher_hints_for_the_volume_go_where_the_teacher_warps_better(batch: FrameBatch) -> None:
+    """The cells taught are those where the teacher's depth reprojects better than ``D̂_C``: with
+    the true depth as the teacher most cells are taught, with it as ``D̂_C`` few; and the loss is
+    lower for a volume peaked at the teacher's bin than for one peaked elsewhere."""
+    seq = generate_sequence(1, SyntheticSceneSpec(height=H, width=W, num_frames=5, static_frames=0))
+    truth = torch.from_numpy(seq.depths[[2, 3]]).float()[:, None]  # (B, 1, H, W)
+    output = replace(_output(batch), T_ctx_tgt=batch.T_ctx_tgt_gt.clone())
+    wrong = 20.0 * torch.ones(B, 1, h, w)
+    weights = LossWeights(volume_teacher=1.0)
+    taught = compute_objective(
+        replace(output, teacher_depths=[truth, *output.teacher_depths[1:]], context_depth=wrong), batch, weights
+    ).volume_teacher_fraction.item()
+    untaught = compute_objective(
+        replace(output, teacher_depths=[torch.full_like(truth, 20.0), *output.teacher_depths[1:]],
+                context_depth=F.avg_pool2d(truth, 4)), batch, weights,
+    ).volume_teacher_fraction.item()  # fmt: skip
+    assert taught > 0.5 and untaught < 0.2
+    bins = output.depth_bins
+    at = torch.zeros(B, D, h, w)
+    teacher_bin = (torch.tensor(10.0) - bins[0]).abs().argmin()
+    at[:, teacher_bin] = 1.0
+    far = torch.zeros(B, D, h, w)
+    far[:, -1] = 1.0
+    flat = torch.full((B, 1, H, W), 10.0)
+    teach = [flat, *output.teacher_depths[1:]]
+    valid = torch.ones(B, D, h, w, dtype=torch.bool)
+
+    def loss(attention: torch.Tensor) -> float:
+        volume = replace(output.cost_volume, attention=(0.9 * attention + 0.1 / D), valid=valid)
+        out = replace(output, teacher_depths=teach, context_depth=wrong, cost_volume=volume)
+        return compute_objective(out, batch, weights).volume_teacher.item()
+
+    assert loss(at) < loss(far)
