@@ -233,8 +233,8 @@ class _DepthTerm:
     smoothness: torch.Tensor
     consistency: torch.Tensor
     automasked_fraction: torch.Tensor
-    # (B, 1, H', W') ReprojectionResult.seen_error at the views' size, kept only with hints on
-    # or the teacher's volume hints (they reuse it rather than warp again); None otherwise.
+    # (B, 1, H', W') ReprojectionResult.seen_error at the views' size, kept only for the terms
+    # whose error a hint term compares (it reuses the map rather than warp again); None otherwise.
     error_map: torch.Tensor | None = None
 
     def value(self, smoothness_weight: float) -> torch.Tensor:
@@ -249,6 +249,7 @@ def _depth_term(
     photo_mask: torch.Tensor | None = None,
     teacher_depth: torch.Tensor | None = None,
     teacher_mask: torch.Tensor | None = None,
+    keep_error: bool = False,
 ) -> _DepthTerm:
     """Photometric, smoothness and (optional) L1-to-teacher terms of one depth map.
 
@@ -259,6 +260,7 @@ def _depth_term(
         photo_mask: (B, 1, H, W) bool, extra restriction of the photometric term.
         teacher_depth: (B, 1, H, W) detached teacher depth for the L1 term, or None.
         teacher_mask: (B, 1, H, W) bool, pixels that get the L1 term.
+        keep_error: keep the per-pixel error map for the hint terms, which compare it.
     """
     result = reprojection_losses(
         views.target_photo, views.contexts_photo, depth, views.K, views.T_ctx_tgt,
@@ -270,7 +272,7 @@ def _depth_term(
         consistency = torch.zeros((), dtype=depth.dtype, device=depth.device)
     else:
         consistency = l1_to_teacher(depth, teacher_depth, teacher_mask, weights.consistency_mean)
-    error_map = result.seen_error() if weights.volume_hints > 0 or weights.volume_teacher > 0 else None
+    error_map = result.seen_error() if keep_error else None
     return _DepthTerm(photometric, smoothness, consistency, result.automasked.float().mean(), error_map)
 
 
@@ -351,22 +353,26 @@ def compute_objective(
 
     def student(depth: torch.Tensor) -> _DepthTerm:
         teacher = _teacher_for(depth, output.teacher_depths, size)
-        return _depth_term(depth, views, student_weights, reliable, teacher, unreliable)
+        return _depth_term(depth, views, student_weights, reliable, teacher, unreliable, weights.volume_hints > 0)
 
     # D̂_H and D̂_C are the matcher's own outputs: they learn from the photometric loss wherever
     # matching is confident (D̂_H) or possible at all (D̂_C: a valid candidate, and not a
     # matching-augmented sample, whose cost volume is meaningless by construction). Teacher-masking them would starve the
     # matcher, since at initialisation D̂_H disagrees with the teacher nearly everywhere.
     high = _depth_term(output.high_response_depth, views, weights, confident)
-    ctx = _depth_term(output.context_depth, views, weights, matchable)
+    hinted = weights.volume_hints > 0 or weights.volume_teacher > 0
+    ctx = _depth_term(output.context_depth, views, weights, matchable, keep_error=hinted)
     multi = [student(depth) for depth in output.depths]
-    teach = [_depth_term(depth, views, weights) for depth in output.teacher_depths]
+    teach = [
+        _depth_term(depth, views, weights, keep_error=i == 0 and weights.volume_teacher > 0)
+        for i, depth in enumerate(output.teacher_depths)
+    ]
     terms = _combine(high, ctx, multi, teach, weights, unreliable.float().mean(), confident_low.float().mean())
     if weights.volume_photometric > 0:
         volume = _volume_photometric_term(output, batch, weights, identity)
         terms = replace(terms, total=terms.total + weights.volume_photometric * volume, volume_photometric=volume)
     if weights.volume_teacher > 0:
-        volume, fraction = _volume_teacher_term(output, batch, weights, ctx)
+        volume, fraction = _volume_teacher_term(output, batch, weights, ctx, teach[0])
         terms = replace(terms, total=terms.total + weights.volume_teacher * volume, volume_teacher=volume,
                         volume_teacher_fraction=fraction)  # fmt: skip
     if weights.volume_hints > 0:
@@ -374,6 +380,25 @@ def compute_objective(
         terms = replace(terms, total=terms.total + weights.volume_hints * hints, volume_hints=hints,
                         hint_fraction=fraction)  # fmt: skip
     return terms
+
+
+def _kept_error_map(term: _DepthTerm | None, size: tuple[int, int]) -> torch.Tensor | None:
+    """``term``'s error map if it kept one at the image size ``size``, else None."""
+    usable = term is not None and term.error_map is not None and tuple(term.error_map.shape[-2:]) == size
+    return term.error_map if usable else None
+
+
+def _error_map(
+    term: _DepthTerm | None, depth: torch.Tensor, output: DepthFormerOutput, batch: FrameBatch, alpha: float
+) -> torch.Tensor:
+    """(B, 1, H, W) detached per-pixel reprojection error of ``depth``: ``term``'s kept map, else
+    warped here (:func:`~depthformer.losses.hints.hint_error_map`)."""
+    size = tuple(batch.target_photo.shape[-2:])
+    kept = _kept_error_map(term, size)
+    if kept is not None:
+        return kept
+    full = upsample_depth(depth.detach(), size)
+    return hint_error_map(batch.target_photo, batch.contexts_photo, full, batch.K, output.T_ctx_tgt, alpha)
 
 
 def _hint_terms(
@@ -394,21 +419,14 @@ def _hint_terms(
     size = tuple(batch.target_photo.shape[-2:])
     hint = upsample_depth(output.context_depth.detach(), size)
     args = (batch.target_photo, batch.contexts_photo)
-
-    def full_map(term: _DepthTerm | None) -> torch.Tensor | None:
-        usable = term is not None and term.error_map is not None and tuple(term.error_map.shape[-2:]) == size
-        return term.error_map if usable else None
-
-    error = full_map(ctx)
-    if error is None:
-        error = hint_error_map(*args, hint, batch.K, output.T_ctx_tgt, weights.ssim_alpha)
+    error = _error_map(ctx, output.context_depth, output, batch, weights.ssim_alpha)
     match_index = batch.context_index(output.matching_offset)
     total = torch.zeros((), dtype=hint.dtype, device=hint.device)
     fraction = torch.zeros_like(total)
     for i, (w, depth) in enumerate(zip(scale_weights(len(output.depths)), output.depths)):
         mask = matchable & hint_mask(
             *args, depth, hint, batch.K, output.T_ctx_tgt, match_index, weights.hint_min_shift,
-            weights.ssim_alpha, hint_error=error, own_error=full_map(multi[i]) if multi else None,
+            weights.ssim_alpha, hint_error=error, own_error=_kept_error_map(multi[i], size) if multi else None,
         )  # fmt: skip
         total = total + w * hint_loss(depth, hint, mask)
         if i == 0:
@@ -417,11 +435,12 @@ def _hint_terms(
 
 
 def _volume_teacher_term(
-    output: DepthFormerOutput, batch: FrameBatch, weights: LossWeights, ctx: _DepthTerm
+    output: DepthFormerOutput, batch: FrameBatch, weights: LossWeights, ctx: _DepthTerm, teacher_term: _DepthTerm
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The cost volume's cross-entropy at the detached teacher depth's bins, on the matchable
     cells where the teacher warps better than ``D̂_C`` (module docstring), and the fraction of
-    h×w cells that carry it. ``ctx``'s error map of ``D̂_C`` is reused when it has one."""
+    h×w cells that carry it. The error maps of ``ctx`` (``D̂_C``) and ``teacher_term`` (the
+    finest teacher depth) are reused when they have them."""
     attention, valid = output.cost_volume.attention, output.cost_volume.valid  # (B, D, h, w)
     h, w = attention.shape[-2:]
     size = tuple(batch.target_photo.shape[-2:])
@@ -429,13 +448,9 @@ def _volume_teacher_term(
     log_bins = output.depth_bins.detach().float().log()  # (B, D)
     target, _ = log_depth_on_grid(teacher.float(), (h, w))  # every teacher depth is positive
     target = torch.maximum(torch.minimum(target, log_bins[:, -1:, None, None]), log_bins[:, :1, None, None])
-    args = (batch.target_photo, batch.contexts_photo)
-    ctx_error = ctx.error_map
-    if ctx_error is None or tuple(ctx_error.shape[-2:]) != size:
-        ctx_error = hint_error_map(*args, upsample_depth(output.context_depth, size), batch.K, output.T_ctx_tgt,
-                                   weights.ssim_alpha)  # fmt: skip
-    teacher_error = hint_error_map(*args, teacher, batch.K, output.T_ctx_tgt, weights.ssim_alpha)
-    better = F.avg_pool2d((teacher_error < ctx_error.detach()).float(), (size[0] // h, size[1] // w)) >= 0.5
+    ctx_error = _error_map(ctx, output.context_depth, output, batch, weights.ssim_alpha)
+    teacher_error = _error_map(teacher_term, teacher, output, batch, weights.ssim_alpha)
+    better = F.avg_pool2d((teacher_error < ctx_error).float(), (size[0] // h, size[1] // w)) >= 0.5
     augmented = batch.matching_augmented.to(valid.device)[:, None, None, None]
     keep = better & valid.any(dim=1, keepdim=True) & ~augmented  # (B, 1, h, w)
     loss = volume_cross_entropy(attention.float(), valid, log_bins, target, keep)

@@ -227,15 +227,29 @@ def test_hints_reuse_the_photometric_error_maps_at_full_resolution(batch: FrameB
     matchable = torch.ones_like(batch.target_photo[:, :1], dtype=torch.bool)
     fresh = objective._hint_terms(output, batch, weights, matchable)  # no terms given: all warped here
     assert len(fresh_calls) == 1 + len(output.depths)
+    fresh_calls.clear()
     lent = objective._hint_terms(
         output, batch, weights, matchable,
-        objective._depth_term(output.context_depth, _views(batch, output), weights),
-        [objective._depth_term(d, _views(batch, output), weights) for d in output.depths],
+        objective._depth_term(output.context_depth, _views(batch, output), weights, keep_error=True),
+        [objective._depth_term(d, _views(batch, output), weights, keep_error=True) for d in output.depths],
     )  # fmt: skip
+    assert fresh_calls == []
     assert torch.allclose(lent[0], fresh[0]) and torch.equal(lent[1], fresh[1])
-    # Without hints no term keeps a map (nothing extra on the training path).
-    assert objective._depth_term(output.context_depth, _views(batch, output), LossWeights()).error_map is None
+    # A term keeps a map only when asked (nothing extra on the training path without hints).
+    assert objective._depth_term(output.context_depth, _views(batch, output), weights).error_map is None
     assert reused.volume_hints.item() > 0
+    # The teacher's hints for the volume reuse D̂_C's and the finest teacher depth's maps too.
+    teacher_hints = compute_objective(output, batch, LossWeights(volume_teacher=1.0), torch.Generator().manual_seed(0))
+    assert fresh_calls == [] and teacher_hints.volume_teacher.item() > 0
+    views, teacher_weights = _views(batch, output), LossWeights(volume_teacher=1.0)
+    bare = [objective._depth_term(d, views, teacher_weights) for d in (output.context_depth, output.teacher_depths[0])]
+    kept = [objective._depth_term(d, views, teacher_weights, keep_error=True)
+            for d in (output.context_depth, output.teacher_depths[0])]  # fmt: skip
+    fresh_teacher = objective._volume_teacher_term(output, batch, teacher_weights, *bare)
+    assert len(fresh_calls) == 2  # D̂_C and the teacher warped here
+    lent_teacher = objective._volume_teacher_term(output, batch, teacher_weights, *kept)
+    assert len(fresh_calls) == 2
+    assert torch.allclose(fresh_teacher[0], lent_teacher[0]) and torch.equal(fresh_teacher[1], lent_teacher[1])
 
 
 def _views(batch: FrameBatch, output: DepthFormerOutput):
