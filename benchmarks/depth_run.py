@@ -32,6 +32,7 @@ from torch.utils.data import DataLoader, Subset
 
 from benchmarks.bench_reference import environment
 from benchmarks.tools.probe_geometry import geometry_fit, pose_agreement
+from benchmarks.tools.probe_layout import layout_probe
 from benchmarks.tools.probe_volume_use import volume_use
 from benchmarks.train_curve import summarise
 from depthformer.config import Config, EvalConfig, config_to_dict, load_config
@@ -165,6 +166,8 @@ class Evaluation:
         geometry: on synthetic data, how much of the true parallax the predicted depth and pose
             explain (``probe_geometry.geometry_fit``); on KITTI raw, the predicted camera motion
             against the OXTS one (``probe_geometry.pose_agreement``); None otherwise.
+        layout: the scores of depth that ignores the frame, and how much of each frame's own
+            depth (beyond the test set's layout) each output explains (``probe_layout.layout_probe``).
     """
 
     result: EvaluationResult
@@ -173,6 +176,7 @@ class Evaluation:
     seconds: float
     volume_use: dict[str, Any]
     geometry: dict[str, Any] | None = None
+    layout: dict[str, Any] | None = None
 
 
 def evaluate_run(
@@ -200,7 +204,9 @@ def evaluate_run(
     loaded = load_model(checkpoint, device)
     dataset = evaluation_dataset(loaded.config, split, data_root, gt_path, split_file)
     batches = DataLoader(dataset, batch_size=loaded.config.train.batch_size, collate_fn=collate_evaluation)
-    volume = volume_use(loaded.model, batches, EvalConfig(**report["protocol"]), device)
+    protocol = EvalConfig(**report["protocol"])
+    volume = volume_use(loaded.model, batches, protocol, device)
+    layout = layout_probe(loaded.model, batches, protocol, device)
     geometry = None
     if split == "synthetic":  # true depth and poses
         frames = DataLoader(dataset, batch_size=loaded.config.train.batch_size, collate_fn=collate_frames)
@@ -211,11 +217,11 @@ def evaluate_run(
                                 load_poses=True)  # fmt: skip
         frames = DataLoader(posed, batch_size=cfg.train.batch_size, collate_fn=collate_frames)
         geometry = pose_agreement(loaded.model, frames, device, "OXTS (depthformer.data.kitti_oxts)")
-    write_json(numbers, {**report, "volume_use": volume, "geometry": geometry})
+    write_json(numbers, {**report, "volume_use": volume, "geometry": geometry, "layout": layout})
     picked = np.unique(np.linspace(0, len(dataset) - 1, num=min(images, len(dataset))).round().astype(int))
     loader = DataLoader(Subset(dataset, picked.tolist()), batch_size=1, collate_fn=collate_evaluation)
     paths = write_depth_images(loaded.model, loader, image_dir, device, images, PANEL_OUTPUTS) if images else []
-    return Evaluation(result, report, paths, time.perf_counter() - start, volume, geometry)
+    return Evaluation(result, report, paths, time.perf_counter() - start, volume, geometry, layout)
 
 
 def model_sizes(cfg: Config) -> dict[str, Any]:
@@ -281,6 +287,7 @@ def build_record(
         "table": evaluation.result.table(),
         "volume_use": evaluation.volume_use,
         "geometry": evaluation.geometry,
+        "layout": evaluation.layout,
         "images": [os.path.relpath(p, args.out) for p in evaluation.images],  # relative to the record's folder
         "config": config_to_dict(cfg),
     }
@@ -327,6 +334,12 @@ def write_and_print(record: dict[str, Any], out: Path, headline: str) -> Path:
     use = record["volume_use"]["decoded"]
     print("decoded AbsRel with the cost volume " + ", ".join(f"{k} {v['abs_rel']:.3f}" for k, v in use.items())
           + " (equal values: the depth network does not use its volume)")
+    layout = record.get("layout") or {}
+    if "layout_baselines" in layout:
+        b, r = layout["layout_baselines"], layout["frame_specific_r"]
+        print(f"depth that ignores the frame: another frame's truth {b['other_frame_truth']:.3f}, the layout "
+              f"prior {b['layout_prior']:.3f} AbsRel; frame-specific r against the truth: "
+              + ", ".join(f"{k} {v:.2f}" for k, v in r.items()) + " (0: the layout at best)")
     geometry = record.get("geometry") or {}
     if "parallax_explained" in geometry:
         print(f"parallax explained by the predicted depth and pose: {geometry['parallax_explained']}"

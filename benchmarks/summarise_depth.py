@@ -17,7 +17,10 @@ median over the run of the transformer's ratio is at least :data:`MIN_STEP_RATIO
 network's: a matcher that Adam moves like the network that learns;
 ``D̂_H`` and ``D̂_C`` beat SSIM arg-min on the same features (paper Table 2); and over the runs the
 mean decoded AbsRel is at least :data:`MIN_GAIN` below the mean of their single-frame teachers',
-judged only where every teacher learnt (AbsRel below :data:`LEARNT_ABS_REL`).
+judged only where every teacher learnt (AbsRel below :data:`LEARNT_ABS_REL`). Records with the
+layout probe (``benchmarks/tools/probe_layout.py``) add the AbsRel of a per-pixel layout prior
+that ignores the frame, and how much of each frame's own depth ``D̂_C``, the decoded depth and
+the teacher explain beyond that layout (Pearson's r; 0: the layout at best).
 """
 
 from __future__ import annotations
@@ -117,11 +120,24 @@ def _step_ratios(record: dict[str, Any], module: str) -> list[float]:
     return [r[f"step_ratio/{module}"] for r in curve if f"step_ratio/{module}" in r]
 
 
+def _layout_cells(record: dict[str, Any]) -> list[str]:
+    """The layout prior's AbsRel and the frame-specific r of ``D̂_C``, decoded and teacher."""
+    layout = record.get("layout") or {}
+    if "layout_baselines" not in layout:
+        return ["-", "-"]
+    r = layout["frame_specific_r"]
+    return [f"{layout['layout_baselines']['layout_prior']:.3f}",
+            " / ".join(f"{r[k]:.2f}" if k in r else "-" for k in ("context", "decoded_s0", "teacher", "ssim_argmin"))]
+
+
 def learning_bars(records: list[dict[str, Any]]) -> str:
     """The from-scratch learning bars per run and over the runs (GitHub markdown)."""
     header = ["run", "steps", *(f"{m} step ratio min / median" for m in MATCHER_GROUPS),
               "transformer / depth net (medians)", "D_H", "D_C", "SSIM", "D_H, D_C beat SSIM", "decoded", "teacher",
               "vs teacher"]
+    with_layout = any("layout_baselines" in (r.get("layout") or {}) for r in records)
+    if with_layout:
+        header += ["layout prior", "frame-specific r: D_C / decoded / teacher / SSIM"]
     rows = [header, ["---"] * len(header)]
     ratio_ok, relative_ok, beat_ok = [], [], []
     for record in records:
@@ -143,6 +159,8 @@ def learning_bars(records: list[dict[str, Any]]) -> str:
         gain = values["decoded_s0"] / values["teacher"] - 1
         cells += [f"{values[k]:.3f}" for k in ("high_response", "context", "ssim_argmin")]
         cells += ["yes" if beat else "no", f"{values['decoded_s0']:.3f}", f"{values['teacher']:.3f}", f"{100 * gain:+.1f} %"]
+        if with_layout:
+            cells += _layout_cells(record)
         rows.append(cells)
     decoded = sum(r["evaluation"]["metrics"]["decoded_s0"]["abs_rel"] for r in records) / len(records)
     teacher = sum(r["evaluation"]["metrics"]["teacher"]["abs_rel"] for r in records) / len(records)

@@ -1040,3 +1040,43 @@ def test_data_throughput_times_loading_and_the_loader(kitti_fixture: Path, tmp_p
     assert [row["workers"] for row in record["loader"]] == [0] and record["loader"][0]["first_batch_s"] > 0
     assert json.loads((tmp_path / "data.json").read_text())["per_sample"] == record["per_sample"]
     assert "samples/s" in capsys.readouterr().out
+
+
+def test_layout_probe_scores_the_truth_one_and_the_layout_zero() -> None:
+    """r is 1 for the truth, about 0 for a frame-independent layout; the layout baselines score
+    another frame's truth and the per-pixel prior, which are exact for a static scene."""
+    from depthformer.config import EvalConfig
+
+    probe = load_script("tools.probe_layout")
+    protocol = EvalConfig(min_depth=1e-3, max_depth=80.0, median_scaling=True, garg_crop=False)
+    rng = np.random.default_rng(0)
+    layout = np.linspace(5.0, 60.0, 12)[:, None] * np.ones((1, 16))
+    gts = layout[None] * np.exp(0.3 * rng.standard_normal((20, 12, 16)))  # each frame departs from the layout
+    gts[:, 0, :3] = 0.0  # no measurement
+    assert probe.frame_specific_r(np.where(gts > 0, gts, 7.0) * 2.0, gts, protocol) > 0.999  # scale is free
+    assert abs(probe.frame_specific_r(np.repeat(layout[None], 20, 0), gts, protocol)) < 0.05
+    noisy = gts * np.exp(0.3 * rng.standard_normal(gts.shape))
+    assert 0.4 < probe.frame_specific_r(np.where(gts > 0, noisy, 7.0), gts, protocol) < 0.9
+    static = np.repeat(layout[None], 20, 0)
+    partner = [(i + 3) % 20 for i in range(20)]
+    exact = probe.layout_baselines(static, partner, protocol)
+    assert exact["other_frame_truth"] < 1e-9 and exact["layout_prior"] < 1e-9
+    varied = probe.layout_baselines(gts, partner, protocol)
+    assert 0.1 < varied["other_frame_truth"] and 0.05 < varied["layout_prior"] < varied["other_frame_truth"]
+
+
+def test_layout_probe_runs_on_a_tiny_checkpoint(tmp_path: Path) -> None:
+    from depthformer.config import load_config
+    from depthformer.models.factory import build_model
+    from depthformer.training.checkpoint import Checkpoint, save_checkpoint
+
+    cfg = load_config(BENCHMARKS.parent / "configs" / "tiny.yaml",
+                      ["data.synthetic.frames_per_sequence=9", "data.synthetic.num_boxes=2",
+                       "data.synthetic.val_seeds=[7]"])  # fmt: skip
+    torch.manual_seed(0)
+    path = save_checkpoint(tmp_path / "m.pt", Checkpoint(build_model(cfg.model).state_dict(), cfg, 3, 0, 0))
+    report = load_script("tools.probe_layout").main([str(path), "--batch-size", "3", "--out", str(tmp_path / "l.json")])
+    assert set(report["frame_specific_r"]) == {"decoded_s0", "teacher", "context", "high_response", "ssim_argmin"}
+    assert all(-1.0 <= r <= 1.0 for r in report["frame_specific_r"].values())
+    assert report["layout_baselines"]["other_frame_truth"] > 0
+    assert json.loads((tmp_path / "l.json").read_text())["step"] == 3
