@@ -1080,3 +1080,13 @@ def test_layout_probe_runs_on_a_tiny_checkpoint(tmp_path: Path) -> None:
     assert all(-1.0 <= r <= 1.0 for r in report["frame_specific_r"].values())
     assert report["layout_baselines"]["other_frame_truth"] > 0
     assert json.loads((tmp_path / "l.json").read_text())["step"] == 3
+
+
+def test_layout_baselines_of_a_config_need_no_checkpoint(tmp_path: Path) -> None:
+    probe = load_script("tools.probe_layout")
+    config = str(BENCHMARKS.parent / "configs" / "tiny.yaml")
+    report = probe.main([config, "--set", "data.synthetic.frames_per_sequence=9", "--set", "data.synthetic.val_seeds=[7]",
+                         "--out", str(tmp_path / "b.json")])  # fmt: skip
+    assert report["frames"] > 0 and "frame_specific_r" not in report
+    assert 0 < report["layout_baselines"]["layout_prior"] < 1
+    assert json.loads((tmp_path / "b.json").read_text())["layout_baselines"] == report["layout_baselines"]

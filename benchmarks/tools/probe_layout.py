@@ -18,6 +18,7 @@ numbers put the other scores in scale:
 
     python -m benchmarks.tools.probe_layout RUN_DIR/checkpoints/last.pt [--set key=value ...]
         [--out probe.json] [--device cuda]
+    python -m benchmarks.tools.probe_layout CONFIG.yaml [--set key=value ...]   # the baselines alone
 """
 
 from __future__ import annotations
@@ -31,8 +32,9 @@ from torch.utils.data import DataLoader
 
 from benchmarks.tools.probe_common import add_probe_arguments, probe_inputs
 from benchmarks.tools.probe_volume_use import shuffled_loader
-from depthformer.config import EvalConfig
-from depthformer.evaluation.evaluate import output_depths
+from depthformer.config import EvalConfig, load_config
+from depthformer.evaluation.evaluate import evaluation_dataset, output_depths
+from depthformer.evaluation.protocol import eval_preset
 from depthformer.viz.files import write_json
 
 GAP = 5  # frames nearer than this in time are left out of the layout prior
@@ -103,6 +105,16 @@ def frame_specific_r(preds: np.ndarray, gts: np.ndarray, protocol: EvalConfig) -
     return float(np.corrcoef(a, b)[0, 1])
 
 
+def _partners(order: list[int], batch_size: int) -> dict[int, int]:
+    """Per dataset index, the frame whose volume ``other_frame`` hands it: its batch rolled by one."""
+    partner = {}
+    for start in range(0, len(order), batch_size):
+        block = order[start:start + batch_size]
+        for j, index in enumerate(block):
+            partner[index] = block[(j - 1) % len(block)]
+    return partner
+
+
 def _collect(model, loader: DataLoader, device: torch.device) -> tuple[dict[str, list[np.ndarray]], list[np.ndarray], list[int]]:
     """Every output resized to the truth (bilinear), the truths, and each frame's dataset index."""
     outputs: dict[str, list[np.ndarray]] = {}
@@ -145,12 +157,7 @@ def layout_probe(model, loader: DataLoader, protocol: EvalConfig, device: torch.
         return {"skipped": "the ground-truth maps differ in size"}
     position = {index: k for k, index in enumerate(order)}  # dataset index -> collected position
     time_order = [position[i] for i in range(len(order))]
-    batch = shuffled.batch_size
-    partner_of = {}  # the frame whose volume ``other_frame`` hands each frame: the batch rolled by one
-    for start in range(0, len(order), batch):
-        block = order[start:start + batch]
-        for j, index in enumerate(block):
-            partner_of[index] = block[(j - 1) % len(block)]
+    partner_of = _partners(order, shuffled.batch_size)
     truths = np.stack([gts[k] for k in time_order])
     partner = [partner_of[i] for i in range(len(order))]
     return {
@@ -160,17 +167,36 @@ def layout_probe(model, loader: DataLoader, protocol: EvalConfig, device: torch.
     }
 
 
+def split_baselines(config: str, overrides: list[str], batch_size: int = 4) -> dict:
+    """The layout baselines of a config's synthetic test split, without a model.
+
+    The partners are the volume-use probe's for ``batch_size`` frames per batch.
+    """
+    cfg = load_config(config, overrides)
+    dataset = evaluation_dataset(cfg, "synthetic", None)
+    truths = np.stack([dataset[i].depth_gt[0].numpy() for i in range(len(dataset))])
+    order = list(shuffled_loader(DataLoader(dataset, batch_size=batch_size)).sampler)
+    partner = _partners(order, batch_size)
+    return {"config": str(config), "overrides": overrides, "frames": len(dataset),
+            "layout_baselines": layout_baselines(truths, [partner[i] for i in range(len(order))],
+                                                 eval_preset("synthetic"))}  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_probe_arguments(parser)
     args = parser.parse_args(argv)
-    inputs = probe_inputs(args)
-    report = {"checkpoint": str(args.checkpoint), "step": inputs.loaded.step, "frames": inputs.frames,
-              **layout_probe(inputs.model, inputs.loader, inputs.protocol, inputs.device)}  # fmt: skip
+    if str(args.checkpoint).endswith((".yaml", ".yml")):
+        report = split_baselines(args.checkpoint, args.overrides, args.batch_size)
+    else:
+        inputs = probe_inputs(args)
+        report = {"checkpoint": str(args.checkpoint), "step": inputs.loaded.step, "frames": inputs.frames,
+                  **layout_probe(inputs.model, inputs.loader, inputs.protocol, inputs.device)}  # fmt: skip
     if "layout_baselines" in report:
         b = report["layout_baselines"]
-        print(f"layout baselines: another frame's truth {b['other_frame_truth']:.3f}, "
+        print(f"layout baselines ({report['frames']} frames): another frame's truth {b['other_frame_truth']:.3f}, "
               f"per-pixel layout prior {b['layout_prior']:.3f} AbsRel")
+    if "frame_specific_r" in report:
         print("frame-specific r against the truth: "
               + ", ".join(f"{k} {v:.2f}" for k, v in report["frame_specific_r"].items()))
     if args.out:
