@@ -124,6 +124,32 @@ class EpipolarCrossAttention(nn.Module):
         return replace(params, folded=fold_weights(params, dtype))
 
 
+SDPA_ALIGNMENT = 8  # head widths the fused CUDA SDPA kernels take in fp32 (4) and bf16/fp16 (8)
+
+
+def aligned_sdpa(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor, pad: bool) -> torch.Tensor:
+    """``scaled_dot_product_attention`` with the head width zero-padded to :data:`SDPA_ALIGNMENT`.
+
+    On CUDA the memory-efficient kernel (the one that takes a mask) needs a head width divisible
+    by 4 in fp32 and by 8 in bf16; otherwise SDPA falls back to its math path, which stores the
+    whole (N, H, D, D) attention matrix (C = 48 with 8 heads: width 6). Zeros added to q, k and v
+    change no dot product and no output, and the scale stays that of the true width.
+
+    Args:
+        q, k, v: (N, H, D, C_h); mask: bool, broadcastable to (N, H, D, D), True = attend.
+        pad: pad a width that is not a multiple of :data:`SDPA_ALIGNMENT` (False: plain SDPA).
+
+    Returns:
+        (N, H, D, C_h).
+    """
+    width = q.shape[-1]
+    extra = -width % SDPA_ALIGNMENT if pad else 0
+    if extra == 0:
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    q, k, v = (F.pad(t, (0, extra)) for t in (q, k, v))
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=width**-0.5)[..., :width]
+
+
 class CandidateSelfAttention(nn.Module):
     """``X ← X + MHA(LN_s(X))`` among the D candidates of each pixel (paper §3.2).
 
@@ -162,7 +188,7 @@ class CandidateSelfAttention(nn.Module):
         # A pixel without valid keys would give NaN rows; let it attend to everything, then
         # drop its update below.
         keys = flat_valid | ~flat_valid.any(dim=-1, keepdim=True)  # (N, D)
-        mixed = F.scaled_dot_product_attention(q, k, v, attn_mask=keys[:, None, None, :])  # (N, H, D, C_h)
+        mixed = aligned_sdpa(q, k, v, keys[:, None, None, :], pad=q.is_cuda)  # (N, H, D, C_h)
         update = self.out(mixed.transpose(1, 2).reshape(N, D, C))  # (N, H, D, C_h) → (N, D, C)
         return torch.where(flat_valid[..., None], flat_x + update, flat_x).reshape(B, P, D, C)
 

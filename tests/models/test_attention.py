@@ -322,3 +322,26 @@ def test_transformer_checks_target_shape():
     source = make_source(1, 16, 4, 5, 6)
     with pytest.raises(ValueError, match="target_features"):
         model(torch.zeros(1, 16, 4, 6, dtype=F64), source)
+
+
+@pytest.mark.parametrize("width", [6, 4, 8, 13])
+def test_aligned_sdpa_padding_changes_nothing(width: int) -> None:
+    """Zero-padding the head width (what CUDA's fused SDPA kernels need) gives the same output
+    and gradients as plain SDPA, masked keys included."""
+    from depthformer.models.attention import SDPA_ALIGNMENT, aligned_sdpa
+
+    torch.manual_seed(0)
+    q, k, v = (torch.randn(5, 2, 7, width, dtype=torch.float64, requires_grad=True) for _ in range(3))
+    mask = torch.rand(5, 1, 1, 7) > 0.3
+    mask[..., 0] = True
+    plain = aligned_sdpa(q, k, v, mask, pad=False)
+    padded = aligned_sdpa(q, k, v, mask, pad=True)
+    assert padded.shape == plain.shape == (5, 2, 7, width)
+    torch.testing.assert_close(padded, plain)
+    grads = torch.autograd.grad(plain.square().sum(), (q, k, v))
+    for a, b in zip(torch.autograd.grad(padded.square().sum(), (q, k, v)), grads):
+        torch.testing.assert_close(a, b)
+    if width % SDPA_ALIGNMENT:  # the padded call really is wider: a wrong scale would show
+        wrong = torch.nn.functional.scaled_dot_product_attention(
+            *(torch.nn.functional.pad(t, (0, -width % SDPA_ALIGNMENT)) for t in (q, k, v)), attn_mask=mask)
+        assert not torch.allclose(wrong[..., :width], plain)
