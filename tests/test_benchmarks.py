@@ -381,6 +381,9 @@ def test_oracle_cost_volume_ranks_the_bin_floor_above_matching(tmp_path: Path, c
         assert row["frames"] >= 1
         # Snapping the truth to the bins scores better than any arg-min (the probe can tell).
         assert row["bin_floor"]["abs_rel"] < min(row["sad"]["abs_rel"], row["ssim"]["abs_rel"])
+        # and explains more of each frame's own depth, beyond the layout the frames share (16 bins: not all)
+        r = row["frame_specific_r"]
+        assert r["bin_floor"] > 0.5 and all(-1.0 <= r[k] < r["bin_floor"] for k in ("sad", "ssim"))
     assert "bin_floor AbsRel" in capsys.readouterr().out
 
 

@@ -27,6 +27,10 @@ per band of true parallax on the matching grid (``true_pose_eval.PARALLAX_BANDS`
 median-scaled over all its pixels first): whether plain matching, like the learned volume
 of the frozen-matcher runs (docs/results.md), fails where pixels move most.
 
+Where every frame has the same size, each setting also reports every output's frame-specific r
+(:func:`benchmarks.tools.probe_layout.frame_specific_r`): how much of each frame's own depth,
+beyond the layout the frames share, matching with the true pose explains.
+
 Writes JSON with the per-setting means and prints a table. CPU is enough (seconds per frame).
 """
 
@@ -41,6 +45,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from benchmarks.tools.probe_layout import frame_specific_r
+from depthformer.config import EvalConfig
 from depthformer.data.kitti import KittiRawDataset
 from depthformer.data.synthetic import SyntheticSceneSpec, generate_sequence
 from depthformer.evaluation.export_gt import velodyne_depth
@@ -111,6 +117,12 @@ def _kitti_pairs(root: Path, lines: Path, height: int, width: int) -> list[dict]
     return pairs
 
 
+def _at_size(pred: torch.Tensor, size: tuple[int, int]) -> np.ndarray:
+    """(h, w) depth resized bilinearly to ``size``, floored at 1 mm (for a log)."""
+    up = F.interpolate(pred.double()[None, None], size=size, mode="bilinear", align_corners=False)[0, 0]
+    return np.maximum(up.numpy(), 1e-3)
+
+
 def _band_abs_rel(gt: np.ndarray, pred: torch.Tensor, band: np.ndarray, protocol: dict, bands: int):
     """Sums of AbsRel and pixel counts per parallax band of one image, scored as the protocol
     scores it (``band``: (H, W) band index of every pixel, at ``gt``'s size)."""
@@ -135,6 +147,7 @@ def probe(pairs: list[dict], settings: list[dict], protocol: dict = PROTOCOL, by
     for setting in settings:
         scale = setting["scale"]
         scores: dict[str, list[DepthMetrics]] = {"sad": [], "ssim": [], "bin_floor": []}
+        maps: dict[str, list[np.ndarray]] = {name: [] for name in scores}  # at the truth's size, for r
         band_sums = {name: np.zeros(len(PARALLAX_BANDS)) for name in scores} if by_parallax else None
         band_counts = np.zeros(len(PARALLAX_BANDS)) if by_parallax else None
         for pair in pairs:
@@ -149,6 +162,7 @@ def probe(pairs: list[dict], settings: list[dict], protocol: dict = PROTOCOL, by
                 "bin_floor": torch.from_numpy(_bin_floor(gt * scale, bins)),
             }
             for name, pred in preds.items():
+                maps[name].append(_at_size(pred, gt.shape))
                 out = evaluate_image(gt, pred.float(), **protocol)  # median scaling undoes × scale
                 if out is not None:
                     scores[name].append(out[0])
@@ -159,6 +173,11 @@ def probe(pairs: list[dict], settings: list[dict], protocol: dict = PROTOCOL, by
                         band_counts += counts
         row = {"setting": setting, "frames": len(scores["sad"])}
         row.update({name: DepthMetrics.mean(items).as_dict() for name, items in scores.items() if items})
+        truths = [pair["depth"] for pair in pairs]
+        if len({t.shape for t in truths}) == 1:  # one frame size: a per-pixel layout exists
+            eval_protocol = EvalConfig(**protocol)
+            row["frame_specific_r"] = {name: frame_specific_r(np.stack(v), np.stack(truths), eval_protocol)
+                                       for name, v in maps.items()}  # fmt: skip
         if by_parallax:
             edges = [*PARALLAX_BANDS, None]
             row["by_parallax"] = {
@@ -180,6 +199,8 @@ def _line(row: dict) -> str:
     for name in ("sad", "ssim", "bin_floor"):
         m = row.get(name)
         cells.append(f"{name} AbsRel {m['abs_rel']:.3f} d1 {m['a1']:.3f}" if m else f"{name} -")
+    if "frame_specific_r" in row:
+        cells.append("frame-specific r " + " ".join(f"{k} {v:.2f}" for k, v in row["frame_specific_r"].items()))
     return " | ".join(cells)
 
 

@@ -24,6 +24,7 @@ numbers put the other scores in scale:
 from __future__ import annotations
 
 import argparse
+import warnings
 
 import numpy as np
 import torch
@@ -73,7 +74,8 @@ def layout_baselines(gts: np.ndarray, partner: list[int], protocol: EvalConfig, 
         if partner[i] != i:
             other.append(_abs_rel(gts[partner[i]], gts[i], protocol))
         far = [k for k in range(len(gts)) if abs(k - i) > gap] or [k for k in range(len(gts)) if k != i]
-        with np.errstate(all="ignore"):
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a pixel no frame measures: NaN
             layout = np.exp(np.nanmedian(log_gt[far], axis=0))
         prior.append(_abs_rel(layout, gts[i], protocol))
     return {"other_frame_truth": float(np.mean(other)) if other else float("nan"),
@@ -91,7 +93,8 @@ def frame_specific_r(preds: np.ndarray, gts: np.ndarray, protocol: EvalConfig) -
     valid = _valid(gts, protocol)
     log_p = np.where(valid, np.log(np.maximum(preds, protocol.min_depth)), np.nan).astype(np.float64)
     log_g = np.where(valid, np.log(np.maximum(gts, protocol.min_depth)), np.nan)
-    with np.errstate(all="ignore"):
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a pixel no frame measures: NaN, dropped below
         for i in range(len(gts)):  # median scaling: each frame's own level is free
             log_p[i] -= np.nanmedian(log_p[i])
             log_g[i] -= np.nanmedian(log_g[i])
