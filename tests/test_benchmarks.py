@@ -1093,3 +1093,22 @@ def test_layout_baselines_of_a_config_need_no_checkpoint(tmp_path: Path) -> None
     assert report["frames"] > 0 and "frame_specific_r" not in report
     assert 0 < report["layout_baselines"]["layout_prior"] < 1
     assert json.loads((tmp_path / "b.json").read_text())["layout_baselines"] == report["layout_baselines"]
+
+
+def test_layout_code_control_decodes_without_the_volume(tmp_path: Path) -> None:
+    """The control trains a learnt layout in the volume's place: the decoder then ignores every
+    edit of the volume, and the layout parameter is trained and saved."""
+    control = load_script("tools.layout_code")
+    out = tmp_path / "out"
+    frames = ["--set", "data.synthetic.train_seeds=[0]", "--set", "data.synthetic.val_seeds=[7]",
+              "--set", "data.synthetic.frames_per_sequence=3"]  # fmt: skip
+    control.main(["--grid", "16x48", *TINY_RUN, *frames, "--out", str(out), "--name", "lc",
+                  "--cache", str(tmp_path / "cache"), "--run-dir", str(tmp_path / "run")])  # fmt: skip
+    record = json.loads((out / "lc.json").read_text())
+    assert len({v["abs_rel"] for v in record["volume_use"]["decoded"].values()}) == 1
+    state = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)["model"]
+    logits = next(v for k, v in state.items() if k.endswith("layout_logits"))
+    assert logits.shape[1:] == (16, 16, 48) and logits.abs().max() > 0  # trained from zeros
+    from depthformer.models.depth_net import DepthNet
+
+    assert not hasattr(DepthNet(num_bins=4), "layout_logits")  # the patch is undone
