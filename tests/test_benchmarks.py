@@ -1112,3 +1112,6 @@ def test_layout_code_control_decodes_without_the_volume(tmp_path: Path) -> None:
     from depthformer.models.depth_net import DepthNet
 
     assert not hasattr(DepthNet(num_bins=4), "layout_logits")  # the patch is undone
+    with control.layout_in_place_of_volume((8, 10)):  # another frame size: the layout is resized
+        net = DepthNet(num_bins=4)
+        assert len(net(torch.rand(2, 3, 64, 96), torch.rand(2, 4, 16, 24))) == 4

@@ -10,7 +10,8 @@ frame: only a layout, which any learnt constant supplies.
     python -m benchmarks.tools.layout_code --grid 16x48 SYNTHETIC_DEPTH_ARGS...
 
 ``--grid`` is the matching grid, h×w = H/4 × W/4 of the training frames (16x48 for the tiny
-config's 64×192). The record is ``synthetic_depth``'s; its ``volume_use`` probe then finds the
+config's 64×192, 48x160 at 640×192); frames of another size (the coarse start's) see the layout
+resized to their grid. The record is ``synthetic_depth``'s; its ``volume_use`` probe then finds the
 decoder indifferent to every edit of the (unused) volume.
 """
 
@@ -21,6 +22,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from depthformer.models.depth_net import DepthNet
@@ -39,7 +41,11 @@ def layout_in_place_of_volume(grid: tuple[int, int]) -> Iterator[None]:
 
     def patched_forward(self, image: torch.Tensor, cost_volume: torch.Tensor | None = None):
         if self.num_bins > 0 and cost_volume is not None:
-            cost_volume = torch.softmax(self.layout_logits, dim=1).expand(image.shape[0], -1, -1, -1)
+            logits = self.layout_logits
+            size = (image.shape[-2] // 4, image.shape[-1] // 4)
+            if tuple(logits.shape[-2:]) != size:  # e.g. the coarse start's smaller frames
+                logits = F.interpolate(logits, size=size, mode="bilinear", align_corners=False)
+            cost_volume = torch.softmax(logits, dim=1).expand(image.shape[0], -1, -1, -1)
         return forward(self, image, cost_volume)
 
     DepthNet.__init__, DepthNet.forward = patched_init, patched_forward
