@@ -179,6 +179,12 @@ def learning_bars(records: list[dict[str, Any]]) -> str:
         f"mean decoded AbsRel {decoded:.3f} against the teachers' {teacher:.3f} ({100 * gain:+.1f} %; "
         f"bar {-100 * MIN_GAIN:.0f} %): {verdict}",
     ]
+    probed = [r for r in records if "layout_baselines" in (r.get("layout") or {})]
+    if probed:
+        below = sum(r["evaluation"]["metrics"]["decoded_s0"]["abs_rel"] < r["layout"]["layout_baselines"]["layout_prior"]
+                    for r in probed)  # fmt: skip
+        verdicts.append(f"decoded depth better than the frame-blind layout prior: {below} of {len(probed)} runs "
+                        "(until it is, beating the teacher may be more layout, not matching)")
     return table + "\n\n" + "\n".join(f"- {line}" for line in verdicts) + "\n"
 
 

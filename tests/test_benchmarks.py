@@ -360,6 +360,20 @@ def test_learning_bars_judge_each_run_and_the_mean_over_runs() -> None:
     assert "not logged" in summarise.learning_bars([_bars_record("old", [], 0.2, 0.3, 0.5, 0.5)])
 
 
+def test_learning_bars_show_the_layout_prior_where_probed() -> None:
+    summarise = load_script("summarise_depth")
+    plain = _bars_record("s0", [0.5], decoded=0.20, teacher=0.25, dh=0.8, dc=0.6)
+    assert "layout prior" not in summarise.learning_bars([plain])
+    r = {"context": 0.1, "decoded_s0": 0.3, "teacher": 0.2, "ssim_argmin": 0.05}
+    probed = {**plain, "layout": {"layout_baselines": {"layout_prior": 0.25, "other_frame_truth": 0.24},
+                                  "frame_specific_r": r}}  # fmt: skip
+    worse = {**probed, "name": "s1", "evaluation": {"metrics": {**plain["evaluation"]["metrics"],
+                                                                "decoded_s0": {"abs_rel": 0.3}}}}  # fmt: skip
+    text = summarise.learning_bars([probed, worse, plain])
+    assert "| 0.250 | 0.10 / 0.30 / 0.20 / 0.05 |" in text and "| - | - |" in text
+    assert "better than the frame-blind layout prior: 1 of 2 runs" in text
+
+
 def test_learning_bars_do_not_judge_the_gain_over_teachers_that_did_not_learn() -> None:
     summarise = load_script("summarise_depth")
     learnt = _bars_record("s0", [0.5], decoded=0.20, teacher=0.25, dh=0.8, dc=0.6)
