@@ -286,11 +286,24 @@ def main(argv: list[str] | None = None) -> dict:
                 config_path, args.overrides, args.ablation_variants, device, args.seed, rows
             ),
         }
+        record["ablation"]["plot"] = draw_ablation(record, args.out.with_suffix(".png"))
         args.out.write_text(json.dumps(record, indent=1))
         print_ablation(record["ablation"]["runs"])
     if args.variants:
         print_steps(record)
     return record
+
+
+def draw_ablation(record: dict, path: Path) -> str | dict:
+    """The ablation's figure beside the JSON (``tools/plot_memory_ablation``); never fatal: where
+    it cannot be drawn (no matplotlib, e.g. on the GPU machine) the reason is recorded instead and
+    ``python -m benchmarks.tools.plot_memory_ablation RECORD`` draws it later."""
+    from benchmarks.tools.plot_memory_ablation import plot
+
+    try:
+        return str(plot(record, path))
+    except SystemExit as error:
+        return {"error": str(error)}
 
 
 def print_ablation(runs: dict[str, list[dict]]) -> None:

@@ -1007,6 +1007,28 @@ def test_bench_train_step_budget_variants_and_the_memory_ablation_rows(tmp_path:
     assert record["runs"] == {}
     (row,) = json.loads(out.read_text())["ablation"]["runs"]["torch_fp32"]
     assert row["bins"] == 8 and row["train_gib"] is None and row["chunk_pixels"] > 0  # memory: CUDA only
+    plotted = json.loads(out.read_text())["ablation"]["plot"]  # a figure, or why there is none
+    assert plotted == str(out.with_suffix(".png")) or "matplotlib" in plotted["error"]
+
+
+def test_memory_ablation_figure_takes_each_factor_alone_from_the_default() -> None:
+    """Each factor's line holds the rows that vary it alone (the default model on all three), in
+    order of its value; a failed row is a gap."""
+    plot = load_script("tools.plot_memory_ablation")
+    default = {"bins": 128, "channels": 128, "layers": 6}
+    rows = [{**default, "bins": 16}, {**default, "channels": 48}, dict(default), {**default, "layers": 2},
+            {**default, "bins": 48}]
+    runs = {"a": [{**r, "train_gib": r["bins"] / 16 + r["channels"] / 128 + r["layers"], "test_gib": 1.0}
+                  for r in rows]}
+    runs["a"][1] = {**runs["a"][1], "error": "out of memory", "train_gib": None, "test_gib": None}
+    series = plot.factor_series(runs)
+    assert series["bins"]["a"]["x"] == [16, 48, 128]
+    assert series["bins"]["a"]["train_gib"] == [8.0, 10.0, 15.0]
+    assert series["channels"]["a"]["x"] == [48, 128] and series["channels"]["a"]["train_gib"][0] is None
+    assert series["channels"]["a"]["failed"] == [True, False]
+    assert series["layers"]["a"]["x"] == [2, 6]
+    with pytest.raises(SystemExit, match="no memory ablation"):
+        plot.plot({"runs": {}}, Path("unused.png"))
 
 
 def test_profile_step_tiny_on_cpu_attributes_time_and_saved_memory(tmp_path: Path, capsys) -> None:
