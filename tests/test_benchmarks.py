@@ -1151,3 +1151,13 @@ def test_layout_code_control_decodes_without_the_volume(tmp_path: Path) -> None:
     with control.layout_in_place_of_volume((8, 10)):  # another frame size: the layout is resized
         net = DepthNet(num_bins=4)
         assert len(net(torch.rand(2, 3, 64, 96), torch.rand(2, 4, 16, 24))) == 4
+
+
+def test_adam_step_floor_of_pure_noise_and_of_a_constant_gradient() -> None:
+    floor = load_script("tools.adam_step_floor")
+    noise = floor.median_step_ratio(0.0, steps=300, elements=4000)
+    assert 0.12 < noise < 0.19, noise  # √((1−β₁)/(1+β₁)) · 0.674 ≈ 0.155 for Gaussian noise
+    assert floor.median_step_ratio(0.5, steps=300, elements=4000) > noise + 0.2
+    assert floor.median_step_ratio(100.0, steps=50, elements=100) > 0.99
+    with pytest.raises(ValueError, match="steps"):
+        floor.median_step_ratio(0.0, steps=0)
