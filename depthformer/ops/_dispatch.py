@@ -281,8 +281,9 @@ CUDA_MAX_SHARED_BYTES = 227 * 1024  # a Hopper block's shared memory (opt-in); t
 
 def cuda_shared_bytes(D: int, C: int, H: int) -> int:
     """Shared memory of the CUDA backward kernel's block (the larger of the two), in bytes:
-    mirrors ``shared_layout`` in ``csrc/epipolar_attention.cu`` (a pixel's state)."""
-    return 4 * (2 * H * C + 8 * CUDA_MAX_HEADS + 6 * D + 3 * H * D + 9 * D)
+    mirrors ``shared_layout`` in ``csrc/epipolar_attention.cu`` (a pixel's state; the same for
+    fp32 and bf16)."""
+    return 4 * (2 * H * C + 8 * CUDA_MAX_HEADS + 6 * D + 3 * H * D + 10 * D)
 
 
 @torch.compiler.assume_constant_result
