@@ -50,13 +50,18 @@ def median_step_ratio(
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--snr", type=float, nargs="+", default=[0.0, 0.1, 0.2, 0.3, 0.5, 1.0])
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--elements", type=int, default=20000)
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
-    rows = [{"snr": s, "median_step_ratio": median_step_ratio(s, args.steps, args.elements)} for s in args.snr]
+    rows = [
+        {"snr": snr, "median_step_ratio": median_step_ratio(snr, args.steps, args.elements)}
+        for snr in args.snr
+    ]
     print(f"Adam (beta1 0.9, beta2 0.999), step {args.steps}, {args.elements} elements")
     print("mu/sigma   median |dtheta|/lr")
     for row in rows:

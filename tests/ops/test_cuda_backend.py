@@ -111,6 +111,47 @@ def test_cuda_matches_reference(case, dtype, exact_fp32):
         assert checks["d_features_zero"], checks
 
 
+# Shapes at the kernels' limits, on odd_batch2's grid and poses: the most heads (16), channel
+# counts that are not a multiple of the vector width per lane or reach the 512 bound, one and
+# three bins (fewer valid bins than lanes in a group).
+_ODD = cases.CASES_BY_NAME["odd_batch2"]
+LIMIT_CASES = [
+    replace(_ODD, name="heads16", C=64, heads=16),
+    *[replace(_ODD, name=f"C{C}", C=C, heads=4) for C in (20, 36, 500, 512)],
+    *[replace(_ODD, name=f"D{D}", D=D) for D in (1, 3)],
+    replace(_ODD, name="volume_D3", D=3, volume=True),
+    replace(_ODD, name="volume_heads16", C=64, heads=16, volume=True),
+]
+
+
+@pytest.mark.gpu
+@requires_extension
+@pytest.mark.parametrize("dtype", ["fp32", "bf16"])
+@pytest.mark.parametrize("case", LIMIT_CASES, ids=lambda c: c.name)
+def test_cuda_matches_reference_at_the_limits(case, dtype, exact_fp32):
+    result = cases.parity(case, dtype, "cuda", backend="cuda")
+    bad = {k: (f"{error:.2e}", limit) for k, (error, limit) in cases.over_limits(result).items()}
+    assert not bad, f"{case.name} {dtype}: relative errors (error, limit) above the limits: {bad}"
+
+
+@pytest.mark.gpu
+@requires_extension
+@pytest.mark.parametrize("name", ["default", "volume"])
+def test_cuda_bf16_is_reproducible_but_for_the_context_atomics(name):
+    """The warps' partial sums are added in a fixed order: two bf16 runs agree bitwise in every
+    output and gradient, except a source's context gradient (a sum of fp32 atomics)."""
+    case = cases.CASES_BY_NAME[name]
+    t, source, params, weights = cases.make_inputs(case, "cuda")
+    first = cases.run_layer("cuda", t, source, params, weights, torch.bfloat16)
+    second = cases.run_layer("cuda", t, source, params, weights, torch.bfloat16)
+    atomics = set() if case.volume else {"features"}
+    differ = [
+        k for part in (0, 1) for k in first[part]
+        if k not in atomics and not torch.equal(first[part][k], second[part][k])
+    ]  # fmt: skip
+    assert not differ, f"{name}: not bitwise reproducible in bf16: {differ}"
+
+
 @pytest.mark.gpu
 @requires_extension
 def test_cuda_volume_gradient_is_reproducible(exact_fp32):
