@@ -801,6 +801,9 @@ def test_ncu_attention_variants_and_raw_page() -> None:
         with pytest.raises(ValueError):
             ncu.Variant.parse(bad)
     assert all(ncu.Variant.parse(text) for text in ncu.DEFAULT_VARIANTS)
+    assert ncu.Variant.parse("cuda_bwd:bf16").kernel == "cuda_bwd"
+    with pytest.raises(ValueError, match="Triton kernels only"):
+        ncu.Variant.parse("cuda_fwd:bf16:pixels_fwd=2")
     stalled = "smsp__average_warps_issue_stalled_{}_per_issue_active.ratio"
     header = ["ID", "Kernel Name", "gpu__time_duration.sum", "sm__throughput.avg.pct_of_peak_sustained_elapsed",
               *(stalled.format(r) for r in ("long_scoreboard", "barrier", "not_selected"))]  # fmt: skip
@@ -859,6 +862,9 @@ def test_ncu_attention_profile_runs_the_child_under_ncu(tmp_path: Path) -> None:
     record = ncu.profile(variant, str(fake), timeout=30)
     assert record["launches_profiled"] == 1
     assert record["summary"]["duration_us"] == 2000.5 and record["summary"]["stalls_per_issue"] == {"wait": 0.8}
+    cuda = ncu.profile(ncu.Variant.parse("cuda_fwd:bf16"), str(fake), timeout=30)
+    tail = " ".join(cuda["output_tail"])  # the fake refuses it, echoing the command line
+    assert "--kernel-name regex:^attention_fwd_kernel" in tail and "--child cuda_fwd:bf16" in tail
     failed = ncu.profile(ncu.Variant.parse("fwd:fp32"), str(fake), timeout=30)
     assert "error" in failed and "bad command" in " ".join(failed["output_tail"])
 

@@ -39,6 +39,9 @@ SECTIONS = (
     "MemoryWorkloadAnalysis", "ComputeWorkloadAnalysis", "InstructionStats",
 )  # fmt: skip
 KERNEL_NAMES = {"fwd": "epipolar_attention_fwd_kernel", "bwd": "epipolar_attention_bwd_kernel"}
+# The cuda backend's kernels (csrc/, the extension): its whole layer runs, forward and backward.
+CUDA_KERNEL_NAMES = {"cuda_fwd": "^attention_fwd_kernel", "cuda_bwd": "^attention_bwd_kernel"}
+KERNELS = ("fwd", "bwd", "bwd_dattn", "bwd_nodx", *CUDA_KERNEL_NAMES)
 DEFAULT_VARIANTS = (
     "fwd:bf16", "bwd:bf16", "bwd_dattn:bf16", "fwd:fp32", "bwd:fp32",
     "fwd:bf16:pixels_fwd=2", "bwd:bf16:pixels_bwd=2",
@@ -67,8 +70,9 @@ STALL_FAMILIES = (
 
 @dataclass(frozen=True)
 class Variant:
-    """One profiled launch: ``kernel`` (fwd, bwd, bwd_dattn, bwd_nodx), ``dtype`` (bf16, fp32),
-    launch ``overrides`` (``kernels.launch.OVERRIDES`` entries)."""
+    """One profiled launch: ``kernel`` (the Triton backend's fwd, bwd, bwd_dattn, bwd_nodx; the
+    cuda backend's cuda_fwd, cuda_bwd), ``dtype`` (bf16, fp32), launch ``overrides``
+    (``kernels.launch.OVERRIDES`` entries; Triton only)."""
 
     kernel: str
     dtype: str
@@ -81,9 +85,11 @@ class Variant:
 
         kernel, _, rest = text.partition(":")
         dtype, _, extra = rest.partition(":")
-        if kernel not in ("fwd", "bwd", "bwd_dattn", "bwd_nodx") or dtype not in ("bf16", "fp32"):
+        if kernel not in KERNELS or dtype not in ("bf16", "fp32"):
             raise ValueError(f"variant {text!r}: expected KERNEL:DTYPE[:KEY=VALUE...], "
-                             "KERNEL in fwd bwd bwd_dattn bwd_nodx, DTYPE in bf16 fp32")  # fmt: skip
+                             f"KERNEL in {' '.join(KERNELS)}, DTYPE in bf16 fp32")  # fmt: skip
+        if kernel in CUDA_KERNEL_NAMES and extra:
+            raise ValueError(f"variant {text!r}: launch overrides apply to the Triton kernels only")
         try:
             overrides = tuple(parse_override(item) for item in filter(None, extra.split(":")))
         except ValueError as error:
@@ -102,6 +108,15 @@ def child(variant: Variant) -> None:
 
     from benchmarks.bench_attention import DTYPES, kernel_calls
 
+    if variant.kernel in CUDA_KERNEL_NAMES:
+        from depthformer import testing
+
+        case = testing.CASES_BY_NAME["default"]  # the headline layer: 48×160 grid, D = C = 128, 8 heads
+        t, source, params, weights = testing.make_inputs(case, "cuda")
+        for _ in range(2):
+            testing.run_layer("cuda", t, source, params, weights, DTYPES[variant.dtype])
+        torch.cuda.synchronize()
+        return
     launch.OVERRIDES.update(dict(variant.overrides))
     fwd, bwd = kernel_calls(DTYPES[variant.dtype], torch.device("cuda"))
     call = {
@@ -167,7 +182,10 @@ def summarise(metrics: dict[str, str]) -> dict:
 
 def profile(variant: Variant, ncu: str, timeout: float) -> dict:
     """Run the variant's child under ncu; the last launch's metrics, or the error."""
-    name = KERNEL_NAMES["fwd" if variant.kernel == "fwd" else "bwd"]
+    if variant.kernel in CUDA_KERNEL_NAMES:
+        name = CUDA_KERNEL_NAMES[variant.kernel]
+    else:
+        name = KERNEL_NAMES["fwd" if variant.kernel == "fwd" else "bwd"]
     command = [
         ncu, "--clock-control", "none", "--csv", "--page", "raw", "--kernel-name", f"regex:{name}",
         *(arg for section in SECTIONS for arg in ("--section", section)),
