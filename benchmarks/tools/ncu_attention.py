@@ -57,6 +57,8 @@ SUMMARY = {
     "issue_pct": "smsp__issue_active.avg.pct_of_peak_sustained_active",
     "l1_hit_pct": "l1tex__t_sector_hit_rate.pct",
     "l2_hit_pct": "lts__t_sector_hit_rate.pct",
+    "instructions": "smsp__inst_executed.sum",
+    "tensor_pipe_pct": "sm__pipe_tensor_op_hmma_cycles_active.avg.pct_of_peak_sustained_active",
 }
 # Stall-reason metric families, the first one present wins: warps stalled per issued
 # instruction, the same as a latency ratio, or PC-sampling counts (what WarpStateStats collects
