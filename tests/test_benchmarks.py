@@ -1167,3 +1167,36 @@ def test_adam_step_floor_of_pure_noise_and_of_a_constant_gradient() -> None:
     assert floor.median_step_ratio(100.0, steps=50, elements=100) > 0.99
     with pytest.raises(ValueError, match="steps"):
         floor.median_step_ratio(0.0, steps=0)
+
+
+def test_run_seeds_plans_variants_and_controls_and_runs_them_side_by_side(tmp_path: Path) -> None:
+    """Each variant and control at each seed, named NAME_sS, the common arguments first; a tiny
+    CPU run of one variant and one control writes both records, their logs, the summary and the
+    archive."""
+    many = load_script("run_seeds")
+    runs = many.plan_runs(["base=", "v=--set loss.volume_hints=1"], ["lc="], [0, 3], ["--steps", "2"], "16x48")
+    assert [r.name for r in runs] == ["base_s0", "base_s3", "v_s0", "v_s3", "lc_s0", "lc_s3"]
+    assert runs[3].args == ("--steps", "2", "--set", "train.seed=3", "--set", "loss.volume_hints=1")
+    assert runs[4].module == "benchmarks.tools.layout_code" and runs[4].args[:2] == ("--grid", "16x48")
+    for bad in (["=x"], ["a b=1"], ["novalue"]):
+        with pytest.raises(ValueError, match="NAME=ARGS"):
+            many.plan_runs(bad, [], [0], [], None)
+    with pytest.raises(ValueError, match="--grid"):
+        many.plan_runs([], ["lc="], [0], [], None)
+    with pytest.raises(ValueError, match="twice"):
+        many.plan_runs(["a=", "a=--set x=1"], [], [0], [], None)
+    assert many.config_args(["--steps", "2", "--config", "c.yaml"]) == ["--config", "c.yaml"]
+
+    out = tmp_path / "out"
+    frames = ["--set", "data.synthetic.train_seeds=[0]", "--set", "data.synthetic.val_seeds=[7]",
+              "--set", "data.synthetic.frames_per_sequence=3"]  # fmt: skip
+    summary = many.main(["--out", str(out), "--variant", "base=", "--control", "lc=", "--grid", "16x48",
+                         "--parallel", "2", "--render-processes", "1", "--tar", str(out / "r.tgz"),
+                         "--", *TINY_RUN, *frames])  # fmt: skip
+    assert summary["exit_codes"] == {"base_s0": 0, "lc_s0": 0}
+    assert summary["records"] == ["base_s0.json", "lc_s0.json"]
+    assert (out / "base_s0_metrics.jsonl").read_text().strip() and "| base_s0 |" in (out / "summary.md").read_text()
+    import tarfile
+
+    with tarfile.open(out / "r.tgz") as archive:
+        assert {"base_s0.json", "lc_s0.json", "summary.md", "base_s0.log"} <= set(archive.getnames())
