@@ -100,7 +100,11 @@ SourceInputs source_inputs(const Tensor& context, const Tensor& geometry, const 
               depth_bins.sizes());
   TORCH_CHECK(depth_bins.size(1) <= kMaxBins, "D = ", depth_bins.size(1), " bins: at most ", kMaxBins);
   SourceInputs in;
+  // The kernels read four channels at a time (C % 4 == 0): a contiguous map whose start is not
+  // aligned to four elements (a view into another tensor) is copied.
   in.context = context.contiguous();
+  if (reinterpret_cast<uintptr_t>(in.context.data_ptr()) % (4 * in.context.element_size()) != 0)
+    in.context = in.context.clone();
   in.geometry = geometry.to(at::kFloat).contiguous();
   in.bins = depth_bins.to(at::kFloat).contiguous();
   Candidates& cand = in.cand;

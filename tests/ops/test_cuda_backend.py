@@ -154,6 +154,28 @@ def test_cuda_bf16_is_reproducible_but_for_the_context_atomics(name):
 
 @pytest.mark.gpu
 @requires_extension
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+def test_cuda_reads_a_context_that_starts_off_alignment(dtype, exact_fp32):
+    """A channels-last context that is a view one element into its storage (so its start is not
+    aligned for the kernels' vector loads) gives the same outputs and gradients as an aligned one."""
+    case = cases.CASES_BY_NAME["small_heads2"]
+    t, source, params, weights = cases.make_inputs(case, "cuda")
+    context = source.context.to(dtype)
+    B, C, h, w = context.shape
+    storage = torch.empty(B * C * h * w + 1, dtype=dtype, device=context.device)
+    shifted = storage[1:].view(B, h, w, C)
+    shifted.copy_(context.permute(0, 2, 3, 1))
+    offset = replace(source, context=shifted.permute(0, 3, 1, 2))
+    assert offset.context.data_ptr() % 8 != 0
+    want = cases.run_layer("cuda", t, replace(source, context=context), params, weights, dtype)
+    got = cases.run_layer("cuda", t, offset, params, weights, dtype)
+    for part in (0, 1):
+        for k in want[part]:
+            assert torch.allclose(got[part][k], want[part][k], rtol=0, atol=1e-6), k
+
+
+@pytest.mark.gpu
+@requires_extension
 def test_cuda_volume_gradient_is_reproducible(exact_fp32):
     """A volume's gradient is stored per candidate (no atomics): two backward passes agree bitwise."""
     case = cases.CASES_BY_NAME["volume"]
