@@ -171,7 +171,11 @@ def test_cuda_reads_a_context_that_starts_off_alignment(dtype, exact_fp32):
     got = cases.run_layer("cuda", t, offset, params, weights, dtype)
     for part in (0, 1):
         for k in want[part]:
-            assert torch.allclose(got[part][k], want[part][k], rtol=0, atol=1e-6), k
+            if part == 1 and k == "features":  # a sum of fp32 atomics: equal up to their order
+                limit = 1e-2 if dtype == torch.bfloat16 else 1e-5
+                assert cases.rel_err(got[1][k], want[1][k]) < limit, k
+            else:
+                assert torch.equal(got[part][k], want[part][k]), k
 
 
 @pytest.mark.gpu
