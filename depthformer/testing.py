@@ -146,6 +146,9 @@ class Case:
     # False: the layer as every layer of a stack but the last runs it (need_attention=False): only
     # t_out and the gradients exist, and the fused kernels neither compute nor keep α
     need_attention: bool = True
+    # added to every context feature: candidates whose mean is far from zero (|μ|/σ ≈ offset), for
+    # which a LayerNorm's moments formed without a shift lose their precision
+    offset: float = 0.0
 
     def as_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -212,10 +215,11 @@ def random_params(
 
 
 def make_source(case: Case, device, g: torch.Generator) -> EpipolarSource:
-    """The case's context view: (B, C, h, w) random features, K, poses, (B, D) bins 0.1–100 m."""
+    """The case's context view: (B, C, h, w) random features (+ ``case.offset``), K, poses, (B, D)
+    bins 0.1–100 m."""
     B, C, D, h, w = case.B, case.C, case.D, case.h, case.w
     bins = torch.exp(torch.linspace(math.log(0.1), math.log(100.0), D)).expand(B, D)
-    context = torch.randn(B, C, h, w, generator=g)
+    context = torch.randn(B, C, h, w, generator=g) + case.offset
     K = intrinsics(h, w).expand(B, 3, 3)
     return EpipolarSource(
         context.to(device), K.to(device), poses(B, case.all_invalid).to(device), bins.to(device)

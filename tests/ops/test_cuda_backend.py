@@ -113,7 +113,7 @@ def test_cuda_matches_reference(case, dtype, exact_fp32):
 
 # Shapes at the kernels' limits, on odd_batch2's grid and poses: the most heads (16), channel
 # counts that are not a multiple of the vector width per lane or reach the 512 bound, one and
-# three bins (fewer valid bins than lanes in a group).
+# three bins (fewer valid bins than lanes in a group), features far from zero mean.
 _ODD = cases.CASES_BY_NAME["odd_batch2"]
 LIMIT_CASES = [
     replace(_ODD, name="heads16", C=64, heads=16),
@@ -121,6 +121,10 @@ LIMIT_CASES = [
     *[replace(_ODD, name=f"D{D}", D=D) for D in (1, 3)],
     replace(_ODD, name="volume_D3", D=3, volume=True),
     replace(_ODD, name="volume_heads16", C=64, heads=16, volume=True),
+    # features far from zero mean: the kernels' LayerNorm moments must keep their precision
+    replace(_ODD, name="offset100", offset=100.0),
+    replace(_ODD, name="offset30_C512", C=512, heads=16, offset=30.0),
+    replace(_ODD, name="volume_offset100", volume=True, offset=100.0),
 ]
 
 
