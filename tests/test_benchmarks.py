@@ -810,6 +810,8 @@ def test_ncu_attention_variants_and_raw_page() -> None:
     rows = [header, ["", "", "usecond", "%", "ratio", "ratio", "ratio"],
             ["0", "k", "700.5", "40.0", "1.0", "0.5", "0.1"], ["1", "k", "1,234.5", "41.5", "3.25", "0.75", "0.2"]]  # fmt: skip
     raw = "==PROF== Connected to process 1\n" + "\n".join(",".join(f'"{c}"' for c in row) for row in rows)
+    assert ncu.kernel_metrics({"profiler__replayer_passes": "40", "gpu__time_duration.sum": "1 us"}) == {
+        "gpu__time_duration.sum": "1 us"}
     launches = ncu.parse_raw_csv(raw)
     assert len(launches) == 2 and launches[1]["gpu__time_duration.sum"] == "1,234.5 usecond"
     summary = ncu.summarise(launches[-1])

@@ -160,6 +160,12 @@ def _number(text: str | None) -> float | None:
         return None
 
 
+def kernel_metrics(metrics: dict[str, str]) -> dict[str, str]:
+    """The launch's metrics without ncu's own replay settings (``profiler__*``), which describe
+    the profiler, not the kernel."""
+    return {name: value for name, value in metrics.items() if not name.startswith("profiler__")}
+
+
 def summarise(metrics: dict[str, str]) -> dict:
     """The summary metrics and the six largest stall reasons of one launch."""
     out = {key: _number(metrics.get(name)) for key, name in SUMMARY.items()}
@@ -207,7 +213,7 @@ def profile(variant: Variant, ncu: str, timeout: float) -> dict:
         tail = (done.stderr or done.stdout).strip().splitlines()[-8:]
         return {**record, "error": f"ncu exited {done.returncode}, no metrics", "output_tail": tail}
     record["summary"] = summarise(launches[-1])
-    record["metrics"] = launches[-1]
+    record["metrics"] = kernel_metrics(launches[-1])
     return record
 
 
@@ -246,10 +252,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def resummarise(path: Path, out: Path, commit: str | None) -> dict:
-    """Recompute each variant's summary of the record at ``path`` from its stored raw metrics."""
+    """Recompute each variant's summary of the record at ``path`` from its stored raw metrics
+    (dropping the profiler's own settings from them)."""
     record = json.loads(path.read_text())
     for result in record["variants"].values():
         if "metrics" in result:
+            result["metrics"] = kernel_metrics(result["metrics"])
             result["summary"] = summarise(result["metrics"])
     record["resummarised"] = {
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
